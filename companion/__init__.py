@@ -1,0 +1,1 @@
+"""The per-UAV daemon: agents and planner from `ecops`, MAVSDK and zenoh adapters at the edges."""
