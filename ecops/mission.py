@@ -1,0 +1,135 @@
+"""Mission model: the world one scenario describes, in lat/lon and in the local metric frame.
+
+These frozen dataclasses are what every part of the system shares (planner, market, daemon,
+SITL, ground station). They are built by `ecops.scenario.parse_scenario` from the scenario TOML
+of SPEC 5.2, already validated. Coordinates are kept twice: as given (WGS-84) and in the
+mission's `LocalFrame` ([north_m, east_m], origin at home) where planning happens. Tuples, not
+arrays, so the objects stay hashable and comparable.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+
+from ecops.geo import GeoPoint, LocalFrame
+
+NE = tuple[float, float]
+"""A local position or vector: (north_m, east_m)."""
+
+
+@dataclass(frozen=True)
+class ObjectiveWeights:
+    """Weights of eqs. (10)-(17), SPEC 2.4."""
+
+    vehicle_value: float = 500.0  # alpha_V: cost of losing a vehicle
+    fuel_value: float = 50.0  # alpha_Q: cost of burning all the fuel
+    loss_scale: float = 1.0  # alpha_L in eq. (11)
+    out_of_window_fraction: float = 0.0  # alpha_F outside a window, fraction of reward
+
+
+@dataclass(frozen=True)
+class VehicleSpec:
+    id: str
+    index: int  # position in the scenario; MAVLink system id = index + 1
+    start: GeoPoint  # airborne, holding here at the start
+    start_ne: NE
+    cruise_speed_mps: float
+    min_turn_radius_m: float
+    endurance_s: float  # full fuel lasts this long at cruise
+
+    @property
+    def system_id(self) -> int:
+        return self.index + 1
+
+
+@dataclass(frozen=True)
+class Target:
+    id: str
+    position: GeoPoint
+    position_ne: NE  # where it is at t = 0 (activation)
+    reward: float
+    window_s: tuple[float, float] | None = None  # when visiting counts, from activation
+    velocity_mps: NE = (0.0, 0.0)  # moving target: (north, east)
+    appears_at_s: float = 0.0  # > 0: a pop-up, unknown to the team until then
+
+    @property
+    def is_popup(self) -> bool:
+        return self.appears_at_s > 0.0
+
+    def position_at(self, t_s: float) -> NE:
+        """Predicted local position at time `t_s` after activation (constant velocity)."""
+        return (
+            self.position_ne[0] + self.velocity_mps[0] * t_s,
+            self.position_ne[1] + self.velocity_mps[1] * t_s,
+        )
+
+
+@dataclass(frozen=True)
+class NoFlyZone:
+    """Designated area: must never be entered (a hard constraint)."""
+
+    id: str
+    polygon: tuple[GeoPoint, ...]
+    polygon_ne: tuple[NE, ...]
+
+
+@dataclass(frozen=True)
+class Threat:
+    """Uncertain threat: lowers survival probability, may be crossed."""
+
+    id: str
+    center: GeoPoint
+    center_ne: NE
+    radius_m: float
+    sigma_m: float  # 1-sigma uncertainty of the centre position
+    lethality: float  # probability of loss when crossing the centre
+
+
+@dataclass(frozen=True)
+class Event:
+    """A scripted simulation event (SPEC 5.2 `[[events]]`); the planner ignores these."""
+
+    at_s: float
+    kind: str
+    vehicle: str | None = None
+    duration_s: float | None = None
+    params: Mapping[str, object] = field(default_factory=dict, hash=False, compare=False)
+
+
+@dataclass(frozen=True)
+class Mission:
+    name: str
+    time_limit_s: float
+    visit_radius_m: float
+    home: GeoPoint
+    frame: LocalFrame  # origin at home
+    field_polygon: tuple[GeoPoint, ...]
+    field_ne: tuple[NE, ...]
+    objective: ObjectiveWeights
+    vehicles: tuple[VehicleSpec, ...]
+    targets: tuple[Target, ...]
+    no_fly: tuple[NoFlyZone, ...] = ()
+    threats: tuple[Threat, ...] = ()
+    events: tuple[Event, ...] = ()
+    source: str = "<string>"  # file name the mission came from, for messages
+
+    @property
+    def home_ne(self) -> NE:
+        return (0.0, 0.0)
+
+    def vehicle(self, vehicle_id: str) -> VehicleSpec:
+        for v in self.vehicles:
+            if v.id == vehicle_id:
+                return v
+        raise KeyError(vehicle_id)
+
+    def target(self, target_id: str) -> Target:
+        for t in self.targets:
+            if t.id == target_id:
+                return t
+        raise KeyError(target_id)
+
+    def known_targets(self, t_s: float) -> tuple[Target, ...]:
+        """Targets the team knows about at time `t_s` (pop-ups appear at `appears_at_s`)."""
+        return tuple(t for t in self.targets if t.appears_at_s <= t_s)
