@@ -113,6 +113,7 @@ class Mission:
     threats: tuple[Threat, ...] = ()
     events: tuple[Event, ...] = ()
     source: str = "<string>"  # file name the mission came from, for messages
+    description: str = ""  # free text from the scenario's optional `description`
 
     @property
     def home_ne(self) -> NE:

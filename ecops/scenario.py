@@ -1,0 +1,679 @@
+"""Scenario TOML (SPEC 5.2) -> validated `ecops.mission.Mission`, and back to TOML text.
+
+`parse_scenario` takes the text (reading the file is the caller's job: `ecops` does no I/O) and
+either returns a fully built, validated `Mission` or raises one `ScenarioError` naming the
+source, the dotted key, the offending value and the problem, on a single line. Nothing is
+half-built: the mission only exists once every check has passed.
+
+Geometry is checked in the mission's local metric frame (origin at home), with shapely, so
+areas and clearances are in metres and nothing depends on how lat/lon degrees are scaled.
+`docs/scenario-format.md` documents every key.
+"""
+
+from __future__ import annotations
+
+import difflib
+import math
+import tomllib
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any, Final, NoReturn
+
+import numpy as np
+import shapely
+import tomli_w
+from shapely.geometry import LineString, Point, Polygon
+
+from ecops.geo import GeoPoint, LocalFrame
+from ecops.mission import (
+    NE,
+    Event,
+    Mission,
+    NoFlyZone,
+    ObjectiveWeights,
+    Target,
+    Threat,
+    VehicleSpec,
+)
+
+__all__ = [
+    "EVENT_KINDS",
+    "MAX_FIELD_EXTENT_M",
+    "MAX_BANK_DEG",
+    "EventKind",
+    "ScenarioError",
+    "dump_scenario",
+    "parse_scenario",
+]
+
+MAX_FIELD_EXTENT_M: Final = 100_000.0
+"""Field vertices farther than this from home are refused: the local frame is for a field."""
+
+MAX_BANK_DEG: Final = 70.0
+"""A turn radius needing more bank than this at cruise speed is not flyable by a fixed-wing."""
+
+_G_MPS2: Final = 9.80665
+
+
+class _Missing:
+    def __repr__(self) -> str:
+        return "<missing>"
+
+
+MISSING: Final = _Missing()
+"""`ScenarioError.value` when the key is absent."""
+
+
+class ScenarioError(ValueError):
+    """A scenario that cannot be used. `str()` is one line: `source: key = value: problem`."""
+
+    def __init__(self, source: str, key: str, value: object, problem: str) -> None:
+        self.source = source
+        self.key = key
+        self.value = value
+        self.problem = problem
+        super().__init__(self._line())
+
+    def _line(self) -> str:
+        if not self.key:
+            return f"{self.source}: {self.problem}"
+        return f"{self.source}: {self.key} = {_short_repr(self.value)}: {self.problem}"
+
+    def __str__(self) -> str:
+        return self._line()
+
+
+def _short_repr(value: object, limit: int = 80) -> str:
+    text = repr(value)
+    text = " ".join(text.split())  # one line, whatever the value holds
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
+# --------------------------------------------------------------------------------------------
+# Event kinds
+
+
+@dataclass(frozen=True)
+class EventKind:
+    """What an `[[events]]` entry of this kind needs.
+
+    `vehicle` and `duration` are "required", "optional" or "forbidden". `params` maps each
+    extra key the kind accepts to a checker `(value, key_path, reader) -> parsed value`; the
+    parsed values land in `Event.params`.
+    """
+
+    description: str
+    vehicle: str = "required"
+    duration: str = "required"
+    params: Mapping[str, Callable[[object, str, _Reader], object]] | None = None
+
+
+def _check_groups(value: object, key: str, reader: _Reader) -> object:
+    groups = reader.array(value, key, min_len=2)
+    seen: dict[str, str] = {}
+    out: list[tuple[str, ...]] = []
+    for gi, group in enumerate(groups):
+        gkey = f"{key}[{gi}]"
+        members = reader.array(group, gkey, min_len=1)
+        ids: list[str] = []
+        for mi, member in enumerate(members):
+            mkey = f"{gkey}[{mi}]"
+            vid = reader.string(member, mkey)
+            reader.known_vehicle(vid, mkey)
+            if vid in seen:
+                reader.fail(mkey, vid, f"vehicle is already in {seen[vid]}")
+            seen[vid] = gkey
+            ids.append(vid)
+        out.append(tuple(ids))
+    return tuple(out)
+
+
+EVENT_KINDS: dict[str, EventKind] = {
+    "link_dropout": EventKind(
+        "companion<->autopilot MAVLink link of `vehicle` down for `duration_s`"
+    ),
+    "kill_companion": EventKind("SIGKILL the daemon of `vehicle`", duration="forbidden"),
+    "restart_companion": EventKind(
+        "stop the daemon of `vehicle` cleanly and start it again after `duration_s` (default 0)",
+        duration="optional",
+    ),
+    "stop_companion": EventKind(
+        "SIGSTOP the daemon of `vehicle` (silent, not closed); SIGCONT after `duration_s` "
+        "(absent: stopped for the rest of the run)",
+        duration="optional",
+    ),
+    "partition": EventKind(
+        "split the companions' network for `duration_s`: `vehicle` alone against the rest, "
+        "or the explicit `groups` (list of lists of vehicle ids)",
+        vehicle="optional",
+        params={"groups": _check_groups},
+    ),
+}
+"""Known `[[events]]` kinds. Parts that play new faults add entries here (or pass an extended
+mapping as `parse_scenario(..., event_kinds=...)`)."""
+
+
+# --------------------------------------------------------------------------------------------
+# Reading helpers: every check goes through one reader so every error names source and key.
+
+
+def _join(path: str, key: str) -> str:
+    return f"{path}.{key}" if path else key
+
+
+class _Reader:
+    def __init__(self, source: str) -> None:
+        self.source = source
+        self.vehicle_ids: set[str] = set()
+
+    def fail(self, key: str, value: object, problem: str) -> NoReturn:
+        raise ScenarioError(self.source, key, value, problem)
+
+    def table(self, value: object, key: str) -> Mapping[str, Any]:
+        if not isinstance(value, Mapping):
+            self.fail(key, value, f"expected a table, got {_type_name(value)}")
+        return value  # type: ignore[return-value]
+
+    def keys(self, table: Mapping[str, Any], path: str, allowed: Sequence[str]) -> None:
+        for k in table:
+            if k not in allowed:
+                close = difflib.get_close_matches(k, allowed, n=1, cutoff=0.6)
+                hint = f"; did you mean {close[0]!r}?" if close else ""
+                where = f"in [{path}]" if path else "at the top level"
+                self.fail(_join(path, k), table[k], f"unknown key {where}{hint}")
+
+    def get(self, table: Mapping[str, Any], path: str, key: str) -> object:
+        if key not in table:
+            self.fail(_join(path, key), MISSING, "required key is missing")
+        return table[key]
+
+    def number(self, value: object, key: str) -> float:
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            self.fail(key, value, f"expected a number, got {_type_name(value)}")
+        x = float(value)  # type: ignore[arg-type]
+        if not math.isfinite(x):
+            self.fail(key, value, "must be a finite number")
+        return x
+
+    def positive(self, value: object, key: str) -> float:
+        x = self.number(value, key)
+        if x <= 0.0:
+            self.fail(key, value, "must be > 0")
+        return x
+
+    def nonneg(self, value: object, key: str) -> float:
+        x = self.number(value, key)
+        if x < 0.0:
+            self.fail(key, value, "must be >= 0")
+        return x
+
+    def string(self, value: object, key: str) -> str:
+        if not isinstance(value, str):
+            self.fail(key, value, f"expected a string, got {_type_name(value)}")
+        return value  # type: ignore[return-value]
+
+    def ident(self, value: object, key: str) -> str:
+        s = self.string(value, key)
+        if not s.strip():
+            self.fail(key, value, "must not be empty")
+        if s != s.strip() or any(c.isspace() or not c.isprintable() for c in s):
+            self.fail(key, value, "must not contain whitespace or control characters")
+        return s
+
+    def array(self, value: object, key: str, min_len: int = 0) -> list[object]:
+        if not isinstance(value, list):
+            self.fail(key, value, f"expected an array, got {_type_name(value)}")
+        items: list[object] = value  # type: ignore[assignment]
+        if len(items) < min_len:
+            self.fail(key, value, f"needs at least {min_len} entries, has {len(items)}")
+        return items
+
+    def lat(self, value: object, key: str) -> float:
+        x = self.number(value, key)
+        if not -90.0 <= x <= 90.0:
+            self.fail(key, value, "latitude must be within [-90, 90] degrees")
+        return x
+
+    def lon(self, value: object, key: str) -> float:
+        x = self.number(value, key)
+        if not -180.0 <= x <= 180.0:
+            self.fail(key, value, "longitude must be within [-180, 180] degrees")
+        return x
+
+    def vec2(self, value: object, key: str) -> tuple[float, float]:
+        items = self.array(value, key)
+        if len(items) != 2:
+            self.fail(key, value, f"expected 2 numbers, got {len(items)} entries")
+        return (self.number(items[0], f"{key}[0]"), self.number(items[1], f"{key}[1]"))
+
+    def known_vehicle(self, vid: str, key: str) -> None:
+        if vid not in self.vehicle_ids:
+            close = difflib.get_close_matches(vid, sorted(self.vehicle_ids), n=1, cutoff=0.6)
+            hint = f"; did you mean {close[0]!r}?" if close else ""
+            self.fail(key, vid, f"no vehicle has this id{hint}")
+
+
+def _type_name(value: object) -> str:
+    if isinstance(value, bool):
+        return "a boolean"
+    if isinstance(value, int | float):
+        return "a number"
+    if isinstance(value, str):
+        return "a string"
+    if isinstance(value, list):
+        return "an array"
+    if isinstance(value, Mapping):
+        return "a table"
+    return type(value).__name__
+
+
+# --------------------------------------------------------------------------------------------
+# Parsing
+
+_TOP_KEYS: Final = (
+    "name", "description", "time_limit_s", "visit_radius_m", "home", "field", "objective",
+    "vehicles", "targets", "obstacles", "events",
+)
+_HOME_KEYS: Final = ("lat", "lon", "alt_m")
+_FIELD_KEYS: Final = ("polygon",)
+_OBJECTIVE_KEYS: Final = ("vehicle_value", "fuel_value", "loss_scale", "out_of_window_fraction")
+_VEHICLE_KEYS: Final = ("id", "start", "cruise_speed_mps", "min_turn_radius_m", "endurance_s")
+_START_KEYS: Final = ("lat", "lon", "alt_m")
+_TARGET_KEYS: Final = (
+    "id", "lat", "lon", "reward", "window_s", "velocity_mps", "appears_at_s",
+)
+_POLYGON_OBSTACLE_KEYS: Final = ("id", "polygon")
+_THREAT_KEYS: Final = ("id", "center", "radius_m", "sigma_m", "lethality")
+_CENTER_KEYS: Final = ("lat", "lon")
+_EVENT_BASE_KEYS: Final = ("at_s", "kind", "vehicle", "duration_s")
+
+DEFAULT_START_ALT_M: Final = 100.0
+
+
+@dataclass
+class _Poly:
+    geo: tuple[GeoPoint, ...]
+    ne: tuple[NE, ...]
+    shape: Polygon
+
+
+def parse_scenario(
+    text: str,
+    source: str = "<string>",
+    *,
+    event_kinds: Mapping[str, EventKind] | None = None,
+) -> Mission:
+    """Parse and validate scenario TOML text; `source` names it in error messages.
+
+    Raises `ScenarioError` (a `ValueError`) on the first problem found.
+    """
+    try:
+        doc = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ScenarioError(source, "", MISSING, f"not valid TOML: {exc}") from None
+    return mission_from_document(doc, source, event_kinds=event_kinds)
+
+
+def mission_from_document(
+    doc: Mapping[str, Any],
+    source: str = "<document>",
+    *,
+    event_kinds: Mapping[str, EventKind] | None = None,
+) -> Mission:
+    """Validate an already-decoded scenario document (what `tomllib.loads` returns)."""
+    kinds = EVENT_KINDS if event_kinds is None else event_kinds
+    r = _Reader(source)
+    r.table(doc, "")
+    r.keys(doc, "", _TOP_KEYS)
+
+    name = r.ident(r.get(doc, "", "name"), "name")
+    description = ""
+    if "description" in doc:
+        description = r.string(doc["description"], "description")
+    time_limit_s = r.positive(r.get(doc, "", "time_limit_s"), "time_limit_s")
+    visit_radius_m = r.positive(r.get(doc, "", "visit_radius_m"), "visit_radius_m")
+
+    # Home first: it is the origin of the frame every other check runs in.
+    home_t = r.table(r.get(doc, "", "home"), "home")
+    r.keys(home_t, "home", _HOME_KEYS)
+    home = GeoPoint(
+        r.lat(r.get(home_t, "home", "lat"), "home.lat"),
+        r.lon(r.get(home_t, "home", "lon"), "home.lon"),
+        r.number(home_t["alt_m"], "home.alt_m") if "alt_m" in home_t else 0.0,
+    )
+    if abs(home.lat) > 85.0:
+        r.fail("home.lat", home.lat, "polar fields (|lat| > 85) are not supported")
+    frame = LocalFrame(home)
+
+    field_t = r.table(r.get(doc, "", "field"), "field")
+    r.keys(field_t, "field", _FIELD_KEYS)
+    field_poly = _polygon(r, frame, r.get(field_t, "field", "polygon"), "field.polygon")
+    for i, ne in enumerate(field_poly.ne):
+        if math.hypot(*ne) > MAX_FIELD_EXTENT_M:
+            r.fail(
+                f"field.polygon[{i}]", [field_poly.geo[i].lat, field_poly.geo[i].lon],
+                f"vertex is {math.hypot(*ne) / 1000:.0f} km from home; the field must lie "
+                f"within {MAX_FIELD_EXTENT_M / 1000:.0f} km",
+            )
+    field_shape = field_poly.shape
+    if not field_shape.covers(Point(0.0, 0.0)):
+        r.fail("home", dict(home_t), "home is outside the field")
+
+    objective = _objective(r, doc)
+
+    # Vehicles
+    vehicles_raw = r.array(r.get(doc, "", "vehicles"), "vehicles", min_len=1)
+    vehicles: list[VehicleSpec] = []
+    vehicle_keys: list[str] = []
+    for i, raw in enumerate(vehicles_raw):
+        path = f"vehicles[{i}]"
+        vt = r.table(raw, path)
+        r.keys(vt, path, _VEHICLE_KEYS)
+        vid = r.ident(r.get(vt, path, "id"), f"{path}.id")
+        if vid in r.vehicle_ids:
+            r.fail(f"{path}.id", vid, "duplicate vehicle id")
+        r.vehicle_ids.add(vid)
+        st = r.table(r.get(vt, path, "start"), f"{path}.start")
+        r.keys(st, f"{path}.start", _START_KEYS)
+        alt = DEFAULT_START_ALT_M
+        if "alt_m" in st:
+            alt = r.positive(st["alt_m"], f"{path}.start.alt_m")
+        start = GeoPoint(
+            r.lat(r.get(st, f"{path}.start", "lat"), f"{path}.start.lat"),
+            r.lon(r.get(st, f"{path}.start", "lon"), f"{path}.start.lon"),
+            alt,
+        )
+        speed = r.positive(r.get(vt, path, "cruise_speed_mps"), f"{path}.cruise_speed_mps")
+        radius = r.positive(r.get(vt, path, "min_turn_radius_m"), f"{path}.min_turn_radius_m")
+        endurance = r.positive(r.get(vt, path, "endurance_s"), f"{path}.endurance_s")
+        bank_deg = math.degrees(math.atan(speed * speed / (_G_MPS2 * radius)))
+        if bank_deg > MAX_BANK_DEG:
+            r.fail(
+                f"{path}.min_turn_radius_m", vt["min_turn_radius_m"],
+                f"turning this tight at {speed:g} m/s needs {bank_deg:.0f} deg of bank "
+                f"(limit {MAX_BANK_DEG:.0f})",
+            )
+        start_ne = _ne(frame, start)
+        vehicles.append(VehicleSpec(vid, i, start, start_ne, speed, radius, endurance))
+        vehicle_keys.append(path)
+
+    # Obstacles before targets, so targets can be checked against them.
+    no_fly: list[NoFlyZone] = []
+    no_fly_keys: list[str] = []
+    no_fly_shapes: list[Polygon] = []
+    threats: list[Threat] = []
+    obstacle_ids: set[str] = set()
+    for i, raw in enumerate(r.array(doc.get("obstacles", []), "obstacles")):
+        path = f"obstacles[{i}]"
+        ot = r.table(raw, path)
+        has_poly, has_center = "polygon" in ot, "center" in ot
+        if has_poly and has_center:
+            r.fail(path, _short_repr(dict(ot)), "an obstacle has either `polygon` (no-fly "
+                   "area) or `center` + `radius_m` (uncertain threat), not both")
+        if not has_poly and not has_center:
+            r.fail(f"{path}.polygon", MISSING, "an obstacle needs `polygon` (no-fly area) "
+                   "or `center` + `radius_m` (uncertain threat)")
+        r.keys(ot, path, _POLYGON_OBSTACLE_KEYS if has_poly else _THREAT_KEYS)
+        oid = r.ident(r.get(ot, path, "id"), f"{path}.id")
+        if oid in obstacle_ids:
+            r.fail(f"{path}.id", oid, "duplicate obstacle id")
+        obstacle_ids.add(oid)
+        if has_poly:
+            poly = _polygon(r, frame, ot["polygon"], f"{path}.polygon")
+            no_fly.append(NoFlyZone(oid, poly.geo, poly.ne))
+            no_fly_keys.append(path)
+            no_fly_shapes.append(poly.shape)
+        else:
+            ct = r.table(ot["center"], f"{path}.center")
+            r.keys(ct, f"{path}.center", _CENTER_KEYS)
+            center = GeoPoint(
+                r.lat(r.get(ct, f"{path}.center", "lat"), f"{path}.center.lat"),
+                r.lon(r.get(ct, f"{path}.center", "lon"), f"{path}.center.lon"),
+            )
+            center_ne = _ne(frame, center)
+            if math.hypot(*center_ne) > MAX_FIELD_EXTENT_M:
+                r.fail(f"{path}.center", dict(ct), "threat is too far from home")
+            radius_m = r.positive(r.get(ot, path, "radius_m"), f"{path}.radius_m")
+            sigma_m = r.nonneg(ot["sigma_m"], f"{path}.sigma_m") if "sigma_m" in ot else 0.0
+            leth = r.number(r.get(ot, path, "lethality"), f"{path}.lethality")
+            if not 0.0 <= leth <= 1.0:
+                r.fail(f"{path}.lethality", ot["lethality"], "must be within [0, 1]")
+            threats.append(Threat(oid, center, center_ne, radius_m, sigma_m, leth))
+
+    # Home and starts: inside the field, outside no-fly areas, room to circle there.
+    for zone, shape, zkey in zip(no_fly, no_fly_shapes, no_fly_keys, strict=True):
+        if shape.covers(Point(0.0, 0.0)):
+            r.fail("home", dict(home_t), f"home is inside no-fly area {zone.id!r} ({zkey})")
+    for v, vkey in zip(vehicles, vehicle_keys, strict=True):
+        p = Point(*v.start_ne)
+        start_val = {"lat": v.start.lat, "lon": v.start.lon}
+        if not field_shape.covers(p):
+            r.fail(f"{vkey}.start", start_val, f"start of {v.id!r} is outside the field")
+        for zone, shape, zkey in zip(no_fly, no_fly_shapes, no_fly_keys, strict=True):
+            if shape.covers(p):
+                r.fail(f"{vkey}.start", start_val,
+                       f"start of {v.id!r} is inside no-fly area {zone.id!r} ({zkey})")
+        room = v.min_turn_radius_m
+        edge = field_shape.exterior.distance(p)
+        if edge < room:
+            r.fail(f"{vkey}.start", start_val,
+                   f"start of {v.id!r} is {edge:.0f} m from the field edge; it needs "
+                   f"min_turn_radius_m = {room:g} m to hold there")
+        for zone, shape, zkey in zip(no_fly, no_fly_shapes, no_fly_keys, strict=True):
+            gap = shape.distance(p)
+            if gap < room:
+                r.fail(f"{vkey}.start", start_val,
+                       f"start of {v.id!r} is {gap:.0f} m from no-fly area {zone.id!r} "
+                       f"({zkey}); it needs min_turn_radius_m = {room:g} m to hold there")
+
+    # Targets
+    targets: list[Target] = []
+    target_ids: set[str] = set()
+    for i, raw in enumerate(r.array(r.get(doc, "", "targets"), "targets", min_len=1)):
+        path = f"targets[{i}]"
+        tt = r.table(raw, path)
+        r.keys(tt, path, _TARGET_KEYS)
+        tid = r.ident(r.get(tt, path, "id"), f"{path}.id")
+        if tid in target_ids:
+            r.fail(f"{path}.id", tid, "duplicate target id")
+        target_ids.add(tid)
+        pos = GeoPoint(
+            r.lat(r.get(tt, path, "lat"), f"{path}.lat"),
+            r.lon(r.get(tt, path, "lon"), f"{path}.lon"),
+        )
+        reward = r.nonneg(r.get(tt, path, "reward"), f"{path}.reward")
+        window: tuple[float, float] | None = None
+        if "window_s" in tt:
+            w0, w1 = r.vec2(tt["window_s"], f"{path}.window_s")
+            if w0 < 0.0:
+                r.fail(f"{path}.window_s", tt["window_s"], "window cannot open before t = 0")
+            if w0 > w1:
+                r.fail(f"{path}.window_s", tt["window_s"], "window opens after it closes")
+            window = (w0, w1)
+        velocity = (0.0, 0.0)
+        if "velocity_mps" in tt:
+            velocity = r.vec2(tt["velocity_mps"], f"{path}.velocity_mps")
+        appears = 0.0
+        if "appears_at_s" in tt:
+            appears = r.nonneg(tt["appears_at_s"], f"{path}.appears_at_s")
+            if appears > time_limit_s:
+                r.fail(f"{path}.appears_at_s", tt["appears_at_s"],
+                       f"pop-up after the time limit ({time_limit_s:g} s)")
+        target = Target(tid, pos, _ne(frame, pos), reward, window, velocity, appears)
+        _check_target_place(r, target, path, tt, field_shape, no_fly, no_fly_shapes,
+                            no_fly_keys, time_limit_s)
+        targets.append(target)
+
+    events = _events(r, doc, kinds, time_limit_s)
+
+    return Mission(
+        name=name,
+        time_limit_s=time_limit_s,
+        visit_radius_m=visit_radius_m,
+        home=home,
+        frame=frame,
+        field_polygon=field_poly.geo,
+        field_ne=field_poly.ne,
+        objective=objective,
+        vehicles=tuple(vehicles),
+        targets=tuple(targets),
+        no_fly=tuple(no_fly),
+        threats=tuple(threats),
+        events=events,
+        source=source,
+        description=description,
+    )
+
+
+def _ne(frame: LocalFrame, p: GeoPoint) -> NE:
+    arr = frame.point(p)
+    return (float(arr[0]), float(arr[1]))
+
+
+def _polygon(r: _Reader, frame: LocalFrame, value: object, key: str) -> _Poly:
+    items = r.array(value, key)
+    pts: list[GeoPoint] = []
+    for j, item in enumerate(items):
+        lat, lon = r.vec2(item, f"{key}[{j}]")
+        pts.append(GeoPoint(r.lat(lat, f"{key}[{j}][0]"), r.lon(lon, f"{key}[{j}][1]")))
+    if len(pts) >= 2 and pts[0] == pts[-1]:
+        pts.pop()  # an explicitly closed ring is fine
+    if len(pts) < 3:
+        r.fail(key, value, f"a polygon needs at least 3 distinct vertices, has {len(pts)}")
+    for j in range(len(pts)):
+        if pts[j] == pts[(j + 1) % len(pts)]:
+            r.fail(f"{key}[{j}]", value[j], "repeats the next vertex")  # type: ignore[index]
+    ne_arr = frame.to_local([p.lat for p in pts], [p.lon for p in pts])
+    ne = tuple((float(n), float(e)) for n, e in ne_arr)
+    # shapely x/y = north/east: handedness does not matter for these checks.
+    shape = Polygon(ne)
+    if not shape.exterior.is_simple:
+        r.fail(key, value, "polygon edges cross each other (not a simple polygon)")
+    if shape.area < 1.0:
+        r.fail(key, value, f"polygon has zero area ({shape.area:.2g} m^2)")
+    if not shape.is_valid:
+        r.fail(key, value, f"invalid polygon: {shapely.is_valid_reason(shape)}")
+    return _Poly(tuple(pts), ne, shape)
+
+
+def _objective(r: _Reader, doc: Mapping[str, Any]) -> ObjectiveWeights:
+    if "objective" not in doc:
+        return ObjectiveWeights()
+    ot = r.table(doc["objective"], "objective")
+    r.keys(ot, "objective", _OBJECTIVE_KEYS)
+    defaults = ObjectiveWeights()
+    values: dict[str, float] = {}
+    for k in _OBJECTIVE_KEYS:
+        if k in ot:
+            values[k] = r.nonneg(ot[k], f"objective.{k}")
+    if "loss_scale" in values and values["loss_scale"] <= 0.0:
+        r.fail("objective.loss_scale", ot["loss_scale"], "must be > 0")
+    frac = values.get("out_of_window_fraction", defaults.out_of_window_fraction)
+    if frac > 1.0:
+        r.fail("objective.out_of_window_fraction", ot["out_of_window_fraction"],
+               "must be within [0, 1]")
+    return ObjectiveWeights(**values)
+
+
+def _check_target_place(
+    r: _Reader,
+    t: Target,
+    path: str,
+    raw: Mapping[str, Any],
+    field_shape: Polygon,
+    no_fly: Sequence[NoFlyZone],
+    shapes: Sequence[Polygon],
+    keys: Sequence[str],
+    time_limit_s: float,
+) -> None:
+    val = {"lat": t.position.lat, "lon": t.position.lon}
+    kind = "pop-up target" if t.is_popup else "target"
+    p = Point(*t.position_ne)
+    if not field_shape.covers(p):
+        r.fail(path, val, f"{kind} {t.id!r} is outside the field")
+    for zone, shape, zkey in zip(no_fly, shapes, keys, strict=True):
+        if shape.covers(p):
+            r.fail(path, val, f"{kind} {t.id!r} is inside no-fly area {zone.id!r} ({zkey})")
+    if t.velocity_mps != (0.0, 0.0):
+        # A moving target must stay in the field while it can still be visited.
+        horizon = time_limit_s if t.window_s is None else min(t.window_s[1], time_limit_s)
+        end = Point(*t.position_at(horizon))
+        track = LineString([p, end]) if not end.equals(p) else p
+        if not field_shape.covers(track):
+            r.fail(f"{path}.velocity_mps", raw["velocity_mps"],
+                   f"{kind} {t.id!r} leaves the field before t = {horizon:g} s")
+
+
+def _events(
+    r: _Reader, doc: Mapping[str, Any], kinds: Mapping[str, EventKind], time_limit_s: float
+) -> tuple[Event, ...]:
+    out: list[Event] = []
+    for i, raw in enumerate(r.array(doc.get("events", []), "events")):
+        path = f"events[{i}]"
+        et = r.table(raw, path)
+        kind = r.string(r.get(et, path, "kind"), f"{path}.kind")
+        if kind not in kinds:
+            known = sorted(kinds)
+            close = difflib.get_close_matches(kind, known, n=1, cutoff=0.6)
+            hint = f"did you mean {close[0]!r}?" if close else "known: " + ", ".join(known)
+            r.fail(f"{path}.kind", kind, f"unknown event kind; {hint}")
+        spec = kinds[kind]
+        params_spec = dict(spec.params or {})
+        allowed = list(_EVENT_BASE_KEYS) + list(params_spec)
+        if spec.vehicle == "forbidden":
+            allowed.remove("vehicle")
+        if spec.duration == "forbidden":
+            allowed.remove("duration_s")
+        r.keys(et, path, allowed)
+        at_s = r.number(r.get(et, path, "at_s"), f"{path}.at_s")
+        if not 0.0 <= at_s <= time_limit_s:
+            r.fail(f"{path}.at_s", et["at_s"],
+                   f"must be within [0, time_limit_s = {time_limit_s:g}]")
+        vehicle: str | None = None
+        if "vehicle" in et:
+            vehicle = r.string(et["vehicle"], f"{path}.vehicle")
+            r.known_vehicle(vehicle, f"{path}.vehicle")
+        elif spec.vehicle == "required":
+            r.fail(f"{path}.vehicle", MISSING, f"a {kind!r} event needs a vehicle")
+        duration: float | None = None
+        if "duration_s" in et:
+            duration = r.positive(et["duration_s"], f"{path}.duration_s")
+        elif spec.duration == "required":
+            r.fail(f"{path}.duration_s", MISSING, f"a {kind!r} event needs a duration")
+        params: dict[str, object] = {}
+        for pk, check in params_spec.items():
+            if pk in et:
+                params[pk] = check(et[pk], f"{path}.{pk}", r)
+        if kind == "partition" and vehicle is None and "groups" not in params:
+            r.fail(f"{path}.vehicle", MISSING,
+                   "a 'partition' event needs `vehicle` (isolated from the rest) or `groups`")
+        if kind == "partition" and vehicle is not None and "groups" in params:
+            r.fail(f"{path}.groups", et["groups"], "give `vehicle` or `groups`, not both")
+        out.append(Event(at_s, kind, vehicle, duration, params))
+    return tuple(out)
+
+
+# --------------------------------------------------------------------------------------------
+# Writing
+
+
+def dump_scenario(doc: Mapping[str, Any]) -> str:
+    """Scenario document (plain dicts/lists/numbers/strings) -> TOML text.
+
+    numpy scalars are converted; `parse_scenario(dump_scenario(doc))` reads back the same values.
+    """
+    return tomli_w.dumps(_plain(doc))
+
+
+def _plain(value: Any) -> Any:
+    if isinstance(value, Mapping):
+        return {str(k): _plain(v) for k, v in value.items() if v is not None}
+    if isinstance(value, list | tuple | np.ndarray):
+        return [_plain(v) for v in value]
+    if isinstance(value, np.bool_):
+        return bool(value)
+    if isinstance(value, np.integer):
+        return int(value)
+    if isinstance(value, np.floating):
+        return float(value)
+    return value
