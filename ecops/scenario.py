@@ -13,7 +13,9 @@ areas and clearances are in metres and nothing depends on how lat/lon degrees ar
 from __future__ import annotations
 
 import difflib
+import json
 import math
+import re
 import tomllib
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
@@ -21,7 +23,6 @@ from typing import Any, Final, NoReturn
 
 import numpy as np
 import shapely
-import tomli_w
 from shapely.geometry import LineString, Point, Polygon
 
 from ecops.geo import GeoPoint, LocalFrame
@@ -37,12 +38,16 @@ from ecops.mission import (
 )
 
 __all__ = [
+    "DEFAULT_START_ALT_M",
     "EVENT_KINDS",
-    "MAX_FIELD_EXTENT_M",
     "MAX_BANK_DEG",
+    "MAX_FIELD_EXTENT_M",
+    "MISSING",
     "EventKind",
     "ScenarioError",
     "dump_scenario",
+    "mission_from_document",
+    "mission_to_document",
     "parse_scenario",
 ]
 
@@ -172,7 +177,7 @@ class _Reader:
     def table(self, value: object, key: str) -> Mapping[str, Any]:
         if not isinstance(value, Mapping):
             self.fail(key, value, f"expected a table, got {_type_name(value)}")
-        return value  # type: ignore[return-value]
+        return value
 
     def keys(self, table: Mapping[str, Any], path: str, allowed: Sequence[str]) -> None:
         for k in table:
@@ -190,7 +195,7 @@ class _Reader:
     def number(self, value: object, key: str) -> float:
         if isinstance(value, bool) or not isinstance(value, int | float):
             self.fail(key, value, f"expected a number, got {_type_name(value)}")
-        x = float(value)  # type: ignore[arg-type]
+        x = float(value)
         if not math.isfinite(x):
             self.fail(key, value, "must be a finite number")
         return x
@@ -210,7 +215,7 @@ class _Reader:
     def string(self, value: object, key: str) -> str:
         if not isinstance(value, str):
             self.fail(key, value, f"expected a string, got {_type_name(value)}")
-        return value  # type: ignore[return-value]
+        return value
 
     def ident(self, value: object, key: str) -> str:
         s = self.string(value, key)
@@ -223,9 +228,10 @@ class _Reader:
     def array(self, value: object, key: str, min_len: int = 0) -> list[object]:
         if not isinstance(value, list):
             self.fail(key, value, f"expected an array, got {_type_name(value)}")
-        items: list[object] = value  # type: ignore[assignment]
+        items: list[object] = value
         if len(items) < min_len:
-            self.fail(key, value, f"needs at least {min_len} entries, has {len(items)}")
+            noun = "entry" if min_len == 1 else "entries"
+            self.fail(key, value, f"needs at least {min_len} {noun}, has {len(items)}")
         return items
 
     def lat(self, value: object, key: str) -> float:
@@ -408,7 +414,7 @@ def mission_from_document(
         ot = r.table(raw, path)
         has_poly, has_center = "polygon" in ot, "center" in ot
         if has_poly and has_center:
-            r.fail(path, _short_repr(dict(ot)), "an obstacle has either `polygon` (no-fly "
+            r.fail(path, dict(ot), "an obstacle has either `polygon` (no-fly "
                    "area) or `center` + `radius_m` (uncertain threat), not both")
         if not has_poly and not has_center:
             r.fail(f"{path}.polygon", MISSING, "an obstacle needs `polygon` (no-fly area) "
@@ -657,12 +663,133 @@ def _events(
 # Writing
 
 
+def mission_to_document(mission: Mission) -> dict[str, Any]:
+    """The scenario document that `mission_from_document` turns back into `mission`."""
+    doc: dict[str, Any] = {"name": mission.name}
+    if mission.description:
+        doc["description"] = mission.description
+    w = mission.objective
+    doc |= {
+        "time_limit_s": mission.time_limit_s,
+        "visit_radius_m": mission.visit_radius_m,
+        "home": {"lat": mission.home.lat, "lon": mission.home.lon, "alt_m": mission.home.alt_m},
+        "field": {"polygon": [[p.lat, p.lon] for p in mission.field_polygon]},
+        "objective": {
+            "vehicle_value": w.vehicle_value,
+            "fuel_value": w.fuel_value,
+            "loss_scale": w.loss_scale,
+            "out_of_window_fraction": w.out_of_window_fraction,
+        },
+        "vehicles": [
+            {
+                "id": v.id,
+                "start": {"lat": v.start.lat, "lon": v.start.lon, "alt_m": v.start.alt_m},
+                "cruise_speed_mps": v.cruise_speed_mps,
+                "min_turn_radius_m": v.min_turn_radius_m,
+                "endurance_s": v.endurance_s,
+            }
+            for v in mission.vehicles
+        ],
+        "targets": [],
+        "obstacles": [],
+    }
+    for t in mission.targets:
+        td: dict[str, Any] = {
+            "id": t.id, "lat": t.position.lat, "lon": t.position.lon, "reward": t.reward,
+        }
+        if t.window_s is not None:
+            td["window_s"] = list(t.window_s)
+        if t.velocity_mps != (0.0, 0.0):
+            td["velocity_mps"] = list(t.velocity_mps)
+        if t.appears_at_s > 0.0:
+            td["appears_at_s"] = t.appears_at_s
+        doc["targets"].append(td)
+    for z in mission.no_fly:
+        doc["obstacles"].append({"id": z.id, "polygon": [[p.lat, p.lon] for p in z.polygon]})
+    for h in mission.threats:
+        doc["obstacles"].append({
+            "id": h.id, "center": {"lat": h.center.lat, "lon": h.center.lon},
+            "radius_m": h.radius_m, "sigma_m": h.sigma_m, "lethality": h.lethality,
+        })
+    if mission.events:
+        doc["events"] = []
+        for e in mission.events:
+            ed: dict[str, Any] = {"at_s": e.at_s, "kind": e.kind}
+            if e.vehicle is not None:
+                ed["vehicle"] = e.vehicle
+            if e.duration_s is not None:
+                ed["duration_s"] = e.duration_s
+            ed |= {k: _plain(v) for k, v in e.params.items()}
+            doc["events"].append(ed)
+    return doc
+
+
+
 def dump_scenario(doc: Mapping[str, Any]) -> str:
     """Scenario document (plain dicts/lists/numbers/strings) -> TOML text.
 
-    numpy scalars are converted; `parse_scenario(dump_scenario(doc))` reads back the same values.
+    Scalars first, then `[tables]`, then `[[arrays of tables]]`; nested tables inside those
+    are written inline (`start = { lat = ..., lon = ... }`) and arrays on one line, the way the
+    shipped scenarios read. numpy scalars and arrays are accepted. `None` values are left out.
+    `tomllib.loads(dump_scenario(doc))` gives `doc` back (tuples become lists).
     """
-    return tomli_w.dumps(_plain(doc))
+    doc = _plain(doc)
+    scalars: list[str] = []
+    tables: list[str] = []
+    arrays: list[str] = []
+    for key, value in doc.items():
+        if isinstance(value, dict):
+            tables.append(f"\n[{_toml_key(key)}]\n" + _toml_entries(value))
+        elif isinstance(value, list) and value and all(isinstance(v, dict) for v in value):
+            for item in value:
+                arrays.append(f"\n[[{_toml_key(key)}]]\n" + _toml_entries(item))
+        else:
+            scalars.append(f"{_toml_key(key)} = {_toml_value(value)}\n")
+    return "".join(scalars) + "".join(tables) + "".join(arrays)
+
+
+_BARE_KEY = re.compile(r"[A-Za-z0-9_-]+")
+_INT64 = (-(2**63), 2**63 - 1)
+
+
+def _toml_entries(table: Mapping[str, Any]) -> str:
+    return "".join(f"{_toml_key(k)} = {_toml_value(v)}\n" for k, v in table.items())
+
+
+def _toml_key(key: str) -> str:
+    return key if _BARE_KEY.fullmatch(key) else _toml_string(key)
+
+
+def _toml_string(text: str) -> str:
+    if any(0xD800 <= ord(c) <= 0xDFFF for c in text):
+        raise ValueError(f"cannot write a lone surrogate to TOML: {text!r}")
+    # A JSON string is a TOML basic string, except that TOML also wants DEL escaped.
+    return json.dumps(text, ensure_ascii=False).replace("\x7f", "\\u007f")
+
+
+def _toml_value(value: Any) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, int):
+        if not _INT64[0] <= value <= _INT64[1]:
+            raise ValueError(f"integer out of TOML's 64-bit range: {value}")
+        return str(value)
+    if isinstance(value, float):
+        if math.isnan(value):
+            return "nan"
+        if math.isinf(value):
+            return "inf" if value > 0 else "-inf"
+        return repr(value)
+    if isinstance(value, str):
+        return _toml_string(value)
+    if isinstance(value, list):
+        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
+    if isinstance(value, dict):
+        if not value:
+            return "{}"
+        inner = ", ".join(f"{_toml_key(k)} = {_toml_value(v)}" for k, v in value.items())
+        return "{ " + inner + " }"
+    raise TypeError(f"cannot write {type(value).__name__} to TOML: {value!r}")
 
 
 def _plain(value: Any) -> Any:
