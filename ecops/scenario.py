@@ -17,13 +17,16 @@ import json
 import math
 import re
 import tomllib
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence, Set
 from dataclasses import dataclass
+from functools import cached_property
 from typing import Any, Final, NoReturn
 
 import numpy as np
 import shapely
 from shapely.geometry import LineString, Point, Polygon
+from shapely.geometry.base import BaseGeometry
+from shapely.ops import unary_union
 
 from ecops.geo import GeoPoint, LocalFrame
 from ecops.mission import (
@@ -42,6 +45,7 @@ __all__ = [
     "EVENT_KINDS",
     "MAX_BANK_DEG",
     "MAX_FIELD_EXTENT_M",
+    "MAX_VEHICLES",
     "MISSING",
     "EventKind",
     "ScenarioError",
@@ -49,6 +53,7 @@ __all__ = [
     "mission_from_document",
     "mission_to_document",
     "parse_scenario",
+    "target_from_document",
 ]
 
 MAX_FIELD_EXTENT_M: Final = 100_000.0
@@ -218,11 +223,13 @@ class _Reader:
         return value
 
     def ident(self, value: object, key: str) -> str:
+        # Ids end up in zenoh key expressions, systemd instance names and file names.
         s = self.string(value, key)
-        if not s.strip():
+        if not s:
             self.fail(key, value, "must not be empty")
-        if s != s.strip() or any(c.isspace() or not c.isprintable() for c in s):
-            self.fail(key, value, "must not contain whitespace or control characters")
+        if not _IDENT.fullmatch(s):
+            self.fail(key, value, "ids are 1-64 letters, digits, '_', '-' or '.', "
+                      "starting with a letter or digit")
         return s
 
     def array(self, value: object, key: str, min_len: int = 0) -> list[object]:
@@ -276,6 +283,10 @@ def _type_name(value: object) -> str:
 # --------------------------------------------------------------------------------------------
 # Parsing
 
+_IDENT: Final = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,63}")
+MAX_VEHICLES: Final = 250
+"""MAVLink system ids 1-250 (251-255 are conventionally ground stations and tools)."""
+
 _TOP_KEYS: Final = (
     "name", "description", "time_limit_s", "visit_radius_m", "home", "field", "objective",
     "vehicles", "targets", "obstacles", "events",
@@ -304,15 +315,24 @@ class _Poly:
 
 
 def parse_scenario(
-    text: str,
+    text: str | bytes,
     source: str = "<string>",
     *,
     event_kinds: Mapping[str, EventKind] | None = None,
 ) -> Mission:
     """Parse and validate scenario TOML text; `source` names it in error messages.
 
-    Raises `ScenarioError` (a `ValueError`) on the first problem found.
+    `text` may also be the file's raw bytes (UTF-8, a leading BOM is tolerated). Raises
+    `ScenarioError` (a `ValueError`) on the first problem found.
     """
+    if isinstance(text, bytes):
+        try:
+            text = text.decode("utf-8-sig")
+        except UnicodeDecodeError as exc:
+            raise ScenarioError(source, "", MISSING,
+                                f"not UTF-8 text (byte {exc.start}): a TOML file must be UTF-8"
+                                ) from None
+    text = text.removeprefix("\ufeff")
     try:
         doc = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
@@ -369,6 +389,9 @@ def mission_from_document(
 
     # Vehicles
     vehicles_raw = r.array(r.get(doc, "", "vehicles"), "vehicles", min_len=1)
+    if len(vehicles_raw) > MAX_VEHICLES:
+        r.fail("vehicles", f"<{len(vehicles_raw)} vehicles>",
+               f"at most {MAX_VEHICLES} vehicles (MAVLink system id = index + 1)")
     vehicles: list[VehicleSpec] = []
     vehicle_keys: list[str] = []
     for i, raw in enumerate(vehicles_raw):
@@ -472,43 +495,19 @@ def mission_from_document(
                        f"start of {v.id!r} is {gap:.0f} m from no-fly area {zone.id!r} "
                        f"({zkey}); it needs min_turn_radius_m = {room:g} m to hold there")
 
-    # Targets
+    world = _World(frame, field_shape, tuple(no_fly), tuple(no_fly_shapes),
+                   tuple(f"{z.id!r} ({k})" for z, k in zip(no_fly, no_fly_keys, strict=True)),
+                   time_limit_s)
+    for v, vkey in zip(vehicles, vehicle_keys, strict=True):
+        if not world.reachable.covers(Point(*v.start_ne)):
+            r.fail(f"{vkey}.start", {"lat": v.start.lat, "lon": v.start.lon},
+                   f"start of {v.id!r} is walled off from home by no-fly areas")
+
     targets: list[Target] = []
     target_ids: set[str] = set()
     for i, raw in enumerate(r.array(r.get(doc, "", "targets"), "targets", min_len=1)):
-        path = f"targets[{i}]"
-        tt = r.table(raw, path)
-        r.keys(tt, path, _TARGET_KEYS)
-        tid = r.ident(r.get(tt, path, "id"), f"{path}.id")
-        if tid in target_ids:
-            r.fail(f"{path}.id", tid, "duplicate target id")
-        target_ids.add(tid)
-        pos = GeoPoint(
-            r.lat(r.get(tt, path, "lat"), f"{path}.lat"),
-            r.lon(r.get(tt, path, "lon"), f"{path}.lon"),
-        )
-        reward = r.nonneg(r.get(tt, path, "reward"), f"{path}.reward")
-        window: tuple[float, float] | None = None
-        if "window_s" in tt:
-            w0, w1 = r.vec2(tt["window_s"], f"{path}.window_s")
-            if w0 < 0.0:
-                r.fail(f"{path}.window_s", tt["window_s"], "window cannot open before t = 0")
-            if w0 > w1:
-                r.fail(f"{path}.window_s", tt["window_s"], "window opens after it closes")
-            window = (w0, w1)
-        velocity = (0.0, 0.0)
-        if "velocity_mps" in tt:
-            velocity = r.vec2(tt["velocity_mps"], f"{path}.velocity_mps")
-        appears = 0.0
-        if "appears_at_s" in tt:
-            appears = r.nonneg(tt["appears_at_s"], f"{path}.appears_at_s")
-            if appears > time_limit_s:
-                r.fail(f"{path}.appears_at_s", tt["appears_at_s"],
-                       f"pop-up after the time limit ({time_limit_s:g} s)")
-        target = Target(tid, pos, _ne(frame, pos), reward, window, velocity, appears)
-        _check_target_place(r, target, path, tt, field_shape, no_fly, no_fly_shapes,
-                            no_fly_keys, time_limit_s)
-        targets.append(target)
+        targets.append(_target(r, world, raw, f"targets[{i}]", target_ids))
+        target_ids.add(targets[-1].id)
 
     events = _events(r, doc, kinds, time_limit_s)
 
@@ -581,33 +580,102 @@ def _objective(r: _Reader, doc: Mapping[str, Any]) -> ObjectiveWeights:
     return ObjectiveWeights(**values)
 
 
-def _check_target_place(
-    r: _Reader,
-    t: Target,
-    path: str,
-    raw: Mapping[str, Any],
-    field_shape: Polygon,
-    no_fly: Sequence[NoFlyZone],
-    shapes: Sequence[Polygon],
-    keys: Sequence[str],
-    time_limit_s: float,
-) -> None:
+@dataclass(frozen=True)
+class _World:
+    """What a target is checked against: the field, the no-fly areas, the time limit."""
+
+    frame: LocalFrame
+    field_shape: Polygon
+    no_fly: tuple[NoFlyZone, ...]
+    no_fly_shapes: tuple[Polygon, ...]
+    no_fly_labels: tuple[str, ...]
+    time_limit_s: float
+
+    @cached_property
+    def reachable(self) -> BaseGeometry:
+        """The part of the field a vehicle can reach from home without entering a no-fly area."""
+        free = self.field_shape
+        if self.no_fly_shapes:
+            free = self.field_shape.difference(unary_union(self.no_fly_shapes))
+        home = Point(0.0, 0.0)
+        parts = getattr(free, "geoms", [free])
+        return next((g for g in parts if g.covers(home)), free)
+
+    @classmethod
+    def of(cls, mission: Mission) -> _World:
+        shapes = tuple(Polygon(z.polygon_ne) for z in mission.no_fly)
+        return cls(mission.frame, Polygon(mission.field_ne), mission.no_fly, shapes,
+                   tuple(repr(z.id) for z in mission.no_fly), mission.time_limit_s)
+
+
+def _target(
+    r: _Reader, world: _World, raw: object, path: str, taken_ids: Set[str]
+) -> Target:
+    tt = r.table(raw, path)
+    r.keys(tt, path, _TARGET_KEYS)
+    tid = r.ident(r.get(tt, path, "id"), f"{path}.id")
+    if tid in taken_ids:
+        r.fail(f"{path}.id", tid, "duplicate target id")
+    pos = GeoPoint(
+        r.lat(r.get(tt, path, "lat"), f"{path}.lat"),
+        r.lon(r.get(tt, path, "lon"), f"{path}.lon"),
+    )
+    reward = r.nonneg(r.get(tt, path, "reward"), f"{path}.reward")
+    window: tuple[float, float] | None = None
+    if "window_s" in tt:
+        w0, w1 = r.vec2(tt["window_s"], f"{path}.window_s")
+        if w0 < 0.0:
+            r.fail(f"{path}.window_s", tt["window_s"], "window cannot open before t = 0")
+        if w0 > w1:
+            r.fail(f"{path}.window_s", tt["window_s"], "window opens after it closes")
+        window = (w0, w1)
+    velocity = (0.0, 0.0)
+    if "velocity_mps" in tt:
+        velocity = r.vec2(tt["velocity_mps"], f"{path}.velocity_mps")
+    appears = 0.0
+    if "appears_at_s" in tt:
+        appears = r.nonneg(tt["appears_at_s"], f"{path}.appears_at_s")
+        if appears > world.time_limit_s:
+            r.fail(f"{path}.appears_at_s", tt["appears_at_s"],
+                   f"pop-up after the time limit ({world.time_limit_s:g} s)")
+    t = Target(tid, pos, _ne(world.frame, pos), reward, window, velocity, appears)
+
     val = {"lat": t.position.lat, "lon": t.position.lon}
     kind = "pop-up target" if t.is_popup else "target"
     p = Point(*t.position_ne)
-    if not field_shape.covers(p):
+    if not world.field_shape.covers(p):
         r.fail(path, val, f"{kind} {t.id!r} is outside the field")
-    for zone, shape, zkey in zip(no_fly, shapes, keys, strict=True):
+    for shape, label in zip(world.no_fly_shapes, world.no_fly_labels, strict=True):
         if shape.covers(p):
-            r.fail(path, val, f"{kind} {t.id!r} is inside no-fly area {zone.id!r} ({zkey})")
+            r.fail(path, val, f"{kind} {t.id!r} is inside no-fly area {label}")
+    if not world.reachable.covers(p):
+        r.fail(path, val, f"{kind} {t.id!r} is walled off from home by no-fly areas")
     if t.velocity_mps != (0.0, 0.0):
         # A moving target must stay in the field while it can still be visited.
-        horizon = time_limit_s if t.window_s is None else min(t.window_s[1], time_limit_s)
+        horizon = world.time_limit_s
+        if t.window_s is not None:
+            horizon = min(t.window_s[1], horizon)
         end = Point(*t.position_at(horizon))
         track = LineString([p, end]) if not end.equals(p) else p
-        if not field_shape.covers(track):
-            r.fail(f"{path}.velocity_mps", raw["velocity_mps"],
+        if not world.field_shape.covers(track):
+            r.fail(f"{path}.velocity_mps", tt["velocity_mps"],
                    f"{kind} {t.id!r} leaves the field before t = {horizon:g} s")
+    return t
+
+
+def target_from_document(
+    mission: Mission,
+    table: Mapping[str, Any],
+    source: str = "<command line>",
+    key: str = "target",
+) -> Target:
+    """Validate one new target (a `[[targets]]` table) against `mission`'s world.
+
+    For pop-up targets added while the mission runs (`groundstation target add`): the same
+    checks as in a scenario file, and its id must not be taken. Raises `ScenarioError`.
+    """
+    world = _World.of(mission)
+    return _target(_Reader(source), world, table, key, {t.id for t in mission.targets})
 
 
 def _events(

@@ -52,7 +52,7 @@ class _Placer:
             p = Point(float(xy[0]), float(xy[1]))
             if self.region.contains(p) and ok(p):
                 return p
-        raise ValueError(f"random_scenario: no room for {what}; ask for fewer or a bigger field")
+        raise _NoRoom(f"random_scenario: no room for {what}; ask for fewer or a bigger field")
 
 
 def random_scenario(
@@ -93,12 +93,42 @@ def random_scenario(
         if kind not in EVENT_KINDS:
             raise ValueError(f"random_scenario: unknown event kind {kind!r}")
     home = origin if origin is not None else DEFAULT_ORIGIN
+    args = (n_vehicles, n_targets, n_nofly, n_threats, n_popups, n_moving, windows,
+            tuple(events), clearance_m, home, time_limit_s, name)
+    if field_size_m is not None:
+        return _build(rng, field_size_m, *args)
+    crowd = math.sqrt(max(1.0, (n_vehicles / 2 + n_targets + 2 * (n_nofly + n_threats)) / 8))
+    for grow in range(8):  # an unlucky layout: try again in a larger field
+        size = 1.15**grow * crowd
+        try:
+            return _build(rng, (2500.0 * size, 4000.0 * size), *args)
+        except _NoRoom:
+            continue
+    raise _NoRoom("random_scenario: no room even in a larger field; ask for fewer things")
+
+
+class _NoRoom(ValueError):
+    pass
+
+
+def _build(
+    rng: np.random.Generator,
+    field_size_m: tuple[float, float],
+    n_vehicles: int,
+    n_targets: int,
+    n_nofly: int,
+    n_threats: int,
+    n_popups: int,
+    n_moving: int,
+    windows: bool,
+    events: tuple[str, ...],
+    clearance_m: float,
+    home: GeoPoint,
+    time_limit_s: float | None,
+    name: str,
+) -> dict[str, Any]:
     frame = LocalFrame(home)
     # shapely x = north, y = east throughout (the [north_m, east_m] convention).
-
-    if field_size_m is None:
-        crowd = math.sqrt(max(1.0, (n_vehicles / 2 + n_targets + 2 * (n_nofly + n_threats)) / 8))
-        field_size_m = (2500.0 * crowd, 4000.0 * crowd)
     field = _random_field(rng, field_size_m, clearance_m)
     inner = field.buffer(-clearance_m)
     home_pt = Point(0.0, 0.0)
@@ -293,7 +323,7 @@ def _random_field(
         # Home needs room to be circled over, inside the corridor margin.
         if field.is_valid and field.exterior.distance(Point(0.0, 0.0)) > 2.0 * clearance_m:
             return field
-    raise ValueError("random_scenario: field_size_m too small for the clearance")
+    raise _NoRoom("random_scenario: field_size_m too small for the clearance")
 
 
 def _random_convex(rng: np.random.Generator, centre: Point, size_m: float) -> Polygon:
@@ -334,7 +364,7 @@ def _place(
         shape = make(centre, size)
         if room_for(shape):
             return _Placed(shape, centre, size)
-    raise ValueError(f"random_scenario: no room for {what}; ask for fewer or a bigger field")
+    raise _NoRoom(f"random_scenario: no room for {what}; ask for fewer or a bigger field")
 
 
 def _nearest_neighbour_tour_m(home: Point, points: Sequence[Point]) -> float:

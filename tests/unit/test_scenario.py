@@ -147,7 +147,12 @@ ERROR_CASES: list[tuple[str, dict[str, Any], str, object, str]] = [
      "duplicate obstacle id"),
     ("vehicle with no id", edit(vehicles_1_id=DEL), "vehicles[1].id", MISSING, "missing"),
     ("empty id", edit(vehicles_1_id=""), "vehicles[1].id", "", "must not be empty"),
-    ("id with space", edit(targets_1_id="t 2"), "targets[1].id", "t 2", "whitespace"),
+    ("id with space", edit(targets_1_id="t 2"), "targets[1].id", "t 2", "ids are 1-64"),
+    ("id with slash", edit(vehicles_1_id="uav/2"), "vehicles[1].id", "uav/2", "ids are 1-64"),
+    ("id not a string", edit(obstacles_0_id=3), "obstacles[0].id", 3, "expected a string"),
+    ("walled-off target", edit(obstacles=[{"id": "wall", "polygon": [
+        [37.7440, -92.1600], [37.7440, -92.1200], [37.7450, -92.1200], [37.7450, -92.1600]]}]),
+     "targets[0]", {"lat": 37.747, "lon": -92.145}, "walled off from home"),
     ("negative speed", edit(vehicles_0_cruise_speed_mps=-18.0), "vehicles[0].cruise_speed_mps",
      -18.0, "must be > 0"),
     ("zero speed", edit(vehicles_1_cruise_speed_mps=0), "vehicles[1].cruise_speed_mps", 0,
