@@ -28,6 +28,7 @@ from ecops.scenario import (
     mission_from_document,
     mission_to_document,
     parse_scenario,
+    target_from_document,
 )
 from ecops.scenario_gen import random_scenario
 
@@ -522,3 +523,52 @@ def test_frame_round_trip_is_better_than_a_centimetre(seed: int, lat: float, lon
         lat2, lon2 = m.frame.to_geo(t.position_ne)
         _, _, err = GEOD.inv(t.position.lon, t.position.lat, lon2, lat2)
         assert err < 0.01
+
+
+# ---------------------------------------------------------------------------------------------
+# Other entry points
+
+
+def test_bytes_input_utf8_bom_and_bad_encoding() -> None:
+    raw = SPEC_EXAMPLE.read_bytes()
+    assert parse_scenario(raw, "a.toml") == parse_scenario(raw.decode(), "a.toml")
+    assert parse_scenario(b"\xef\xbb\xbf" + raw, "a.toml").name == "paper-fig11"
+    with pytest.raises(ScenarioError, match=r"^b\.toml: not UTF-8 text \(byte 8\)"):
+        parse_scenario(b'name = "\xff"\n', "b.toml")
+
+
+def test_too_many_vehicles() -> None:
+    doc = base_doc()
+    doc["vehicles"] = [
+        {**doc["vehicles"][0], "id": f"uav{i}"} for i in range(251)
+    ]
+    with pytest.raises(ScenarioError, match="at most 250 vehicles"):
+        mission_from_document(doc)
+
+
+def test_pop_up_target_added_at_run_time_is_checked_against_the_world() -> None:
+    m = _load("paper-fig11")
+    t3 = m.target("t3")
+    new = target_from_document(
+        m, {"id": "t9", "lat": t3.position.lat, "lon": t3.position.lon - 0.002,
+            "reward": 80.0, "appears_at_s": 95.0})
+    assert new.id == "t9" and new.is_popup and new.reward == 80.0
+    assert math.dist(new.position_ne, m.frame.point(new.position)) < 1e-6
+    z = m.no_fly[0]
+    inside = np.mean([[p.lat, p.lon] for p in z.polygon], axis=0)
+    cases: list[tuple[dict[str, Any], str, str]] = [
+        ({"id": "t1", "lat": t3.position.lat, "lon": t3.position.lon, "reward": 1.0},
+         "target.id", "duplicate target id"),
+        ({"id": "t9", "lat": float(inside[0]), "lon": float(inside[1]), "reward": 1.0},
+         "target", "inside no-fly area 'o1'"),
+        ({"id": "t9", "lat": 38.0, "lon": -92.14, "reward": 1.0}, "target", "outside the field"),
+        ({"id": "t9", "lat": t3.position.lat, "lon": t3.position.lon}, "target.reward",
+         "missing"),
+        ({"id": "t9", "lat": t3.position.lat, "lon": t3.position.lon, "reward": 1.0,
+          "colour": "red"}, "target.colour", "unknown key"),
+    ]
+    for table, key, problem in cases:
+        with pytest.raises(ScenarioError) as info:
+            target_from_document(m, table, "target add")
+        assert info.value.key == key and problem in info.value.problem, str(info.value)
+        assert str(info.value).startswith(f"target add: {key} = ")
