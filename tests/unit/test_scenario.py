@@ -398,6 +398,21 @@ def test_paper_scenarios_differ_as_the_paper_says() -> None:
     (e,) = f13.events
     assert (e.kind, e.vehicle, e.duration_s) == ("link_dropout", "uav1", 20.0)
     assert 60.0 <= e.at_s <= 300.0  # mid-mission
+    # Target 3 is where the single-vehicle mission ends: its window opens last.
+    t1, t2, t3 = f13.targets
+    assert t1.window_s is None and t2.window_s is None
+    assert t3.window_s is not None and t3.window_s[0] > e.at_s + e.duration_s
+
+
+def test_docs_cover_every_key_and_event_kind() -> None:
+    from ecops import scenario
+
+    doc = (ROOT / "docs" / "scenario-format.md").read_text()
+    keys = {k for name in dir(scenario) if name.endswith("_KEYS") and name.startswith("_")
+            for k in getattr(scenario, name)}
+    assert len(keys) > 25
+    missing = [k for k in sorted(keys | set(EVENT_KINDS) | {"groups"}) if f"`{k}" not in doc]
+    assert not missing, f"docs/scenario-format.md does not mention {missing}"
 
 
 # ---------------------------------------------------------------------------------------------
