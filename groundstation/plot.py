@@ -304,3 +304,54 @@ def _save(fig: Figure, path: str | os.PathLike[str]) -> None:
         os.replace(tmp, target)
     finally:
         tmp.unlink(missing_ok=True)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """`python -m groundstation.plot SCENARIO [-o OUT] [--plan PLAN.json]`: draw a scenario."""
+    import argparse
+    import json
+    import sys
+
+    from ecops.scenario import ScenarioError, parse_scenario
+
+    parser = argparse.ArgumentParser(prog="python -m groundstation.plot",
+                                     description="Draw a scenario (and a plan preview) to a file.")
+    parser.add_argument("scenario", help="scenario TOML file (SPEC 5.2)")
+    parser.add_argument("-o", "--out", help="output picture (.png, .svg, .pdf); "
+                        "default: SCENARIO with .png")
+    parser.add_argument("--plan", help="plan JSON from `groundstation plan --json` (SPEC 5.3)")
+    parser.add_argument("--t-s", type=float, default=None, help="mission time to show")
+    args = parser.parse_args(argv)
+    try:
+        mission = parse_scenario(Path(args.scenario).read_bytes(), args.scenario)
+    except ScenarioError as exc:
+        print(exc, file=sys.stderr)
+        return 2
+    except OSError as exc:
+        print(f"{args.scenario}: {exc.strerror or exc}", file=sys.stderr)
+        return 2
+    routes: dict[str, LatLonArray] = {}
+    title = None
+    if args.plan:
+        try:
+            plan = json.loads(Path(args.plan).read_text(encoding="utf-8"))
+            routes = {str(k): np.asarray(v, float) for k, v in plan.get("routes", {}).items()}
+            j = plan.get("objective", {}).get("J")
+        except (OSError, ValueError, AttributeError, TypeError) as exc:
+            print(f"{args.plan}: not a plan preview: {exc}", file=sys.stderr)
+            return 2
+        title = f"{mission.name}: plan"
+        if isinstance(j, int | float):
+            title += f", J = {j:.1f}"
+    out = Path(args.out) if args.out else Path(args.scenario).with_suffix(".png")
+    try:
+        plot_mission(mission, out, routes=routes, title=title, t_s=args.t_s)
+    except (OSError, ValueError) as exc:
+        print(f"{out}: {exc}", file=sys.stderr)
+        return 2
+    print(out)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -14,7 +14,14 @@ from matplotlib.image import imread
 
 from ecops.mission import Mission
 from ecops.scenario import parse_scenario
-from groundstation.plot import VEHICLE_COLOURS, Snapshot, draw_mission, plot_mission, plot_snapshots
+from groundstation.plot import (
+    VEHICLE_COLOURS,
+    Snapshot,
+    draw_mission,
+    main,
+    plot_mission,
+    plot_snapshots,
+)
 
 SCENARIOS = Path(__file__).resolve().parents[2] / "scenarios"
 
@@ -130,3 +137,20 @@ def test_svg_by_suffix(tmp_path: Path, fig12: Mission) -> None:
     out = tmp_path / "m.svg"
     plot_mission(fig12, out)
     assert out.read_text().lstrip().startswith("<?xml")
+
+
+def test_command_line(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    plan = tmp_path / "plan.json"
+    plan.write_text('{"scenario": "paper-fig11", "routes": {"uav1": [[37.7418, -92.1430], '
+                    '[37.7571, -92.1510]]}, "objective": {"J": 12.5}}')
+    out = tmp_path / "fig11.png"
+    assert main([str(SCENARIOS / "paper-fig11.toml"), "-o", str(out), "--plan", str(plan)]) == 0
+    assert _pixels(out).shape == (1000, 1200, 4)
+    capsys.readouterr()
+
+    bad = tmp_path / "bad.toml"
+    bad.write_text('name = "x"\n')
+    assert main([str(bad), "-o", str(tmp_path / "x.png")]) == 2
+    err = capsys.readouterr().err
+    assert err == f"{bad}: time_limit_s = <missing>: required key is missing\n"
+    assert not (tmp_path / "x.png").exists()
