@@ -135,7 +135,6 @@ def _build(
 
     speeds = rng.uniform(15.0, 22.0, n_vehicles).round(1)
     radii = rng.uniform(50.0, 80.0, n_vehicles).round(0)
-    endurance = rng.uniform(1800.0, 3600.0, n_vehicles).round(0)
 
     placer = _Placer(rng, inner)
     starts: list[Point] = []
@@ -167,6 +166,8 @@ def _build(
         tour = _nearest_neighbour_tour_m(home_pt, targets)
         time_limit_s = float(60.0 * math.ceil((1.5 * tour / cruise + 180.0) / 60.0))
     horizon = time_limit_s
+    endurance = rng.uniform(max(1800.0, 1.2 * time_limit_s), max(3600.0, 2.0 * time_limit_s),
+                            n_vehicles).round(0)
 
     popups = set(rng.choice(n_targets, size=n_popups, replace=False).tolist())
     moving = set(rng.choice(n_targets, size=n_moving, replace=False).tolist())

@@ -94,7 +94,7 @@ def test_different_scenarios_give_different_pictures(tmp_path: Path) -> None:
         m = parse_scenario((SCENARIOS / f"{name}.toml").read_text())
         paths.append(tmp_path / f"{name}.png")
         plot_mission(m, paths[-1], title="same title")
-    assert not np.array_equal(*(_pixels(p) for p in paths))
+    assert not np.array_equal(_pixels(paths[0]), _pixels(paths[1]))
 
 
 def test_axes_are_metres_with_equal_aspect(fig12: Mission) -> None:

@@ -28,6 +28,7 @@ from ecops.scenario import (
     mission_from_document,
     mission_to_document,
     parse_scenario,
+    scenario_warnings,
     target_from_document,
 )
 from ecops.scenario_gen import random_scenario
@@ -401,7 +402,7 @@ def test_paper_scenarios_differ_as_the_paper_says() -> None:
     # Target 3 is where the single-vehicle mission ends: its window opens last.
     t1, t2, t3 = f13.targets
     assert t1.window_s is None and t2.window_s is None
-    assert t3.window_s is not None and t3.window_s[0] > e.at_s + e.duration_s
+    assert t3.window_s is not None and t3.window_s[0] > e.at_s + (e.duration_s or 0.0)
 
 
 def test_docs_cover_every_key_and_event_kind() -> None:
@@ -587,3 +588,38 @@ def test_pop_up_target_added_at_run_time_is_checked_against_the_world() -> None:
             target_from_document(m, table, "target add")
         assert info.value.key == key and problem in info.value.problem, str(info.value)
         assert str(info.value).startswith(f"target add: {key} = ")
+
+
+WARNING_CASES: list[tuple[str, dict[str, Any], str]] = [
+    ("short endurance", edit(vehicles_0_endurance_s=600.0), "vehicle 'uav1': endurance_s = 600"),
+    ("holding circles overlap", edit(vehicles_1_start={"lat": 37.7412, "lon": -92.1384,
+                                                       "alt_m": 110.0}),
+     "'uav1' and 'uav2' hold"),
+    ("target near no-fly", edit(targets_1_lat=37.7416, targets_1_lon=-92.1415),
+     "target 't2' is 44 m from no-fly area 'o1'"),
+    ("target in threat", edit(targets_1_lat=37.7461, targets_1_lon=-92.1331),
+     "target 't2' lies inside threat 'o2'"),
+    ("window closes too early", edit(targets_1_window_s=[0.0, 10.0]),
+     "target 't2': its window closes at 10 s"),
+    ("time limit short", edit(time_limit_s=61.0, targets_0_appears_at_s=DEL),
+     "time_limit_s = 61 is probably too short"),
+    ("event past the end", edit(events_0_at_s=890.0), "events[0] (link_dropout) lasts past"),
+]
+
+
+def test_clean_scenarios_have_no_warnings() -> None:
+    assert scenario_warnings(parse_doc(base_doc())) == ()
+    for path in sorted(SCENARIOS.glob("*.toml")):
+        assert scenario_warnings(parse_scenario(path.read_text(), path.name)) == ()
+    for seed in range(20):
+        doc = random_scenario(np.random.default_rng(seed), 1 + seed % 4, 1 + seed % 8,
+                              seed % 5, seed % 4, windows=seed % 2 == 0, events=["partition"])
+        assert scenario_warnings(parse_scenario(dump_scenario(doc))) == (), seed
+
+
+@pytest.mark.parametrize(("doc", "fragment"), [c[1:] for c in WARNING_CASES],
+                         ids=[c[0] for c in WARNING_CASES])
+def test_warnings(doc: dict[str, Any], fragment: str) -> None:
+    warnings = scenario_warnings(parse_doc(doc, "w.toml"))
+    assert any(fragment in w for w in warnings), warnings
+    assert all(w.startswith("w.toml: ") and "\n" not in w for w in warnings)
