@@ -93,6 +93,9 @@ class ScenarioError(ValueError):
     def __str__(self) -> str:
         return self._line()
 
+    def __reduce__(self) -> tuple[type[ScenarioError], tuple[str, str, object, str]]:
+        return (type(self), (self.source, self.key, self.value, self.problem))
+
 
 def _short_repr(value: object, limit: int = 80) -> str:
     text = repr(value)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import copy
 import itertools
 import math
+import pickle
 import re
 import tomllib
 from pathlib import Path
@@ -249,6 +250,13 @@ def test_validation_error_names_source_key_and_value(
         assert repr(value)[:40] in line or (value is MISSING and "<missing>" in line), line
     assert problem in err.problem, line
     assert line.endswith(err.problem)
+
+
+def test_error_survives_pickling() -> None:
+    err = ScenarioError("a.toml", "targets[0].lat", 91.0, "latitude must be within [-90, 90]")
+    again = pickle.loads(pickle.dumps(err))
+    assert (again.source, again.key, again.value, again.problem, str(again)) == (
+        err.source, err.key, err.value, err.problem, str(err))
 
 
 def test_toml_syntax_error_is_one_line() -> None:
