@@ -46,6 +46,7 @@ __all__ = [
     "MAX_BANK_DEG",
     "MAX_FIELD_EXTENT_M",
     "MAX_VEHICLES",
+    "MIN_HOLD_HEIGHT_M",
     "MISSING",
     "EventKind",
     "ScenarioError",
@@ -309,6 +310,9 @@ _CENTER_KEYS: Final = ("lat", "lon")
 _EVENT_BASE_KEYS: Final = ("at_s", "kind", "vehicle", "duration_s")
 
 DEFAULT_START_ALT_M: Final = 100.0
+"""Holding height above home when a vehicle's `start.alt_m` is left out."""
+MIN_HOLD_HEIGHT_M: Final = 30.0
+"""A start lower than this above home is warned about (`scenario_warnings`)."""
 
 
 @dataclass
@@ -408,9 +412,14 @@ def mission_from_document(
         r.vehicle_ids.add(vid)
         st = r.table(r.get(vt, path, "start"), f"{path}.start")
         r.keys(st, f"{path}.start", _START_KEYS)
-        alt = DEFAULT_START_ALT_M
+        # alt_m is AMSL like every GeoPoint altitude (home.alt_m is the ground elevation).
+        alt = home.alt_m + DEFAULT_START_ALT_M
         if "alt_m" in st:
-            alt = r.positive(st["alt_m"], f"{path}.start.alt_m")
+            alt = r.number(st["alt_m"], f"{path}.start.alt_m")
+            if alt <= home.alt_m:
+                r.fail(f"{path}.start.alt_m", st["alt_m"],
+                       f"start is not above home's ground (home.alt_m = {home.alt_m:g}); "
+                       "alt_m is metres AMSL")
         start = GeoPoint(
             r.lat(r.get(st, f"{path}.start", "lat"), f"{path}.start.lat"),
             r.lon(r.get(st, f"{path}.start", "lon"), f"{path}.start.lon"),
@@ -746,6 +755,9 @@ def scenario_warnings(mission: Mission) -> tuple[str, ...]:
     tightest = max(v.min_turn_radius_m for v in mission.vehicles)
     fastest = max(v.cruise_speed_mps for v in mission.vehicles)
     for v in mission.vehicles:
+        height = v.start.alt_m - mission.home.alt_m
+        if height < MIN_HOLD_HEIGHT_M:
+            out.append(f"{src}: vehicle {v.id!r} holds only {height:g} m above home")
         if v.endurance_s < mission.time_limit_s:
             out.append(f"{src}: vehicle {v.id!r}: endurance_s = {v.endurance_s:g} is shorter "
                        f"than time_limit_s = {mission.time_limit_s:g}")

@@ -246,7 +246,7 @@ def _build(
         lat, lon = geo((p.x, p.y))
         doc["vehicles"].append({
             "id": f"uav{i + 1}",
-            "start": {"lat": lat, "lon": lon, "alt_m": 100.0 + 25.0 * i},
+            "start": {"lat": lat, "lon": lon, "alt_m": home.alt_m + 100.0 + 25.0 * i},
             "cruise_speed_mps": float(speeds[i]),
             "min_turn_radius_m": float(radii[i]),
             "endurance_s": float(endurance[i]),

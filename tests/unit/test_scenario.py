@@ -166,8 +166,10 @@ ERROR_CASES: list[tuple[str, dict[str, Any], str, object, str]] = [
      10.0, "deg of bank"),
     ("zero endurance", edit(vehicles_0_endurance_s=0.0), "vehicles[0].endurance_s", 0.0,
      "must be > 0"),
-    ("zero start altitude", edit(vehicles_0_start__alt_m=0.0), "vehicles[0].start.alt_m", 0.0,
-     "must be > 0"),
+    ("start on the ground", edit(vehicles_0_start__alt_m=0.0), "vehicles[0].start.alt_m", 0.0,
+     "not above home's ground (home.alt_m = 0)"),
+    ("start below a high home", edit(home__alt_m=330.0), "vehicles[0].start.alt_m", 100.0,
+     "alt_m is metres AMSL"),
     ("zero time limit", edit(time_limit_s=0), "time_limit_s", 0, "must be > 0"),
     ("window start > end", edit(targets_0_window_s=[300.0, 100.0]), "targets[0].window_s",
      [300.0, 100.0], "opens after it closes"),
@@ -327,6 +329,9 @@ def test_defaults_for_optional_keys() -> None:
     assert m.objective == ObjectiveWeights()
     assert m.no_fly == () and m.threats == () and m.events == ()
     assert m.home.alt_m == 0.0 and m.vehicles[0].start.alt_m == 100.0
+    high = parse_doc(edit(home__alt_m=330.0, vehicles_0_start__alt_m=DEL,
+                          vehicles_1_start__alt_m=450.0))
+    assert [v.start.alt_m for v in high.vehicles] == [430.0, 450.0]  # AMSL
     t = m.targets[0]
     assert t.window_s is None and not t.is_popup and t.velocity_mps == (0.0, 0.0)
 
@@ -612,6 +617,7 @@ WARNING_CASES: list[tuple[str, dict[str, Any], str]] = [
     ("time limit short", edit(time_limit_s=61.0, targets_0_appears_at_s=DEL),
      "time_limit_s = 61 is probably too short"),
     ("event past the end", edit(events_0_at_s=890.0), "events[0] (link_dropout) lasts past"),
+    ("holding low", edit(vehicles_1_start__alt_m=20.0), "'uav2' holds only 20 m above home"),
 ]
 
 
