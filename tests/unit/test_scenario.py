@@ -412,10 +412,24 @@ def test_paper_scenarios_differ_as_the_paper_says() -> None:
     (e,) = f13.events
     assert (e.kind, e.vehicle, e.duration_s) == ("link_dropout", "uav1", 20.0)
     assert 60.0 <= e.at_s <= 300.0  # mid-mission
-    # Target 3 is where the single-vehicle mission ends: its window opens last.
-    t1, t2, t3 = f13.targets
-    assert t1.window_s is None and t2.window_s is None
-    assert t3.window_s is not None and t3.window_s[0] > e.at_s + (e.duration_s or 0.0)
+    # Target 3 is where the single-vehicle mission ends: of all visiting orders (straight legs at
+    # cruise speed, waiting for a window to open), the best (every reward, then shortest) is
+    # t1, t2, t3, and no order that starts at t3 (the reversed tour) scores every reward.
+    v = f13.vehicles[0]
+    scored: list[tuple[float, float, tuple[str, ...]]] = []
+    for order in itertools.permutations(f13.targets):
+        here, t_s, score, length = v.start_ne, 0.0, 0.0, 0.0
+        for t in order:
+            length += math.dist(here, t.position_ne)
+            t_s = max(t_s + math.dist(here, t.position_ne) / v.cruise_speed_mps,
+                      (t.window_s or (0.0, 0.0))[0])
+            score += t.reward if t_s <= (t.window_s or (0.0, math.inf))[1] else 0.0
+            here = t.position_ne
+        length += math.hypot(*here)
+        scored.append((-score, length, tuple(t.id for t in order)))
+    best = min(scored)
+    assert best[2] == ("t1", "t2", "t3") and -best[0] == 300.0
+    assert all(-s < 300.0 for s, _, o in scored if o[0] == "t3")
 
 
 def test_docs_cover_every_key_and_event_kind() -> None:
