@@ -1,0 +1,728 @@
+"""Evolutionary path planner of one vehicle (SPEC 2.5), with marginal-value queries for the market.
+
+`VehiclePlanner` keeps a population of candidate plans (task order + segment chains, see
+`ecops.genome`) for the tasks the vehicle owns, evolves it with the paper's operators and a
+q-fold binary tournament over mu + lambda, and keeps it across planning cycles: `reroot` moves
+the start to the end of the committed trajectory, `set_tasks` / `update_target` /
+`remove_target` bring in new information, all without starting over. Every candidate is built by
+laying its free segments and go-to-goal completions end to end (`ecops.paths`), sampled at a
+fixed arc-length step and scored by `ecops.objective` in one vectorised batch.
+
+Budgets are in generations (no wall clock here); `ecops.bench` measures how many fit in a second.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+from ecops.genome import (
+    Genome,
+    SegmentLimits,
+    crossover,
+    mutate_expand,
+    mutate_one_point,
+    mutate_sequence,
+    mutate_shrink,
+    mutate_two_point,
+)
+from ecops.mission import NE, Mission, Target
+from ecops.objective import Evaluation, Objective, TaskTable
+from ecops.paths import FloatArray, IntArray, SegmentArrays, advance, turn_then_straight
+from ecops.visgraph import VisibilityGraph
+
+
+@dataclass(frozen=True)
+class VehicleState:
+    """Where a plan starts: position, compass heading, mission time and fuel left (0..1)."""
+
+    north_m: float
+    east_m: float
+    heading_rad: float
+    t_s: float = 0.0
+    fuel_fraction: float = 1.0
+
+    @property
+    def ne(self) -> NE:
+        return (self.north_m, self.east_m)
+
+
+@dataclass(frozen=True)
+class PlannerConfig:
+    """Evolution parameters. Operator probabilities are relative weights (normalised)."""
+
+    mu: int = 24  # parents kept each generation
+    lam: int = 24  # children made each generation
+    q: int = 4  # opponents per candidate in the binary tournament
+    max_segments_per_leg: int = 6  # free segments before each go-to-goal completion
+    p_crossover: float = 0.15
+    p_one_point: float = 0.35
+    p_two_point: float = 0.1
+    p_expand: float = 0.15
+    p_shrink: float = 0.1
+    p_sequence: float = 0.15
+    p_skip_toggle: float = 0.15  # share of sequence mutations that toggle visiting a task
+    sample_step_m: float | None = None  # default: min(15, visit_radius / 3, r_min / 3)
+    value_query_width: int = 4  # population members tried per marginal-value query
+    value_query_generations: int = 3  # short evolution polishing each queried set
+    value_query_repair_generations: int = 20  # more, while no feasible plan is found
+
+    def operator_weights(self) -> FloatArray:
+        w = np.array([self.p_crossover, self.p_one_point, self.p_two_point,
+                      self.p_expand, self.p_shrink, self.p_sequence], dtype=float)
+        return np.asarray(w / w.sum(), dtype=np.float64)
+
+
+@dataclass(frozen=True)
+class Segment:
+    """One flown piece of a plan: a straight (curvature 0) or a constant-radius arc."""
+
+    start_ne: NE
+    heading_rad: float
+    curvature_per_m: float  # > 0 turns right, < 0 left; radius = 1 / |curvature|
+    length_m: float
+
+    @property
+    def kind(self) -> str:
+        return "straight" if self.curvature_per_m == 0.0 else "arc"
+
+    @property
+    def radius_m(self) -> float:
+        return math.inf if self.curvature_per_m == 0.0 else 1.0 / abs(self.curvature_per_m)
+
+
+@dataclass(frozen=True, eq=False)
+class Plan:
+    """The best plan of a vehicle: task order, flown segments, objective and a sampled path."""
+
+    vehicle_id: str
+    task_order: tuple[str, ...]  # tasks in visiting order (skipped ones left out)
+    skipped: tuple[str, ...]  # owned tasks this plan does not visit
+    segments: tuple[Segment, ...]
+    J: float  # J_v, eq. (12)
+    loss: float  # L_v, eq. (11)/(15)
+    feasible: bool
+    survival: float  # probability of surviving the whole plan
+    fuel_used: float  # F_v, eq. (17)
+    visit_times_s: Mapping[str, float]  # task -> when the plan counts it visited
+    start: VehicleState
+    speed_mps: float
+    path_ne: FloatArray  # (N, 2) sampled every `sample_step_m`, ending exactly at home
+    times_s: FloatArray  # (N,)
+
+    @property
+    def fitness(self) -> float:
+        return math.inf if self.loss <= 0 else 1.0 / self.loss
+
+    @property
+    def length_m(self) -> float:
+        return float(sum(s.length_m for s in self.segments))
+
+    @property
+    def end_time_s(self) -> float:
+        return self.start.t_s + self.length_m / self.speed_mps
+
+    def _arrays(self) -> SegmentArrays:
+        segs = self.segments or (Segment(self.start.ne, self.start.heading_rad, 0.0, 0.0),)
+        return SegmentArrays(
+            np.array([[s.start_ne for s in segs]], dtype=float),
+            np.array([[s.heading_rad for s in segs]], dtype=float),
+            np.array([[s.curvature_per_m for s in segs]], dtype=float),
+            np.array([[s.length_m for s in segs]], dtype=float),
+        )
+
+    def at_arc_lengths(self, arc_s: FloatArray) -> tuple[FloatArray, FloatArray]:
+        """Exact positions (Q, 2) and headings (Q,) at arc lengths (clipped to the plan)."""
+        arc = np.clip(np.asarray(arc_s, dtype=float).reshape(-1), 0.0, self.length_m)
+        pos, head, _ = self._arrays().sample(arc)
+        return pos[0], np.mod(head[0], 2.0 * np.pi)
+
+    def position_at(self, t_s: float) -> NE:
+        """Planned position at mission time `t_s` (start before, home after the plan)."""
+        pos, _ = self.at_arc_lengths(np.array([(t_s - self.start.t_s) * self.speed_mps]))
+        return (float(pos[0, 0]), float(pos[0, 1]))
+
+    def state_at(self, t_s: float) -> VehicleState:
+        """Planned state at `t_s`: what to `reroot` at when the plan up to `t_s` is committed."""
+        s = min(max((t_s - self.start.t_s) * self.speed_mps, 0.0), self.length_m)
+        pos, head = self.at_arc_lengths(np.array([s]))
+        fuel = self.start.fuel_fraction - (s / self.speed_mps) / self._endurance_s
+        return VehicleState(float(pos[0, 0]), float(pos[0, 1]), float(head[0]),
+                            self.start.t_s + s / self.speed_mps, fuel)
+
+    _endurance_s: float = field(default=math.inf, repr=False)
+
+    def sample_evenly_in_time(self, n: int) -> tuple[FloatArray, FloatArray]:
+        """`n` (>= 2) points evenly spaced in time from start to home: (times (n,), ne (n, 2))."""
+        times = np.linspace(self.start.t_s, self.end_time_s, max(n, 2))
+        pos, _ = self.at_arc_lengths((times - self.start.t_s) * self.speed_mps)
+        return times, pos
+
+    def sample_every(self, step_m: float) -> tuple[FloatArray, FloatArray]:
+        """Points at most `step_m` apart along the path, ending exactly at its end."""
+        n = max(math.ceil(self.length_m / step_m), 1) + 1
+        return self.sample_evenly_in_time(n)
+
+
+_Valued = tuple[float, Genome, tuple[str, ...]]
+"""A value query's answer: J_v, the best genome found and the task ids it is indexed by."""
+
+
+class VehiclePlanner:
+    """Evolves one vehicle's plan; answers the market's marginal-value queries.
+
+    `rng` is the only source of randomness: the same mission, calls and seed give the same plans.
+    """
+
+    def __init__(
+        self,
+        mission: Mission,
+        vehicle_id: str,
+        rng: np.random.Generator,
+        config: PlannerConfig = PlannerConfig(),
+        start: VehicleState | None = None,
+    ) -> None:
+        self.mission = mission
+        self.vehicle = mission.vehicle(vehicle_id)
+        self.config = config
+        self._rng = rng
+        self.speed_mps = self.vehicle.cruise_speed_mps
+        self.radius_m = self.vehicle.min_turn_radius_m
+        ds = config.sample_step_m or min(15.0, mission.visit_radius_m / 3.0, self.radius_m / 3.0)
+        self.sample_step_m = max(ds, 1.0)
+        self.objective = Objective(mission, self.vehicle, self.sample_step_m)
+        field_pts = np.asarray(mission.field_ne, dtype=float).reshape(-1, 2)
+        diag = float(np.linalg.norm(field_pts.max(axis=0) - field_pts.min(axis=0))) or 1000.0
+        self.limits = SegmentLimits(self.radius_m, max(0.3 * diag, 2.0 * self.radius_m))
+        self._visgraph = self._make_visgraph()
+        self._known: dict[str, Target] = {t.id: t for t in mission.targets if not t.is_popup}
+        self._root = start or VehicleState(
+            self.vehicle.start_ne[0], self.vehicle.start_ne[1], 0.0, 0.0, 1.0
+        )
+        self._tasks: tuple[str, ...] = ()
+        self._table = TaskTable.of([])
+        self._version = 0
+        self._value_cache: dict[tuple[frozenset[str], int], _Valued] = {}
+        self._plan_cache: tuple[int, Plan] | None = None
+        self.generations = 0
+        self.evaluations = 0
+        self.committed_tasks: tuple[str, ...] = ()
+        self._pop = self._seed(self._tasks, config.mu)
+        self._ev = self._evaluate(self._pop, self._table)
+
+    # ------------------------------------------------------------------ queries
+    @property
+    def tasks(self) -> tuple[str, ...]:
+        return self._tasks
+
+    @property
+    def root(self) -> VehicleState:
+        return self._root
+
+    def known_target(self, target_id: str) -> Target:
+        if target_id in self._known:
+            return self._known[target_id]
+        return self.mission.target(target_id)
+
+    def best(self) -> Plan:
+        """The best plan found so far (feasible whenever any candidate is)."""
+        if self._plan_cache is not None and self._plan_cache[0] == self._version:
+            return self._plan_cache[1]
+        i = int(np.argmax(self._ev.rank_key))
+        plan = self._make_plan(self._pop.take(np.array([i])), self._table)
+        self._plan_cache = (self._version, plan)
+        return plan
+
+    def value_of(self, task_ids: frozenset[str]) -> float:
+        """Best known J_v if the vehicle owned exactly `task_ids` (may skip unprofitable ones).
+
+        Reuses the best members of the population: tasks not in the set are removed from their
+        orders, new ones are inserted at every position (one vectorised batch per new task, best
+        `value_query_width` kept), and the best J_v found is returned. Cached until the
+        population changes. A set with no feasible plan is worth its best J_v minus alpha_V.
+        """
+        return self._value(frozenset(task_ids))[0]
+
+    def value_with(self, task_id: str) -> float:
+        return self.value_of(frozenset(self._tasks) | {task_id})
+
+    def value_without(self, task_id: str) -> float:
+        return self.value_of(frozenset(self._tasks) - {task_id})
+
+    def values_with(self, task_ids: Iterable[str]) -> dict[str, float]:
+        return {t: self.value_with(t) for t in task_ids}
+
+    # ------------------------------------------------------------------ new information
+    def set_tasks(self, task_ids: Iterable[str]) -> None:
+        """Own exactly `task_ids` from now on (tasks won or sold), keeping the population."""
+        new = tuple(dict.fromkeys(task_ids))
+        if set(new) == set(self._tasks):
+            return
+        cached = self._value_cache.get((frozenset(new), self._version))
+        for tid in [t for t in self._tasks if t not in new]:
+            self._drop_task(tid)
+        for tid in [t for t in new if t not in self._tasks]:
+            self._add_task(tid)
+        if cached is not None:
+            # the value query already built a good plan for this set: adopt it
+            g = _reindex(cached[1], cached[2], self._tasks)
+            self._inject(g)
+        self._inject(self._seed(self._tasks, max(2, self.config.mu // 6)))
+        self._changed()
+
+    def update_target(self, target: Target) -> None:
+        """A pop-up, or a moved/changed target: replace what is known about it."""
+        self._known[target.id] = target
+        if target.id in self._tasks:
+            self._table = self._table_for(self._tasks)
+            self._ev = self._evaluate(self._pop, self._table)
+        self._changed()
+
+    def remove_target(self, target_id: str) -> None:
+        """A visited or cancelled target: forget it and stop planning for it."""
+        if target_id in self._tasks:
+            self._drop_task(target_id)
+        self._known.pop(target_id, None)
+        self._changed()
+
+    def reroot(self, state: VehicleState) -> None:
+        """Start planning from `state` (the end of the committed trajectory).
+
+        Each candidate loses the first `speed * (state.t_s - root.t_s)` metres (the part being
+        flown) and keeps the rest, now laid from `state`. Tasks the best plan reaches within the
+        dropped part are treated as done by the committed trajectory: they are removed and listed
+        in `committed_tasks` (call `set_tasks` to take one back if the flight went otherwise).
+        """
+        flown = (state.t_s - self._root.t_s) * self.speed_mps
+        done: list[str] = []
+        if flown > 0:
+            segs, leg_end = self._build(self._pop, self._table)
+            n, k = self._pop.n_tasks, self._pop.max_segments
+            lens = segs.length.reshape(self._pop.size, n + 1, k + 2)
+            starts = segs.cum_start.reshape(self._pop.size, n + 1, k + 2)
+            s0, ln = starts[:, :, :k], lens[:, :, :k]
+            trimmed = np.where(s0 + ln <= flown, 0.0, np.where(s0 < flown, s0 + ln - flown, ln))
+            self._pop.seg_len = np.where(ln > 0, trimmed, 0.0)
+            self._pop.pack()
+            best = int(np.argmax(self._ev.rank_key))
+            active = self._pop.leg_active()[best]
+            for pos in range(n):
+                if active[pos] and leg_end[best, pos] <= flown + 1e-6:
+                    done.append(self._tasks[int(self._pop.order[best, pos])])
+        self._root = state
+        for tid in done:
+            self._drop_task(tid)
+        self.committed_tasks = tuple(done)
+        self._table = self._table_for(self._tasks)
+        self._ev = self._evaluate(self._pop, self._table)
+        self._changed()
+
+    # ------------------------------------------------------------------ evolution
+    def step(self, generations: int = 1) -> Plan:
+        """Run `generations` generations of mu + lambda evolution; return the best plan."""
+        if generations > 0:
+            self._pop, self._ev = self._evolve(self._pop, self._ev, self._table, generations)
+            self.generations += generations
+            self._changed()
+        return self.best()
+
+    def _evolve(self, pop: Genome, ev: Evaluation, table: TaskTable, generations: int,
+                mu: int | None = None) -> tuple[Genome, Evaluation]:
+        mu = mu or self.config.mu
+        for _ in range(generations):
+            children = self._variation(pop)
+            ev_c = self._evaluate(children, table)
+            merged = Genome.concat([pop, children])
+            ev_all = Evaluation.concat([ev, ev_c])
+            keep = self._select(ev_all.rank_key, mu)
+            pop, ev = merged.take(keep), ev_all.take(keep)
+        return pop, ev
+
+    def _variation(self, pop: Genome) -> Genome:
+        cfg, rng = self.config, self._rng
+        mu = pop.size
+        child = pop.take(rng.integers(0, mu, cfg.lam))
+        op = rng.choice(6, size=cfg.lam, p=cfg.operator_weights())
+        rows = [np.flatnonzero(op == i) for i in range(6)]
+        if rows[0].size:
+            partners = pop.take(rng.integers(0, mu, rows[0].size))
+            cx = crossover(rng, child.take(rows[0]), partners)
+            child.order[rows[0]], child.skip[rows[0]] = cx.order, cx.skip
+            child.seg_len[rows[0]], child.seg_k[rows[0]] = cx.seg_len, cx.seg_k
+        mutate_one_point(rng, child, rows[1], self.limits)
+        mutate_two_point(rng, child, rows[2], self.limits)
+        mutate_expand(rng, child, rows[3], self.limits)
+        mutate_shrink(rng, child, rows[4], self.limits)
+        mutate_sequence(rng, child, rows[5], cfg.p_skip_toggle)
+        child.pack()
+        return child
+
+    def _select(self, key: FloatArray, mu: int) -> IntArray:
+        """q-fold binary tournament over all mu + lambda; exact duplicates count as losers."""
+        n = key.size
+        q = min(self.config.q, n - 1)
+        opp = self._rng.integers(0, n - 1, (n, q))
+        opp += opp >= np.arange(n)[:, None]
+        score = (key[:, None] >= key[opp]).sum(axis=1)
+        _, first = np.unique(key, return_index=True)
+        dup = np.ones(n, dtype=bool)
+        dup[first] = False
+        score = np.where(dup, -1, score)
+        ranked = np.lexsort((-key, -score))
+        return np.asarray(ranked[:mu], dtype=np.intp)
+
+    # ------------------------------------------------------------------ building and scoring
+    def _build(self, g: Genome, table: TaskTable) -> tuple[SegmentArrays, FloatArray]:
+        """Lay each candidate's segments from the root; returns segments and arc length at the
+        end of each leg (P, L)."""
+        p, n, k = g.size, g.n_tasks, g.max_segments
+        legs = n + 1
+        n_seg = legs * (k + 2)
+        starts = np.empty((p, n_seg, 2))
+        heads = np.empty((p, n_seg))
+        curv = np.empty((p, n_seg))
+        lens = np.empty((p, n_seg))
+        leg_end = np.empty((p, legs))
+        pos = np.tile(np.array(self._root.ne, dtype=float), (p, 1))
+        head = np.full(p, self._root.heading_rad)
+        s = np.zeros(p)
+        active = g.leg_active()
+        home = np.array(self.mission.home_ne, dtype=float)
+        t0, v = self._root.t_s, self.speed_mps
+        col = 0
+        for leg in range(legs):
+            on = active[:, leg]
+            for j in range(k):
+                ln = np.where(on, g.seg_len[:, leg, j], 0.0)
+                kk = g.seg_k[:, leg, j]
+                starts[:, col], heads[:, col], curv[:, col], lens[:, col] = pos, head, kk, ln
+                pos, head = advance(pos, head, kk, ln)
+                s = s + ln
+                col += 1
+            if leg < n:
+                ti = g.order[:, leg]
+                p0, vel = table.pos0_ne[ti], table.vel_ne[ti]
+                t_now = t0 + s / v
+                goal = p0 + vel * t_now[:, None]
+                moving = bool(np.any(vel))
+                for _ in range(3 if moving else 1):
+                    kk, arc, straight = turn_then_straight(pos, head, goal, self.radius_m)
+                    if moving:
+                        goal = p0 + vel * (t_now + (arc + straight) / v)[:, None]
+            else:
+                goal = np.broadcast_to(home, (p, 2))
+                kk, arc, straight = turn_then_straight(pos, head, goal, self.radius_m)
+            arc = np.where(on, arc, 0.0)
+            straight = np.where(on, straight, 0.0)
+            for kk_j, ln in ((kk, arc), (np.zeros(p), straight)):
+                starts[:, col], heads[:, col], curv[:, col], lens[:, col] = pos, head, kk_j, ln
+                pos, head = advance(pos, head, kk_j, ln)
+                s = s + ln
+                col += 1
+            if leg == n:
+                # land exactly on the goal: removes rounding drift of the chained segments
+                pos = np.where(on[:, None], goal, pos)
+            leg_end[:, leg] = s
+        return SegmentArrays(starts, np.mod(heads, 2.0 * np.pi), curv, lens), leg_end
+
+    def _evaluate(self, g: Genome, table: TaskTable) -> Evaluation:
+        segs, _ = self._build(g, table)
+        total = segs.total_length
+        ds = self.sample_step_m
+        fuel_range = max(self._root.fuel_fraction, 0.0) * self.vehicle.endurance_s * self.speed_mps
+        q_cap = int(fuel_range / ds) + 2
+        q = min(math.ceil(float(total.max(initial=0.0)) / ds) + 1, q_cap)
+        arc_s = np.arange(q, dtype=np.float64) * ds
+        pos, _, _ = segs.sample(arc_s)
+        valid = arc_s[None, :] <= total[:, None]
+        times = np.asarray(self._root.t_s + arc_s / self.speed_mps, dtype=np.float64)
+        self.evaluations += g.size
+        return self.objective.evaluate(pos, valid, times, total, self._root.fuel_fraction, table)
+
+    def _make_plan(self, g: Genome, table: TaskTable) -> Plan:
+        segs, _ = self._build(g, table)
+        ev = self._evaluate(g, table)
+        keep = segs.length[0] > 0
+        segments = tuple(
+            Segment((float(p[0]), float(p[1])), float(h), float(kk), float(ln))
+            for p, h, kk, ln in zip(segs.start_ne[0][keep], segs.start_heading[0][keep],
+                                    segs.curvature[0][keep], segs.length[0][keep], strict=True)
+        )
+        order = [table.ids[int(i)] for i in g.order[0]]
+        skipped = tuple(table.ids[i] for i in range(len(table)) if g.skip[0, i])
+        visits = {table.ids[i]: float(ev.visit_time_s[0, i]) for i in range(len(table))
+                  if not np.isnan(ev.visit_time_s[0, i])}
+        plan = Plan(
+            vehicle_id=self.vehicle.id,
+            task_order=tuple(t for t in order if t not in skipped),
+            skipped=skipped,
+            segments=segments,
+            J=float(ev.J[0]),
+            loss=float(ev.loss[0]),
+            feasible=bool(ev.feasible[0]),
+            survival=float(ev.survival[0]),
+            fuel_used=float(ev.fuel_used[0]),
+            visit_times_s=visits,
+            start=self._root,
+            speed_mps=self.speed_mps,
+            path_ne=np.zeros((0, 2)),
+            times_s=np.zeros(0),
+            _endurance_s=self.vehicle.endurance_s,
+        )
+        times, path = plan.sample_every(self.sample_step_m)
+        return replace(plan, path_ne=path, times_s=times)
+
+    # ------------------------------------------------------------------ task bookkeeping
+    def _table_for(self, ids: tuple[str, ...]) -> TaskTable:
+        return TaskTable.of([self.known_target(t) for t in ids])
+
+    def _changed(self) -> None:
+        self._version += 1
+        self._value_cache.clear()
+
+    def _inject(self, g: Genome) -> None:
+        """Replace the worst members by `g` (evaluated)."""
+        ev = self._evaluate(g, self._table)
+        pop = Genome.concat([self._pop, g])
+        evs = Evaluation.concat([self._ev, ev])
+        keep = np.argsort(-evs.rank_key, kind="stable")[: self.config.mu]
+        # keep the newcomers even if worse: they bring diversity after a change
+        newcomers = np.arange(self._pop.size, pop.size)
+        keep = np.unique(np.concatenate([keep[: self.config.mu - newcomers.size], newcomers]))
+        self._pop, self._ev = pop.take(keep), evs.take(keep)
+
+    def _drop_task(self, tid: str) -> None:
+        i = self._tasks.index(tid)
+        self._pop = self._pop.remove_task(i)
+        self._tasks = self._tasks[:i] + self._tasks[i + 1:]
+        self._table = self._table_for(self._tasks)
+        self._ev = self._evaluate(self._pop, self._table)
+
+    def _add_task(self, tid: str) -> None:
+        """Insert a new task into every member at its cheapest (straight-line) position."""
+        tasks = (*self._tasks, tid)
+        table = self._table_for(tasks)
+        pos = _cheapest_insertion(self._pop.order, table, self._root.ne, self.mission.home_ne)
+        rand = self._rng.integers(0, self._pop.n_tasks + 1, self._pop.size)
+        use_rand = self._rng.random(self._pop.size) < 0.25
+        use_rand[int(np.argmax(self._ev.rank_key))] = False
+        self._pop = self._pop.insert_task(np.where(use_rand, rand, pos))
+        self._tasks, self._table = tasks, table
+        self._ev = self._evaluate(self._pop, self._table)
+
+    def _seed(self, tasks: tuple[str, ...], count: int) -> Genome:
+        """Heuristic starting candidates: nearest-neighbour and cheapest-insertion orders
+        improved by 2-opt, as direct go-to-goal paths and as visibility-graph detours around the
+        no-fly zones; then random orders and copies with random extra segments."""
+        n = len(tasks)
+        table = self._table_for(tasks)
+        pts = table.pos0_ne
+        heuristic = _heuristic_orders(pts, self._root.ne, self.mission.home_ne)
+        orders = [list(o) for o in heuristic]
+        while len(orders) < count:
+            orders.append(list(self._rng.permutation(n)) if n > 1 else list(range(n)))
+        orders = orders[:count]
+        k = self.config.max_segments_per_leg
+        g = Genome.direct(np.array(orders, dtype=np.intp).reshape(count, n), k)
+        n_fixed = min(count, len(heuristic))
+        if self._visgraph is not None:
+            for row in range(min(n_fixed, count - n_fixed)):
+                seg_len, seg_k = self._detour(orders[row], table)
+                g.seg_len[n_fixed + row], g.seg_k[n_fixed + row] = seg_len, seg_k
+            n_fixed = min(count, 2 * n_fixed)
+        mutate_expand(self._rng, g, np.arange(n_fixed, count), self.limits)
+        g.pack()
+        return g
+
+    def _make_visgraph(self) -> VisibilityGraph | None:
+        if not self.mission.no_fly:
+            return None
+        import shapely
+        from shapely.geometry import Polygon
+
+        grow = self.objective.margin_m + 0.5 * self.radius_m
+        polys: list[FloatArray] = []
+        for zone in self.mission.no_fly:
+            geom = Polygon(zone.polygon_ne).buffer(grow, join_style="mitre")
+            polys.extend(np.asarray(g.exterior.coords[:-1], dtype=float)
+                         for g in getattr(geom, "geoms", [geom]))
+        field = Polygon(self.mission.field_ne).buffer(-grow)
+        ring = None
+        if isinstance(field, Polygon) and not field.is_empty:
+            ring = np.asarray(shapely.get_exterior_ring(field).coords[:-1], dtype=float)
+        return VisibilityGraph(polys, ring)
+
+    def _detour(self, order: list[int], table: TaskTable) -> tuple[FloatArray, FloatArray]:
+        """Free segments (L, K) following the visibility-graph path of each leg: for every
+        corner, turn at minimum radius toward it and fly straight to it."""
+        assert self._visgraph is not None
+        k = self.config.max_segments_per_leg
+        seg_len = np.zeros((len(order) + 1, k))
+        seg_k = np.zeros((len(order) + 1, k))
+        pos = np.array([self._root.ne], dtype=float)
+        head = np.array([self._root.heading_rad])
+        t = self._root.t_s
+        goals: list[FloatArray] = []
+        for ti in order:
+            goals.append(table.pos0_ne[ti] + table.vel_ne[ti] * t)
+        goals.append(np.array(self.mission.home_ne, dtype=float))
+        for leg, goal in enumerate(goals):
+            _, poly = self._visgraph.shortest_path(pos[0], goal)
+            for j, via in enumerate(poly[1:-1][: k // 2]):
+                kk, arc, straight = turn_then_straight(pos, head, via[None], self.radius_m)
+                seg_len[leg, 2 * j], seg_k[leg, 2 * j] = arc[0], kk[0]
+                seg_len[leg, 2 * j + 1] = straight[0]
+                pos, head = advance(pos, head, kk, arc)
+                pos, head = advance(pos, head, np.zeros(1), straight)
+            kk, arc, straight = turn_then_straight(pos, head, goal[None], self.radius_m)
+            pos, head = advance(pos, head, kk, arc)
+            pos, head = advance(pos, head, np.zeros(1), straight)
+        return seg_len, seg_k
+
+    def _value(self, task_ids: frozenset[str]) -> tuple[float, Genome, tuple[str, ...]]:
+        key = (task_ids, self._version)
+        if key in self._value_cache:
+            return self._value_cache[key]
+        if task_ids == frozenset(self._tasks):
+            i = int(np.argmax(self._ev.rank_key))
+            out = (self._plan_value(self._ev, i), self._pop.take(np.array([i])), self._tasks)
+            self._value_cache[key] = out
+            return out
+        cfg = self.config
+        width = min(cfg.value_query_width, self._pop.size)
+        top = np.argsort(-self._ev.rank_key, kind="stable")[:width]
+        g = self._pop.take(top)
+        ids = self._tasks
+        for tid in [t for t in ids if t not in task_ids]:
+            i = ids.index(tid)
+            pos = np.argmax(g.order == i, axis=1)
+            g = g.remove_task(i)
+            g = Genome.concat([g, _cleared(g, pos)])  # variant: fresh leg past the gap
+            ids = ids[:i] + ids[i + 1:]
+        for tid in sorted(task_ids - set(ids)):
+            n = g.n_tasks
+            rows = np.repeat(np.arange(g.size), n + 2)
+            positions = np.tile(np.arange(n + 2), g.size)
+            base = g.take(rows)
+            ins = base.insert_task(np.minimum(positions, n))
+            ins.skip[:, n] = positions == n + 1  # one variant per member that owns but skips it
+            ins = Genome.concat([ins, _cleared(ins, np.minimum(positions, n) + 1)])
+            ids = (*ids, tid)
+            ev = self._evaluate(ins, self._table_for(ids))
+            best = np.argsort(-ev.rank_key, kind="stable")[: 2 * width]
+            g = ins.take(best)
+        table = self._table_for(ids)
+        ev = self._evaluate(g, table)
+        g, ev = self._evolve(g, ev, table, cfg.value_query_generations, mu=g.size)
+        extra = 0
+        while not ev.feasible.any() and extra < cfg.value_query_repair_generations:
+            g, ev = self._evolve(g, ev, table, 2, mu=g.size)
+            extra += 2
+        i = int(np.argmax(ev.rank_key))
+        out = (self._plan_value(ev, i), g.take(np.array([i])), ids)
+        self._value_cache[key] = out
+        return out
+
+    def _plan_value(self, ev: Evaluation, i: int) -> float:
+        j = float(ev.J[i])
+        return j if ev.feasible[i] else j - self.objective.vehicle_value
+
+
+def _cleared(g: Genome, legs: IntArray) -> Genome:
+    """Copy of `g` with the free segments of leg `legs[row]` removed (pure go-to-goal)."""
+    out = g.take(np.arange(g.size))
+    rows = np.arange(g.size)
+    legs = np.minimum(legs, g.n_tasks)
+    out.seg_len[rows, legs] = 0.0
+    out.seg_k[rows, legs] = 0.0
+    return out
+
+
+def _reindex(g: Genome, ids: tuple[str, ...], target_ids: tuple[str, ...]) -> Genome:
+    """The same candidates with task indices renumbered from `ids` to `target_ids` order."""
+    perm = np.array([target_ids.index(t) for t in ids], dtype=np.intp)  # old -> new index
+    inv = np.argsort(perm)
+    return Genome(perm[g.order], g.skip[:, inv], g.seg_len.copy(), g.seg_k.copy())
+
+
+def _tour_lengths(orders: IntArray, pts: FloatArray, start: NE, home: NE) -> FloatArray:
+    """Straight-line length start -> tasks in order -> home, for each order (P, n)."""
+    seq = pts[orders]
+    p = orders.shape[0]
+    full = np.concatenate([np.tile(np.array(start, float), (p, 1, 1)), seq,
+                           np.tile(np.array(home, float), (p, 1, 1))], axis=1)
+    return np.asarray(np.linalg.norm(np.diff(full, axis=1), axis=-1).sum(axis=1), dtype=float)
+
+
+def _cheapest_insertion(orders: IntArray, table: TaskTable, start: NE, home: NE) -> IntArray:
+    """Position (P,) at which inserting the last task of `table` lengthens each tour least."""
+    p, n = orders.shape
+    pts = table.pos0_ne
+    new = pts[-1]
+    seq = pts[orders] if n else np.zeros((p, 0, 2))
+    full = np.concatenate([np.tile(np.array(start, float), (p, 1, 1)), seq,
+                           np.tile(np.array(home, float), (p, 1, 1))], axis=1)
+    a, b = full[:, :-1], full[:, 1:]
+    delta = (np.linalg.norm(a - new, axis=-1) + np.linalg.norm(b - new, axis=-1)
+             - np.linalg.norm(b - a, axis=-1))
+    return np.asarray(np.argmin(delta, axis=1), dtype=np.intp)
+
+
+def _two_opt(order: list[int], pts: FloatArray, start: NE, home: NE) -> list[int]:
+    """2-opt and or-opt (move one task) on the open tour until no move shortens it."""
+    best = list(order)
+    n = len(best)
+    if n < 2:
+        return best
+
+    def length(o: list[int]) -> float:
+        return float(_tour_lengths(np.array([o], dtype=np.intp), pts, start, home)[0])
+
+    best_len = length(best)
+    improved = True
+    while improved:
+        improved = False
+        cands: list[list[int]] = []
+        for i in range(n - 1):
+            for j in range(i + 1, n):
+                cands.append(best[:i] + best[i:j + 1][::-1] + best[j + 1:])
+        for i in range(n):
+            rest = best[:i] + best[i + 1:]
+            for j in range(n):
+                if j != i:
+                    cands.append([*rest[:j], best[i], *rest[j:]])
+        lens = _tour_lengths(np.array(cands, dtype=np.intp), pts, start, home)
+        k = int(np.argmin(lens))
+        if lens[k] < best_len - 1e-9:
+            best, best_len = cands[k], float(lens[k])
+            improved = True
+    return best
+
+
+def _heuristic_orders(pts: FloatArray, start: NE, home: NE) -> list[list[int]]:
+    """Nearest-neighbour and cheapest-insertion tours, each improved by 2-opt/or-opt."""
+    n = len(pts)
+    if n == 0:
+        return [[]]
+    nn: list[int] = []
+    here = np.array(start, dtype=float)
+    left = set(range(n))
+    while left:
+        nxt = min(left, key=lambda i: (float(np.linalg.norm(pts[i] - here)), i))
+        nn.append(nxt)
+        left.discard(nxt)
+        here = pts[nxt]
+    ins: list[int] = []
+    for i in sorted(range(n), key=lambda i: -float(np.linalg.norm(pts[i]))):
+        cand = [[*ins[:j], i, *ins[j:]] for j in range(len(ins) + 1)]
+        lens = _tour_lengths(np.array(cand, dtype=np.intp), pts[: n], start, home) \
+            if ins else np.zeros(1)
+        ins = cand[int(np.argmin(lens))]
+    out: list[list[int]] = []
+    for o in (nn, ins, _two_opt(nn, pts, start, home), _two_opt(ins, pts, start, home)):
+        if o not in out:
+            out.append(o)
+    return out
