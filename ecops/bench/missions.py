@@ -74,3 +74,23 @@ def make_mission(
         no_fly=tuple(no_fly_zones),
         threats=tuple(threats),
     )
+
+
+def paper_like(n_vehicles: int = 1) -> Mission:
+    """The paper's case in local metres (SPEC 2.6 Fig. 11): a 2.2 x 1.7 km field, three targets,
+    three no-fly areas, home at the origin and a vehicle starting near it."""
+    return make_mission(
+        field_ne=((-600.0, -900.0), (-600.0, 1300.0), (1050.0, 1300.0), (1050.0, -900.0)),
+        targets=(
+            target("t1", (720.0, -420.0)),
+            target("t2", (300.0, 950.0)),
+            target("t3", (850.0, 500.0)),
+        ),
+        no_fly_zones=(
+            box("o1", 170.0, -260.0, 390.0, 20.0),
+            box("o2", 450.0, 150.0, 650.0, 450.0),
+            box("o3", -250.0, 500.0, 0.0, 800.0),
+        ),
+        start_ne=(60.0, 100.0),
+        n_vehicles=n_vehicles,
+    )
