@@ -488,10 +488,10 @@ class VehiclePlanner:
         ev = self._evaluate(g, self._table)
         pop = Genome.concat([self._pop, g])
         evs = Evaluation.concat([self._ev, ev])
-        keep = np.argsort(-evs.rank_key, kind="stable")[: self.config.mu]
         # keep the newcomers even if worse: they bring diversity after a change
         newcomers = np.arange(self._pop.size, pop.size)
-        keep = np.unique(np.concatenate([keep[: self.config.mu - newcomers.size], newcomers]))
+        old = np.argsort(-self._ev.rank_key, kind="stable")[: max(self.config.mu - g.size, 0)]
+        keep = np.concatenate([old, newcomers])
         self._pop, self._ev = pop.take(keep), evs.take(keep)
 
     def _drop_task(self, tid: str) -> None:
@@ -532,6 +532,7 @@ class VehiclePlanner:
             for row in range(min(n_fixed, count - n_fixed)):
                 seg_len, seg_k = self._detour(orders[row], table)
                 g.seg_len[n_fixed + row], g.seg_k[n_fixed + row] = seg_len, seg_k
+                g.order[n_fixed + row] = orders[row]
             n_fixed = min(count, 2 * n_fixed)
         mutate_expand(self._rng, g, np.arange(n_fixed, count), self.limits)
         g.pack()
@@ -615,6 +616,7 @@ class VehiclePlanner:
             best = np.argsort(-ev.rank_key, kind="stable")[: 2 * width]
             g = ins.take(best)
         table = self._table_for(ids)
+        g = Genome.concat([g, self._seed(ids, 8)])  # heuristic orders, with detours
         ev = self._evaluate(g, table)
         g, ev = self._evolve(g, ev, table, cfg.value_query_generations, mu=g.size)
         extra = 0

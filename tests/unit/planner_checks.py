@@ -13,7 +13,7 @@ from ecops.planner import Plan, Segment
 
 def _segment_points(seg: Segment, step_m: float) -> np.ndarray:
     """Points along a segment from its centre-of-turn description (not the planner's code)."""
-    n = max(int(math.ceil(seg.length_m / step_m)), 1)
+    n = max(math.ceil(seg.length_m / step_m), 1)
     s = np.linspace(0.0, seg.length_m, n + 1)
     n0, e0 = seg.start_ne
     h = seg.heading_rad
@@ -27,7 +27,8 @@ def _segment_points(seg: Segment, step_m: float) -> np.ndarray:
 
 def _segment_end(seg: Segment) -> tuple[tuple[float, float], float]:
     pts = _segment_points(seg, max(seg.length_m, 1.0))
-    return (float(pts[-1, 0]), float(pts[-1, 1])), seg.heading_rad + seg.curvature_per_m * seg.length_m
+    head = seg.heading_rad + seg.curvature_per_m * seg.length_m
+    return (float(pts[-1, 0]), float(pts[-1, 1])), head
 
 
 def _angle_diff(a: float, b: float) -> float:

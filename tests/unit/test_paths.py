@@ -22,7 +22,8 @@ def test_straight_and_quarter_turns() -> None:
     # right quarter turn at r = 50 from heading north: ends 50 north, 50 east, heading east
     pos, head = advance(np.zeros((1, 2)), np.zeros(1), np.array([1 / 50]), np.array([25 * math.pi]))
     assert np.allclose(pos, [[50.0, 50.0]]) and np.allclose(head, math.pi / 2)
-    pos, head = advance(np.zeros((1, 2)), np.zeros(1), np.array([-1 / 50]), np.array([25 * math.pi]))
+    quarter = np.array([25 * math.pi])
+    pos, head = advance(np.zeros((1, 2)), np.zeros(1), np.array([-1 / 50]), quarter)
     assert np.allclose(pos, [[50.0, -50.0]]) and np.allclose(head, -math.pi / 2)
 
 
@@ -42,7 +43,8 @@ def test_turn_then_straight_reaches_the_goal(n: float, e: float, h: float, gn: f
 
 def test_turn_then_straight_picks_the_shorter_side() -> None:
     # goal behind on the right: turning right is shorter
-    k, arc, _ = turn_then_straight(np.zeros((1, 2)), np.zeros(1), np.array([[-500.0, 300.0]]), 60.0)
+    behind_right = np.array([[-500.0, 300.0]])
+    k, _, _ = turn_then_straight(np.zeros((1, 2)), np.zeros(1), behind_right, 60.0)
     assert k[0] > 0
     # goal inside the right turning circle must be reached by turning left
     k, _, _ = turn_then_straight(np.zeros((1, 2)), np.zeros(1), np.array([[10.0, 40.0]]), 60.0)
