@@ -99,8 +99,8 @@ class Plan:
     """The best plan of a vehicle: task order, flown segments, objective and a sampled path."""
 
     vehicle_id: str
-    task_order: tuple[str, ...]  # tasks in visiting order (skipped ones left out)
-    skipped: tuple[str, ...]  # owned tasks this plan does not visit
+    task_order: tuple[str, ...]  # tasks the path visits, in the order it reaches them
+    skipped: tuple[str, ...]  # owned tasks the path does not visit (not worth it / too late)
     segments: tuple[Segment, ...]
     J: float  # J_v, eq. (12)
     loss: float  # L_v, eq. (11)/(15)
@@ -451,14 +451,15 @@ class VehiclePlanner:
             for p, h, kk, ln in zip(segs.start_ne[0][keep], segs.start_heading[0][keep],
                                     segs.curvature[0][keep], segs.length[0][keep], strict=True)
         )
-        order = [table.ids[int(i)] for i in g.order[0]]
-        skipped = tuple(table.ids[i] for i in range(len(table)) if g.skip[0, i])
         visits = {table.ids[i]: float(ev.visit_time_s[0, i]) for i in range(len(table))
                   if not np.isnan(ev.visit_time_s[0, i])}
+        # what the path actually does: a task marked skipped may still be passed on the way
+        genome_rank = {table.ids[int(i)]: r for r, i in enumerate(g.order[0])}
+        order = sorted(visits, key=lambda t: (visits[t], genome_rank[t]))
         plan = Plan(
             vehicle_id=self.vehicle.id,
-            task_order=tuple(t for t in order if t not in skipped),
-            skipped=skipped,
+            task_order=tuple(order),
+            skipped=tuple(t for t in table.ids if t not in visits),
             segments=segments,
             J=float(ev.J[0]),
             loss=float(ev.loss[0]),

@@ -91,6 +91,29 @@ def optimal_tour_length(points: np.ndarray, start: NE, home: NE) -> float:
     return float(tour_lengths(perms, points, start, home).min())
 
 
+def optimal_flown_tour_length(points: np.ndarray, start: VehicleState, home: NE,
+                              radius_m: float) -> float:
+    """Exhaustive optimum over all n! orders of the flyable direct tour: from the start state,
+    turn at minimum radius toward the next target and fly straight to it, ..., then home."""
+    import itertools
+
+    from ecops.paths import advance, turn_then_straight
+
+    n = len(points)
+    perms = np.array(list(itertools.permutations(range(n))), dtype=np.intp)
+    p = perms.shape[0]
+    pos = np.tile(np.array(start.ne, float), (p, 1))
+    head = np.full(p, start.heading_rad)
+    total = np.zeros(p)
+    for leg in range(n + 1):
+        goal = points[perms[:, leg]] if leg < n else np.tile(np.array(home, float), (p, 1))
+        k, arc, straight = turn_then_straight(pos, head, goal, radius_m)
+        pos, head = advance(pos, head, k, arc)
+        pos, head = advance(pos, head, np.zeros(p), straight)
+        total += arc + straight
+    return float(total.min())
+
+
 def tour_lengths(orders: np.ndarray, points: np.ndarray, start: NE, home: NE) -> np.ndarray:
     seq = points[orders]
     p = orders.shape[0]

@@ -1,0 +1,155 @@
+"""Planner benchmark: `python -m ecops.bench {speed,paths,tour,all}` (CPU time, one core).
+
+* `speed`: the paper's case (3 targets, 3 no-fly areas): generations per second, ms per
+  generation, generations that fit a 100 ms planning cycle, ms per marginal-value query.
+* `paths`: start -> home crossings of random obstacle fields (`ecops.bench.instances`): best
+  path length over the visibility-graph lower bound after 0.1 s / 1 s / 5 s of planning
+  (median, 90th percentile, worst), with the generations each budget took.
+* `tour`: 8 targets, no obstacles: share of instances whose visiting order is within 2 % of the
+  exhaustive optimum (all 8! orders), and after how many generations.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+
+import numpy as np
+
+from ecops.bench.instances import (
+    RADIUS_M,
+    crossing,
+    optimal_flown_tour_length,
+    optimal_tour_length,
+    tour,
+    tour_lengths,
+)
+from ecops.bench.missions import paper_like
+from ecops.bench.visgraph import shortest_path
+from ecops.planner import PlannerConfig, VehiclePlanner, VehicleState
+
+
+def _out(line: str) -> None:
+    sys.stdout.write(line + "\n")
+    sys.stdout.flush()
+
+
+def bench_speed(seconds: float = 3.0) -> None:
+    m = paper_like()
+    p = VehiclePlanner(m, "uav1", np.random.default_rng(0), start=VehicleState(60.0, 100.0, 1.0))
+    p.set_tasks(["t1", "t2", "t3"])
+    p.step(5)
+    t0 = time.process_time()
+    g0 = p.generations
+    while time.process_time() - t0 < seconds:
+        p.step(5)
+    dt = time.process_time() - t0
+    gens = p.generations - g0
+    per_gen_ms = 1000.0 * dt / gens
+    _out(f"speed: paper case (3 targets, 3 no-fly), mu={p.config.mu} lambda={p.config.lam}")
+    _out(f"  {gens / dt:.0f} generations/s, {per_gen_ms:.2f} ms/generation "
+         f"({p.config.lam} evaluations each, {1000 * dt / (gens * p.config.lam):.3f} ms/eval)")
+    _out(f"  a 100 ms cycle holds {int(100.0 / per_gen_ms)} generations")
+    for cycle_gens in (10, 20):
+        t0 = time.process_time()
+        for _ in range(10):
+            p.step(cycle_gens)
+            plan = p.best()
+        ms = 100.0 * (time.process_time() - t0)
+        _out(f"  cycle of {cycle_gens} generations + best(): {ms:.1f} ms CPU; "
+             f"J={plan.J:.1f} feasible={plan.feasible}")
+    # one reroot per cycle, as the daemon does
+    t0 = time.process_time()
+    for _ in range(10):
+        plan = p.best()
+        p.reroot(plan.state_at(plan.start.t_s + 2.0))
+        p.step(10)
+    _out(f"  cycle of reroot + 10 generations: {100.0 * (time.process_time() - t0):.1f} ms CPU")
+    p.set_tasks(["t1", "t2"])
+    p.step(10)
+    t0 = time.process_time()
+    n = 0
+    for _ in range(5):
+        p.step(1)
+        p.value_with("t3")
+        p.value_without("t1")
+        n += 2
+    ms = 1000.0 * (time.process_time() - t0) / n
+    _out(f"  marginal-value query: {ms:.1f} ms CPU each (one step between queries)")
+
+
+def bench_paths(instances: int, seeds: int, budgets_s: tuple[float, ...]) -> None:
+    _out(f"paths: {instances} crossings x {seeds} seeds, budgets {budgets_s} s CPU")
+    ratios = np.full((instances * seeds, len(budgets_s)), np.nan)
+    gens = np.zeros((instances * seeds, len(budgets_s)))
+    row = 0
+    for inst in range(instances):
+        m, st = crossing(inst)
+        lb, _ = shortest_path(st.ne, m.home_ne, [z.polygon_ne for z in m.no_fly], m.field_ne)
+        for seed in range(seeds):
+            t0 = time.process_time()
+            p = VehiclePlanner(m, "uav1", np.random.default_rng(seed), start=st)
+            for j, budget in enumerate(budgets_s):
+                while time.process_time() - t0 < budget:
+                    p.step(1)
+                plan = p.best()
+                ratios[row, j] = plan.length_m / lb if plan.feasible else np.inf
+                gens[row, j] = p.generations
+            row += 1
+        worst = " ".join(f"{r:.3f}" for r in ratios[row - seeds:row].max(axis=0))
+        _out(f"  instance {inst:2d}: {len(m.no_fly)} zones, bound {lb:6.0f} m, "
+             f"ratio {worst} (worst seed)")
+    for j, budget in enumerate(budgets_s):
+        r = ratios[:, j]
+        _out(f"  after {budget:>4} s ({np.median(gens[:, j]):.0f} generations): "
+             f"median {np.median(r):.3f}, p90 {np.quantile(r, 0.9):.3f}, worst {r.max():.3f}, "
+             f"feasible {np.isfinite(r).mean():.0%}")
+
+
+def bench_tour(instances: int, generations: tuple[int, ...]) -> None:
+    _out(f"tour: {instances} instances of 8 targets, no obstacles, r_min {RADIUS_M:.0f} m")
+    flown = np.zeros((instances, len(generations)), dtype=bool)
+    euclid = np.zeros((instances, len(generations)), dtype=bool)
+    t0 = time.process_time()
+    for inst in range(instances):
+        m, st = tour(inst)
+        pts = np.array([t.position_ne for t in m.targets])
+        best_euclid = optimal_tour_length(pts, st.ne, m.home_ne)
+        best_flown = optimal_flown_tour_length(pts, st, m.home_ne, RADIUS_M)
+        p = VehiclePlanner(m, "uav1", np.random.default_rng(inst), PlannerConfig(), st)
+        p.set_tasks([t.id for t in m.targets])
+        for j, g in enumerate(generations):
+            plan = p.step(g - p.generations) if g > p.generations else p.best()
+            order = np.array([[int(t[1:]) - 1 for t in plan.task_order]])
+            found = float(tour_lengths(order, pts, st.ne, m.home_ne)[0])
+            complete = len(plan.task_order) == 8
+            euclid[inst, j] = complete and found <= 1.02 * best_euclid
+            flown[inst, j] = complete and plan.length_m <= 1.02 * best_flown
+    for j, g in enumerate(generations):
+        _out(f"  after {g:3d} generations: flown path within 2% of the best flyable tour "
+             f"(8! orders) on {flown[:, j].mean():.0%}; order within 2% of the straight-line "
+             f"optimum on {euclid[:, j].mean():.0%}")
+    _out(f"  {time.process_time() - t0:.1f} s CPU in all")
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m ecops.bench", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("what", choices=["speed", "paths", "tour", "all"])
+    ap.add_argument("--instances", type=int, default=20)
+    ap.add_argument("--seeds", type=int, default=3)
+    ap.add_argument("--budgets", default="0.1,1,5", help="CPU seconds, comma separated")
+    args = ap.parse_args(argv)
+    budgets = tuple(float(b) for b in args.budgets.split(","))
+    if args.what in ("speed", "all"):
+        bench_speed()
+    if args.what in ("paths", "all"):
+        bench_paths(args.instances, args.seeds, budgets)
+    if args.what in ("tour", "all"):
+        bench_tour(50, (0, 10, 30))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
