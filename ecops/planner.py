@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Iterable, Mapping
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -149,11 +149,11 @@ class Plan:
         """Planned state at `t_s`: what to `reroot` at when the plan up to `t_s` is committed."""
         s = min(max((t_s - self.start.t_s) * self.speed_mps, 0.0), self.length_m)
         pos, head = self.at_arc_lengths(np.array([s]))
-        fuel = self.start.fuel_fraction - (s / self.speed_mps) / self._endurance_s
+        fuel = self.start.fuel_fraction - (s / self.speed_mps) / self.endurance_s
         return VehicleState(float(pos[0, 0]), float(pos[0, 1]), float(head[0]),
                             self.start.t_s + s / self.speed_mps, fuel)
 
-    _endurance_s: float = field(default=math.inf, repr=False)
+    endurance_s: float = math.inf  # of the vehicle, for the fuel left along the plan
 
     def sample_evenly_in_time(self, n: int) -> tuple[FloatArray, FloatArray]:
         """`n` (>= 2) points evenly spaced in time from start to home: (times (n,), ne (n, 2))."""
@@ -299,19 +299,19 @@ class VehiclePlanner:
         flown = (state.t_s - self._root.t_s) * self.speed_mps
         done: list[str] = []
         if flown > 0:
-            segs, leg_end = self._build(self._pop, self._table)
+            segs, _ = self._build(self._pop, self._table)
             n, k = self._pop.n_tasks, self._pop.max_segments
             lens = segs.length.reshape(self._pop.size, n + 1, k + 2)
             starts = segs.cum_start.reshape(self._pop.size, n + 1, k + 2)
             s0, ln = starts[:, :, :k], lens[:, :, :k]
             trimmed = np.where(s0 + ln <= flown, 0.0, np.where(s0 < flown, s0 + ln - flown, ln))
-            self._pop.seg_len = np.where(ln > 0, trimmed, 0.0)
+            # legs not flown (skipped tasks) keep their genes unless they lie in the flown part
+            genes = np.where(s0 >= flown, self._pop.seg_len, 0.0)
+            self._pop.seg_len = np.where(ln > 0, trimmed, genes)
             self._pop.pack()
             best = int(np.argmax(self._ev.rank_key))
-            active = self._pop.leg_active()[best]
-            for pos in range(n):
-                if active[pos] and leg_end[best, pos] <= flown + 1e-6:
-                    done.append(self._tasks[int(self._pop.order[best, pos])])
+            visit = self._ev.visit_time_s[best]
+            done = [t for i, t in enumerate(self._tasks) if visit[i] <= state.t_s]
         self._root = state
         for tid in done:
             self._drop_task(tid)
@@ -471,7 +471,7 @@ class VehiclePlanner:
             speed_mps=self.speed_mps,
             path_ne=np.zeros((0, 2)),
             times_s=np.zeros(0),
-            _endurance_s=self.vehicle.endurance_s,
+            endurance_s=self.vehicle.endurance_s,
         )
         times, path = plan.sample_every(self.sample_step_m)
         return replace(plan, path_ne=path, times_s=times)
