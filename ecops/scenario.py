@@ -1,0 +1,874 @@
+"""Scenario TOML (SPEC 5.2) -> validated `ecops.mission.Mission`, and back to TOML text.
+
+`parse_scenario` takes the text (reading the file is the caller's job: `ecops` does no I/O) and
+either returns a fully built, validated `Mission` or raises one `ScenarioError` naming the
+source, the dotted key, the offending value and the problem, on a single line. Nothing is
+half-built: the mission only exists once every check has passed.
+
+Geometry is checked in the mission's local metric frame (origin at home), with shapely, so
+areas and clearances are in metres and nothing depends on how lat/lon degrees are scaled.
+`docs/scenario-format.md` documents every key.
+"""
+
+from __future__ import annotations
+
+import difflib
+import json
+import math
+import re
+import tomllib
+from collections.abc import Callable, Mapping, Sequence, Set
+from dataclasses import dataclass
+from functools import cached_property
+from typing import Any, Final, NoReturn
+
+import numpy as np
+import shapely
+from shapely.geometry import LineString, Point, Polygon
+from shapely.geometry.base import BaseGeometry
+from shapely.ops import unary_union
+
+from ecops.geo import GeoPoint, LocalFrame
+from ecops.mission import (
+    NE,
+    Event,
+    Mission,
+    NoFlyZone,
+    ObjectiveWeights,
+    Target,
+    Threat,
+    VehicleSpec,
+)
+
+__all__ = [
+    "DEFAULT_START_ALT_M",
+    "EVENT_KINDS",
+    "MAX_BANK_DEG",
+    "MAX_FIELD_EXTENT_M",
+    "MAX_VEHICLES",
+    "MISSING",
+    "EventKind",
+    "ScenarioError",
+    "dump_scenario",
+    "mission_from_document",
+    "mission_to_document",
+    "parse_scenario",
+    "target_from_document",
+]
+
+MAX_FIELD_EXTENT_M: Final = 100_000.0
+"""Field vertices farther than this from home are refused: the local frame is for a field."""
+
+MAX_BANK_DEG: Final = 70.0
+"""A turn radius needing more bank than this at cruise speed is not flyable by a fixed-wing."""
+
+_G_MPS2: Final = 9.80665
+
+
+class _Missing:
+    def __repr__(self) -> str:
+        return "<missing>"
+
+
+MISSING: Final = _Missing()
+"""`ScenarioError.value` when the key is absent."""
+
+
+class ScenarioError(ValueError):
+    """A scenario that cannot be used. `str()` is one line: `source: key = value: problem`."""
+
+    def __init__(self, source: str, key: str, value: object, problem: str) -> None:
+        self.source = source
+        self.key = key
+        self.value = value
+        self.problem = problem
+        super().__init__(self._line())
+
+    def _line(self) -> str:
+        if not self.key:
+            return f"{self.source}: {self.problem}"
+        return f"{self.source}: {self.key} = {_short_repr(self.value)}: {self.problem}"
+
+    def __str__(self) -> str:
+        return self._line()
+
+
+def _short_repr(value: object, limit: int = 80) -> str:
+    text = repr(value)
+    text = " ".join(text.split())  # one line, whatever the value holds
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
+# --------------------------------------------------------------------------------------------
+# Event kinds
+
+
+@dataclass(frozen=True)
+class EventKind:
+    """What an `[[events]]` entry of this kind needs.
+
+    `vehicle` and `duration` are "required", "optional" or "forbidden". `params` maps each
+    extra key the kind accepts to a checker `(value, key_path, reader) -> parsed value`; the
+    parsed values land in `Event.params`.
+    """
+
+    description: str
+    vehicle: str = "required"
+    duration: str = "required"
+    params: Mapping[str, Callable[[object, str, _Reader], object]] | None = None
+
+
+def _check_groups(value: object, key: str, reader: _Reader) -> object:
+    groups = reader.array(value, key, min_len=2)
+    seen: dict[str, str] = {}
+    out: list[tuple[str, ...]] = []
+    for gi, group in enumerate(groups):
+        gkey = f"{key}[{gi}]"
+        members = reader.array(group, gkey, min_len=1)
+        ids: list[str] = []
+        for mi, member in enumerate(members):
+            mkey = f"{gkey}[{mi}]"
+            vid = reader.string(member, mkey)
+            reader.known_vehicle(vid, mkey)
+            if vid in seen:
+                reader.fail(mkey, vid, f"vehicle is already in {seen[vid]}")
+            seen[vid] = gkey
+            ids.append(vid)
+        out.append(tuple(ids))
+    return tuple(out)
+
+
+EVENT_KINDS: dict[str, EventKind] = {
+    "link_dropout": EventKind(
+        "companion<->autopilot MAVLink link of `vehicle` down for `duration_s`"
+    ),
+    "kill_companion": EventKind("SIGKILL the daemon of `vehicle`", duration="forbidden"),
+    "restart_companion": EventKind(
+        "stop the daemon of `vehicle` cleanly and start it again after `duration_s` (default 0)",
+        duration="optional",
+    ),
+    "stop_companion": EventKind(
+        "SIGSTOP the daemon of `vehicle` (silent, not closed); SIGCONT after `duration_s` "
+        "(absent: stopped for the rest of the run)",
+        duration="optional",
+    ),
+    "partition": EventKind(
+        "split the companions' network for `duration_s`: `vehicle` alone against the rest, "
+        "or the explicit `groups` (list of lists of vehicle ids)",
+        vehicle="optional",
+        params={"groups": _check_groups},
+    ),
+}
+"""Known `[[events]]` kinds. Parts that play new faults add entries here (or pass an extended
+mapping as `parse_scenario(..., event_kinds=...)`)."""
+
+
+# --------------------------------------------------------------------------------------------
+# Reading helpers: every check goes through one reader so every error names source and key.
+
+
+def _join(path: str, key: str) -> str:
+    return f"{path}.{key}" if path else key
+
+
+class _Reader:
+    def __init__(self, source: str) -> None:
+        self.source = source
+        self.vehicle_ids: set[str] = set()
+
+    def fail(self, key: str, value: object, problem: str) -> NoReturn:
+        raise ScenarioError(self.source, key, value, problem)
+
+    def table(self, value: object, key: str) -> Mapping[str, Any]:
+        if not isinstance(value, Mapping):
+            self.fail(key, value, f"expected a table, got {_type_name(value)}")
+        return value
+
+    def keys(self, table: Mapping[str, Any], path: str, allowed: Sequence[str]) -> None:
+        for k in table:
+            if k not in allowed:
+                close = difflib.get_close_matches(k, allowed, n=1, cutoff=0.6)
+                hint = f"; did you mean {close[0]!r}?" if close else ""
+                where = f"in [{path}]" if path else "at the top level"
+                self.fail(_join(path, k), table[k], f"unknown key {where}{hint}")
+
+    def get(self, table: Mapping[str, Any], path: str, key: str) -> object:
+        if key not in table:
+            self.fail(_join(path, key), MISSING, "required key is missing")
+        return table[key]
+
+    def number(self, value: object, key: str) -> float:
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            self.fail(key, value, f"expected a number, got {_type_name(value)}")
+        x = float(value)
+        if not math.isfinite(x):
+            self.fail(key, value, "must be a finite number")
+        return x
+
+    def positive(self, value: object, key: str) -> float:
+        x = self.number(value, key)
+        if x <= 0.0:
+            self.fail(key, value, "must be > 0")
+        return x
+
+    def nonneg(self, value: object, key: str) -> float:
+        x = self.number(value, key)
+        if x < 0.0:
+            self.fail(key, value, "must be >= 0")
+        return x
+
+    def string(self, value: object, key: str) -> str:
+        if not isinstance(value, str):
+            self.fail(key, value, f"expected a string, got {_type_name(value)}")
+        return value
+
+    def ident(self, value: object, key: str) -> str:
+        # Ids end up in zenoh key expressions, systemd instance names and file names.
+        s = self.string(value, key)
+        if not s:
+            self.fail(key, value, "must not be empty")
+        if not _IDENT.fullmatch(s):
+            self.fail(key, value, "ids are 1-64 letters, digits, '_', '-' or '.', "
+                      "starting with a letter or digit")
+        return s
+
+    def array(self, value: object, key: str, min_len: int = 0) -> list[object]:
+        if not isinstance(value, list):
+            self.fail(key, value, f"expected an array, got {_type_name(value)}")
+        items: list[object] = value
+        if len(items) < min_len:
+            noun = "entry" if min_len == 1 else "entries"
+            self.fail(key, value, f"needs at least {min_len} {noun}, has {len(items)}")
+        return items
+
+    def lat(self, value: object, key: str) -> float:
+        x = self.number(value, key)
+        if not -90.0 <= x <= 90.0:
+            self.fail(key, value, "latitude must be within [-90, 90] degrees")
+        return x
+
+    def lon(self, value: object, key: str) -> float:
+        x = self.number(value, key)
+        if not -180.0 <= x <= 180.0:
+            self.fail(key, value, "longitude must be within [-180, 180] degrees")
+        return x
+
+    def vec2(self, value: object, key: str) -> tuple[float, float]:
+        items = self.array(value, key)
+        if len(items) != 2:
+            self.fail(key, value, f"expected 2 numbers, got {len(items)} entries")
+        return (self.number(items[0], f"{key}[0]"), self.number(items[1], f"{key}[1]"))
+
+    def known_vehicle(self, vid: str, key: str) -> None:
+        if vid not in self.vehicle_ids:
+            close = difflib.get_close_matches(vid, sorted(self.vehicle_ids), n=1, cutoff=0.6)
+            hint = f"; did you mean {close[0]!r}?" if close else ""
+            self.fail(key, vid, f"no vehicle has this id{hint}")
+
+
+def _type_name(value: object) -> str:
+    if isinstance(value, bool):
+        return "a boolean"
+    if isinstance(value, int | float):
+        return "a number"
+    if isinstance(value, str):
+        return "a string"
+    if isinstance(value, list):
+        return "an array"
+    if isinstance(value, Mapping):
+        return "a table"
+    return type(value).__name__
+
+
+# --------------------------------------------------------------------------------------------
+# Parsing
+
+_IDENT: Final = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,63}")
+MAX_VEHICLES: Final = 250
+"""MAVLink system ids 1-250 (251-255 are conventionally ground stations and tools)."""
+
+_TOP_KEYS: Final = (
+    "name", "description", "time_limit_s", "visit_radius_m", "home", "field", "objective",
+    "vehicles", "targets", "obstacles", "events",
+)
+_HOME_KEYS: Final = ("lat", "lon", "alt_m")
+_FIELD_KEYS: Final = ("polygon",)
+_OBJECTIVE_KEYS: Final = ("vehicle_value", "fuel_value", "loss_scale", "out_of_window_fraction")
+_VEHICLE_KEYS: Final = ("id", "start", "cruise_speed_mps", "min_turn_radius_m", "endurance_s")
+_START_KEYS: Final = ("lat", "lon", "alt_m")
+_TARGET_KEYS: Final = (
+    "id", "lat", "lon", "reward", "window_s", "velocity_mps", "appears_at_s",
+)
+_POLYGON_OBSTACLE_KEYS: Final = ("id", "polygon")
+_THREAT_KEYS: Final = ("id", "center", "radius_m", "sigma_m", "lethality")
+_CENTER_KEYS: Final = ("lat", "lon")
+_EVENT_BASE_KEYS: Final = ("at_s", "kind", "vehicle", "duration_s")
+
+DEFAULT_START_ALT_M: Final = 100.0
+
+
+@dataclass
+class _Poly:
+    geo: tuple[GeoPoint, ...]
+    ne: tuple[NE, ...]
+    shape: Polygon
+
+
+def parse_scenario(
+    text: str | bytes,
+    source: str = "<string>",
+    *,
+    event_kinds: Mapping[str, EventKind] | None = None,
+) -> Mission:
+    """Parse and validate scenario TOML text; `source` names it in error messages.
+
+    `text` may also be the file's raw bytes (UTF-8, a leading BOM is tolerated). Raises
+    `ScenarioError` (a `ValueError`) on the first problem found.
+    """
+    if isinstance(text, bytes):
+        try:
+            text = text.decode("utf-8-sig")
+        except UnicodeDecodeError as exc:
+            raise ScenarioError(source, "", MISSING,
+                                f"not UTF-8 text (byte {exc.start}): a TOML file must be UTF-8"
+                                ) from None
+    text = text.removeprefix("\ufeff")
+    try:
+        doc = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ScenarioError(source, "", MISSING, f"not valid TOML: {exc}") from None
+    return mission_from_document(doc, source, event_kinds=event_kinds)
+
+
+def mission_from_document(
+    doc: Mapping[str, Any],
+    source: str = "<document>",
+    *,
+    event_kinds: Mapping[str, EventKind] | None = None,
+) -> Mission:
+    """Validate an already-decoded scenario document (what `tomllib.loads` returns)."""
+    kinds = EVENT_KINDS if event_kinds is None else event_kinds
+    r = _Reader(source)
+    r.table(doc, "")
+    r.keys(doc, "", _TOP_KEYS)
+
+    name = r.ident(r.get(doc, "", "name"), "name")
+    description = ""
+    if "description" in doc:
+        description = r.string(doc["description"], "description")
+    time_limit_s = r.positive(r.get(doc, "", "time_limit_s"), "time_limit_s")
+    visit_radius_m = r.positive(r.get(doc, "", "visit_radius_m"), "visit_radius_m")
+
+    # Home first: it is the origin of the frame every other check runs in.
+    home_t = r.table(r.get(doc, "", "home"), "home")
+    r.keys(home_t, "home", _HOME_KEYS)
+    home = GeoPoint(
+        r.lat(r.get(home_t, "home", "lat"), "home.lat"),
+        r.lon(r.get(home_t, "home", "lon"), "home.lon"),
+        r.number(home_t["alt_m"], "home.alt_m") if "alt_m" in home_t else 0.0,
+    )
+    if abs(home.lat) > 85.0:
+        r.fail("home.lat", home.lat, "polar fields (|lat| > 85) are not supported")
+    frame = LocalFrame(home)
+
+    field_t = r.table(r.get(doc, "", "field"), "field")
+    r.keys(field_t, "field", _FIELD_KEYS)
+    field_poly = _polygon(r, frame, r.get(field_t, "field", "polygon"), "field.polygon")
+    for i, ne in enumerate(field_poly.ne):
+        if math.hypot(*ne) > MAX_FIELD_EXTENT_M:
+            r.fail(
+                f"field.polygon[{i}]", [field_poly.geo[i].lat, field_poly.geo[i].lon],
+                f"vertex is {math.hypot(*ne) / 1000:.0f} km from home; the field must lie "
+                f"within {MAX_FIELD_EXTENT_M / 1000:.0f} km",
+            )
+    field_shape = field_poly.shape
+    if not field_shape.covers(Point(0.0, 0.0)):
+        r.fail("home", dict(home_t), "home is outside the field")
+
+    objective = _objective(r, doc)
+
+    # Vehicles
+    vehicles_raw = r.array(r.get(doc, "", "vehicles"), "vehicles", min_len=1)
+    if len(vehicles_raw) > MAX_VEHICLES:
+        r.fail("vehicles", f"<{len(vehicles_raw)} vehicles>",
+               f"at most {MAX_VEHICLES} vehicles (MAVLink system id = index + 1)")
+    vehicles: list[VehicleSpec] = []
+    vehicle_keys: list[str] = []
+    for i, raw in enumerate(vehicles_raw):
+        path = f"vehicles[{i}]"
+        vt = r.table(raw, path)
+        r.keys(vt, path, _VEHICLE_KEYS)
+        vid = r.ident(r.get(vt, path, "id"), f"{path}.id")
+        if vid in r.vehicle_ids:
+            r.fail(f"{path}.id", vid, "duplicate vehicle id")
+        r.vehicle_ids.add(vid)
+        st = r.table(r.get(vt, path, "start"), f"{path}.start")
+        r.keys(st, f"{path}.start", _START_KEYS)
+        alt = DEFAULT_START_ALT_M
+        if "alt_m" in st:
+            alt = r.positive(st["alt_m"], f"{path}.start.alt_m")
+        start = GeoPoint(
+            r.lat(r.get(st, f"{path}.start", "lat"), f"{path}.start.lat"),
+            r.lon(r.get(st, f"{path}.start", "lon"), f"{path}.start.lon"),
+            alt,
+        )
+        speed = r.positive(r.get(vt, path, "cruise_speed_mps"), f"{path}.cruise_speed_mps")
+        radius = r.positive(r.get(vt, path, "min_turn_radius_m"), f"{path}.min_turn_radius_m")
+        endurance = r.positive(r.get(vt, path, "endurance_s"), f"{path}.endurance_s")
+        bank_deg = math.degrees(math.atan(speed * speed / (_G_MPS2 * radius)))
+        if bank_deg > MAX_BANK_DEG:
+            r.fail(
+                f"{path}.min_turn_radius_m", vt["min_turn_radius_m"],
+                f"turning this tight at {speed:g} m/s needs {bank_deg:.0f} deg of bank "
+                f"(limit {MAX_BANK_DEG:.0f})",
+            )
+        start_ne = _ne(frame, start)
+        vehicles.append(VehicleSpec(vid, i, start, start_ne, speed, radius, endurance))
+        vehicle_keys.append(path)
+
+    # Obstacles before targets, so targets can be checked against them.
+    no_fly: list[NoFlyZone] = []
+    no_fly_keys: list[str] = []
+    no_fly_shapes: list[Polygon] = []
+    threats: list[Threat] = []
+    obstacle_ids: set[str] = set()
+    for i, raw in enumerate(r.array(doc.get("obstacles", []), "obstacles")):
+        path = f"obstacles[{i}]"
+        ot = r.table(raw, path)
+        has_poly, has_center = "polygon" in ot, "center" in ot
+        if has_poly and has_center:
+            r.fail(path, dict(ot), "an obstacle has either `polygon` (no-fly "
+                   "area) or `center` + `radius_m` (uncertain threat), not both")
+        if not has_poly and not has_center:
+            r.fail(f"{path}.polygon", MISSING, "an obstacle needs `polygon` (no-fly area) "
+                   "or `center` + `radius_m` (uncertain threat)")
+        r.keys(ot, path, _POLYGON_OBSTACLE_KEYS if has_poly else _THREAT_KEYS)
+        oid = r.ident(r.get(ot, path, "id"), f"{path}.id")
+        if oid in obstacle_ids:
+            r.fail(f"{path}.id", oid, "duplicate obstacle id")
+        obstacle_ids.add(oid)
+        if has_poly:
+            poly = _polygon(r, frame, ot["polygon"], f"{path}.polygon")
+            no_fly.append(NoFlyZone(oid, poly.geo, poly.ne))
+            no_fly_keys.append(path)
+            no_fly_shapes.append(poly.shape)
+        else:
+            ct = r.table(ot["center"], f"{path}.center")
+            r.keys(ct, f"{path}.center", _CENTER_KEYS)
+            center = GeoPoint(
+                r.lat(r.get(ct, f"{path}.center", "lat"), f"{path}.center.lat"),
+                r.lon(r.get(ct, f"{path}.center", "lon"), f"{path}.center.lon"),
+            )
+            center_ne = _ne(frame, center)
+            if math.hypot(*center_ne) > MAX_FIELD_EXTENT_M:
+                r.fail(f"{path}.center", dict(ct), "threat is too far from home")
+            radius_m = r.positive(r.get(ot, path, "radius_m"), f"{path}.radius_m")
+            sigma_m = r.nonneg(ot["sigma_m"], f"{path}.sigma_m") if "sigma_m" in ot else 0.0
+            leth = r.number(r.get(ot, path, "lethality"), f"{path}.lethality")
+            if not 0.0 <= leth <= 1.0:
+                r.fail(f"{path}.lethality", ot["lethality"], "must be within [0, 1]")
+            threats.append(Threat(oid, center, center_ne, radius_m, sigma_m, leth))
+
+    # Home and starts: inside the field, outside no-fly areas, room to circle there.
+    for zone, shape, zkey in zip(no_fly, no_fly_shapes, no_fly_keys, strict=True):
+        if shape.covers(Point(0.0, 0.0)):
+            r.fail("home", dict(home_t), f"home is inside no-fly area {zone.id!r} ({zkey})")
+    for v, vkey in zip(vehicles, vehicle_keys, strict=True):
+        p = Point(*v.start_ne)
+        start_val = {"lat": v.start.lat, "lon": v.start.lon}
+        if not field_shape.covers(p):
+            r.fail(f"{vkey}.start", start_val, f"start of {v.id!r} is outside the field")
+        for zone, shape, zkey in zip(no_fly, no_fly_shapes, no_fly_keys, strict=True):
+            if shape.covers(p):
+                r.fail(f"{vkey}.start", start_val,
+                       f"start of {v.id!r} is inside no-fly area {zone.id!r} ({zkey})")
+        room = v.min_turn_radius_m
+        edge = field_shape.exterior.distance(p)
+        if edge < room:
+            r.fail(f"{vkey}.start", start_val,
+                   f"start of {v.id!r} is {edge:.0f} m from the field edge; it needs "
+                   f"min_turn_radius_m = {room:g} m to hold there")
+        for zone, shape, zkey in zip(no_fly, no_fly_shapes, no_fly_keys, strict=True):
+            gap = shape.distance(p)
+            if gap < room:
+                r.fail(f"{vkey}.start", start_val,
+                       f"start of {v.id!r} is {gap:.0f} m from no-fly area {zone.id!r} "
+                       f"({zkey}); it needs min_turn_radius_m = {room:g} m to hold there")
+
+    world = _World(frame, field_shape, tuple(no_fly), tuple(no_fly_shapes),
+                   tuple(f"{z.id!r} ({k})" for z, k in zip(no_fly, no_fly_keys, strict=True)),
+                   time_limit_s)
+    for v, vkey in zip(vehicles, vehicle_keys, strict=True):
+        if not world.reachable.covers(Point(*v.start_ne)):
+            r.fail(f"{vkey}.start", {"lat": v.start.lat, "lon": v.start.lon},
+                   f"start of {v.id!r} is walled off from home by no-fly areas")
+
+    targets: list[Target] = []
+    target_ids: set[str] = set()
+    for i, raw in enumerate(r.array(r.get(doc, "", "targets"), "targets", min_len=1)):
+        targets.append(_target(r, world, raw, f"targets[{i}]", target_ids))
+        target_ids.add(targets[-1].id)
+
+    events = _events(r, doc, kinds, time_limit_s)
+
+    return Mission(
+        name=name,
+        time_limit_s=time_limit_s,
+        visit_radius_m=visit_radius_m,
+        home=home,
+        frame=frame,
+        field_polygon=field_poly.geo,
+        field_ne=field_poly.ne,
+        objective=objective,
+        vehicles=tuple(vehicles),
+        targets=tuple(targets),
+        no_fly=tuple(no_fly),
+        threats=tuple(threats),
+        events=events,
+        source=source,
+        description=description,
+    )
+
+
+def _ne(frame: LocalFrame, p: GeoPoint) -> NE:
+    arr = frame.point(p)
+    return (float(arr[0]), float(arr[1]))
+
+
+def _polygon(r: _Reader, frame: LocalFrame, value: object, key: str) -> _Poly:
+    items = r.array(value, key)
+    pts: list[GeoPoint] = []
+    for j, item in enumerate(items):
+        lat, lon = r.vec2(item, f"{key}[{j}]")
+        pts.append(GeoPoint(r.lat(lat, f"{key}[{j}][0]"), r.lon(lon, f"{key}[{j}][1]")))
+    if len(pts) >= 2 and pts[0] == pts[-1]:
+        pts.pop()  # an explicitly closed ring is fine
+    if len(pts) < 3:
+        r.fail(key, value, f"a polygon needs at least 3 distinct vertices, has {len(pts)}")
+    for j in range(len(pts)):
+        if pts[j] == pts[(j + 1) % len(pts)]:
+            r.fail(f"{key}[{j}]", value[j], "repeats the next vertex")  # type: ignore[index]
+    ne_arr = frame.to_local([p.lat for p in pts], [p.lon for p in pts])
+    ne = tuple((float(n), float(e)) for n, e in ne_arr)
+    # shapely x/y = north/east: handedness does not matter for these checks.
+    shape = Polygon(ne)
+    if not shape.exterior.is_simple:
+        r.fail(key, value, "polygon edges cross each other (not a simple polygon)")
+    if shape.area < 1.0:
+        r.fail(key, value, f"polygon has zero area ({shape.area:.2g} m^2)")
+    if not shape.is_valid:
+        r.fail(key, value, f"invalid polygon: {shapely.is_valid_reason(shape)}")
+    return _Poly(tuple(pts), ne, shape)
+
+
+def _objective(r: _Reader, doc: Mapping[str, Any]) -> ObjectiveWeights:
+    if "objective" not in doc:
+        return ObjectiveWeights()
+    ot = r.table(doc["objective"], "objective")
+    r.keys(ot, "objective", _OBJECTIVE_KEYS)
+    defaults = ObjectiveWeights()
+    values: dict[str, float] = {}
+    for k in _OBJECTIVE_KEYS:
+        if k in ot:
+            values[k] = r.nonneg(ot[k], f"objective.{k}")
+    if "loss_scale" in values and values["loss_scale"] <= 0.0:
+        r.fail("objective.loss_scale", ot["loss_scale"], "must be > 0")
+    frac = values.get("out_of_window_fraction", defaults.out_of_window_fraction)
+    if frac > 1.0:
+        r.fail("objective.out_of_window_fraction", ot["out_of_window_fraction"],
+               "must be within [0, 1]")
+    return ObjectiveWeights(**values)
+
+
+@dataclass(frozen=True)
+class _World:
+    """What a target is checked against: the field, the no-fly areas, the time limit."""
+
+    frame: LocalFrame
+    field_shape: Polygon
+    no_fly: tuple[NoFlyZone, ...]
+    no_fly_shapes: tuple[Polygon, ...]
+    no_fly_labels: tuple[str, ...]
+    time_limit_s: float
+
+    @cached_property
+    def reachable(self) -> BaseGeometry:
+        """The part of the field a vehicle can reach from home without entering a no-fly area."""
+        free = self.field_shape
+        if self.no_fly_shapes:
+            free = self.field_shape.difference(unary_union(self.no_fly_shapes))
+        home = Point(0.0, 0.0)
+        parts = getattr(free, "geoms", [free])
+        return next((g for g in parts if g.covers(home)), free)
+
+    @classmethod
+    def of(cls, mission: Mission) -> _World:
+        shapes = tuple(Polygon(z.polygon_ne) for z in mission.no_fly)
+        return cls(mission.frame, Polygon(mission.field_ne), mission.no_fly, shapes,
+                   tuple(repr(z.id) for z in mission.no_fly), mission.time_limit_s)
+
+
+def _target(
+    r: _Reader, world: _World, raw: object, path: str, taken_ids: Set[str]
+) -> Target:
+    tt = r.table(raw, path)
+    r.keys(tt, path, _TARGET_KEYS)
+    tid = r.ident(r.get(tt, path, "id"), f"{path}.id")
+    if tid in taken_ids:
+        r.fail(f"{path}.id", tid, "duplicate target id")
+    pos = GeoPoint(
+        r.lat(r.get(tt, path, "lat"), f"{path}.lat"),
+        r.lon(r.get(tt, path, "lon"), f"{path}.lon"),
+    )
+    reward = r.nonneg(r.get(tt, path, "reward"), f"{path}.reward")
+    window: tuple[float, float] | None = None
+    if "window_s" in tt:
+        w0, w1 = r.vec2(tt["window_s"], f"{path}.window_s")
+        if w0 < 0.0:
+            r.fail(f"{path}.window_s", tt["window_s"], "window cannot open before t = 0")
+        if w0 > w1:
+            r.fail(f"{path}.window_s", tt["window_s"], "window opens after it closes")
+        window = (w0, w1)
+    velocity = (0.0, 0.0)
+    if "velocity_mps" in tt:
+        velocity = r.vec2(tt["velocity_mps"], f"{path}.velocity_mps")
+    appears = 0.0
+    if "appears_at_s" in tt:
+        appears = r.nonneg(tt["appears_at_s"], f"{path}.appears_at_s")
+        if appears > world.time_limit_s:
+            r.fail(f"{path}.appears_at_s", tt["appears_at_s"],
+                   f"pop-up after the time limit ({world.time_limit_s:g} s)")
+    t = Target(tid, pos, _ne(world.frame, pos), reward, window, velocity, appears)
+
+    val = {"lat": t.position.lat, "lon": t.position.lon}
+    kind = "pop-up target" if t.is_popup else "target"
+    p = Point(*t.position_ne)
+    if not world.field_shape.covers(p):
+        r.fail(path, val, f"{kind} {t.id!r} is outside the field")
+    for shape, label in zip(world.no_fly_shapes, world.no_fly_labels, strict=True):
+        if shape.covers(p):
+            r.fail(path, val, f"{kind} {t.id!r} is inside no-fly area {label}")
+    if not world.reachable.covers(p):
+        r.fail(path, val, f"{kind} {t.id!r} is walled off from home by no-fly areas")
+    if t.velocity_mps != (0.0, 0.0):
+        # A moving target must stay in the field while it can still be visited.
+        horizon = world.time_limit_s
+        if t.window_s is not None:
+            horizon = min(t.window_s[1], horizon)
+        end = Point(*t.position_at(horizon))
+        track = LineString([p, end]) if not end.equals(p) else p
+        if not world.field_shape.covers(track):
+            r.fail(f"{path}.velocity_mps", tt["velocity_mps"],
+                   f"{kind} {t.id!r} leaves the field before t = {horizon:g} s")
+    return t
+
+
+def target_from_document(
+    mission: Mission,
+    table: Mapping[str, Any],
+    source: str = "<command line>",
+    key: str = "target",
+) -> Target:
+    """Validate one new target (a `[[targets]]` table) against `mission`'s world.
+
+    For pop-up targets added while the mission runs (`groundstation target add`): the same
+    checks as in a scenario file, and its id must not be taken. Raises `ScenarioError`.
+    """
+    world = _World.of(mission)
+    return _target(_Reader(source), world, table, key, {t.id for t in mission.targets})
+
+
+def _events(
+    r: _Reader, doc: Mapping[str, Any], kinds: Mapping[str, EventKind], time_limit_s: float
+) -> tuple[Event, ...]:
+    out: list[Event] = []
+    for i, raw in enumerate(r.array(doc.get("events", []), "events")):
+        path = f"events[{i}]"
+        et = r.table(raw, path)
+        kind = r.string(r.get(et, path, "kind"), f"{path}.kind")
+        if kind not in kinds:
+            known = sorted(kinds)
+            close = difflib.get_close_matches(kind, known, n=1, cutoff=0.6)
+            hint = f"did you mean {close[0]!r}?" if close else "known: " + ", ".join(known)
+            r.fail(f"{path}.kind", kind, f"unknown event kind; {hint}")
+        spec = kinds[kind]
+        params_spec = dict(spec.params or {})
+        allowed = list(_EVENT_BASE_KEYS) + list(params_spec)
+        if spec.vehicle == "forbidden":
+            allowed.remove("vehicle")
+        if spec.duration == "forbidden":
+            allowed.remove("duration_s")
+        r.keys(et, path, allowed)
+        at_s = r.number(r.get(et, path, "at_s"), f"{path}.at_s")
+        if not 0.0 <= at_s <= time_limit_s:
+            r.fail(f"{path}.at_s", et["at_s"],
+                   f"must be within [0, time_limit_s = {time_limit_s:g}]")
+        vehicle: str | None = None
+        if "vehicle" in et:
+            vehicle = r.string(et["vehicle"], f"{path}.vehicle")
+            r.known_vehicle(vehicle, f"{path}.vehicle")
+        elif spec.vehicle == "required":
+            r.fail(f"{path}.vehicle", MISSING, f"a {kind!r} event needs a vehicle")
+        duration: float | None = None
+        if "duration_s" in et:
+            duration = r.positive(et["duration_s"], f"{path}.duration_s")
+        elif spec.duration == "required":
+            r.fail(f"{path}.duration_s", MISSING, f"a {kind!r} event needs a duration")
+        params: dict[str, object] = {}
+        for pk, check in params_spec.items():
+            if pk in et:
+                params[pk] = check(et[pk], f"{path}.{pk}", r)
+        if kind == "partition" and vehicle is None and "groups" not in params:
+            r.fail(f"{path}.vehicle", MISSING,
+                   "a 'partition' event needs `vehicle` (isolated from the rest) or `groups`")
+        if kind == "partition" and vehicle is not None and "groups" in params:
+            r.fail(f"{path}.groups", et["groups"], "give `vehicle` or `groups`, not both")
+        out.append(Event(at_s, kind, vehicle, duration, params))
+    return tuple(out)
+
+
+# --------------------------------------------------------------------------------------------
+# Writing
+
+
+def mission_to_document(mission: Mission) -> dict[str, Any]:
+    """The scenario document that `mission_from_document` turns back into `mission`."""
+    doc: dict[str, Any] = {"name": mission.name}
+    if mission.description:
+        doc["description"] = mission.description
+    w = mission.objective
+    doc |= {
+        "time_limit_s": mission.time_limit_s,
+        "visit_radius_m": mission.visit_radius_m,
+        "home": {"lat": mission.home.lat, "lon": mission.home.lon, "alt_m": mission.home.alt_m},
+        "field": {"polygon": [[p.lat, p.lon] for p in mission.field_polygon]},
+        "objective": {
+            "vehicle_value": w.vehicle_value,
+            "fuel_value": w.fuel_value,
+            "loss_scale": w.loss_scale,
+            "out_of_window_fraction": w.out_of_window_fraction,
+        },
+        "vehicles": [
+            {
+                "id": v.id,
+                "start": {"lat": v.start.lat, "lon": v.start.lon, "alt_m": v.start.alt_m},
+                "cruise_speed_mps": v.cruise_speed_mps,
+                "min_turn_radius_m": v.min_turn_radius_m,
+                "endurance_s": v.endurance_s,
+            }
+            for v in mission.vehicles
+        ],
+        "targets": [],
+        "obstacles": [],
+    }
+    for t in mission.targets:
+        td: dict[str, Any] = {
+            "id": t.id, "lat": t.position.lat, "lon": t.position.lon, "reward": t.reward,
+        }
+        if t.window_s is not None:
+            td["window_s"] = list(t.window_s)
+        if t.velocity_mps != (0.0, 0.0):
+            td["velocity_mps"] = list(t.velocity_mps)
+        if t.appears_at_s > 0.0:
+            td["appears_at_s"] = t.appears_at_s
+        doc["targets"].append(td)
+    for z in mission.no_fly:
+        doc["obstacles"].append({"id": z.id, "polygon": [[p.lat, p.lon] for p in z.polygon]})
+    for h in mission.threats:
+        doc["obstacles"].append({
+            "id": h.id, "center": {"lat": h.center.lat, "lon": h.center.lon},
+            "radius_m": h.radius_m, "sigma_m": h.sigma_m, "lethality": h.lethality,
+        })
+    if mission.events:
+        doc["events"] = []
+        for e in mission.events:
+            ed: dict[str, Any] = {"at_s": e.at_s, "kind": e.kind}
+            if e.vehicle is not None:
+                ed["vehicle"] = e.vehicle
+            if e.duration_s is not None:
+                ed["duration_s"] = e.duration_s
+            ed |= {k: _plain(v) for k, v in e.params.items()}
+            doc["events"].append(ed)
+    return doc
+
+
+
+def dump_scenario(doc: Mapping[str, Any]) -> str:
+    """Scenario document (plain dicts/lists/numbers/strings) -> TOML text.
+
+    Scalars first, then `[tables]`, then `[[arrays of tables]]`; nested tables inside those
+    are written inline (`start = { lat = ..., lon = ... }`) and arrays on one line, the way the
+    shipped scenarios read. numpy scalars and arrays are accepted. `None` values are left out.
+    `tomllib.loads(dump_scenario(doc))` gives `doc` back (tuples become lists).
+    """
+    doc = _plain(doc)
+    scalars: list[str] = []
+    tables: list[str] = []
+    arrays: list[str] = []
+    for key, value in doc.items():
+        if isinstance(value, dict):
+            tables.append(f"\n[{_toml_key(key)}]\n" + _toml_entries(value))
+        elif isinstance(value, list) and value and all(isinstance(v, dict) for v in value):
+            for item in value:
+                arrays.append(f"\n[[{_toml_key(key)}]]\n" + _toml_entries(item))
+        else:
+            scalars.append(f"{_toml_key(key)} = {_toml_value(value)}\n")
+    return "".join(scalars) + "".join(tables) + "".join(arrays)
+
+
+_BARE_KEY = re.compile(r"[A-Za-z0-9_-]+")
+_INT64 = (-(2**63), 2**63 - 1)
+
+
+def _toml_entries(table: Mapping[str, Any]) -> str:
+    return "".join(f"{_toml_key(k)} = {_toml_value(v)}\n" for k, v in table.items())
+
+
+def _toml_key(key: str) -> str:
+    return key if _BARE_KEY.fullmatch(key) else _toml_string(key)
+
+
+def _toml_string(text: str) -> str:
+    if any(0xD800 <= ord(c) <= 0xDFFF for c in text):
+        raise ValueError(f"cannot write a lone surrogate to TOML: {text!r}")
+    # A JSON string is a TOML basic string, except that TOML also wants DEL escaped.
+    return json.dumps(text, ensure_ascii=False).replace("\x7f", "\\u007f")
+
+
+def _toml_value(value: Any) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, int):
+        if not _INT64[0] <= value <= _INT64[1]:
+            raise ValueError(f"integer out of TOML's 64-bit range: {value}")
+        return str(value)
+    if isinstance(value, float):
+        if math.isnan(value):
+            return "nan"
+        if math.isinf(value):
+            return "inf" if value > 0 else "-inf"
+        return repr(value)
+    if isinstance(value, str):
+        return _toml_string(value)
+    if isinstance(value, list):
+        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
+    if isinstance(value, dict):
+        if not value:
+            return "{}"
+        inner = ", ".join(f"{_toml_key(k)} = {_toml_value(v)}" for k, v in value.items())
+        return "{ " + inner + " }"
+    raise TypeError(f"cannot write {type(value).__name__} to TOML: {value!r}")
+
+
+def _plain(value: Any) -> Any:
+    if isinstance(value, Mapping):
+        return {str(k): _plain(v) for k, v in value.items() if v is not None}
+    if isinstance(value, list | tuple | np.ndarray):
+        return [_plain(v) for v in value]
+    if isinstance(value, np.bool_):
+        return bool(value)
+    if isinstance(value, np.integer):
+        return int(value)
+    if isinstance(value, np.floating):
+        return float(value)
+    return value
