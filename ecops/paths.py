@@ -38,8 +38,9 @@ def advance(
     exact for arcs and straights alike and has no 1/k singularity.
     """
     half = 0.5 * curvature * length
-    with np.errstate(invalid="ignore", divide="ignore"):
-        ratio = np.where(np.abs(half) < 1e-6, 1.0 - half * half / 6.0, np.sin(half) / half)
+    small = np.abs(half) < 1e-6
+    safe = np.where(small, 1.0, half)
+    ratio = np.where(small, 1.0 - half * half / 6.0, np.sin(safe) / safe)
     chord = length * ratio
     mid = heading + half
     end = np.empty(pos.shape if pos.shape[:-1] == mid.shape else (*mid.shape, 2))

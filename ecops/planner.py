@@ -399,9 +399,15 @@ class VehiclePlanner:
                 ln = np.where(on, g.seg_len[:, leg, j], 0.0)
                 kk = g.seg_k[:, leg, j]
                 starts[:, col], heads[:, col], curv[:, col], lens[:, col] = pos, head, kk, ln
+                col += 1
+                if not ln.any():
+                    # slots are packed: the rest of this leg's free slots are empty too
+                    for _ in range(j + 1, k):
+                        starts[:, col], heads[:, col], curv[:, col], lens[:, col] = pos, head, 0, 0
+                        col += 1
+                    break
                 pos, head = advance(pos, head, kk, ln)
                 s = s + ln
-                col += 1
             if leg < n:
                 ti = g.order[:, leg]
                 p0, vel = table.pos0_ne[ti], table.vel_ne[ti]

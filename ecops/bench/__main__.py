@@ -14,6 +14,7 @@ from __future__ import annotations
 import argparse
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -27,7 +28,9 @@ from ecops.bench.instances import (
 )
 from ecops.bench.missions import paper_like
 from ecops.bench.visgraph import shortest_path
+from ecops.mission import Mission
 from ecops.planner import PlannerConfig, VehiclePlanner, VehicleState
+from ecops.scenario import parse_scenario
 
 
 def _out(line: str) -> None:
@@ -35,10 +38,23 @@ def _out(line: str) -> None:
     sys.stdout.flush()
 
 
+def _scenario(name: str) -> Mission | None:
+    path = Path(__file__).resolve().parents[2] / "scenarios" / f"{name}.toml"
+    return parse_scenario(path.read_text(), str(path)) if path.exists() else None
+
+
 def bench_speed(seconds: float = 3.0) -> None:
-    m = paper_like()
-    p = VehiclePlanner(m, "uav1", np.random.default_rng(0), start=VehicleState(60.0, 100.0, 1.0))
-    p.set_tasks(["t1", "t2", "t3"])
+    fig11 = _scenario("paper-fig11")
+    if fig11 is not None:
+        _speed(fig11, "paper-fig11 (3 targets, 2 no-fly + 1 threat)", seconds)
+    _speed(paper_like(), "paper-like (3 targets, 3 no-fly)", seconds)
+
+
+def _speed(m: Mission, label: str, seconds: float) -> None:
+    v = m.vehicles[0]
+    p = VehiclePlanner(m, v.id, np.random.default_rng(0),
+                       start=VehicleState(v.start_ne[0], v.start_ne[1], 1.0))
+    p.set_tasks([t.id for t in m.known_targets(0.0)][:3])
     p.step(5)
     t0 = time.process_time()
     g0 = p.generations
@@ -47,7 +63,7 @@ def bench_speed(seconds: float = 3.0) -> None:
     dt = time.process_time() - t0
     gens = p.generations - g0
     per_gen_ms = 1000.0 * dt / gens
-    _out(f"speed: paper case (3 targets, 3 no-fly), mu={p.config.mu} lambda={p.config.lam}")
+    _out(f"speed: {label}, mu={p.config.mu} lambda={p.config.lam}")
     _out(f"  {gens / dt:.0f} generations/s, {per_gen_ms:.2f} ms/generation "
          f"({p.config.lam} evaluations each, {1000 * dt / (gens * p.config.lam):.3f} ms/eval)")
     _out(f"  a 100 ms cycle holds {int(100.0 / per_gen_ms)} generations")
@@ -66,14 +82,15 @@ def bench_speed(seconds: float = 3.0) -> None:
         p.reroot(plan.state_at(plan.start.t_s + 2.0))
         p.step(10)
     _out(f"  cycle of reroot + 10 generations: {100.0 * (time.process_time() - t0):.1f} ms CPU")
-    p.set_tasks(["t1", "t2"])
+    first, last = p.tasks[0], p.tasks[-1]
+    p.set_tasks(p.tasks[:-1])
     p.step(10)
     t0 = time.process_time()
     n = 0
     for _ in range(5):
         p.step(1)
-        p.value_with("t3")
-        p.value_without("t1")
+        p.value_with(last)
+        p.value_without(first)
         n += 2
     ms = 1000.0 * (time.process_time() - t0) / n
     _out(f"  marginal-value query: {ms:.1f} ms CPU each (one step between queries)")
