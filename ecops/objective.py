@@ -42,7 +42,7 @@ import shapely
 from shapely.geometry import Polygon
 
 from ecops.mission import Mission, Target, Threat, VehicleSpec
-from ecops.paths import BoolArray, FloatArray, points_in_polygon
+from ecops.paths import BoolArray, FloatArray, PolygonTest
 
 INFEASIBLE_OFFSET = 1e12
 """Rank keys of infeasible candidates sit this far below any reachable J_v."""
@@ -177,6 +177,8 @@ class Objective:
         for zone in mission.no_fly:
             grown = Polygon(zone.polygon_ne).buffer(self.margin_m, join_style="mitre")
             self.no_fly_polys.extend(_polygon_arrays(grown))
+        self._field_tests = [PolygonTest(r) for r in self.field_polys]
+        self._no_fly_tests = [PolygonTest(r) for r in self.no_fly_polys]
         self.threats: list[_ThreatTable] = []
         for th in mission.threats:
             self.add_threat(th)
@@ -196,13 +198,13 @@ class Objective:
     def constraint_violations(self, pos: FloatArray, valid: BoolArray) -> FloatArray:
         """Count of samples (P, Q) inside a (dilated) no-fly zone or outside the (eroded) field."""
         bad = np.zeros(valid.shape, dtype=bool)
-        if self.field_polys:
+        if self._field_tests:
             inside = np.zeros(valid.shape, dtype=bool)
-            for poly in self.field_polys:
-                inside ^= points_in_polygon(pos, poly)
+            for test in self._field_tests:
+                inside ^= test.contains(pos)
             bad |= ~inside
-        for poly in self.no_fly_polys:
-            bad |= points_in_polygon(pos, poly)
+        for test in self._no_fly_tests:
+            bad |= test.contains(pos)
         return np.asarray((bad & valid).sum(axis=1), dtype=np.float64)
 
     def evaluate(

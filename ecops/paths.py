@@ -192,3 +192,42 @@ def _is_convex(polygon: FloatArray) -> bool:
     d2 = np.roll(d1, -1, axis=0)
     cross = d1[:, 0] * d2[:, 1] - d1[:, 1] * d2[:, 0]
     return bool(np.all(cross >= -1e-9) or np.all(cross <= 1e-9))
+
+
+class PolygonTest:
+    """Point-in-polygon for one ring, prepared once: bounding-box prefilter, then half-planes
+    (one matrix product) for a convex ring or the even-odd rule otherwise."""
+
+    def __init__(self, ring: FloatArray):
+        self.ring = np.asarray(ring, dtype=float)
+        self.lo = self.ring.min(axis=0)
+        self.hi = self.ring.max(axis=0)
+        self.convex = _is_convex(self.ring)
+        a = self.ring
+        b = np.roll(self.ring, -1, axis=0)
+        normals = np.stack([b[:, 1] - a[:, 1], a[:, 0] - b[:, 0]], axis=1)
+        offsets = np.einsum("ij,ij->i", normals, a)
+        centre = self.ring.mean(axis=0)
+        flip = np.where(normals @ centre - offsets > 0, -1.0, 1.0)
+        self.normals = (normals * flip[:, None]).T.copy()  # (2, E): inside <=> p @ N <= off
+        self.offsets = offsets * flip
+
+    def contains(self, points: FloatArray) -> BoolArray:
+        shape = points.shape[:-1]
+        pts = points.reshape(-1, 2)
+        px, py = pts[:, 0], pts[:, 1]
+        box = (px >= self.lo[0]) & (px <= self.hi[0]) & (py >= self.lo[1]) & (py <= self.hi[1])
+        if not self.convex:
+            inside = np.zeros(pts.shape[0], dtype=bool)
+            cand = np.flatnonzero(box)
+            if cand.size:
+                inside[cand] = points_in_polygon(pts[cand], self.ring)
+            return inside.reshape(shape)
+        if box.mean() > 0.5:
+            inside = box & np.all(pts @ self.normals <= self.offsets, axis=1)
+            return inside.reshape(shape)
+        inside = np.zeros(pts.shape[0], dtype=bool)
+        cand = np.flatnonzero(box)
+        if cand.size:
+            inside[cand] = np.all(pts[cand] @ self.normals <= self.offsets, axis=1)
+        return inside.reshape(shape)

@@ -10,7 +10,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from shapely.geometry import Polygon
 
-from ecops.paths import advance, chain, points_in_polygon, turn_then_straight
+from ecops.paths import PolygonTest, advance, chain, points_in_polygon, turn_then_straight
 
 coord = st.floats(-3000, 3000, allow_nan=False)
 angle = st.floats(0, 2 * math.pi, allow_nan=False)
@@ -78,3 +78,19 @@ def test_points_in_polygon_matches_shapely() -> None:
         expect = shapely.contains_xy(poly, pts[:, 0], pts[:, 1])
         got = points_in_polygon(pts, np.asarray(poly.exterior.coords[:-1]))
         assert np.array_equal(expect, got)
+
+
+def test_prepared_polygon_test_matches_shapely() -> None:
+    rng = np.random.default_rng(6)
+    pts = rng.uniform(-1200, 1200, (3000, 2))
+    rings = [
+        [(0, 0), (1000, 0), (1000, 1000), (500, 300), (0, 1000)],
+        [(-800, -800), (-800, 0), (0, 0), (0, -800)],
+        [(-800, -800), (0, -800), (0, 0), (-800, 0)],  # other orientation
+        [(-1100, -1100), (-1100, 1100), (1100, 1100), (1100, -1100)],  # covers most points
+    ]
+    for ring in rings:
+        poly = Polygon(ring)
+        expect = shapely.contains_xy(poly, pts[:, 0], pts[:, 1])
+        got = PolygonTest(np.asarray(ring, dtype=float)).contains(pts.reshape(30, 100, 2))
+        assert np.array_equal(expect, got.ravel())
