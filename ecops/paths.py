@@ -225,7 +225,7 @@ class PolygonTest:
             return inside.reshape(shape)
         if box.mean() > 0.5:
             inside = box & np.all(pts @ self.normals <= self.offsets, axis=1)
-            return inside.reshape(shape)
+            return np.asarray(inside.reshape(shape), dtype=bool)
         inside = np.zeros(pts.shape[0], dtype=bool)
         cand = np.flatnonzero(box)
         if cand.size:
