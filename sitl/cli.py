@@ -3,24 +3,238 @@
 from __future__ import annotations
 
 import argparse
+import logging
+import math
 import sys
+import time
+from pathlib import Path
+from typing import NoReturn
 
 EXIT_NOT_BUILT = 2
+EXIT_USAGE = 2
+
+log = logging.getLogger("sitl")
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse with one-line errors (no usage dump), exit status 2."""
+
+    def error(self, message: str) -> NoReturn:
+        sys.stderr.write(f"{self.prog}: error: {message}\n")
+        sys.exit(EXIT_USAGE)
+
+
+def _floats(text: str, n: int, what: str) -> list[float]:
+    parts = text.split(",")
+    if len(parts) != n:
+        raise argparse.ArgumentTypeError(f"expected {what}, got {text!r}")
+    try:
+        vals = [float(p) for p in parts]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected numbers {what}, got {text!r}") from None
+    if not all(math.isfinite(v) for v in vals):
+        raise argparse.ArgumentTypeError(f"expected finite numbers {what}, got {text!r}")
+    return vals
+
+
+def _check_latlon(lat: float, lon: float, text: str) -> None:
+    if not -90 <= lat <= 90 or not -180 <= lon <= 180:
+        raise argparse.ArgumentTypeError(f"latitude/longitude out of range in {text!r}")
+
+
+def parse_home(text: str) -> tuple[float, float, float, float]:
+    lat, lon, alt, hdg = _floats(text, 4, "LAT,LON,ALT_M,HDG_DEG")
+    _check_latlon(lat, lon, text)
+    if not 0 <= hdg <= 360:
+        raise argparse.ArgumentTypeError(f"heading must be 0-360 degrees in {text!r}")
+    return lat, lon, alt, hdg
+
+
+def parse_start(text: str) -> tuple[float, float, float]:
+    lat, lon, alt = _floats(text, 3, "LAT,LON,ALT_M")
+    _check_latlon(lat, lon, text)
+    if alt < 10:
+        raise argparse.ArgumentTypeError(f"start altitude must be >= 10 m above home: {text!r}")
+    return lat, lon, alt
+
+
+def _dropout(text: str) -> object:
+    from sitl.link import parse_dropout
+
+    try:
+        return parse_dropout(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+def _controller(text: str) -> tuple[int, int]:
+    sysid, _, comp = text.partition(":")
+    try:
+        pair = (int(sysid), int(comp) if comp else 0)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected SYSID[:COMPID], got {text!r}") from None
+    if not 1 <= pair[0] <= 255 or not 0 <= pair[1] <= 255:
+        raise argparse.ArgumentTypeError(f"system/component id out of range: {text!r}")
+    return pair
+
+
+def _positive(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not value > 0 or not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}")
+    return value
+
+
+def add_run_arguments(run: argparse.ArgumentParser) -> None:
+    run.add_argument("--home", type=parse_home, default=(37.7405, -92.1402, 0.0, 0.0),
+                     metavar="LAT,LON,ALT_M,HDG_DEG",
+                     help="home / ground station: ALT_M is ground elevation AMSL, HDG_DEG the "
+                          "runway and initial heading (default 37.7405,-92.1402,0,0)")
+    run.add_argument("--start", type=parse_start, default=None, metavar="LAT,LON,ALT_M",
+                     help="start airborne, holding (loiter) here; ALT_M above home "
+                          "(default: over home at 100 m)")
+    run.add_argument("--on-ground", action="store_true",
+                     help="start disarmed on the ground at home instead (for NAV_TAKEOFF)")
+    run.add_argument("--instance", type=int, default=1, metavar="N",
+                     help="instance number = MAVLink system id (1-250, default 1)")
+    run.add_argument("--speedup", type=float, default=1.0, metavar="S",
+                     help="simulation speed as a multiple of the wall clock (default 1)")
+    run.add_argument("--max-speed", action="store_true",
+                     help="run as fast as the CPU allows (no pacing; failsafe off)")
+    run.add_argument("--autopilot", choices=("ardupilot", "px4"), default="ardupilot",
+                     help="personality: mode numbers and mission item 0 semantics")
+    run.add_argument("--out", action="append", default=[], metavar="ENDPOINT",
+                     help="MAVLink endpoint, repeatable: udpout:HOST:PORT, udpin:HOST:PORT, "
+                          "tcpin:HOST:PORT")
+    run.add_argument("--tlog", type=Path, default=None, metavar="PATH",
+                     help="record every MAVLink packet sent and received (tlog format)")
+    run.add_argument("--failsafe-timeout", type=_positive, default=5.0, metavar="SECONDS",
+                     help="controller heartbeat silence (simulation s) before RTL (default 5)")
+    run.add_argument("--controller", type=_controller, default=None, metavar="SYSID[:COMPID]",
+                     help="the controlling component watched by the failsafe (default: "
+                          "whichever component last commanded the vehicle)")
+    run.add_argument("--dropout", type=_dropout, action="append", default=[],
+                     metavar="START_S:DURATION_S[:OUT_INDEX]",
+                     help="link blackout in simulation time, both directions, repeatable")
+    run.add_argument("--loss-pct", type=float, default=0.0, metavar="PCT",
+                     help="random packet loss per packet and direction, percent")
+    run.add_argument("--seed", type=int, default=0, help="seed for the packet-loss generator")
+    run.add_argument("--cruise-speed", type=_positive, default=18.0, metavar="MPS")
+    run.add_argument("--wp-radius", type=_positive, default=30.0, metavar="M",
+                     help="default waypoint acceptance radius (item param2 overrides)")
+    run.add_argument("--loiter-radius", type=_positive, default=80.0, metavar="M")
+    run.add_argument("--rtl-alt", type=_positive, default=100.0, metavar="M",
+                     help="RTL altitude above home")
+    run.add_argument("--endurance", type=_positive, default=3600.0, metavar="S",
+                     help="battery endurance at cruise, seconds")
+    run.add_argument("--mission-capacity", type=int, default=256, metavar="N")
+    run.add_argument("--duration", type=_positive, default=None, metavar="S",
+                     help="stop after this much simulation time")
+    run.add_argument("--log-level", default="INFO",
+                     choices=("DEBUG", "INFO", "WARNING", "ERROR"))
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="ecops-sitl", description="ECoPS SITL.")
-    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    parser = _Parser(prog="ecops-sitl", description="ECoPS SITL.")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND",
+                                parser_class=_Parser)
     run = sub.add_parser("run", help="one simulated aircraft + MAVLink autopilot")
-    run.add_argument("args", nargs=argparse.REMAINDER)
+    add_run_arguments(run)
     fly = sub.add_parser("fly", help="fly a scenario: SITL + companion per vehicle")
     fly.add_argument("args", nargs=argparse.REMAINDER)
     return parser
 
 
+def run_main(ns: argparse.Namespace) -> int:
+    from sitl.link import EndpointError
+    from sitl.personality import PERSONALITIES
+    from sitl.protocol import ServerConfig
+    from sitl.runner import RunConfig, Runner
+    from sitl.vehicle import Home, VehicleConfig
+
+    def fail(message: str) -> int:
+        sys.stderr.write(f"ecops-sitl: error: {message}\n")
+        return EXIT_USAGE
+
+    if not ns.out:
+        return fail("give at least one --out ENDPOINT (e.g. --out udpout:127.0.0.1:14550)")
+    if not 1 <= ns.instance <= 250:
+        return fail(f"--instance must be 1-250, got {ns.instance}")
+    if not ns.max_speed and not (ns.speedup > 0 and math.isfinite(ns.speedup)):
+        return fail(f"--speedup must be a positive number, got {ns.speedup}")
+    if not 0 <= ns.loss_pct < 100:
+        return fail(f"--loss-pct must be in [0, 100), got {ns.loss_pct}")
+    if ns.mission_capacity < 1:
+        return fail("--mission-capacity must be at least 1")
+    logging.basicConfig(level=ns.log_level, stream=sys.stdout,
+                        format=f"%(asctime)s sitl[{ns.instance}] %(levelname)s %(message)s")
+    personality = PERSONALITIES[ns.autopilot]
+    lat, lon, alt, hdg = ns.home
+    start = ns.start
+    speed = 0.0 if ns.max_speed else ns.speedup
+    failsafe_s = ns.failsafe_timeout
+    if ns.max_speed:
+        failsafe_s = math.inf
+        log.warning("max-speed mode: the link-loss failsafe is off")
+    elif failsafe_s < 3.0 * speed:
+        # A MAVSDK controller heartbeats at 1 Hz of wall time, i.e. every `speed` sim seconds.
+        log.warning("--failsafe-timeout %.1f s is shorter than 3 controller heartbeats at "
+                    "speed-up %g; using %.1f s", failsafe_s, speed, 3.0 * speed)
+        failsafe_s = 3.0 * speed
+    vcfg = VehicleConfig(
+        home=Home(lat, lon, alt, hdg),
+        start_lat_deg=None if start is None else start[0],
+        start_lon_deg=None if start is None else start[1],
+        start_rel_alt_m=100.0 if start is None else start[2],
+        on_ground=ns.on_ground,
+        cruise_speed_mps=ns.cruise_speed,
+        wp_radius_m=ns.wp_radius,
+        loiter_radius_m=ns.loiter_radius,
+        rtl_rel_alt_m=ns.rtl_alt,
+        endurance_s=ns.endurance,
+        item0_is_home=personality.item0_is_home,
+        rtl_at_mission_end=personality.rtl_at_mission_end,
+    )
+    scfg = ServerConfig(
+        system_id=ns.instance,
+        personality=personality,
+        failsafe_timeout_s=failsafe_s,
+        controller=ns.controller,
+        mission_capacity=ns.mission_capacity,
+        unix_base_us=int(time.time() * 1e6),
+    )
+    cfg = RunConfig(vehicle=vcfg, server=scfg, endpoints=tuple(ns.out), speedup=speed,
+                    tlog=ns.tlog, dropouts=tuple(ns.dropout), loss_pct=ns.loss_pct,
+                    seed=ns.seed, duration_s=ns.duration)
+    runner = Runner(cfg)
+    try:
+        runner.open()
+    except EndpointError as exc:
+        return fail(str(exc))
+    except OSError as exc:
+        return fail(f"cannot write --tlog {ns.tlog}: {exc.strerror or exc}")
+    runner.install_signal_handlers()
+    log.info("%s SITL, system id %d, %s, speed-up %s, endpoints %s", ns.autopilot,
+             ns.instance, "on the ground" if ns.on_ground else "airborne, holding",
+             "max" if ns.max_speed else f"{speed:g}", ", ".join(ns.out))
+    try:
+        stats = runner.run()
+    finally:
+        runner.close()
+    log.info("stopped at sim %.1f s after %.1f s wall (cpu %.1f s, %d sent, %d received, "
+             "%d dropped)", stats.sim_s, stats.wall_s, stats.cpu_s, stats.sent,
+             stats.received, stats.dropped)
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     ns = build_parser().parse_args(argv)
-    sys.stderr.write(f"ecops-sitl: '{ns.command}' is not built yet (issues 5 and 7)\n")
+    if ns.command == "run":
+        return run_main(ns)
+    sys.stderr.write(f"ecops-sitl: '{ns.command}' is not built yet (issue 7)\n")
     return EXIT_NOT_BUILT
 
 

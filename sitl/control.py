@@ -173,8 +173,6 @@ def l1_loiter(
     Returns (lat_acc, radial_error_m).
     """
     vn, ve = vel
-    gs = max(math.hypot(vn, ve), 1.0)
-    l1 = l1_distance(gains, gs)
     omega = 2.0 * math.pi / gains.l1_period_s
     kx = omega * omega
     kv = 2.0 * gains.l1_damping * omega
@@ -241,7 +239,9 @@ class Tecs:
         if self._h_dem is None:
             self._h_dem = h
         # Rate-limited height demand so the aircraft climbs/sinks at bounded rates.
-        hdot_dem = clamp((h_target - self._h_dem) / g.height_tau_s, -g.max_sink_mps, g.max_climb_mps)
+        hdot_dem = clamp(
+            (h_target - self._h_dem) / g.height_tau_s, -g.max_sink_mps, g.max_climb_mps
+        )
         self._h_dem += hdot_dem * dt
         h_err = self._h_dem - h
         hdot_dem_fb = clamp(hdot_dem + h_err / g.height_tau_s, -g.max_sink_mps, g.max_climb_mps)

@@ -229,6 +229,8 @@ class Vehicle:
                 self._loiter_centre = pos
                 self._loiter_alt_msl = self.state.alt_msl_m
         if mode is Mode.AUTO:
+            if self.mode is not Mode.AUTO:
+                self._leg_origin = pos  # resume towards the current item from here
             self.mission_complete = False
             if self.cfg.item0_is_home and self.current_seq == 0:
                 self._set_current(self.first_flyable_seq)
@@ -420,10 +422,12 @@ class Vehicle:
         alt_dem = self._loiter_alt_msl
         nav.on_leg = False
         if self.mode is Mode.RTL:
-            home = (0.0, 0.0)
+            home = self.frame.to_ne(self.home.lat_deg, self.home.lon_deg)
             alt_dem = self.home.alt_msl_m + self.cfg.rtl_rel_alt_m
             loiter = home
-        elif self.mode in (Mode.LOITER, Mode.GUIDED, Mode.MANUAL) or (self.mode is Mode.AUTO and (self.mission_complete or not self.mission)):
+        elif self.mode in (Mode.LOITER, Mode.GUIDED, Mode.MANUAL) or (
+            self.mode is Mode.AUTO and (self.mission_complete or not self.mission)
+        ):
             loiter = self._loiter_centre
         elif self.mode is Mode.AUTO:
             item = self.mission[self.current_seq]
