@@ -28,16 +28,18 @@ def wrap_pi(a: float) -> float:
 
 @dataclass(frozen=True)
 class Gains:
-    roll_kp: float = 1.6
-    roll_kd: float = 0.18
+    roll_kp: float = 2.5
+    roll_kd: float = 0.5
     roll_ki: float = 0.3
+    roll_ff: float = 0.0  # aileron per rad/s of roll rate at 18 m/s (Cl_da / Cl_p)
     pitch_kp: float = 2.2
     pitch_kd: float = 0.35
     pitch_ki: float = 0.8
     yaw_beta_k: float = 2.0
     l1_period_s: float = 15.0
     l1_damping: float = 0.75
-    max_bank_rad: float = math.radians(32.0)  # demand limit; overshoot stays under 35
+    max_bank_rad: float = math.radians(30.0)  # demand limit; transients stay under 35
+    max_roll_rate_rad_s: float = math.radians(40.0)
     max_pitch_rad: float = math.radians(20.0)
     min_pitch_rad: float = math.radians(-15.0)
     max_climb_mps: float = 3.0
@@ -68,6 +70,7 @@ class AttitudeController:
         self.g = gains
         self._roll_i = 0.0
         self._pitch_i = 0.0
+        self._roll_dem_prev: float | None = None
 
     def reset(self) -> None:
         self._roll_i = 0.0
@@ -90,8 +93,13 @@ class AttitudeController:
         # Control power scales with dynamic pressure: normalise gains to cruise (18 m/s).
         scale = clamp((18.0 / max(airspeed, 8.0)) ** 2, 0.5, 3.0)
         e_roll = roll_dem - roll
+        # Feed the demanded roll rate forward: without it the roll loop lags a slewing
+        # demand and overshoots it at the bank limit.
+        p_dem = 0.0 if self._roll_dem_prev is None else (roll_dem - self._roll_dem_prev) / dt
+        self._roll_dem_prev = roll_dem
         self._roll_i = clamp(self._roll_i + e_roll * dt * g.roll_ki, -0.2, 0.2)
-        aileron = scale * (g.roll_kp * e_roll - g.roll_kd * p + self._roll_i)
+        aileron = scale * (g.roll_kp * e_roll + g.roll_kd * (p_dem - p) + self._roll_i)
+        aileron += g.roll_ff * p_dem * 18.0 / max(airspeed, 8.0)
         # In a banked turn the nose must pitch up at q = g tan(phi) sin(phi) / V.
         cos_roll = max(math.cos(roll), 0.3)
         q_turn = G * math.tan(clamp(roll, -1.2, 1.2)) * math.sin(roll) / max(airspeed, 8.0)

@@ -47,7 +47,7 @@ def parse_dropout(text: str) -> Dropout:
         start, dur = float(parts[0]), float(parts[1])
         link = int(parts[2]) if len(parts) == 3 else None
     except ValueError:
-        raise ValueError(f"expected numbers in START_S:DURATION_S[:OUT_INDEX], got {text!r}") from None
+        raise ValueError(f"expected numbers in START_S:DURATION_S[:OUT_INDEX]: {text!r}") from None
     if start < 0 or dur <= 0 or (link is not None and link < 0):
         raise ValueError(f"dropout needs START_S >= 0 and DURATION_S > 0, got {text!r}")
     return Dropout(start, dur, link)

@@ -65,6 +65,8 @@ SENSORS = (
     | ML.MAV_SYS_STATUS_SENSOR_XY_POSITION_CONTROL | ML.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS
     | ML.MAV_SYS_STATUS_AHRS | ML.MAV_SYS_STATUS_SENSOR_BATTERY | ML.MAV_SYS_STATUS_PREARM_CHECK
 )
+# No geofence is simulated, but a clear GEOFENCE health bit reads as "breached" to MAVProxy.
+HEALTHY_ONLY = ML.MAV_SYS_STATUS_GEOFENCE
 CAPABILITIES = (
     ML.MAV_PROTOCOL_CAPABILITY_MISSION_FLOAT | ML.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
     | ML.MAV_PROTOCOL_CAPABILITY_MISSION_INT | ML.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
@@ -595,7 +597,8 @@ class AutopilotServer:
         v = self.v
         current_ca = int(v.electric_power_w / v.battery_voltage_v * 100) if v.armed else 50
         return ML.MAVLink_sys_status_message(
-            SENSORS, SENSORS, SENSORS, 150, int(v.battery_voltage_v * 1000), current_ca,
+            SENSORS, SENSORS, SENSORS | HEALTHY_ONLY, 150, int(v.battery_voltage_v * 1000),
+            current_ca,
             round(v.battery_remaining * 100), 0, 0, 0, 0, 0, 0)
 
     def _gps_raw_int(self) -> Message:

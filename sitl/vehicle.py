@@ -493,7 +493,10 @@ class Vehicle:
     def _command(self, s: FdmState, lat_acc: float, alt_dem: float, speed: float,
                  dt: float) -> None:
         g = self.cfg.gains
-        bank = ctl.bank_for(lat_acc, g)
+        # Slew the bank demand (like a roll-rate limit) so a sharp turn does not overshoot.
+        target = ctl.bank_for(lat_acc, g)
+        step = g.max_roll_rate_rad_s * dt
+        bank = ctl.clamp(target, self.nav.bank_dem_rad - step, self.nav.bank_dem_rad + step)
         pitch, throttle = self.tecs.update(
             alt_dem, speed, s.alt_msl_m, -s.vd_mps, s.airspeed_mps, dt
         )
