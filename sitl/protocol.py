@@ -73,7 +73,12 @@ CAPABILITIES = (
     | ML.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_GLOBAL_INT
     | ML.MAV_PROTOCOL_CAPABILITY_MAVLINK2
 )
-NO_FORCE = 0.0
+# Commands that make their sender the controlling component (watched by the failsafe).
+CONTROL_COMMANDS = frozenset({
+    ML.MAV_CMD_COMPONENT_ARM_DISARM, ML.MAV_CMD_DO_SET_MODE, ML.MAV_CMD_MISSION_START,
+    ML.MAV_CMD_NAV_RETURN_TO_LAUNCH, ML.MAV_CMD_NAV_LOITER_UNLIM, ML.MAV_CMD_DO_REPOSITION,
+    ML.MAV_CMD_NAV_TAKEOFF, ML.MAV_CMD_DO_SET_MISSION_CURRENT, ML.MAV_CMD_DO_CHANGE_SPEED,
+})
 FORCE_DISARM_MAGIC = 21196.0
 
 
@@ -335,7 +340,8 @@ class AutopilotServer:
                    ML.MAV_CMD_GET_HOME_POSITION, ML.MAV_CMD_SET_MESSAGE_INTERVAL):
             result, followup = self._command_info(cmd, p)
         else:
-            self._note_controller(src, link)
+            if cmd in CONTROL_COMMANDS:
+                self._note_controller(src, link)
             if cmd == ML.MAV_CMD_COMPONENT_ARM_DISARM:
                 result = accepted if v.arm(p[0] > 0.5, force=p[1] == FORCE_DISARM_MAGIC) \
                     else denied
