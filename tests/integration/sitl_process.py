@@ -18,7 +18,7 @@ from pathlib import Path
 from typing import Any
 
 os.environ.setdefault("MAVLINK20", "1")
-from pymavlink import mavutil  # noqa: E402
+from pymavlink import mavutil
 
 HOME_LAT, HOME_LON = 37.7405, -92.1402
 HOME_ARG = f"{HOME_LAT},{HOME_LON},0,0"
@@ -185,4 +185,4 @@ class LineReader:
                 continue
             if predicate(line):
                 return line
-        raise AssertionError(f"expected output not seen; got:\n" + "\n".join(self.all[-40:]))
+        raise AssertionError("expected output not seen; got:\n" + "\n".join(self.all[-40:]))
