@@ -96,7 +96,7 @@ async def _fly(port: int, mavproxy_port: int | None, autopilot: str, tmp_path: P
 
         await _until(progressed_to_next, 30.0, "waypoint 1 of mission A")
         pos = await telemetry.position()
-        n, e = ne(round(pos.latitude_deg * 1e7), round(pos.longitude_deg * 1e7))
+        n, _e = ne(round(pos.latitude_deg * 1e7), round(pos.longitude_deg * 1e7))
         assert n > 600.0 and abs(pos.relative_altitude_m - 100.0) < 15.0
 
         # Replace the mission in flight, as the companion does every planning cycle.
