@@ -1,0 +1,406 @@
+"""In-memory fleet harness: N market nodes on a simulated network and clock, deterministic.
+
+Used by the tests, the benchmark and `groundstation plan`. Messages really go through the
+codec (bytes are counted); each delivery gets a random delay and may be lost; partitions and
+crashes cut links; every node gets a presence feed that reports a lost peer after
+`presence_timeout_s` (silent: partition) or `crash_detect_s` (killed process), like zenoh
+liveliness. Optional idealised kinematics move each vehicle along its valuer's route and
+report visited targets. Same seed, same run.
+"""
+
+from __future__ import annotations
+
+import heapq
+import itertools
+from collections.abc import Callable, Iterable, Mapping, Sequence
+from dataclasses import dataclass, field, replace
+from typing import Any, Protocol, TypeVar
+
+import numpy as np
+
+from ecops.geo import FloatArray
+from ecops.market.codec import decode, encode
+from ecops.market.config import MarketConfig
+from ecops.market.messages import (
+    OPERATOR,
+    PROTOCOL_VERSION,
+    Activate,
+    AddTarget,
+    LoadMission,
+    Message,
+    OperatorAck,
+    TaskSpec,
+)
+from ecops.market.node import MarketNode
+from ecops.market.outbox import MarketEvent
+from ecops.market.valuation import TaskValuer
+from ecops.mission import NE
+
+OpMsg = TypeVar("OpMsg", LoadMission, Activate, AddTarget)
+
+
+@dataclass(frozen=True)
+class NetConfig:
+    delay_s: tuple[float, float] = (0.002, 0.02)  # uniform one-way delay
+    loss: float = 0.0  # probability that one delivery is lost
+    presence_timeout_s: float = 3.0  # a silent peer is reported gone this late
+    crash_detect_s: float = 0.002  # a killed process is reported gone this late
+    join_detect_s: float = 0.01  # a (re)appearing peer is reported this late
+    fifo: bool = True  # keep each link's order (zenoh over TCP does); False: may reorder
+
+
+class Route(Protocol):
+    """A valuer that can also say where the vehicle flies (for the kinematics)."""
+
+    def route(
+        self, task_ids: Iterable[str] | None = None
+    ) -> tuple[tuple[str, ...], FloatArray]: ...
+
+    def set_start(self, start_ne: NE) -> None: ...
+
+
+@dataclass
+class Stats:
+    messages: int = 0
+    bytes: int = 0
+    lost: int = 0
+    by_type: dict[str, int] = field(default_factory=dict)
+
+
+@dataclass(order=True)
+class _Item:
+    t: float
+    seq: int
+    kind: str = field(compare=False)
+    args: tuple[object, ...] = field(compare=False)
+
+
+class Fleet:
+    def __init__(
+        self,
+        roster: Sequence[str],
+        make_valuer: Callable[[str], TaskValuer],
+        rng: np.random.Generator,
+        config: MarketConfig | None = None,
+        net: NetConfig | None = None,
+    ) -> None:
+        self.roster = tuple(roster)
+        self.make_valuer = make_valuer
+        self.rng = rng
+        self.config = config or MarketConfig()
+        self.net = net or NetConfig()
+        self.now = 0.0
+        self.valuers: dict[str, TaskValuer] = {v: make_valuer(v) for v in self.roster}
+        self.nodes: dict[str, MarketNode] = {
+            v: MarketNode(v, self.roster, self.valuers[v], self.config, 0) for v in self.roster
+        }
+        self.incarnation = dict.fromkeys(self.roster, 0)
+        self.crashed: set[str] = set()
+        self.groups: list[frozenset[str]] | None = None
+        self.views: dict[str, set[str]] = {v: set() for v in self.roster}
+        self.stats = Stats()
+        self.events: list[tuple[str, MarketEvent]] = []
+        self.acks: list[OperatorAck] = []
+        self.completed: dict[str, str] = {}  # task -> vehicle that visited it
+        self._heap: list[_Item] = []
+        self._seq = itertools.count()
+        self._timer_at: dict[str, float] = {}
+        self._link_t: dict[tuple[str, str], float] = {}
+        self._kin: tuple[float, float, dict[str, float]] | None = None
+        self._positions: dict[str, NE] = {}
+        self._specs: dict[str, TaskSpec] = {}
+        self._observers: list[Callable[[Fleet, str], None]] = []
+        self._push(0.0, "presence_all", ())
+        self._requests = itertools.count(1)
+
+    # --- scripting --------------------------------------------------------------------------
+    def at(self, t: float, action: Callable[[], None]) -> None:
+        self._push(t, "action", (action,))
+
+    def crash(self, t: float, vehicle: str) -> None:
+        self.at(t, lambda: self._crash(vehicle))
+
+    def restart(self, t: float, vehicle: str) -> None:
+        self.at(t, lambda: self._restart(vehicle))
+
+    def partition(self, t: float, groups: Iterable[Iterable[str]]) -> None:
+        gs = [frozenset(g) for g in groups]
+        self.at(t, lambda: self._set_groups(gs))
+
+    def heal(self, t: float) -> None:
+        self.at(t, lambda: self._set_groups(None))
+
+    def set_loss(self, t: float, loss: float) -> None:
+        def go() -> None:
+            self.net = NetConfig(
+                self.net.delay_s,
+                loss,
+                self.net.presence_timeout_s,
+                self.net.crash_detect_s,
+                self.net.join_detect_s,
+            )
+
+        self.at(t, go)
+
+    def operator(
+        self, t: float, msg: LoadMission | Activate | AddTarget, retry_s: float | None = None
+    ) -> None:
+        """The ground station broadcasts a command to every node it can reach, and repeats it
+        every `retry_s` (default: one heartbeat) until the active coordinator acknowledges."""
+        req = next(self._requests)
+        msg = replace(msg, request=req)
+        every = retry_s if retry_s is not None else self.config.heartbeat_s
+
+        def go() -> None:
+            if any(a.request == req for a in self.acks):
+                return
+            if isinstance(msg, LoadMission):
+                self._specs.update({s.id: s for s in msg.tasks})
+            if isinstance(msg, AddTarget):
+                self._specs[msg.task.id] = msg.task
+            data = encode(msg)
+            for v in self.roster:
+                if v not in self.crashed:
+                    self._count(msg, data)
+                    self._push(self.now + self._delay(), "deliver", (v, data, OPERATOR))
+            self.at(self.now + every, go)
+
+        self.at(t, go)
+
+    def load(self, t: float, name: str, tasks: Sequence[TaskSpec]) -> None:
+        self.operator(t, op(LoadMission, name=name, tasks=tuple(tasks)))
+
+    def observe(self, fn: Callable[[Fleet, str], None]) -> None:
+        """Call `fn(fleet, kind)` after every processed event (for invariant checks)."""
+        self._observers.append(fn)
+
+    def enable_kinematics(
+        self, speed_mps: Mapping[str, float], visit_radius_m: float, dt_s: float = 1.0
+    ) -> None:
+        """Vehicles fly their valuer's route at `speed_mps` once the team is activated."""
+        self._kin = (visit_radius_m, dt_s, dict(speed_mps))
+        self._push(self.now + dt_s, "kinematics", ())
+
+    # --- running ----------------------------------------------------------------------------
+    def run_until(self, t_end: float, stop: Callable[[Fleet], bool] | None = None) -> None:
+        while self._heap and self._heap[0].t <= t_end:
+            item = heapq.heappop(self._heap)
+            self.now = max(self.now, item.t)
+            self._process(item)
+            for fn in self._observers:
+                fn(self, item.kind)
+            if stop is not None and stop(self):
+                return
+        self.now = max(self.now, t_end)
+
+    def run_until_quiet(self, t_max: float, quiet_rounds: int | None = None) -> bool:
+        """Run until the active coordinator has seen `quiet_rounds` rounds without a trade and
+        nothing is unassigned; False if `t_max` came first."""
+        q = quiet_rounds or self.config.quiet_rounds
+
+        def done(f: Fleet) -> bool:
+            c = f.coordinator()
+            return (
+                c is not None
+                and c.coordinator.quiet >= q
+                and not c.coordinator.unassigned()
+                and c.coordinator.phase == "idle"
+            )
+
+        self.run_until(t_max, done)
+        return done(self)
+
+    # --- observation ------------------------------------------------------------------------
+    def live(self) -> list[str]:
+        return [v for v in self.roster if v not in self.crashed]
+
+    def coordinators(self) -> list[MarketNode]:
+        return [self.nodes[v] for v in self.live() if self.nodes[v].is_coordinator]
+
+    def coordinator(self) -> MarketNode | None:
+        """The active coordinator with the highest epoch (None if there is none)."""
+        cs = self.coordinators()
+        return max(cs, key=lambda n: n.coordinator.epoch) if cs else None
+
+    def owners(self) -> dict[str, list[str]]:
+        """task -> live vehicles actively claiming it."""
+        out: dict[str, list[str]] = {}
+        for v in self.live():
+            for t in self.nodes[v].owned(self.now):
+                out.setdefault(t, []).append(v)
+        return out
+
+    def allocation(self) -> dict[str, frozenset[str]]:
+        return {v: self.nodes[v].owned(self.now) for v in self.live()}
+
+    def team_value(self) -> float:
+        """Team J by the agents' own valuations (SPEC 2.4 eq. 10)."""
+        return sum(self.valuers[v].value_of(self.nodes[v].owned(self.now)) for v in self.live())
+
+    def reachable(self, a: str, b: str) -> bool:
+        if a in self.crashed or b in self.crashed:
+            return False
+        if self.groups is None or a == b:
+            return True
+        return any(a in g and b in g for g in self.groups)
+
+    # --- internals --------------------------------------------------------------------------
+    def _push(self, t: float, kind: str, args: tuple[object, ...]) -> None:
+        heapq.heappush(self._heap, _Item(t, next(self._seq), kind, args))
+
+    def _delay(self) -> float:
+        lo, hi = self.net.delay_s
+        return float(self.rng.uniform(lo, hi)) if hi > lo else lo
+
+    def _count(self, msg: Message, data: bytes) -> None:
+        self.stats.messages += 1
+        self.stats.bytes += len(data)
+        name = type(msg).__name__
+        self.stats.by_type[name] = self.stats.by_type.get(name, 0) + 1
+
+    def _process(self, item: _Item) -> None:
+        if item.kind == "action":
+            fn = item.args[0]
+            assert callable(fn)
+            fn()
+        elif item.kind == "deliver":
+            to, data, sender = item.args
+            assert isinstance(to, str) and isinstance(data, bytes) and isinstance(sender, str)
+            if sender != OPERATOR and not self.reachable(sender, to):
+                return
+            if to == OPERATOR:
+                msg = decode(data)
+                if isinstance(msg, OperatorAck):
+                    self.acks.append(msg)
+                return
+            if to in self.crashed:
+                return
+            self.nodes[to].receive(decode(data), self.now)
+            self._after(to)
+        elif item.kind == "timer":
+            (v,) = item.args
+            assert isinstance(v, str)
+            if v in self.crashed:
+                return
+            node = self.nodes[v]
+            d = node.next_deadline()
+            if d is not None and d <= self.now:
+                node.handle_timer(self.now)
+            self._after(v)
+        elif item.kind == "presence":
+            v, peer, present = item.args
+            assert isinstance(v, str) and isinstance(peer, str)
+            if v in self.crashed or self.reachable(v, peer) != present:
+                return
+            view = self.views[v]
+            if present == (peer in view):
+                return
+            (view.add if present else view.discard)(peer)
+            self.nodes[v].presence_changed(frozenset(view), self.now)
+            self._after(v)
+        elif item.kind == "presence_all":
+            self._refresh_presence(initial=True)
+        elif item.kind == "kinematics":
+            self._fly()
+
+    def _after(self, v: str) -> None:
+        node = self.nodes[v]
+        for o in node.messages_to_send():
+            data = encode(o.msg)
+            targets = [u for u in self.roster if u != v] if o.to is None else [o.to]
+            for u in targets:
+                self._count(o.msg, data)
+                if self.rng.random() < self.net.loss:
+                    self.stats.lost += 1
+                    continue
+                t = self.now + self._delay()
+                if self.net.fifo:
+                    t = max(t, self._link_t.get((v, u), t))
+                    self._link_t[(v, u)] = t
+                self._push(t, "deliver", (u, data, v))
+        for ev in node.drain_events():
+            self.events.append((v, ev))
+        d = node.next_deadline()
+        if d is not None and self._timer_at.get(v) != d:
+            self._timer_at[v] = d
+            self._push(max(d, self.now), "timer", (v,))
+
+    def _refresh_presence(self, initial: bool = False) -> None:
+        for v in self.live():
+            truth = {u for u in self.roster if self.reachable(v, u)}
+            if initial and not self.views[v]:
+                self.views[v] = truth
+                self.nodes[v].presence_changed(frozenset(truth), self.now)
+                self._after(v)
+                continue
+            for u in sorted(truth - self.views[v]):
+                self._push(self.now + self.net.join_detect_s, "presence", (v, u, True))
+            for u in sorted(self.views[v] - truth):
+                lag = self.net.crash_detect_s if u in self.crashed else self.net.presence_timeout_s
+                self._push(self.now + lag, "presence", (v, u, False))
+
+    def _crash(self, v: str) -> None:
+        if v in self.crashed:
+            return
+        self.crashed.add(v)
+        self._refresh_presence()
+
+    def _restart(self, v: str) -> None:
+        if v not in self.crashed:
+            return
+        self.crashed.discard(v)
+        self.incarnation[v] += 1
+        self.valuers[v] = self.make_valuer(v)
+        self.nodes[v] = MarketNode(
+            v, self.roster, self.valuers[v], self.config, self.incarnation[v]
+        )
+        self.views[v] = set()
+        self._timer_at.pop(v, None)
+        self._refresh_presence(initial=True)
+        self._refresh_presence()
+
+    def _set_groups(self, groups: list[frozenset[str]] | None) -> None:
+        self.groups = groups
+        self._refresh_presence()
+
+    def _fly(self) -> None:
+        assert self._kin is not None
+        radius, dt, speeds = self._kin
+        self._push(self.now + dt, "kinematics", ())
+        for v in self.live():
+            node = self.nodes[v]
+            val = self.valuers[v]
+            if not node.activated or not hasattr(val, "route"):
+                continue
+            route_fn: Route = val  # type: ignore[assignment]
+            _, path = route_fn.route(node.owned(self.now))
+            if len(path) < 2:
+                continue
+            pos = self._advance(path, speeds[v] * dt)
+            route_fn.set_start((float(pos[0]), float(pos[1])))
+            for t in list(node.owned(self.now)):
+                spec = node.vehicle.tasks.get(t)
+                if (
+                    spec is not None
+                    and np.hypot(spec.north_m - pos[0], spec.east_m - pos[1]) <= radius
+                ):
+                    self.completed.setdefault(t, v)
+                    node.task_completed(t, self.now)
+            self._after(v)
+
+    @staticmethod
+    def _advance(path: FloatArray, dist: float) -> FloatArray:
+        for a, b in itertools.pairwise(path):
+            seg = float(np.hypot(*(b - a)))
+            if seg >= dist and seg > 0.0:
+                return np.asarray(a + (b - a) * (dist / seg), float)
+            dist -= seg
+        return np.asarray(path[-1], float)
+
+
+def op(cls: type[OpMsg], **body: Any) -> OpMsg:
+    """Build an operator message (sender = groundstation, no epoch)."""
+    msg = cls(
+        version=PROTOCOL_VERSION, sender=OPERATOR, epoch=0, round=0, phase="operator", **body
+    )
+    return msg

@@ -1,0 +1,42 @@
+"""Time limits and knobs of the trading protocol, in (scaled) seconds."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+
+@dataclass(frozen=True)
+class MarketConfig:
+    phase_limit_s: float = 1.0  # response time limit of every phase (sync, alloc, sell, ...)
+    round_gap_s: float = 0.5  # pause between trading rounds once the market is quiet
+    heartbeat_s: float = 1.0  # coordinator keep-alive when it has nothing else to send
+    presence_timeout_s: float = 3.0  # how late the presence feed reports a silent peer gone
+    claim_lease_s: float = 3.0  # claims lapse without coordinator contact (<= presence timeout)
+    min_gain: float = 1e-6  # a trade must raise team J by more than this (no ping-pong)
+    max_bundle: int = 2  # largest trade item (tasks per sell bid)
+    quiet_rounds: int = 3  # rounds without a trade before the market counts as converged
+    # Awards per initial-allocation round: 1 makes it exactly the sequential single-item
+    # auction (the best bid of all wins); 0 awards every non-conflicting bid (fewer rounds).
+    alloc_awards_per_round: int = 1
+
+    def __post_init__(self) -> None:
+        if self.claim_lease_s > self.presence_timeout_s:
+            raise ValueError("claim_lease_s must not exceed presence_timeout_s")
+        for name in ("phase_limit_s", "heartbeat_s", "presence_timeout_s", "claim_lease_s"):
+            if not getattr(self, name) > 0.0:
+                raise ValueError(f"{name} must be positive")
+        if self.max_bundle < 1 or self.quiet_rounds < 1 or self.alloc_awards_per_round < 0:
+            raise ValueError("max_bundle and quiet_rounds must be >= 1")
+
+    def scaled(self, factor: float) -> MarketConfig:
+        """Every time constant divided by `factor` (a simulation speed-up)."""
+        if not factor > 0.0:
+            raise ValueError("factor must be positive")
+        return replace(
+            self,
+            phase_limit_s=self.phase_limit_s / factor,
+            round_gap_s=self.round_gap_s / factor,
+            heartbeat_s=self.heartbeat_s / factor,
+            presence_timeout_s=self.presence_timeout_s / factor,
+            claim_lease_s=self.claim_lease_s / factor,
+        )

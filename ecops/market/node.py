@@ -1,0 +1,151 @@
+"""`MarketNode`: the market side of one vehicle's daemon (its vehicle agent + coordinator agent).
+
+This is what the companion daemon and the fleet harness drive. Same sans-I/O shape as the
+agents: `receive(msg, now)`, `presence_changed(alive, now)`, `handle_timer(now)`,
+`task_completed(task_id, now)`, then `messages_to_send()` and `next_deadline()`. Messages
+between the two local agents are delivered inside the node at once (never on the network).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+from ecops.market.config import MarketConfig
+from ecops.market.coordinator import CoordinatorAgent
+from ecops.market.election import should_claim
+from ecops.market.messages import (
+    OPERATOR,
+    Activate,
+    AddTarget,
+    CoordinatorBroadcast,
+    LoadMission,
+    Message,
+)
+from ecops.market.outbox import MarketEvent, Outgoing
+from ecops.market.valuation import TaskValuer
+from ecops.market.vehicle_agent import VehicleAgent
+
+
+class MarketNode:
+    def __init__(
+        self,
+        vehicle_id: str,
+        roster: Sequence[str],
+        valuer: TaskValuer,
+        config: MarketConfig | None = None,
+        incarnation: int = 0,
+    ) -> None:
+        cfg = config or MarketConfig()
+        self.id = vehicle_id
+        self.roster = tuple(roster)
+        self.config = cfg
+        self.vehicle = VehicleAgent(vehicle_id, roster, valuer, cfg, incarnation)
+        self.coordinator = CoordinatorAgent(vehicle_id, roster, cfg)
+        self.alive: frozenset[str] = frozenset({vehicle_id})
+        self._listen_until: float | None = None  # set by the first presence report
+        self._listen_over = False
+        self._out: list[Outgoing] = []
+
+    # --- state other parts read -------------------------------------------------------------
+    @property
+    def is_coordinator(self) -> bool:
+        return self.coordinator.active
+
+    @property
+    def epoch(self) -> int:
+        return self.vehicle.epoch
+
+    @property
+    def activated(self) -> bool:
+        return self.vehicle.activated or self.coordinator.activated
+
+    def owned(self, now: float) -> frozenset[str]:
+        return self.vehicle.owned(now)
+
+    # --- inputs -----------------------------------------------------------------------------
+    def receive(self, msg: Message, now: float) -> None:
+        self._dispatch(msg, now)
+        self._settle(now)
+
+    def presence_changed(self, alive: frozenset[str], now: float) -> None:
+        self.alive = frozenset(alive) | {self.id}
+        if self._listen_until is None:
+            # Listen before claiming: a (re)started node must first hear any running term.
+            self._listen_until = now + 1.5 * self.config.heartbeat_s
+        self.coordinator.presence_changed(self.alive, now)
+        self._settle(now)
+
+    def handle_timer(self, now: float) -> None:
+        self.vehicle.handle_timer(now)
+        self.coordinator.handle_timer(now)
+        self._settle(now)
+
+    def task_completed(self, task_id: str, now: float) -> None:
+        self.vehicle.task_completed(task_id, now)
+        self._settle(now)
+
+    def operator(self, msg: LoadMission | Activate | AddTarget, now: float) -> None:
+        """An operator command that reached this node (only an active coordinator acts)."""
+        self.receive(msg, now)
+
+    # --- outputs ----------------------------------------------------------------------------
+    def messages_to_send(self) -> list[Outgoing]:
+        out, self._out = self._out, []
+        return out
+
+    def next_deadline(self) -> float | None:
+        ds = [
+            d
+            for d in (self.vehicle.next_deadline(), self.coordinator.next_deadline())
+            if d is not None
+        ]
+        if (
+            self._listen_until is not None
+            and not self._listen_over
+            and self.vehicle.coordinator is None
+        ):
+            ds.append(self._listen_until)
+        return min(ds) if ds else None
+
+    def drain_events(self) -> list[MarketEvent]:
+        return self.coordinator.drain_events()
+
+    # --- internals --------------------------------------------------------------------------
+    def _dispatch(self, msg: Message, now: float) -> None:
+        if isinstance(msg, CoordinatorBroadcast):
+            self.coordinator.observe(msg, now)
+            self.vehicle.receive(msg, now)
+        else:
+            self.coordinator.receive(msg, now)
+
+    def _listening(self, now: float) -> bool:
+        """Still in the listen-first window (only while following no term)."""
+        if self._listen_until is None or self.vehicle.coordinator is not None:
+            return False
+        if now >= self._listen_until:
+            self._listen_over = True
+        return not self._listen_over
+
+    def _settle(self, now: float) -> None:
+        """Run the election rule and deliver local messages until nothing is left."""
+        for _ in range(1000):
+            if (
+                not self.coordinator.active
+                and self._listen_until is not None
+                and not self._listening(now)
+                and should_claim(self.id, self.roster, self.alive, self.vehicle.coordinator)
+            ):
+                self.coordinator.learn_specs(list(self.vehicle.tasks.values()))
+                self.coordinator.claim(now)
+            batch = self.coordinator.messages_to_send() + self.vehicle.messages_to_send()
+            if not batch:
+                return
+            for o in batch:
+                if o.to is None:
+                    self._out.append(o)
+                    self._dispatch(o.msg, now)
+                elif o.to == self.id:
+                    self._dispatch(o.msg, now)
+                elif o.to != OPERATOR or self.coordinator.active:
+                    self._out.append(o)
+        raise RuntimeError("market node did not settle")  # a protocol bug, never input

@@ -1,0 +1,370 @@
+"""The vehicle agent: one vehicle's side of the market (bids, confirmations, its claims).
+
+Ownership model: the active coordinator's allocation table is the only authority. A vehicle's
+*claims* are the table rows naming it, taken from the newest table of its current term, minus
+tasks it has agreed to sell in an unfinished trade. Claims are *active* only while
+(1) the vehicle follows a term and has applied a table of it that lists it as a member
+(with its incarnation), and (2) its lease is fresh: a broadcast listing it arrived within
+`claim_lease_s`. The lease is no longer than the presence timeout, so by the time a coordinator
+gives a silent vehicle's tasks to others, that vehicle has stopped claiming them.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Sequence
+
+from ecops.market.config import MarketConfig
+from ecops.market.election import epoch_owner
+from ecops.market.messages import (
+    PROTOCOL_VERSION,
+    AuctionBid,
+    AuctionCall,
+    BuyBid,
+    Confirm,
+    CoordinatorBroadcast,
+    FinalResults,
+    InitialResults,
+    ItemDelta,
+    MarketItems,
+    Member,
+    Ownership,
+    Phase,
+    SellBid,
+    SellRequest,
+    StateReport,
+    TableBroadcast,
+    TaskDone,
+    TaskSpec,
+)
+from ecops.market.outbox import Outgoing
+from ecops.market.tasks import target_of
+from ecops.market.valuation import TaskValuer
+
+log = logging.getLogger(__name__)
+
+
+class VehicleAgent:
+    def __init__(
+        self,
+        vehicle_id: str,
+        roster: Sequence[str],
+        valuer: TaskValuer,
+        config: MarketConfig,
+        incarnation: int = 0,
+    ) -> None:
+        if vehicle_id not in roster:
+            raise ValueError(f"{vehicle_id} is not in the roster")
+        self.id = vehicle_id
+        self.roster = tuple(roster)
+        self.valuer = valuer
+        self.config = config
+        self.incarnation = incarnation
+        self.epoch = 0  # term followed (0: none yet)
+        self.coordinator: str | None = None
+        self.tasks: dict[str, TaskSpec] = {}
+        self.done: set[str] = set()
+        self.rows: dict[str, Ownership] = {}  # newest applied table of this term
+        self.table_seq = -1  # seq of that table (-1: none in this term)
+        self.listed = False  # the newest broadcast of this term listed (id, incarnation)
+        self.lease_until = float("-inf")
+        self.pending_release: dict[str, tuple[int, int]] = {}  # task -> (epoch, round) sold in
+        self.activated = False
+        self._planned: frozenset[str] = frozenset()
+        self._market: dict[int, tuple[str, frozenset[str], float]] = {}  # item -> seller, tasks
+        self._my_item: frozenset[str] = frozenset()
+        self._my_bid: int | None = None
+        self._unsent_done: set[str] = set()
+        self._carried: dict[str, tuple[int, int]] = {}  # claims from the previous term
+        self._out: list[Outgoing] = []
+
+    # --- what the rest of the system reads --------------------------------------------------
+    def claims(self) -> frozenset[str]:
+        """Tasks the newest table gives this vehicle (ignoring the lease)."""
+        if self.table_seq < 0 or not self.listed:
+            return frozenset()
+        mine = {t for t, r in self.rows.items() if r.owner == self.id}
+        return frozenset(mine - self.pending_release.keys() - self.done)
+
+    def owned(self, now: float) -> frozenset[str]:
+        """Active claims: what this vehicle may count as its own at `now`."""
+        return self.claims() if now < self.lease_until else frozenset()
+
+    def _active(self, now: float) -> bool:
+        return self.listed and self.table_seq >= 0 and now < self.lease_until
+
+    def claim_versions(self) -> dict[str, tuple[int, int]]:
+        return {t: self.rows[t].version for t in self.claims()}
+
+    def messages_to_send(self) -> list[Outgoing]:
+        out, self._out = self._out, []
+        return out
+
+    def next_deadline(self) -> float | None:
+        return self.lease_until if self.claims() and self.lease_until != float("inf") else None
+
+    def handle_timer(self, now: float) -> None:
+        """Nothing to do on time but let the lease lapse (`owned` reads it)."""
+
+    # --- inputs -----------------------------------------------------------------------------
+    def task_completed(self, task_id: str, now: float) -> None:
+        if task_id in self.done:
+            return
+        self.done.add(task_id)
+        self.valuer.remove_target(task_id)
+        self._replan()
+        if self.coordinator is not None:
+            self._send(self.coordinator, TaskDone, "idle", 0, task_id=task_id)
+        else:
+            self._unsent_done.add(task_id)
+
+    def learn(self, specs: Sequence[TaskSpec]) -> None:
+        for s in specs:
+            if s.id not in self.done and self.tasks.get(s.id) != s:
+                self.tasks[s.id] = s
+                self.valuer.update_target(target_of(s))
+
+    def receive(self, msg: CoordinatorBroadcast, now: float) -> bool:
+        """Handle a coordinator broadcast; returns whether it was accepted (not stale)."""
+        if not self._accept_term(msg):
+            return False
+        me = Member(id=self.id, incarnation=self.incarnation)
+        self.listed = me in msg.members
+        if self.listed:
+            self.lease_until = now + self.config.claim_lease_s
+        else:
+            self._report(msg)  # new term, lost report, or rejoin: not counted yet
+        if isinstance(msg, TableBroadcast):
+            self._apply_table(msg)
+        if isinstance(msg, AuctionCall):
+            self.learn(msg.tasks)
+            self._bid_auction(msg, now)
+        elif isinstance(msg, SellRequest):
+            self._bid_sell(msg, now)
+        elif isinstance(msg, MarketItems):
+            self.learn(msg.tasks)
+            self._bid_buy(msg, now)
+        elif isinstance(msg, InitialResults):
+            self._confirm(msg, now)
+        return True
+
+    # --- terms and tables -------------------------------------------------------------------
+    def _accept_term(self, msg: CoordinatorBroadcast) -> bool:
+        if msg.epoch == 0 or epoch_owner(msg.epoch, self.roster) != msg.sender:
+            return False  # nobody else may speak for this epoch
+        if msg.epoch < self.epoch:
+            return False
+        if msg.epoch > self.epoch:
+            # New term: claims are suspended until its first table lists us.
+            log.debug("%s follows %s in epoch %d", self.id, msg.sender, msg.epoch)
+            keep = self.claim_versions()
+            keep.update({t: self.rows[t].version for t in self.pending_release if t in self.rows})
+            if self.table_seq >= 0:
+                self._carried = keep
+            else:
+                self._carried.update(keep)
+            self.epoch = msg.epoch
+            self.coordinator = msg.sender
+            self.table_seq = -1
+            self.listed = False
+            self.pending_release.clear()
+            self.rows = {}
+        return True
+
+    def _apply_table(self, msg: TableBroadcast) -> None:
+        self.activated = self.activated or msg.activated
+        for t in msg.done:
+            if t not in self.done:
+                self.done.add(t)
+                self.tasks.pop(t, None)
+                self.valuer.remove_target(t)
+        # A sale we confirmed is settled by that round's final results (or anything later),
+        # even when the trade fell through and the table did not change.
+        final = isinstance(msg, FinalResults)
+        self.pending_release = {
+            t: (e, r)
+            for t, (e, r) in self.pending_release.items()
+            if (msg.round, final) < (r, True)
+        }
+        if msg.table_seq > self.table_seq:  # else: reordered, an older table of this term
+            self.table_seq = msg.table_seq
+            self.rows = {r.task_id: r for r in msg.table}
+            self._carried = {}
+        self._replan()
+
+    def _replan(self) -> None:
+        mine = self.claims() | frozenset(self.pending_release)
+        if mine != self._planned:
+            self._planned = mine
+            self.valuer.set_tasks(mine)
+
+    def _report(self, msg: CoordinatorBroadcast) -> None:
+        versions = self.claim_versions() if self.table_seq >= 0 else dict(self._carried)
+        claims = tuple(
+            Ownership(task_id=t, owner=self.id, epoch=v[0], seq=v[1])
+            for t, v in sorted(versions.items())
+            if t not in self.done
+        )
+        known = tuple(self.tasks[t] for t in sorted(versions) if t in self.tasks)
+        self._send(
+            msg.sender,
+            StateReport,
+            "sync",
+            msg.round,
+            incarnation=self.incarnation,
+            claims=claims,
+            tasks=known,
+            done=tuple(sorted(self.done)),
+        )
+        for t in sorted(self._unsent_done):
+            self._send(msg.sender, TaskDone, "idle", msg.round, task_id=t)
+        self._unsent_done.clear()
+
+    # --- bidding ----------------------------------------------------------------------------
+    def _bid_auction(self, msg: AuctionCall, now: float) -> None:
+        best: tuple[float, str] | None = None
+        if self._active(now):
+            mine = self.owned(now)
+            base = self.valuer.value_of(mine)
+            for spec in msg.tasks:
+                if spec.id in self.done or spec.id in mine:
+                    continue
+                gain = self.valuer.value_of(mine | {spec.id}) - base
+                if best is None or (-gain, spec.id) < (-best[0], best[1]):
+                    best = (gain, spec.id)
+        self._send(
+            msg.sender,
+            AuctionBid,
+            "alloc",
+            msg.round,
+            task_id=None if best is None else best[1],
+            price=0.0 if best is None else best[0],
+        )
+
+    def _bid_sell(self, msg: SellRequest, now: float) -> None:
+        self._market.clear()
+        self._my_bid = None
+        mine = self.owned(now) if self._active(now) else frozenset()
+        self._my_item = frozenset()
+        if not mine:
+            self._send(msg.sender, SellBid, "sell", msg.round, task_ids=(), reserve=0.0)
+            return
+        base = self.valuer.value_of(mine)
+        # Items: each task with its nearest own tasks (bundles up to max_bundle), and the whole
+        # set (so a team can move from one vehicle doing everything to another doing so).
+        cands = {mine}
+        for t in mine:
+            cluster = {t}
+            cands.add(frozenset(cluster))
+            while len(cluster) < min(self.config.max_bundle, len(mine)):
+                cluster.add(self._nearest(t, mine - cluster))
+                cands.add(frozenset(cluster))
+        priced = sorted(
+            ((base - self.valuer.value_of(mine - c), tuple(sorted(c))) for c in cands),
+        )
+        # Rotate through the candidates, cheapest first, so every item reaches the market.
+        pick = (msg.round + self.roster.index(self.id)) % len(priced)
+        reserve, ids = priced[pick]
+        self._my_item = frozenset(ids)
+        self._send(msg.sender, SellBid, "sell", msg.round, task_ids=ids, reserve=reserve)
+
+    def _nearest(self, t: str, others: frozenset[str] | set[str]) -> str:
+        a = self.tasks.get(t)
+
+        def dist(o: str) -> tuple[float, str]:
+            b = self.tasks.get(o)
+            if a is None or b is None:
+                return (float("inf"), o)
+            return ((a.north_m - b.north_m) ** 2 + (a.east_m - b.east_m) ** 2, o)
+
+        return min(others, key=dist)
+
+    def _bid_buy(self, msg: MarketItems, now: float) -> None:
+        mine = self.owned(now)
+        base = self.valuer.value_of(mine)
+        best: tuple[float, float, int] | None = None
+        for item in msg.items:
+            tasks = frozenset(item.task_ids)
+            self._market[item.item_id] = (item.seller, tasks, item.reserve)
+            if (
+                not self._active(now)
+                or item.seller == self.id
+                or tasks & (mine | self.done)
+                or not tasks <= self.tasks.keys()
+            ):
+                continue
+            gain = self.valuer.value_of(mine | tasks) - base
+            surplus = gain - item.reserve
+            if surplus > self.config.min_gain and (best is None or surplus > best[0]):
+                best = (surplus, gain, item.item_id)
+        self._my_bid = None if best is None else best[2]
+        self._send(
+            msg.sender,
+            BuyBid,
+            "buy",
+            msg.round,
+            item_id=self._my_bid,
+            price=0.0 if best is None else best[1],
+        )
+
+    def _confirm(self, msg: InitialResults, now: float) -> None:
+        mine = self.owned(now)
+        deals: dict[int, tuple[frozenset[str], frozenset[str]]] = {}  # item -> (gets, gives)
+        ok = True
+        for a in msg.awards:
+            item = self._market.get(a.item_id)
+            if item is None:
+                continue
+            seller, tasks, _ = item
+            if a.buyer == self.id:
+                ok = ok and a.item_id == self._my_bid
+                deals[a.item_id] = (tasks, frozenset())
+            if seller == self.id:
+                deals[a.item_id] = (frozenset(), tasks)
+        if not deals:
+            return
+        gets = frozenset().union(*(g for g, _ in deals.values()))
+        gives = frozenset().union(*(g for _, g in deals.values()))
+        # Retract when the deal no longer matches what we hold (tasks done, lease lapsed, ...).
+        valid = (
+            ok
+            and self._active(now)
+            and gives <= mine
+            and not (gets & (mine | self.done))
+            and gets <= self.tasks.keys()
+        )
+        delta = 0.0
+        singles: list[ItemDelta] = []
+        if valid:
+            base = self.valuer.value_of(mine)
+            delta = self.valuer.value_of((mine | gets) - gives) - base
+            for k, (g, s) in sorted(deals.items()):
+                d = self.valuer.value_of((mine | g) - s) - base
+                singles.append(ItemDelta(item_id=k, delta_j=d))
+        self._send(
+            msg.sender,
+            Confirm,
+            "confirm",
+            msg.round,
+            accept=valid,
+            delta_j=delta,
+            singles=tuple(singles),
+        )
+        if valid:
+            for t in gives:
+                self.pending_release[t] = (msg.epoch, msg.round)
+
+    def _send(self, to: str, cls: type, phase: Phase, rnd: int, **body: object) -> None:
+        self._out.append(
+            Outgoing(
+                to,
+                cls(
+                    version=PROTOCOL_VERSION,
+                    sender=self.id,
+                    epoch=self.epoch,
+                    round=rnd,
+                    phase=phase,
+                    **body,
+                ),
+            )
+        )
