@@ -361,7 +361,10 @@ class CoordinatorAgent:
             ks = groups[root]
             names = {self._awards[k].buyer for k in ks} | {self._items[k].seller for k in ks}
             answers = [self._answers.get(v) for v in sorted(names)]
-            ok = all(isinstance(a, Confirm) and a.accept for a in answers)
+            ok = all(
+                isinstance(a, Confirm) and self._sound(v, a)
+                for v, a in zip(sorted(names), answers, strict=True)
+            )
             ok = ok and all(v in self.members and v in self.view for v in names)
             ok = ok and all(
                 self._owner(t) == self._items[k].seller for k in ks for t in self._items[k].task_ids
@@ -401,10 +404,19 @@ class CoordinatorAgent:
             )
         self._finish_round(now, tuple(sorted(moved)))
 
+    def _sound(self, v: str, a: Message | None) -> bool:
+        """An acceptance valued from exactly what the table gives `v` (else its J change is
+        not the team's)."""
+        if not isinstance(a, Confirm) or not a.accept:
+            return False
+        return set(a.holding) == {
+            t for t, r in self.rows.items() if r.owner == v and t not in self.done
+        }
+
     def _single_trades(self, ks: list[int]) -> list[tuple[int, float]]:
         def single(v: str, k: int) -> float | None:
             a = self._answers.get(v)
-            if not isinstance(a, Confirm) or not a.accept or v not in self.members:
+            if not isinstance(a, Confirm) or not self._sound(v, a) or v not in self.members:
                 return None
             return next((d.delta_j for d in a.singles if d.item_id == k), None)
 

@@ -262,6 +262,7 @@ class Confirm(Header):
     accept: bool
     delta_j: float
     singles: tuple[ItemDelta, ...] = ()
+    holding: tuple[Id, ...] = ()  # the tasks the changes were valued from
 
     def __post_init__(self) -> None:
         _finite(self.delta_j)

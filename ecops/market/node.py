@@ -62,6 +62,38 @@ class MarketNode:
     def owned(self, now: float) -> frozenset[str]:
         return self.vehicle.owned(now)
 
+    def snapshot(self) -> tuple[object, ...]:
+        """Everything that decides this node's future behaviour (for tests: a stale message
+        must leave it unchanged)."""
+        v, c = self.vehicle, self.coordinator
+        return (
+            v.epoch,
+            v.coordinator,
+            tuple(sorted(v.rows.items())),
+            v.table_seq,
+            v.listed,
+            v.lease_until,
+            tuple(sorted(v.pending_release.items())),
+            tuple(sorted(v.done)),
+            tuple(sorted(v.tasks)),
+            v.activated,
+            tuple(sorted(v._market)),
+            v._my_bid,
+            c.active,
+            c.epoch,
+            c.max_epoch_seen,
+            tuple(sorted(c.members.items())),
+            tuple(sorted(c.rows.items())),
+            tuple(sorted(c.specs)),
+            tuple(sorted(c.done)),
+            c.seq,
+            c.round,
+            c.phase,
+            c.deadline,
+            tuple(sorted(c._answers)),
+            c.activated,
+        )
+
     # --- inputs -----------------------------------------------------------------------------
     def receive(self, msg: Message, now: float) -> None:
         self._dispatch(msg, now)

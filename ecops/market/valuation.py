@@ -108,7 +108,7 @@ class TourValuer:
 
     def route(self, task_ids: Iterable[str] | None = None) -> tuple[tuple[str, ...], FloatArray]:
         """Visiting order and polyline start -> tasks -> home for `task_ids` (default: owned)."""
-        ids = frozenset(self._owned if task_ids is None else task_ids) & self._targets.keys()
+        ids = frozenset(self._owned if task_ids is None else task_ids) & frozenset(self._targets)
         _, order = self._tour(ids)
         pts = [self._start, *(np.asarray(self._targets[t].position_ne) for t in order)]
         return order, np.vstack([*pts, self._home])

@@ -349,6 +349,7 @@ class VehicleAgent:
             accept=valid,
             delta_j=delta,
             singles=tuple(singles),
+            holding=tuple(sorted(mine)),
         )
         if valid:
             for t in gives:

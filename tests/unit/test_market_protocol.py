@@ -1,0 +1,158 @@
+"""The trading protocol in a fault-free fleet and at the level of single agents."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from ecops.fleet import Fleet, op
+from ecops.market.config import MarketConfig
+from ecops.market.messages import (
+    Activate,
+    AddTarget,
+    CoordinatorBroadcast,
+    InitialResults,
+    MarketItems,
+    Member,
+    SellRequest,
+    TaskSpec,
+)
+from ecops.market.node import MarketNode
+from ecops.market.vehicle_agent import VehicleAgent
+from tests.unit.market_helpers import Invariants, make_fleet, single_owner_everywhere
+
+CFG = MarketConfig(quiet_rounds=4)
+
+
+def test_fleet_allocates_every_task_once_and_converges() -> None:
+    fleet, inst = make_fleet(3, 3, 8, CFG)
+    inv = Invariants()
+    fleet.observe(inv)
+    assert fleet.run_until_quiet(120.0)
+    assert not inv.violations
+    assert single_owner_everywhere(fleet) == []
+    assert sorted(t for s in fleet.allocation().values() for t in s) == sorted(t.id for t in inst.tasks)
+    kinds = {ev.kind for _, ev in fleet.events}
+    assert {"coordinator_elected", "term_synced", "allocation", "round"} <= kinds
+    assert fleet.acks and fleet.acks[0].ok
+    # Same seed, same run.
+    again, _ = make_fleet(3, 3, 8, CFG)
+    again.run_until_quiet(120.0)
+    assert again.allocation() == fleet.allocation() and again.stats == fleet.stats
+
+
+def test_phases_close_at_their_deadline_when_nobody_answers() -> None:
+    cfg = MarketConfig(phase_limit_s=0.5)
+    roster = ("uav1", "uav2")
+    fleet, inst = make_fleet(1, 2, 3, cfg)
+    fleet.run_until_quiet(60.0)
+    c = fleet.nodes["uav1"]
+    assert c.is_coordinator
+    # uav2 stays in uav1's view but is struck dumb (its node no longer answers).
+    fleet.nodes["uav2"].receive = lambda msg, now: None  # type: ignore[method-assign]
+    fleet.operator(fleet.now, op(AddTarget, task=dataclasses.replace(inst.tasks[0], id="pop")))
+    starts: list[tuple[str, float, float | None]] = []
+
+    def watch(f: Fleet, kind: str) -> None:
+        co = f.nodes["uav1"].coordinator
+        if not starts or starts[-1][0] != co.phase:
+            starts.append((co.phase, f.now, co.deadline))
+
+    fleet.observe(watch)
+    fleet.run_until(fleet.now + 10.0)
+    waited = [(p, t, d) for p, t, d in starts if p in ("alloc", "sell", "buy")]
+    assert waited, starts
+    for (p, t, d), nxt in zip(starts, starts[1:], strict=False):
+        if p in ("alloc", "sell", "buy"):
+            assert d == pytest.approx(t + 0.5)
+            assert nxt[1] == pytest.approx(d)  # closed exactly at the deadline, not before
+    assert roster
+
+
+def test_stale_epoch_messages_change_nothing() -> None:
+    fleet, _ = make_fleet(4, 3, 6, CFG)
+    fleet.run_until_quiet(120.0)
+    coord = fleet.coordinator()
+    assert coord is not None
+    # Collect real broadcasts of the current term, then replay them with an older epoch.
+    msgs: list[CoordinatorBroadcast] = []
+    orig = fleet.nodes["uav2"].receive
+
+    def spy(msg: object, now: float) -> None:
+        if isinstance(msg, CoordinatorBroadcast):
+            msgs.append(msg)
+        orig(msg, now)  # type: ignore[arg-type]
+
+    fleet.nodes["uav2"].receive = spy  # type: ignore[method-assign]
+    fleet.run_until(fleet.now + 3.0)
+    assert msgs
+    epoch = coord.coordinator.epoch
+    for node in fleet.nodes.values():
+        before = node.snapshot()
+        for m in msgs:
+            for old in range(0, epoch):
+                node.receive(dataclasses.replace(m, epoch=old), fleet.now)
+        assert node.snapshot() == before
+        assert node.messages_to_send() == []
+
+
+def test_operator_popup_is_auctioned_at_once_and_activation_spreads() -> None:
+    fleet, inst = make_fleet(5, 3, 5, CFG)
+    fleet.run_until_quiet(120.0)
+    t0 = fleet.now
+    pop = TaskSpec(id="pop1", lat=0.0, lon=0.0, north_m=100.0, east_m=100.0, reward=80.0)
+    fleet.operator(t0, op(AddTarget, task=pop))
+    fleet.operator(t0, op(Activate))
+    fleet.run_until(t0 + CFG.phase_limit_s * 4 + CFG.round_gap_s + 0.2)
+    assert len(fleet.owners().get("pop1", [])) == 1
+    assert all(fleet.nodes[v].activated for v in fleet.live())
+    assert {a.request for a in fleet.acks} >= {2, 3}
+
+
+def test_completed_task_leaves_the_market() -> None:
+    fleet, _ = make_fleet(6, 2, 4, CFG)
+    fleet.run_until_quiet(60.0)
+    owner, tasks = next((v, s) for v, s in fleet.allocation().items() if s)
+    t = sorted(tasks)[0]
+    fleet.at(fleet.now, lambda: fleet.nodes[owner].task_completed(t, fleet.now))
+    fleet.run_until(fleet.now + 5.0)
+    assert t not in fleet.owners()
+    for v in fleet.live():
+        assert t in fleet.nodes[v].vehicle.done
+        assert t not in fleet.nodes[v].coordinator.rows
+    assert any(ev.kind == "task_done" for _, ev in fleet.events)
+
+
+def test_buyer_retracts_when_the_item_is_done_before_confirmation() -> None:
+    from ecops.market.instances import random_instance
+    from ecops.market.messages import PROTOCOL_VERSION, Award, Ownership, TradeItem
+
+    inst = random_instance(np.random.default_rng(0), 2, 3)
+    agent = VehicleAgent("uav1", inst.roster, inst.valuer("uav1"), CFG)
+    agent.learn(inst.tasks)
+    hdr = {"version": PROTOCOL_VERSION, "sender": "uav2", "epoch": 1, "round": 1}
+    members = (Member(id="uav1", incarnation=0), Member(id="uav2", incarnation=0))
+    rows = tuple(Ownership(task_id=t.id, owner="uav2", epoch=1, seq=i + 1) for i, t in enumerate(inst.tasks))
+    agent.receive(SellRequest(**hdr, phase="sell", members=members, table_seq=3, table=rows, done=(),
+                              activated=False, deadline_s=1.0), 0.0)
+    item = TradeItem(item_id=0, seller="uav2", task_ids=("t1",), reserve=-1000.0)
+    agent.receive(MarketItems(**hdr, phase="buy", members=members, items=(item,), tasks=inst.tasks,
+                              deadline_s=2.0), 0.1)
+    bids = agent.messages_to_send()
+    assert [type(o.msg).__name__ for o in bids] == ["SellBid", "BuyBid"]
+    assert bids[1].msg.item_id == 0  # type: ignore[union-attr]
+    agent.task_completed("t1", 0.2)  # e.g. the seller flew over it meanwhile
+    agent.messages_to_send()
+    agent.receive(InitialResults(**hdr, phase="confirm", members=members,
+                                 awards=(Award(item_id=0, buyer="uav1", price=5.0),), deadline_s=3.0), 0.3)
+    (conf,) = agent.messages_to_send()
+    assert type(conf.msg).__name__ == "Confirm" and conf.msg.accept is False  # type: ignore[union-attr]
+
+
+def test_node_refuses_to_settle_never_on_input() -> None:
+    inst_node = MarketNode("uav1", ("uav1",), make_fleet(0, 1, 1)[1].valuer("uav1"))
+    inst_node.presence_changed(frozenset({"uav1"}), 0.0)
+    inst_node.handle_timer(10.0)
+    assert inst_node.is_coordinator and inst_node.epoch >= 1
