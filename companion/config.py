@@ -1,0 +1,334 @@
+"""The daemon's TOML configuration: frozen dataclasses, validated once at start-up.
+
+A bad file, key or value raises `ConfigError` with one line naming the file, the key and the
+value; the CLI turns it into exit code 78 (EX_CONFIG) so systemd does not restart-loop on it
+(`RestartPreventExitStatus=78`). Unknown keys are errors: a typo must not silently fall back to
+a default on an aircraft. See docs/companion.md for the reference.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import re
+import tomllib
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, TypeVar
+
+EX_CONFIG = 78
+
+LOG_LEVELS = ("debug", "info", "warning", "error")
+ONBOARD_COMPONENT_IDS = range(191, 195)  # MAV_COMP_ID_ONBOARD_COMPUTER .. 4
+
+_ID_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_-]{0,31}$")
+_MAVLINK_URL_RE = re.compile(
+    r"^(?:(?P<udp>udpin|udpout|tcpin|tcpout)://(?P<host>[^:/\s]+):(?P<port>\d+)"
+    r"|serial://(?P<dev>/[^:\s]+)(?::(?P<baud>\d+))?)$"
+)
+_ZENOH_ENDPOINT_RE = re.compile(r"^(?:tcp|udp|tls|quic|ws|unixsock-stream)/\S+$")
+_BAUDS = {9600, 19200, 38400, 57600, 115200, 230400, 460800, 500000, 921600, 1000000,
+          1500000, 2000000, 3000000}
+
+
+class ConfigError(ValueError):
+    """A configuration problem, already formatted as one line for the operator."""
+
+
+@dataclass(frozen=True)
+class VehicleConfig:
+    id: str
+    team: str
+    scenario: Path | None = None  # mission file to load at start; else the ground station sends it
+    altitude_m: float | None = None  # cruise altitude above home; default: the scenario start's
+
+
+@dataclass(frozen=True)
+class MavlinkConfig:
+    url: str
+    system_id: int  # the vehicle's MAVLink system id; the companion uses it too
+    component_id: int = 191  # onboard computer 1..4 = 191..194
+    connect_timeout_s: float = 30.0
+    command_timeout_s: float = 5.0
+    upload_timeout_s: float = 10.0
+    acceptance_radius_m: float = 30.0
+
+
+@dataclass(frozen=True)
+class ZenohConfig:
+    listen: tuple[str, ...] = ()
+    connect: tuple[str, ...] = ()
+    lease_s: float = 3.0  # transport/link/tx/lease: a silent peer is seen gone after this
+
+
+@dataclass(frozen=True)
+class RuntimeConfig:
+    speedup: float = 1.0  # sim seconds per wall second; 1 on real aircraft
+    log_level: str = "info"
+    state_dir: Path = Path("/var/lib/ecops-companion")
+    watchdog_s: float | None = None  # None: take it from systemd's WATCHDOG_USEC
+
+
+@dataclass(frozen=True)
+class TimingConfig:
+    """Behaviour periods and waypoint-generation constants (SPEC 2.1, 2.2), in sim time."""
+
+    coordination_hz: float = 10.0
+    offline_planning_hz: float = 5.0
+    waypoint_hz: float = 1.0
+    recommit_ticks: int = 40
+    standard_waypoints: int = 24  # waypoints across the field's diagonal
+    commit_horizon_s: float = 30.0  # flight time ahead that is committed at each re-commit
+    near_waypoint_m: float = 80.0  # "near the next waypoint": advance Current
+    planning_cpu_fraction: float = 0.5  # share of each planning tick's wall time for the planner
+
+
+@dataclass(frozen=True)
+class CompanionConfig:
+    vehicle: VehicleConfig
+    mavlink: MavlinkConfig
+    zenoh: ZenohConfig = field(default_factory=ZenohConfig)
+    runtime: RuntimeConfig = field(default_factory=RuntimeConfig)
+    timing: TimingConfig = field(default_factory=TimingConfig)
+    source: str = "<string>"
+
+
+T = TypeVar("T")
+
+
+class _Section:
+    """Typed, tracked access to one TOML table, so leftovers can be reported as unknown."""
+
+    def __init__(self, source: str, prefix: str, table: Mapping[str, Any]) -> None:
+        self.source = source
+        self.prefix = prefix
+        self.table = dict(table)
+        self.used: set[str] = set()
+
+    def key(self, name: str) -> str:
+        return f"{self.prefix}.{name}" if self.prefix else name
+
+    def fail(self, name: str, value: object, problem: str) -> ConfigError:
+        return ConfigError(f"{self.source}: {self.key(name)} = {_show(value)}: {problem}")
+
+    def get(
+        self, name: str, kind: type[T] | tuple[type, ...], default: T | None = None,
+        *, required: bool = False,
+    ) -> T | None:
+        self.used.add(name)
+        if name not in self.table:
+            if required:
+                raise ConfigError(f"{self.source}: {self.key(name)}: required key is missing")
+            return default
+        value = self.table[name]
+        kinds = kind if isinstance(kind, tuple) else (kind,)
+        # bool is an int in Python; never accept true/false for a number.
+        if isinstance(value, bool) and bool not in kinds:
+            raise self.fail(name, value, f"expected {_kind_name(kinds)}")
+        if not isinstance(value, kinds):
+            raise self.fail(name, value, f"expected {_kind_name(kinds)}")
+        if float in kinds and isinstance(value, int):
+            value = float(value)
+        return value  # type: ignore[return-value]
+
+    def number(
+        self, name: str, default: float | None, *, lo: float | None = None,
+        hi: float | None = None, lo_open: bool = False, required: bool = False,
+    ) -> float | None:
+        value = self.get(name, (int, float), default, required=required)
+        if value is None:
+            return None
+        x = float(value)
+        if not math.isfinite(x):
+            raise self.fail(name, value, "expected a finite number")
+        if lo is not None and (x < lo or (lo_open and x <= lo)):
+            raise self.fail(name, value, f"must be {'>' if lo_open else '>='} {lo:g}")
+        if hi is not None and x > hi:
+            raise self.fail(name, value, f"must be <= {hi:g}")
+        return x
+
+    def integer(
+        self, name: str, default: int | None, *, allowed: range, required: bool = False
+    ) -> int | None:
+        value = self.get(name, int, default, required=required)
+        if value is None:
+            return None
+        if value not in allowed:
+            raise self.fail(name, value, f"must be in {allowed.start}..{allowed.stop - 1}")
+        return int(value)
+
+    def string(
+        self, name: str, default: str | None = None, *, check: Callable[[str], str | None]
+        | None = None, required: bool = False,
+    ) -> str | None:
+        value = self.get(name, str, default, required=required)
+        if value is not None and check is not None:
+            problem = check(value)
+            if problem:
+                raise self.fail(name, value, problem)
+        return value
+
+    def strings(self, name: str, check: Callable[[str], str | None]) -> tuple[str, ...]:
+        value = self.get(name, list, [])
+        assert value is not None
+        for item in value:
+            if not isinstance(item, str):
+                raise self.fail(name, value, "expected a list of strings")
+            problem = check(item)
+            if problem:
+                raise self.fail(name, item, problem)
+        if len(set(value)) != len(value):
+            raise self.fail(name, value, "duplicate endpoints")
+        return tuple(value)
+
+    def table_of(self, name: str) -> _Section:
+        self.used.add(name)
+        value = self.table.get(name, {})
+        if not isinstance(value, dict):
+            raise self.fail(name, value, "expected a table")
+        return _Section(self.source, self.key(name), value)
+
+    def finish(self) -> None:
+        unknown = sorted(set(self.table) - self.used)
+        if unknown:
+            raise ConfigError(f"{self.source}: {self.key(unknown[0])}: unknown key")
+
+
+def _show(value: object) -> str:
+    text = repr(value)
+    return text if len(text) <= 60 else text[:57] + "..."
+
+
+def _kind_name(kinds: tuple[type, ...]) -> str:
+    names = {int: "an integer", float: "a number", str: "a string", list: "a list",
+             bool: "true or false", dict: "a table"}
+    if set(kinds) == {int, float}:
+        return "a number"
+    return " or ".join(names.get(k, k.__name__) for k in kinds)
+
+
+def _check_id(value: str) -> str | None:
+    if _ID_RE.match(value):
+        return None
+    return "expected 1-32 letters, digits, '-' or '_' (it is used in zenoh keys and unit names)"
+
+
+def check_mavlink_url(value: str) -> str | None:
+    m = _MAVLINK_URL_RE.match(value)
+    if not m:
+        return ("expected udpin://HOST:PORT, udpout://HOST:PORT, tcpin://HOST:PORT, "
+                "tcpout://HOST:PORT or serial:///dev/DEVICE:BAUD")
+    if m.group("port") is not None and not 0 < int(m.group("port")) < 65536:
+        return "port must be in 1..65535"
+    if m.group("baud") is not None and int(m.group("baud")) not in _BAUDS:
+        return f"unsupported baud rate {m.group('baud')}"
+    return None
+
+
+def _check_endpoint(value: str) -> str | None:
+    if _ZENOH_ENDPOINT_RE.match(value):
+        return None
+    return "expected a zenoh endpoint such as tcp/0.0.0.0:7447 or tcp/192.168.1.10:7447"
+
+
+def _check_level(value: str) -> str | None:
+    return None if value.lower() in LOG_LEVELS else f"expected one of {', '.join(LOG_LEVELS)}"
+
+
+def parse_config(text: str, source: str = "<string>", *, base_dir: Path | None = None,
+                 env: Mapping[str, str] | None = None) -> CompanionConfig:
+    """Parse and validate the daemon config text. Raises `ConfigError` (one line)."""
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{source}: not valid TOML: {exc}") from None
+    env = os.environ if env is None else env
+    root = _Section(source, "", data)
+
+    v = root.table_of("vehicle")
+    vid = v.string("id", required=True, check=_check_id)
+    team = v.string("team", required=True, check=_check_id)
+    scenario_text = v.string("scenario")
+    scenario: Path | None = None
+    if scenario_text is not None:
+        scenario = Path(scenario_text)
+        if not scenario.is_absolute() and base_dir is not None:
+            scenario = base_dir / scenario
+        if not scenario.is_file():
+            raise v.fail("scenario", scenario_text, "no such file")
+    altitude_m = v.number("altitude_m", None, lo=10.0, hi=5000.0)
+    v.finish()
+    assert vid is not None and team is not None
+    vehicle = VehicleConfig(id=vid, team=team, scenario=scenario, altitude_m=altitude_m)
+
+    m = root.table_of("mavlink")
+    url = m.string("url", required=True, check=check_mavlink_url)
+    sysid = m.integer("system_id", None, allowed=range(1, 256), required=True)
+    compid = m.integer("component_id", 191, allowed=ONBOARD_COMPONENT_IDS)
+    mav = MavlinkConfig(
+        url=str(url), system_id=int(sysid or 0), component_id=int(compid or 191),
+        connect_timeout_s=_f(m.number("connect_timeout_s", 30.0, lo=0.0, lo_open=True)),
+        command_timeout_s=_f(m.number("command_timeout_s", 5.0, lo=0.0, lo_open=True)),
+        upload_timeout_s=_f(m.number("upload_timeout_s", 10.0, lo=0.0, lo_open=True)),
+        acceptance_radius_m=_f(m.number("acceptance_radius_m", 30.0, lo=1.0, hi=1000.0)),
+    )
+    m.finish()
+
+    z = root.table_of("zenoh")
+    zen = ZenohConfig(
+        listen=z.strings("listen", _check_endpoint),
+        connect=z.strings("connect", _check_endpoint),
+        lease_s=_f(z.number("lease_s", 3.0, lo=0.5, hi=60.0)),
+    )
+    z.finish()
+
+    r = root.table_of("runtime")
+    default_state = env.get("STATE_DIRECTORY", "").split(":")[0] or "/var/lib/ecops-companion"
+    state_text = r.string("state_dir", default_state)
+    state_dir = Path(str(state_text))
+    if not state_dir.is_absolute() and base_dir is not None:
+        state_dir = base_dir / state_dir
+    run = RuntimeConfig(
+        speedup=_f(r.number("speedup", 1.0, lo=0.0, lo_open=True, hi=1000.0)),
+        log_level=str(r.string("log_level", "info", check=_check_level)).lower(),
+        state_dir=state_dir,
+        watchdog_s=r.number("watchdog_s", None, lo=0.0, lo_open=True),
+    )
+    r.finish()
+
+    t = root.table_of("timing")
+    tim = TimingConfig(
+        coordination_hz=_f(t.number("coordination_hz", 10.0, lo=0.0, lo_open=True, hi=100.0)),
+        offline_planning_hz=_f(t.number("offline_planning_hz", 5.0, lo=0.0, lo_open=True,
+                                        hi=100.0)),
+        waypoint_hz=_f(t.number("waypoint_hz", 1.0, lo=0.0, lo_open=True, hi=50.0)),
+        recommit_ticks=int(t.integer("recommit_ticks", 40, allowed=range(1, 10001)) or 40),
+        standard_waypoints=int(t.integer("standard_waypoints", 24, allowed=range(2, 1001))
+                               or 24),
+        commit_horizon_s=_f(t.number("commit_horizon_s", 30.0, lo=0.0, hi=3600.0)),
+        near_waypoint_m=_f(t.number("near_waypoint_m", 80.0, lo=1.0, hi=10000.0)),
+        planning_cpu_fraction=_f(t.number("planning_cpu_fraction", 0.5, lo=0.0, lo_open=True,
+                                          hi=1.0)),
+    )
+    t.finish()
+    root.finish()
+    return CompanionConfig(vehicle=vehicle, mavlink=mav, zenoh=zen, runtime=run, timing=tim,
+                           source=source)
+
+
+def _f(x: float | None) -> float:
+    assert x is not None
+    return x
+
+
+def load_config(path: str | Path, env: Mapping[str, str] | None = None) -> CompanionConfig:
+    """Read and validate a config file. Raises `ConfigError` (one line, names the file)."""
+    p = Path(path)
+    try:
+        text = p.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise ConfigError(f"{p}: no such config file") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ConfigError(f"{p}: cannot read config: {exc}") from None
+    return parse_config(text, str(p), base_dir=p.parent, env=env)
