@@ -130,7 +130,7 @@ class _Section:
             raise self.fail(name, value, f"expected {_kind_name(kinds)}")
         if float in kinds and isinstance(value, int):
             value = float(value)
-        return value  # type: ignore[return-value]
+        return value  # type: ignore[no-any-return]
 
     def number(
         self, name: str, default: float | None, *, lo: float | None = None,

@@ -1,0 +1,391 @@
+"""Waypoint generation (SPEC 2.2): committed trajectory, evolving path, 4-item missions.
+
+Pure and deterministic: time comes in as `now_s`, positions as local [north_m, east_m].
+
+The 1 Hz behaviour keeps a counter. While it is below `recommit_ticks` (40) each tick updates
+the vehicle's position, advances Current when the vehicle is near it, and hands out a new
+4-item mission when Current changed. When it reaches 40 the evolving path (the planner's
+output beyond the committed part) is appended to the committed trajectory; the total trajectory
+is discretised **evenly in time** with a spacing normalised by the field size and a standard
+number of waypoints (spacing = field diagonal / N at cruise speed); the committed part is moved
+forward; the mission and the display waypoints are sent; the counter goes back to zero.
+
+Every mission has exactly four items, **Home, Current, Next, Home**: Home (the ground station)
+first and last for fail-safe, so an aircraft that hears nothing more flies Next and goes Home.
+Current is the first waypoint ahead of the vehicle when the mission is made.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from enum import Enum
+
+import numpy as np
+import numpy.typing as npt
+
+from ecops.geo import FloatArray, GeoPoint, LocalFrame
+
+
+@dataclass(frozen=True, eq=False)
+class Trajectory:
+    """A timed path: `times_s` (N,) strictly increasing, `ne` (N, 2) [north_m, east_m]."""
+
+    times_s: FloatArray
+    ne: FloatArray
+
+    def __post_init__(self) -> None:
+        t = np.asarray(self.times_s, dtype=float).reshape(-1)
+        p = np.asarray(self.ne, dtype=float).reshape(-1, 2)
+        if t.size == 0 or t.size != p.shape[0]:
+            raise ValueError("a trajectory needs N >= 1 times and N positions")
+        if not (np.all(np.isfinite(t)) and np.all(np.isfinite(p))):
+            raise ValueError("trajectory times and positions must be finite")
+        if np.any(np.diff(t) <= 0.0):
+            raise ValueError("trajectory times must be strictly increasing")
+        t.setflags(write=False)
+        p.setflags(write=False)
+        object.__setattr__(self, "times_s", t)
+        object.__setattr__(self, "ne", p)
+
+    @classmethod
+    def of(cls, times_s: npt.ArrayLike, ne: npt.ArrayLike) -> Trajectory:
+        return cls(np.asarray(times_s, dtype=float), np.asarray(ne, dtype=float))
+
+    def __len__(self) -> int:
+        return int(self.times_s.size)
+
+    @property
+    def start_s(self) -> float:
+        return float(self.times_s[0])
+
+    @property
+    def end_s(self) -> float:
+        return float(self.times_s[-1])
+
+    def position_at(self, t_s: npt.ArrayLike) -> FloatArray:
+        """Linear interpolation in time, clamped at both ends; shape (..., 2)."""
+        t = np.asarray(t_s, dtype=float)
+        north = np.interp(t, self.times_s, self.ne[:, 0])
+        east = np.interp(t, self.times_s, self.ne[:, 1])
+        return np.stack([north, east], axis=-1)
+
+    def clipped(self, t0_s: float, t1_s: float) -> Trajectory:
+        """The part between t0 and t1 (clamped to the trajectory), ends interpolated."""
+        t0 = max(t0_s, self.start_s)
+        t1 = min(t1_s, self.end_s)
+        if t1 <= t0:
+            return Trajectory.of([t0], self.position_at(t0)[None, :])
+        inner = (self.times_s > t0) & (self.times_s < t1)
+        times = np.concatenate([[t0], self.times_s[inner], [t1]])
+        return Trajectory.of(times, self.position_at(times))
+
+    def then(self, other: Trajectory) -> Trajectory:
+        """This trajectory followed by the part of `other` after this one's end."""
+        tail = other.times_s > self.end_s
+        return Trajectory.of(
+            np.concatenate([self.times_s, other.times_s[tail]]),
+            np.concatenate([self.ne, other.ne[tail]]),
+        )
+
+
+def field_size_m(field_ne: npt.ArrayLike) -> float:
+    """Size of the operating field: the diagonal of its bounding box, metres."""
+    pts = np.asarray(field_ne, dtype=float).reshape(-1, 2)
+    if pts.shape[0] < 2:
+        raise ValueError("a field needs at least two corner points")
+    return float(np.hypot(*(pts.max(axis=0) - pts.min(axis=0))))
+
+
+def waypoint_spacing_s(field_m: float, standard_waypoints: int, speed_mps: float) -> float:
+    """Time between waypoints: the field's size split into `standard_waypoints` legs."""
+    if field_m <= 0 or standard_waypoints < 1 or speed_mps <= 0:
+        raise ValueError("field size, waypoint count and speed must be positive")
+    return field_m / standard_waypoints / speed_mps
+
+
+def discretise(traj: Trajectory, spacing_s: float, *, epoch_s: float | None = None,
+               from_s: float | None = None) -> Trajectory:
+    """Sample `traj` evenly in time every `spacing_s`, on a grid anchored at `epoch_s`.
+
+    Anchoring the grid (e.g. at activation) keeps waypoints where they were from one re-commit
+    to the next when the path there did not change. Samples start at the last grid time at or
+    before `from_s` (default: the trajectory's start); the trajectory's end (home) is always the
+    last waypoint.
+    """
+    if spacing_s <= 0:
+        raise ValueError("spacing must be positive")
+    epoch = traj.start_s if epoch_s is None else epoch_s
+    start = traj.start_s if from_s is None else max(from_s, traj.start_s)
+    k0 = math.floor((start - epoch) / spacing_s + 1e-9)
+    k1 = math.ceil((traj.end_s - epoch) / spacing_s - 1e-9)
+    grid = epoch + spacing_s * np.arange(k0, k1 + 1, dtype=float)
+    grid = grid[(grid >= traj.start_s - 1e-9) & (grid < traj.end_s - 1e-6 * spacing_s)]
+    if grid.size == 0 or grid[0] > start + 1e-9:
+        grid = np.concatenate([[max(start, traj.start_s)], grid])
+    times = np.concatenate([grid, [traj.end_s]])
+    times = times[np.concatenate([np.diff(times) > 1e-9, [True]])]
+    return Trajectory.of(times, traj.position_at(times))
+
+
+def first_ahead(waypoints: FloatArray, position_ne: npt.ArrayLike, *, from_index: int = 0,
+                near_m: float = 0.0, window: int | None = 4) -> int:
+    """Index of the first waypoint ahead of the vehicle, never before `from_index`.
+
+    The vehicle is projected onto the nearest of the next `window` legs (all remaining legs if
+    None); the waypoint that ends that leg is ahead. The window keeps progress local: a path
+    that comes back near itself (out and home again) must not make Current jump to the return
+    leg. If the vehicle is already within `near_m` of it, the next one is (advancing the
+    waypoint data, SPEC 2.2). The last waypoint (home) is never passed.
+    """
+    wp = np.asarray(waypoints, dtype=float).reshape(-1, 2)
+    n = wp.shape[0]
+    last = n - 1
+    floor = min(max(from_index, 0), last)
+    # Legs start at the one leading into `from_index`: the vehicle may still be on it.
+    i0 = max(floor - 1, 0)
+    pos = np.asarray(position_ne, dtype=float).reshape(2)
+    if floor == last:
+        return last
+    stop = last if window is None else min(last, i0 + window)
+    a = wp[i0:stop]
+    b = wp[i0 + 1:stop + 1]
+    ab = b - a
+    len2 = np.einsum("ij,ij->i", ab, ab)
+    u = np.clip(np.einsum("ij,ij->i", pos - a, ab) / np.where(len2 > 0, len2, 1.0), 0.0, 1.0)
+    closest = a + u[:, None] * ab
+    dist = np.hypot(*(closest - pos).T)
+    leg = int(np.argmin(dist))  # first of equals: the earliest leg, so we never skip ahead
+    ahead = i0 + leg + 1
+    if u[leg] >= 1.0:  # abeam of or past the end of that leg: its end is not ahead any more
+        ahead += 1
+    ahead = max(min(ahead, last), floor)
+    while ahead < last and float(np.hypot(*(wp[ahead] - pos))) <= near_m:
+        ahead += 1
+    return ahead
+
+
+class ItemKind(Enum):
+    WAYPOINT = "waypoint"  # MAV_CMD_NAV_WAYPOINT
+    LOITER = "loiter"  # MAV_CMD_NAV_LOITER_UNLIM: hold there until told otherwise
+
+
+@dataclass(frozen=True)
+class MissionItem:
+    """One mission item in the form autopilots take: lat/lon, altitude above home."""
+
+    lat: float
+    lon: float
+    alt_m: float  # relative to home (MAV_FRAME_GLOBAL_RELATIVE_ALT)
+    acceptance_radius_m: float
+    kind: ItemKind = ItemKind.WAYPOINT
+
+
+@dataclass(frozen=True)
+class FourItemMission:
+    """Home, Current, Next, Home (SPEC 2.2). `current_index` points into the waypoint list."""
+
+    home: MissionItem
+    current: MissionItem
+    next: MissionItem
+    final_home: MissionItem
+    current_index: int
+    made_at_s: float
+
+    @property
+    def items(self) -> tuple[MissionItem, MissionItem, MissionItem, MissionItem]:
+        return (self.home, self.current, self.next, self.final_home)
+
+    def same_route(self, other: FourItemMission | None, tol_m: float = 1.0) -> bool:
+        """True when `other` would send the vehicle to the same places (no re-upload needed)."""
+        if other is None:
+            return False
+        for a, b in zip(self.items, other.items, strict=True):
+            d_lat = (a.lat - b.lat) * 111_320.0
+            d_lon = (a.lon - b.lon) * 111_320.0 * math.cos(math.radians(a.lat))
+            if math.hypot(d_lat, d_lon) > tol_m or abs(a.alt_m - b.alt_m) > tol_m:
+                return False
+            if a.kind != b.kind:
+                return False
+        return True
+
+
+def four_item_mission(frame: LocalFrame, home: GeoPoint, current_ne: npt.ArrayLike,
+                      next_ne: npt.ArrayLike, *, alt_m: float, acceptance_radius_m: float,
+                      current_index: int = 0, now_s: float = 0.0,
+                      final_loiter: bool = True) -> FourItemMission:
+    """Build Home, Current, Next, Home from local positions."""
+    cur = frame.to_geo(np.asarray(current_ne, dtype=float))
+    nxt = frame.to_geo(np.asarray(next_ne, dtype=float))
+    home_item = MissionItem(home.lat, home.lon, alt_m, acceptance_radius_m)
+    return FourItemMission(
+        home=home_item,
+        current=MissionItem(float(cur[0]), float(cur[1]), alt_m, acceptance_radius_m),
+        next=MissionItem(float(nxt[0]), float(nxt[1]), alt_m, acceptance_radius_m),
+        final_home=MissionItem(home.lat, home.lon, alt_m, acceptance_radius_m,
+                               ItemKind.LOITER if final_loiter else ItemKind.WAYPOINT),
+        current_index=current_index,
+        made_at_s=now_s,
+    )
+
+
+@dataclass(frozen=True)
+class WaypointParams:
+    field_size_m: float
+    cruise_speed_mps: float
+    altitude_m: float  # above home
+    recommit_ticks: int = 40
+    standard_waypoints: int = 24
+    commit_horizon_s: float = 30.0
+    near_waypoint_m: float = 80.0
+    acceptance_radius_m: float = 30.0
+    final_loiter: bool = True  # last item holds at home (NAV_LOITER_UNLIM)
+
+    @property
+    def spacing_s(self) -> float:
+        return waypoint_spacing_s(self.field_size_m, self.standard_waypoints,
+                                  self.cruise_speed_mps)
+
+    @property
+    def join_tolerance_m(self) -> float:
+        """How far an evolving path may start from the committed end and still be joined."""
+        return max(self.near_waypoint_m, self.cruise_speed_mps * self.spacing_s)
+
+
+@dataclass(frozen=True)
+class CommitPoint:
+    """Where the committed trajectory ends: the planner evolves the path from here."""
+
+    t_s: float
+    ne: tuple[float, float]
+    heading_rad: float  # compass heading of the last committed leg
+
+
+@dataclass(frozen=True)
+class WaypointOutput:
+    upload: FourItemMission | None = None  # send this to the autopilot
+    display: Trajectory | None = None  # waypoints for the ground station (on re-commit)
+    recommitted: bool = False
+    rejected_evolving: bool = False  # the evolving path did not start at the commit point
+
+
+class WaypointGenerator:
+    """The 1 Hz waypoint behaviour of one vehicle (SPEC 2.2), as a pure state machine."""
+
+    def __init__(self, params: WaypointParams, frame: LocalFrame, home: GeoPoint) -> None:
+        self.params = params
+        self.frame = frame
+        self.home = home
+        self.home_ne = frame.point(home).reshape(2)
+        self.counter = 0
+        self.epoch_s: float | None = None
+        self.total: Trajectory | None = None
+        self.committed: Trajectory | None = None
+        self.waypoints: Trajectory | None = None
+        self.current_index = 0
+        self.last_upload: FourItemMission | None = None
+
+    @property
+    def active(self) -> bool:
+        return self.waypoints is not None
+
+    def commit_point(self) -> CommitPoint | None:
+        if self.committed is None:
+            return None
+        c = self.committed
+        end = c.ne[-1]
+        if len(c) >= 2:
+            d = c.ne[-1] - c.ne[-2]
+        elif self.total is not None and self.total.end_s > c.end_s:
+            d = self.total.position_at(c.end_s + 1.0) - end
+        else:
+            d = np.zeros(2)
+        heading = math.atan2(float(d[1]), float(d[0])) % (2 * math.pi)
+        return CommitPoint(c.end_s, (float(end[0]), float(end[1])), heading)
+
+    def tick(self, now_s: float, position_ne: npt.ArrayLike,
+             evolving: Trajectory | None = None, *, force_upload: bool = False) -> WaypointOutput:
+        """One 1 Hz tick. `evolving` is the planner's latest path beyond the commit point."""
+        pos = np.asarray(position_ne, dtype=float).reshape(2)
+        if self.waypoints is None:
+            # The first time: set the initial flight plan and the Home waypoint.
+            if evolving is None:
+                return WaypointOutput()
+            self.epoch_s = now_s
+            return self._recommit(now_s, pos, evolving, first=True)
+        if self.counter >= self.params.recommit_ticks:
+            return self._recommit(now_s, pos, evolving, first=False)
+        self.counter += 1
+        return WaypointOutput(upload=self._advance(now_s, pos, force=force_upload))
+
+    def rejoin(self, now_s: float, position_ne: npt.ArrayLike) -> FourItemMission | None:
+        """The autopilot link is back: Current from the vehicle's position now, wherever it is.
+
+        Current is never before the waypoint it was heading for when the link dropped, so the
+        vehicle rejoins the commanded path instead of re-flying it; the search looks further
+        ahead than usual (8 legs), as the vehicle may have moved a long way during the dropout.
+        """
+        if self.waypoints is None:
+            return None
+        pos = np.asarray(position_ne, dtype=float).reshape(2)
+        self.current_index = first_ahead(self.waypoints.ne, pos, from_index=self.current_index,
+                                         near_m=self.params.near_waypoint_m, window=8)
+        self.last_upload = self._mission(now_s)
+        return self.last_upload
+
+    def _recommit(self, now_s: float, pos: FloatArray, evolving: Trajectory | None,
+                  *, first: bool) -> WaypointOutput:
+        p = self.params
+        rejected = False
+        if first:
+            assert evolving is not None
+            total = evolving
+        else:
+            assert self.committed is not None and self.total is not None
+            total = self.total
+            if evolving is not None:
+                start = evolving.position_at(self.committed.end_s)
+                gap = float(np.hypot(*(start - self.committed.ne[-1])))
+                if evolving.end_s > self.committed.end_s and gap <= p.join_tolerance_m:
+                    total = self.committed.then(evolving)
+                else:
+                    rejected = True
+        # Keep a little flown history only: waypoints are cut from just behind the vehicle.
+        total = total.clipped(max(total.start_s, now_s - 2.0 * p.spacing_s), total.end_s)
+        self.total = total
+        prev_end = self.committed.end_s if self.committed is not None else total.start_s
+        commit_end = min(total.end_s, max(prev_end, now_s + p.commit_horizon_s))
+        self.committed = total.clipped(total.start_s, commit_end)
+        assert self.epoch_s is not None
+        self.waypoints = discretise(total, p.spacing_s, epoch_s=self.epoch_s,
+                                    from_s=now_s - p.spacing_s)
+        self.current_index = first_ahead(self.waypoints.ne, pos, from_index=0,
+                                         near_m=p.near_waypoint_m)
+        self.counter = 0
+        mission = self._mission(now_s)
+        self.last_upload = mission
+        return WaypointOutput(upload=mission, display=self.waypoints, recommitted=True,
+                              rejected_evolving=rejected)
+
+    def _advance(self, now_s: float, pos: FloatArray, *, force: bool) -> FourItemMission | None:
+        assert self.waypoints is not None
+        idx = first_ahead(self.waypoints.ne, pos, from_index=self.current_index,
+                          near_m=self.params.near_waypoint_m)
+        if idx == self.current_index and not force:
+            return None
+        self.current_index = idx
+        mission = self._mission(now_s)
+        if not force and mission.same_route(self.last_upload):
+            return None
+        self.last_upload = mission
+        return mission
+
+    def _mission(self, now_s: float) -> FourItemMission:
+        assert self.waypoints is not None
+        wp = self.waypoints.ne
+        i = self.current_index
+        j = min(i + 1, wp.shape[0] - 1)
+        p = self.params
+        return four_item_mission(self.frame, self.home, wp[i], wp[j], alt_m=p.altitude_m,
+                                 acceptance_radius_m=p.acceptance_radius_m,
+                                 current_index=i, now_s=now_s, final_loiter=p.final_loiter)

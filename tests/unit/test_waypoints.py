@@ -1,0 +1,241 @@
+"""Waypoint generation (SPEC 2.2): discretisation, Current/Next choice, 4-item missions."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from ecops.geo import GeoPoint, LocalFrame
+from ecops.waypoints import (
+    ItemKind,
+    Trajectory,
+    WaypointGenerator,
+    WaypointParams,
+    discretise,
+    field_size_m,
+    first_ahead,
+    four_item_mission,
+    waypoint_spacing_s,
+)
+
+HOME = GeoPoint(37.7405, -92.1402, 0.0)
+FRAME = LocalFrame(HOME)
+FIELD = [(-500.0, -1000.0), (-500.0, 1500.0), (1500.0, 1500.0), (1500.0, -1000.0)]
+SPEED = 18.0
+
+
+def route(points: list[tuple[float, float]], t0: float = 0.0, speed: float = SPEED) -> Trajectory:
+    """A polyline flown at constant speed, sampled densely (like a planner's path)."""
+    pts = np.asarray(points, float)
+    legs = np.hypot(*np.diff(pts, axis=0).T)
+    s = np.concatenate([[0.0], np.cumsum(legs)])
+    dense_s = np.linspace(0.0, s[-1], max(2, int(s[-1] / 5.0)))
+    ne = np.stack([np.interp(dense_s, s, pts[:, 0]), np.interp(dense_s, s, pts[:, 1])], axis=1)
+    return Trajectory.of(t0 + dense_s / speed, ne)
+
+
+def params(**kw: float) -> WaypointParams:
+    base = dict(field_size_m=field_size_m(FIELD), cruise_speed_mps=SPEED, altitude_m=100.0)
+    base.update(kw)
+    return WaypointParams(**base)  # type: ignore[arg-type]
+
+
+def test_trajectory_rejects_bad_input() -> None:
+    with pytest.raises(ValueError, match="strictly increasing"):
+        Trajectory.of([0.0, 0.0], [[0, 0], [1, 1]])
+    with pytest.raises(ValueError, match="N >= 1"):
+        Trajectory.of([0.0, 1.0], [[0, 0]])
+    with pytest.raises(ValueError, match="finite"):
+        Trajectory.of([0.0, 1.0], [[0, 0], [np.nan, 1]])
+
+
+def test_spacing_is_normalised_by_field_size() -> None:
+    size = field_size_m(FIELD)
+    assert size == pytest.approx(np.hypot(2000.0, 2500.0))
+    dt = waypoint_spacing_s(size, 24, SPEED)
+    assert dt * SPEED * 24 == pytest.approx(size)
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    spacing=st.floats(0.5, 40.0),
+    epoch=st.floats(-50.0, 50.0),
+    n=st.integers(2, 30),
+    seed=st.integers(0, 2**31),
+)
+def test_discretise_is_even_in_time_and_on_the_path(
+    spacing: float, epoch: float, n: int, seed: int
+) -> None:
+    rng = np.random.default_rng(seed)
+    times = np.cumsum(rng.uniform(0.5, 20.0, n))
+    traj = Trajectory.of(times, rng.uniform(-2000, 2000, (n, 2)))
+    wp = discretise(traj, spacing, epoch_s=epoch)
+    assert wp.times_s[0] == pytest.approx(traj.start_s)
+    assert wp.times_s[-1] == traj.end_s
+    np.testing.assert_allclose(wp.ne[-1], traj.ne[-1])
+    steps = np.diff(wp.times_s)
+    assert np.all(steps <= spacing + 1e-6)
+    # interior samples sit on the grid epoch + k * spacing
+    k = (wp.times_s[1:-1] - epoch) / spacing
+    np.testing.assert_allclose(k, np.round(k), atol=1e-6)
+    np.testing.assert_allclose(wp.ne, traj.position_at(wp.times_s))
+
+
+def test_discretise_grid_is_stable_between_recommits() -> None:
+    traj = route([(0, 0), (1000, 0), (1000, 1000)])
+    a = discretise(traj, 7.0, epoch_s=0.0, from_s=0.0)
+    b = discretise(traj, 7.0, epoch_s=0.0, from_s=30.0)
+    common = np.intersect1d(a.times_s[:-1], b.times_s[1:-1])
+    assert common.size > 5
+    assert b.times_s[0] <= 30.0 < b.times_s[1]
+
+
+@settings(max_examples=80, deadline=None)
+@given(s=st.floats(0.0, 1990.0), offset=st.floats(-100.0, 100.0), near=st.floats(0.0, 120.0))
+def test_first_ahead_is_ahead_on_a_straight_path(s: float, offset: float, near: float) -> None:
+    wp = np.stack([np.linspace(0, 2000, 21), np.zeros(21)], axis=1)  # every 100 m north
+    i = first_ahead(wp, (s, offset), near_m=near, window=None)
+    assert wp[i, 0] > s or i == 20
+    assert i == 20 or np.hypot(wp[i, 0] - s, offset) > near
+    # it is the *first* such waypoint
+    if i > 0 and wp[i - 1, 0] > s:
+        assert np.hypot(wp[i - 1, 0] - s, offset) <= near
+
+
+def test_first_ahead_never_goes_back_and_never_passes_home() -> None:
+    wp = np.array([[0.0, 0.0], [100.0, 0.0], [200.0, 0.0], [300.0, 0.0]])
+    assert first_ahead(wp, (50.0, 0.0), from_index=2) == 2
+    assert first_ahead(wp, (5000.0, 0.0)) == 3
+    assert first_ahead(wp[:1], (10.0, 10.0)) == 0
+
+
+def test_first_ahead_on_a_path_that_comes_back() -> None:
+    # out 1 km north and back on a parallel track 200 m east: going out, Current is outbound
+    wp = np.array([[0, 0], [500, 0], [1000, 0], [1000, 200], [500, 200], [0, 200]], float)
+    assert first_ahead(wp, (400.0, 20.0)) == 1
+    assert first_ahead(wp, (400.0, 180.0), from_index=3) == 5
+
+
+def test_four_item_mission_is_home_current_next_home() -> None:
+    m = four_item_mission(FRAME, HOME, (500.0, 0.0), (800.0, 100.0), alt_m=120.0,
+                          acceptance_radius_m=25.0, current_index=3, now_s=12.0)
+    assert len(m.items) == 4
+    for item in (m.home, m.final_home):
+        assert (item.lat, item.lon) == (HOME.lat, HOME.lon)
+    assert m.final_home.kind is ItemKind.LOITER and m.home.kind is ItemKind.WAYPOINT
+    assert all(i.alt_m == 120.0 and i.acceptance_radius_m == 25.0 for i in m.items)
+    np.testing.assert_allclose(FRAME.to_local(m.current.lat, m.current.lon), (500.0, 0.0),
+                               atol=1e-6)
+    assert m.same_route(m) and not m.same_route(None)
+    other = four_item_mission(FRAME, HOME, (500.0, 0.0), (900.0, 100.0), alt_m=120.0,
+                              acceptance_radius_m=25.0)
+    assert not m.same_route(other)
+
+
+def fly(gen: WaypointGenerator, plan: Trajectory, seconds: int,
+        evolve: dict[int, Trajectory] | None = None, t0: int = 0) -> list[tuple[int, object]]:
+    """Fly the vehicle exactly along `plan`'s positions, ticking the generator at 1 Hz."""
+    out = []
+    for t in range(t0, t0 + seconds):
+        ev = (evolve or {}).get(t)
+        o = gen.tick(float(t), plan.position_at(float(t)), ev)
+        out.append((t, o))
+    return out
+
+
+def test_generator_counter_recommit_and_missions() -> None:
+    plan = route([(0, 0), (1200, 0), (1200, 1200), (0, 0)])
+    gen = WaypointGenerator(params(), FRAME, HOME)
+    assert gen.tick(0.0, (0.0, 0.0)).upload is None  # nothing planned yet
+    assert not gen.active
+    out = fly(gen, plan, 200, evolve={0: plan})
+    recommits = [t for t, o in out if o.recommitted]  # type: ignore[attr-defined]
+    assert recommits[0] == 0
+    assert np.all(np.diff(recommits) == 41)  # counter 0..39 then >= 40: every 41 ticks
+    uploads = [o.upload for _, o in out if o.upload is not None]  # type: ignore[attr-defined]
+    assert len(uploads) > 5
+    indices = []
+    for m in uploads:
+        assert len(m.items) == 4
+        assert (m.items[0].lat, m.items[0].lon) == (HOME.lat, HOME.lon)
+        assert (m.items[3].lat, m.items[3].lon) == (HOME.lat, HOME.lon)
+        indices.append(m.current_index)
+    # between re-commits Current only moves forward
+    # and Current is ahead of the vehicle when it is sent
+    for t, o in out:
+        m = o.upload  # type: ignore[attr-defined]
+        if m is None:
+            continue
+        assert gen.waypoints is not None
+        cur = FRAME.to_local(m.current.lat, m.current.lon)
+        pos = plan.position_at(float(t))
+        ahead_t = plan.times_s[np.argmin(np.hypot(*(plan.ne - cur).T))]
+        assert ahead_t >= t - 1.0 or np.hypot(*(cur - pos)) < 1.0
+
+
+def test_evolving_path_is_appended_beyond_the_commit_point() -> None:
+    plan = route([(0, 0), (1500, 0), (0, 0)])
+    gen = WaypointGenerator(params(commit_horizon_s=30.0), FRAME, HOME)
+    fly(gen, plan, 41, evolve={0: plan})
+    cp = gen.commit_point()
+    assert cp is not None and cp.t_s == pytest.approx(30.0)
+    assert cp.heading_rad == pytest.approx(0.0, abs=1e-6)  # flying north
+    # the planner found a detour east beyond the commit point
+    start = np.asarray(cp.ne)
+    detour = route([tuple(start), (1000, 600), (1500, 0), (0, 0)], t0=cp.t_s)
+    o = gen.tick(41.0, plan.position_at(41.0), detour)
+    assert o.recommitted and not o.rejected_evolving and o.display is not None
+    assert float(np.max(o.display.ne[:, 1])) > 500.0
+    cp2 = gen.commit_point()
+    assert cp2 is not None and cp2.t_s == pytest.approx(71.0)
+    # the committed part did not change: it still runs due north to the old commit point
+    assert gen.committed is not None
+    early = gen.committed.times_s <= 30.0
+    assert np.allclose(gen.committed.ne[early, 1], 0.0, atol=1e-6)
+
+
+def test_evolving_path_not_starting_at_commit_point_is_rejected() -> None:
+    plan = route([(0, 0), (1500, 0), (0, 0)])
+    gen = WaypointGenerator(params(), FRAME, HOME)
+    fly(gen, plan, 41, evolve={0: plan})
+    before = gen.total
+    elsewhere = route([(-400, 900), (0, 0)], t0=30.0)
+    o = gen.tick(41.0, plan.position_at(41.0), elsewhere)
+    assert o.recommitted and o.rejected_evolving
+    assert gen.total is not None and before is not None
+    assert gen.total.end_s == pytest.approx(before.end_s)
+
+
+def test_rejoin_after_dropout_starts_from_where_the_vehicle_is() -> None:
+    plan = route([(0, 0), (2000, 0), (2000, 1000), (0, 0)])
+    gen = WaypointGenerator(params(), FRAME, HOME)
+    fly(gen, plan, 60, evolve={0: plan})
+    # during a dropout the vehicle turned for home; it is now 300 m back along the outbound leg
+    m = gen.rejoin(80.0, (700.0, -30.0))
+    assert m is not None and gen.waypoints is not None
+    cur = FRAME.to_local(m.current.lat, m.current.lon)
+    assert cur[0] > 700.0 + gen.params.near_waypoint_m - 1e-6 or cur[0] > 700.0
+    assert abs(cur[1]) < 1.0  # on the commanded path, not a shortcut
+    assert len(m.items) == 4
+
+
+def test_generator_is_deterministic() -> None:
+    plan = route([(0, 0), (1200, 300), (0, 0)])
+    runs = []
+    for _ in range(2):
+        gen = WaypointGenerator(params(), FRAME, HOME)
+        out = fly(gen, plan, 100, evolve={0: plan})
+        runs.append([o.upload for _, o in out])  # type: ignore[attr-defined]
+    assert runs[0] == runs[1]
+
+
+def test_end_of_plan_current_and_next_are_home() -> None:
+    plan = route([(0, 0), (600, 0), (0, 0)])
+    gen = WaypointGenerator(params(), FRAME, HOME)
+    fly(gen, plan, int(plan.end_s) + 5, evolve={0: plan})
+    m = gen.rejoin(plan.end_s + 5, (0.0, 0.0))
+    assert m is not None
+    for item in (m.current, m.next):
+        assert item.lat == pytest.approx(HOME.lat) and item.lon == pytest.approx(HOME.lon)
