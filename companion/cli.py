@@ -1,11 +1,19 @@
-"""`ecops-companion --config FILE.toml`: entry point of the per-UAV daemon."""
+"""`ecops-companion --config FILE.toml`: entry point of the per-UAV daemon.
+
+Exit codes: 0 after a clean stop (SIGTERM/SIGINT), 2 for bad command-line arguments, 78
+(EX_CONFIG) for a bad config or mission file, so systemd's `RestartPreventExitStatus=78` stops
+a restart loop; anything else is a crash that systemd may restart.
+"""
 
 from __future__ import annotations
 
 import argparse
+import asyncio
+import logging
+import os
 import sys
 
-EXIT_NOT_BUILT = 2
+from companion.config import EX_CONFIG, CompanionConfig, ConfigError, load_config
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -14,13 +22,54 @@ def build_parser() -> argparse.ArgumentParser:
         description="ECoPS companion daemon: one per UAV companion computer.",
     )
     parser.add_argument("--config", required=True, metavar="FILE.toml", help="daemon configuration")
+    parser.add_argument("--check", action="store_true",
+                        help="validate the config (and its mission file) and exit")
     return parser
 
 
+def setup_logging(level: str) -> None:
+    # Under systemd (JOURNAL_STREAM set) journald stamps each line; elsewhere we do.
+    fmt = "%(levelname)s %(name)s: %(message)s"
+    if not os.environ.get("JOURNAL_STREAM"):
+        fmt = "%(asctime)s " + fmt
+    logging.basicConfig(level=level.upper(), format=fmt, stream=sys.stdout, force=True)
+
+
+def _fail(message: str) -> int:
+    sys.stderr.write(f"ecops-companion: {message}\n")
+    return EX_CONFIG
+
+
 def main(argv: list[str] | None = None) -> int:
-    build_parser().parse_args(argv)
-    sys.stderr.write("ecops-companion: the daemon is not built yet (issue 6)\n")
-    return EXIT_NOT_BUILT
+    args = build_parser().parse_args(argv)
+    try:
+        cfg: CompanionConfig = load_config(args.config)
+    except ConfigError as exc:
+        return _fail(str(exc))
+    mission = None
+    if cfg.vehicle.scenario is not None:
+        from ecops.scenario import parse_scenario
+
+        try:
+            text = cfg.vehicle.scenario.read_text(encoding="utf-8")
+            mission = parse_scenario(text, str(cfg.vehicle.scenario))
+            mission.vehicle(cfg.vehicle.id)
+        except (OSError, UnicodeDecodeError) as exc:
+            return _fail(f"{cfg.source}: vehicle.scenario: cannot read: {exc}")
+        except KeyError:
+            return _fail(f"{cfg.source}: vehicle.id = {cfg.vehicle.id!r}: not a vehicle of "
+                         f"{cfg.vehicle.scenario}")
+        except ValueError as exc:
+            return _fail(str(exc))
+    if args.check:
+        sys.stdout.write(f"{args.config}: ok\n")
+        return 0
+    setup_logging(cfg.runtime.log_level)
+    from companion.autopilot import route_mavsdk_logs
+    from companion.daemon import Daemon
+
+    route_mavsdk_logs()
+    return asyncio.run(Daemon(cfg, mission=mission).run())
 
 
 if __name__ == "__main__":
