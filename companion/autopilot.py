@@ -206,15 +206,20 @@ class AutopilotLink:
         """Open the MAVLink connection and wait for the autopilot's heartbeat."""
         # Our own system id is the vehicle's: GCS-style failsafes that count heartbeats per
         # system id (ArduPilot FS_GCS) then see the companion as part of the vehicle's system.
-        config = Configuration.create_manual(self.system_id, self.component_id, True)
-        self._mavsdk = Mavsdk(config)
-        try:
-            await asyncio.wait_for(self._mavsdk.add_any_connection(self.url),
-                                   self.command_timeout_s)
-        except TimeoutError:
-            raise AutopilotTimeout(f"opening {self.url} timed out") from None
-        except MavsdkError as exc:
-            raise AutopilotRejected(f"cannot open {self.url}: {exc}") from None
+        # Called again after a timeout: the connection stays open, only the wait repeats.
+        if self._mavsdk is None:
+            config = Configuration.create_manual(self.system_id, self.component_id, True)
+            mavsdk = Mavsdk(config)
+            try:
+                await asyncio.wait_for(mavsdk.add_any_connection(self.url),
+                                       self.command_timeout_s)
+            except TimeoutError:
+                mavsdk.destroy()
+                raise AutopilotTimeout(f"opening {self.url} timed out") from None
+            except MavsdkError as exc:
+                mavsdk.destroy()
+                raise AutopilotRejected(f"cannot open {self.url}: {exc}") from None
+            self._mavsdk = mavsdk
         system = await self._mavsdk.first_autopilot(timeout_s=self.connect_timeout_s)
         if system is None:
             raise AutopilotTimeout(
