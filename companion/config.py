@@ -81,7 +81,7 @@ class TimingConfig:
     standard_waypoints: int = 24  # waypoints across the field's diagonal
     commit_horizon_s: float = 30.0  # flight time ahead that is committed at each re-commit
     near_waypoint_m: float = 80.0  # "near the next waypoint": advance Current
-    planning_cpu_fraction: float = 0.5  # share of each planning tick's wall time for the planner
+    planning_cpu_fraction: float = 0.35  # share of each planning tick's wall time for the planner
 
 
 @dataclass(frozen=True)
@@ -308,7 +308,7 @@ def parse_config(text: str, source: str = "<string>", *, base_dir: Path | None =
                                or 24),
         commit_horizon_s=_f(t.number("commit_horizon_s", 30.0, lo=0.0, hi=3600.0)),
         near_waypoint_m=_f(t.number("near_waypoint_m", 80.0, lo=1.0, hi=10000.0)),
-        planning_cpu_fraction=_f(t.number("planning_cpu_fraction", 0.5, lo=0.0, lo_open=True,
+        planning_cpu_fraction=_f(t.number("planning_cpu_fraction", 0.35, lo=0.0, lo_open=True,
                                           hi=1.0)),
     )
     t.finish()

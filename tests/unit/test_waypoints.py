@@ -239,3 +239,36 @@ def test_end_of_plan_current_and_next_are_home() -> None:
     assert m is not None
     for item in (m.current, m.next):
         assert item.lat == pytest.approx(HOME.lat) and item.lon == pytest.approx(HOME.lon)
+
+
+@settings(max_examples=25, deadline=None)
+@given(seed=st.integers(0, 2**31), n_points=st.integers(2, 6),
+       replan_every=st.integers(5, 60), wobble_m=st.floats(0.0, 60.0))
+def test_every_upload_is_home_current_next_home(seed: int, n_points: int, replan_every: int,
+                                                wobble_m: float) -> None:
+    """Random routes, random replans, a vehicle that wanders off the line: the contract holds."""
+    rng = np.random.default_rng(seed)
+    pts = [(0.0, 0.0), *map(tuple, rng.uniform(-400, 1400, (n_points, 2))), (0.0, 0.0)]
+    plan = route(pts)  # type: ignore[arg-type]
+    gen = WaypointGenerator(params(), FRAME, HOME)
+    last_commit = -np.inf
+    for t in range(int(plan.end_s) + 10):
+        pos = plan.position_at(float(t)) + rng.normal(0.0, wobble_m + 1e-9, 2)
+        evolving = None
+        cp = gen.commit_point()
+        if t == 0:
+            evolving = plan
+        elif cp is not None and t % replan_every == 0:
+            via = rng.uniform(-400, 1400, 2)
+            evolving = route([cp.ne, tuple(via), (0.0, 0.0)], t0=cp.t_s)  # type: ignore[list-item]
+        o = gen.tick(float(t), pos, evolving)
+        if o.upload is not None:
+            items = o.upload.items
+            assert len(items) == 4
+            assert (items[0].lat, items[0].lon) == (HOME.lat, HOME.lon)
+            assert (items[3].lat, items[3].lon) == (HOME.lat, HOME.lon)
+            assert items[3].kind is ItemKind.LOITER
+        cp = gen.commit_point()
+        if cp is not None:
+            assert cp.t_s >= last_commit  # the committed part only grows forward
+            last_commit = cp.t_s
