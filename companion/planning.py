@@ -74,7 +74,7 @@ class DirectRoutePlanner:
 
 def route_through(points: Sequence[tuple[float, float]], t0_s: float, speed_mps: float,
                   step_m: float = 20.0) -> Trajectory:
-    """A polyline flown at constant speed, sampled every `step_m` (like a planner's path)."""
+    """A polyline flown at constant speed, sampled every `step_m`; inner vertices marked."""
     pts = np.asarray(points, dtype=float).reshape(-1, 2)
     keep = np.concatenate([[True], np.hypot(*np.diff(pts, axis=0).T) > 1e-6])
     pts = pts[keep]
@@ -85,7 +85,9 @@ def route_through(points: Sequence[tuple[float, float]], t0_s: float, speed_mps:
     n = max(2, math.ceil(s[-1] / step_m) + 1)
     ss = np.unique(np.concatenate([np.linspace(0.0, s[-1], n), s]))
     ne = np.stack([np.interp(ss, s, pts[:, 0]), np.interp(ss, s, pts[:, 1])], axis=1)
-    return Trajectory.of(t0_s + ss / speed_mps, ne)
+    # The inner vertices are the targets: discretisation must keep them as waypoints.
+    marks = tuple(float(t0_s + x / speed_mps) for x in s[1:-1])
+    return Trajectory.of(t0_s + ss / speed_mps, ne, marks)
 
 
 class PlanningRunner:

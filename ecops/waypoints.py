@@ -29,10 +29,16 @@ from ecops.geo import FloatArray, GeoPoint, LocalFrame
 
 @dataclass(frozen=True, eq=False)
 class Trajectory:
-    """A timed path: `times_s` (N,) strictly increasing, `ne` (N, 2) [north_m, east_m]."""
+    """A timed path: `times_s` (N,) strictly increasing, `ne` (N, 2) [north_m, east_m].
+
+    `marks_s` are times that must become waypoints when the path is discretised: the moments
+    the plan visits a target. Evenly spaced samples alone would cut the corner at a target and
+    could miss it by more than the visit radius.
+    """
 
     times_s: FloatArray
     ne: FloatArray
+    marks_s: tuple[float, ...] = ()
 
     def __post_init__(self) -> None:
         t = np.asarray(self.times_s, dtype=float).reshape(-1)
@@ -47,10 +53,14 @@ class Trajectory:
         p.setflags(write=False)
         object.__setattr__(self, "times_s", t)
         object.__setattr__(self, "ne", p)
+        marks = sorted({float(m) for m in self.marks_s if t[0] <= float(m) <= t[-1]})
+        object.__setattr__(self, "marks_s", tuple(marks))
 
     @classmethod
-    def of(cls, times_s: npt.ArrayLike, ne: npt.ArrayLike) -> Trajectory:
-        return cls(np.asarray(times_s, dtype=float), np.asarray(ne, dtype=float))
+    def of(cls, times_s: npt.ArrayLike, ne: npt.ArrayLike,
+           marks_s: tuple[float, ...] = ()) -> Trajectory:
+        return cls(np.asarray(times_s, dtype=float), np.asarray(ne, dtype=float),
+                   tuple(marks_s))
 
     def __len__(self) -> int:
         return int(self.times_s.size)
@@ -78,7 +88,7 @@ class Trajectory:
             return Trajectory.of([t0], self.position_at(t0)[None, :])
         inner = (self.times_s > t0) & (self.times_s < t1)
         times = np.concatenate([[t0], self.times_s[inner], [t1]])
-        return Trajectory.of(times, self.position_at(times))
+        return Trajectory.of(times, self.position_at(times), self.marks_s)
 
     def then(self, other: Trajectory) -> Trajectory:
         """This trajectory followed by the part of `other` after this one's end."""
@@ -86,6 +96,7 @@ class Trajectory:
         return Trajectory.of(
             np.concatenate([self.times_s, other.times_s[tail]]),
             np.concatenate([self.ne, other.ne[tail]]),
+            (*self.marks_s, *(m for m in other.marks_s if m > self.end_s)),
         )
 
 
@@ -111,7 +122,8 @@ def discretise(traj: Trajectory, spacing_s: float, *, epoch_s: float | None = No
     Anchoring the grid (e.g. at activation) keeps waypoints where they were from one re-commit
     to the next when the path there did not change. Samples start at the last grid time at or
     before `from_s` (default: the trajectory's start); the trajectory's end (home) is always the
-    last waypoint.
+    last waypoint, and so is every mark (target visit) after the first sample; grid samples
+    closer than a quarter spacing to a mark give way to it.
     """
     if spacing_s <= 0:
         raise ValueError("spacing must be positive")
@@ -123,6 +135,10 @@ def discretise(traj: Trajectory, spacing_s: float, *, epoch_s: float | None = No
     grid = grid[(grid >= traj.start_s - 1e-9) & (grid < traj.end_s - 1e-6 * spacing_s)]
     if grid.size == 0 or grid[0] > start + 1e-9:
         grid = np.concatenate([[max(start, traj.start_s)], grid])
+    marks = np.asarray([m for m in traj.marks_s if grid[0] < m < traj.end_s], dtype=float)
+    if marks.size:
+        near = np.min(np.abs(grid[1:, None] - marks[None, :]), axis=1) < 0.25 * spacing_s
+        grid = np.sort(np.concatenate([grid[:1], grid[1:][~near], marks]))
     times = np.concatenate([grid, [traj.end_s]])
     times = times[np.concatenate([np.diff(times) > 1e-9, [True]])]
     return Trajectory.of(times, traj.position_at(times))
@@ -237,7 +253,7 @@ class WaypointParams:
     recommit_ticks: int = 40
     standard_waypoints: int = 24
     commit_horizon_s: float = 30.0
-    near_waypoint_m: float = 80.0
+    near_waypoint_m: float = 40.0
     acceptance_radius_m: float = 30.0
     final_loiter: bool = True  # last item holds at home (NAV_LOITER_UNLIM)
 

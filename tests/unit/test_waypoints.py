@@ -272,3 +272,19 @@ def test_every_upload_is_home_current_next_home(seed: int, n_points: int, replan
         if cp is not None:
             assert cp.t_s >= last_commit  # the committed part only grows forward
             last_commit = cp.t_s
+
+
+def test_target_visits_become_waypoints() -> None:
+    # a target at the corner (1000, 0): evenly spaced samples alone would cut the corner
+    plan = route([(0, 0), (1000, 0), (1000, 1000)])
+    visit = 1000.0 / SPEED
+    marked = Trajectory.of(plan.times_s, plan.ne, (visit,))
+    wp = discretise(marked, 7.0, epoch_s=0.0)
+    assert visit in wp.times_s.tolist()
+    assert np.min(np.hypot(*(wp.ne - (1000.0, 0.0)).T)) < 5.0  # the route is sampled every 5 m
+    gaps = np.diff(wp.times_s)
+    assert np.all(gaps > 0.25 * 7.0 - 1e-9) or gaps[-1] < 7.0  # no stub legs but the last
+    # marks survive clipping and joining
+    clipped = marked.clipped(10.0, 80.0)
+    assert clipped.marks_s == (visit,)
+    assert marked.clipped(0.0, 20.0).then(marked).marks_s == (visit,)
