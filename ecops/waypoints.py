@@ -379,8 +379,10 @@ class WaypointGenerator:
                                          near_m=p.near_waypoint_m)
         self.counter = 0
         mission = self._mission(now_s)
+        # Bandwidth is scarce: an unchanged route is not sent again.
+        upload = None if mission.same_route(self.last_upload) else mission
         self.last_upload = mission
-        return WaypointOutput(upload=mission, display=self.waypoints, recommitted=True,
+        return WaypointOutput(upload=upload, display=self.waypoints, recommitted=True,
                               rejected_evolving=rejected)
 
     def _advance(self, now_s: float, pos: FloatArray, *, force: bool) -> FourItemMission | None:

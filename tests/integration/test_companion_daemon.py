@@ -190,7 +190,7 @@ def test_notify_commands_and_sigterm(tmp_path: Path, free_port: Callable[[], int
         assert notify.recv(4096).decode().startswith("READY=1")
         session = client_factory([zport])
         events: list[dict[str, Any]] = []
-        subscribe(session, "test", "events", lambda v, b: events.append(json.loads(b)))
+        sub = subscribe(session, "test", "events", lambda v, b: events.append(json.loads(b)))
 
         replies = ask_until(session, "test", "uav1", {"cmd": "ping"})
         assert replies == [{"vehicle": "uav1", "cmd": "ping", "ok": True}]
@@ -227,6 +227,7 @@ def test_notify_commands_and_sigterm(tmp_path: Path, free_port: Callable[[], int
         while not any(e["kind"] == "activated" for e in events) and time.monotonic() < deadline:
             time.sleep(0.05)
         assert any(e["kind"] == "activated" and e["vehicle"] == "uav1" for e in events)
+        sub.undeclare()
 
         t0 = time.monotonic()
         assert daemon.stop() == 0
