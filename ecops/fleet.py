@@ -110,6 +110,7 @@ class Fleet:
         self._positions: dict[str, NE] = {}
         self._specs: dict[str, TaskSpec] = {}
         self._observers: list[Callable[[Fleet, str], None]] = []
+        self._taps: list[Callable[[str, Message, float], None]] = []
         self._push(0.0, "presence_all", ())
         self._requests = itertools.count(1)
 
@@ -173,6 +174,10 @@ class Fleet:
     def observe(self, fn: Callable[[Fleet, str], None]) -> None:
         """Call `fn(fleet, kind)` after every processed event (for invariant checks)."""
         self._observers.append(fn)
+
+    def tap(self, fn: Callable[[str, Message, float], None]) -> None:
+        """Call `fn(receiver, message, now)` for every message delivered to a live node."""
+        self._taps.append(fn)
 
     def enable_kinematics(
         self, speed_mps: Mapping[str, float], visit_radius_m: float, dt_s: float = 1.0
@@ -275,7 +280,10 @@ class Fleet:
                 return
             if to in self.crashed:
                 return
-            self.nodes[to].receive(decode(data), self.now)
+            msg = decode(data)
+            for tap in self._taps:
+                tap(to, msg, self.now)
+            self.nodes[to].receive(msg, self.now)
             self._after(to)
         elif item.kind == "timer":
             (v,) = item.args

@@ -132,6 +132,7 @@ class CoordinatorAgent:
             self.rows = {r.task_id: r for r in msg.table}
             self.done |= set(msg.done)
             self.activated = self.activated or msg.activated
+            self.mission = msg.mission or self.mission
         if isinstance(msg, AuctionCall | MarketItems):
             for s in msg.tasks:
                 self.specs.setdefault(s.id, s)
@@ -464,6 +465,7 @@ class CoordinatorAgent:
             "table": tuple(self.rows[t] for t in sorted(self.rows) if t not in self.done),
             "done": tuple(sorted(self.done)),
             "activated": self.activated,
+            "mission": self.mission,
         }
 
     def _merge_reports(self, now: float) -> None:

@@ -134,6 +134,7 @@ class TableBroadcast(CoordinatorBroadcast):
     table: tuple[Ownership, ...]
     done: tuple[Id, ...]
     activated: bool
+    mission: Annotated[str, Meta(max_length=64)] = ""  # name of the loaded mission
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -20,7 +20,9 @@ def make_fleet(
     load_at: float = 0.0,
 ) -> tuple[Fleet, Instance]:
     inst = random_instance(np.random.default_rng(seed), n_vehicles, n_tasks)
-    fleet = Fleet(inst.roster, inst.valuer, np.random.default_rng(seed + 1), config or MarketConfig(), net)
+    fleet = Fleet(
+        inst.roster, inst.valuer, np.random.default_rng(seed + 1), config or MarketConfig(), net
+    )
     fleet.load(load_at, "test", inst.tasks)
     return fleet, inst
 
@@ -52,11 +54,15 @@ class Invariants:
         for n in fleet.coordinators():
             e = n.coordinator.epoch
             if self.epoch_holders.setdefault(e, n.id) != n.id:
-                self.violations.append(f"{now:.3f}: epoch {e} held by {self.epoch_holders[e]} and {n.id}")
+                self.violations.append(
+                    f"{now:.3f}: epoch {e} held by {self.epoch_holders[e]} and {n.id}"
+                )
             # Every phase ends by its deadline, answers or not.
             d = n.coordinator.deadline
             if d is not None and d < now - 1e-9:
-                self.violations.append(f"{now:.3f}: {n.id} phase {n.coordinator.phase} overran {d:.3f}")
+                self.violations.append(
+                    f"{now:.3f}: {n.id} phase {n.coordinator.phase} overran {d:.3f}"
+                )
         # No task with two owners among the live vehicles that follow one term.
         by_epoch: dict[int, dict[str, str]] = {}
         for v in fleet.live():
@@ -64,7 +70,9 @@ class Invariants:
             seen = by_epoch.setdefault(node.vehicle.epoch, {})
             for t in node.owned(now):
                 if t in seen:
-                    self.violations.append(f"{now:.3f}: {t} owned by {seen[t]} and {v} (epoch {node.vehicle.epoch})")
+                    self.violations.append(
+                        f"{now:.3f}: {t} owned by {seen[t]} and {v} (epoch {node.vehicle.epoch})"
+                    )
                 seen[t] = v
         # Accepted trades never lower J, by the agents' own valuations.
         for v, ev in fleet.events[self._seen_events :]:
@@ -77,18 +85,25 @@ class Invariants:
             before: dict[str, list[str]] = ev.data["before"]  # type: ignore[assignment]
             after: dict[str, list[str]] = ev.data["after"]  # type: ignore[assignment]
             real = sum(
-                fleet.valuers[u].value_of(frozenset(after[u])) - fleet.valuers[u].value_of(frozenset(before[u]))
+                fleet.valuers[u].value_of(frozenset(after[u]))
+                - fleet.valuers[u].value_of(frozenset(before[u]))
                 for u in before
             )
             if gain <= 0.0 or real < -1e-6:
-                self.violations.append(f"{ev.t_s:.3f}: trade by {v} changed J by {real} (claimed {gain})")
+                self.violations.append(
+                    f"{ev.t_s:.3f}: trade by {v} changed J by {real} (claimed {gain})"
+                )
         self._seen_events = len(fleet.events)
 
 
 def single_owner_everywhere(fleet: Fleet) -> list[str]:
     """Problems with: every known unfinished task owned by exactly one live vehicle."""
     owners = fleet.owners()
-    bad = [f"{t}: owners {owners.get(t, [])}" for t in sorted(known_tasks(fleet)) if len(owners.get(t, [])) != 1]
+    bad = [
+        f"{t}: owners {owners.get(t, [])}"
+        for t in sorted(known_tasks(fleet))
+        if len(owners.get(t, [])) != 1
+    ]
     epochs = {fleet.nodes[v].vehicle.epoch for v in fleet.live()}
     if len(epochs) != 1:
         bad.append(f"vehicles follow epochs {sorted(epochs)}")

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 
 import msgspec
@@ -50,7 +51,9 @@ def test_oversized_payload_is_rejected_both_ways() -> None:
     many = tuple(dataclasses.replace(SPEC, id=f"t{i}") for i in range(2000))
     from ecops.market.messages import LoadMission
 
-    big = LoadMission(version=1, sender="gs", epoch=0, round=0, phase="operator", name="x", tasks=many)
+    big = LoadMission(
+        version=1, sender="gs", epoch=0, round=0, phase="operator", name="x", tasks=many
+    )
     with pytest.raises(CodecError, match="limit"):
         encode(big)
 
@@ -69,8 +72,11 @@ def test_oversized_payload_is_rejected_both_ways() -> None:
     ],
 )
 def test_bad_field_values_are_rejected(patch: dict[str, object]) -> None:
-    body = msgspec.to_builtins(SellBid(version=1, sender="uav1", epoch=1, round=1, phase="sell",
-                                       task_ids=("t1",), reserve=1.0))
+    body = msgspec.to_builtins(
+        SellBid(
+            version=1, sender="uav1", epoch=1, round=1, phase="sell", task_ids=("t1",), reserve=1.0
+        )
+    )
     body.update(patch)
     with pytest.raises(CodecError):
         decode(_raw(PROTOCOL_VERSION, "SellBid", body))
@@ -90,10 +96,8 @@ def test_missing_field_and_bad_spec_are_rejected() -> None:
 @settings(max_examples=300, deadline=None)
 @given(st.binary(max_size=512))
 def test_random_bytes_only_ever_raise_codec_error(data: bytes) -> None:
-    try:
+    with contextlib.suppress(CodecError):
         decode(data)
-    except CodecError:
-        pass
 
 
 @settings(max_examples=300, deadline=None)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import itertools
 
 import numpy as np
 import pytest
@@ -10,12 +11,13 @@ import pytest
 from ecops.fleet import Fleet, op
 from ecops.market.config import MarketConfig
 from ecops.market.messages import (
+    OPERATOR,
     Activate,
     AddTarget,
-    CoordinatorBroadcast,
     InitialResults,
     MarketItems,
     Member,
+    Message,
     SellRequest,
     TaskSpec,
 )
@@ -33,7 +35,9 @@ def test_fleet_allocates_every_task_once_and_converges() -> None:
     assert fleet.run_until_quiet(120.0)
     assert not inv.violations
     assert single_owner_everywhere(fleet) == []
-    assert sorted(t for s in fleet.allocation().values() for t in s) == sorted(t.id for t in inst.tasks)
+    assert sorted(t for s in fleet.allocation().values() for t in s) == sorted(
+        t.id for t in inst.tasks
+    )
     kinds = {ev.kind for _, ev in fleet.events}
     assert {"coordinator_elected", "term_synced", "allocation", "round"} <= kinds
     assert fleet.acks and fleet.acks[0].ok
@@ -64,7 +68,7 @@ def test_phases_close_at_their_deadline_when_nobody_answers() -> None:
     fleet.run_until(fleet.now + 10.0)
     waited = [(p, t, d) for p, t, d in starts if p in ("alloc", "sell", "buy")]
     assert waited, starts
-    for (p, t, d), nxt in zip(starts, starts[1:], strict=False):
+    for (p, t, d), nxt in itertools.pairwise(starts):
         if p in ("alloc", "sell", "buy"):
             assert d == pytest.approx(t + 0.5)
             assert nxt[1] == pytest.approx(d)  # closed exactly at the deadline, not before
@@ -73,33 +77,48 @@ def test_phases_close_at_their_deadline_when_nobody_answers() -> None:
 
 def test_stale_epoch_messages_change_nothing() -> None:
     fleet, _ = make_fleet(4, 3, 6, CFG)
-    fleet.run_until_quiet(120.0)
-    coord = fleet.coordinator()
-    assert coord is not None
-    # Collect real broadcasts of the current term, then replay them with an older epoch.
-    msgs: list[CoordinatorBroadcast] = []
-    orig = fleet.nodes["uav2"].receive
-
-    def spy(msg: object, now: float) -> None:
-        if isinstance(msg, CoordinatorBroadcast):
-            msgs.append(msg)
-        orig(msg, now)  # type: ignore[arg-type]
-
-    fleet.nodes["uav2"].receive = spy  # type: ignore[method-assign]
-    fleet.run_until(fleet.now + 3.0)
-    assert msgs
-    epoch = coord.coordinator.epoch
-    for node in fleet.nodes.values():
+    heard: list[tuple[str, Message]] = []
+    fleet.tap(lambda to, msg, now: heard.append((to, msg)))
+    assert fleet.run_until_quiet(120.0)
+    old = fleet.coordinator()
+    assert old is not None and old.id == "uav1"
+    old_epoch = old.coordinator.epoch
+    # The coordinator dies; a new term starts; every message of the old term is now stale.
+    fleet.crash(fleet.now, "uav1")
+    assert fleet.run_until_quiet(fleet.now + 60.0)
+    new = fleet.coordinator()
+    assert new is not None and new.id == "uav2" and new.coordinator.epoch > old_epoch
+    stale = [m for _, m in heard if m.epoch <= old_epoch and m.sender != OPERATOR]
+    assert {type(m).__name__ for m in stale} >= {"SellRequest", "SellBid", "FinalResults"}
+    # Replay them as they were, and as forgeries of every older epoch.
+    replay = stale + [
+        dataclasses.replace(m, epoch=e) for m in stale[-40:] for e in range(old_epoch + 1)
+    ]
+    for v in fleet.live():
+        node = fleet.nodes[v]
         before = node.snapshot()
-        for m in msgs:
-            for old in range(0, epoch):
-                node.receive(dataclasses.replace(m, epoch=old), fleet.now)
-        assert node.snapshot() == before
-        assert node.messages_to_send() == []
+        for m in replay:
+            node.receive(m, fleet.now)
+        assert node.snapshot() == before, v
+        assert node.messages_to_send() == [], v
+        assert node.drain_events() == [], v
+
+
+def test_repeated_mission_load_at_a_new_coordinator_keeps_the_allocation() -> None:
+    fleet, inst = make_fleet(8, 3, 6, CFG)
+    assert fleet.run_until_quiet(120.0)
+    fleet.crash(fleet.now, "uav1")
+    assert fleet.run_until_quiet(fleet.now + 60.0)
+    before = fleet.allocation()
+    assert sum(len(s) for s in before.values()) == 6
+    fleet.load(fleet.now, "test", inst.tasks)  # the operator retries its mission load
+    fleet.run_until(fleet.now + 0.5)
+    assert fleet.acks[-1].ok and "already loaded" in fleet.acks[-1].detail
+    assert fleet.allocation() == before
 
 
 def test_operator_popup_is_auctioned_at_once_and_activation_spreads() -> None:
-    fleet, inst = make_fleet(5, 3, 5, CFG)
+    fleet, _inst = make_fleet(5, 3, 5, CFG)
     fleet.run_until_quiet(120.0)
     t0 = fleet.now
     pop = TaskSpec(id="pop1", lat=0.0, lon=0.0, north_m=100.0, east_m=100.0, reward=80.0)
@@ -134,19 +153,44 @@ def test_buyer_retracts_when_the_item_is_done_before_confirmation() -> None:
     agent.learn(inst.tasks)
     hdr = {"version": PROTOCOL_VERSION, "sender": "uav2", "epoch": 1, "round": 1}
     members = (Member(id="uav1", incarnation=0), Member(id="uav2", incarnation=0))
-    rows = tuple(Ownership(task_id=t.id, owner="uav2", epoch=1, seq=i + 1) for i, t in enumerate(inst.tasks))
-    agent.receive(SellRequest(**hdr, phase="sell", members=members, table_seq=3, table=rows, done=(),
-                              activated=False, deadline_s=1.0), 0.0)
+    rows = tuple(
+        Ownership(task_id=t.id, owner="uav2", epoch=1, seq=i + 1) for i, t in enumerate(inst.tasks)
+    )
+    agent.receive(
+        SellRequest(
+            **hdr,
+            phase="sell",
+            members=members,
+            table_seq=3,
+            table=rows,
+            done=(),
+            activated=False,
+            deadline_s=1.0,
+        ),
+        0.0,
+    )
     item = TradeItem(item_id=0, seller="uav2", task_ids=("t1",), reserve=-1000.0)
-    agent.receive(MarketItems(**hdr, phase="buy", members=members, items=(item,), tasks=inst.tasks,
-                              deadline_s=2.0), 0.1)
+    agent.receive(
+        MarketItems(
+            **hdr, phase="buy", members=members, items=(item,), tasks=inst.tasks, deadline_s=2.0
+        ),
+        0.1,
+    )
     bids = agent.messages_to_send()
     assert [type(o.msg).__name__ for o in bids] == ["SellBid", "BuyBid"]
     assert bids[1].msg.item_id == 0  # type: ignore[union-attr]
     agent.task_completed("t1", 0.2)  # e.g. the seller flew over it meanwhile
     agent.messages_to_send()
-    agent.receive(InitialResults(**hdr, phase="confirm", members=members,
-                                 awards=(Award(item_id=0, buyer="uav1", price=5.0),), deadline_s=3.0), 0.3)
+    agent.receive(
+        InitialResults(
+            **hdr,
+            phase="confirm",
+            members=members,
+            awards=(Award(item_id=0, buyer="uav1", price=5.0),),
+            deadline_s=3.0,
+        ),
+        0.3,
+    )
     (conf,) = agent.messages_to_send()
     assert type(conf.msg).__name__ == "Confirm" and conf.msg.accept is False  # type: ignore[union-attr]
 

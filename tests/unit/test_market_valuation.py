@@ -13,10 +13,16 @@ from ecops.mission import Target
 
 
 def _valuer(rng: np.random.Generator, n: int) -> tuple[TourValuer, list[Target]]:
-    v = TourValuer((500.0, -300.0), (0.0, 0.0), speed_mps=20.0, endurance_s=1000.0, fuel_value=100.0)
+    v = TourValuer(
+        (500.0, -300.0), (0.0, 0.0), speed_mps=20.0, endurance_s=1000.0, fuel_value=100.0
+    )
     ts = [
-        Target(f"t{i}", GeoPoint(0, 0), (float(rng.uniform(-3000, 3000)), float(rng.uniform(-3000, 3000))),
-               reward=float(rng.uniform(10, 50)))
+        Target(
+            f"t{i}",
+            GeoPoint(0, 0),
+            (float(rng.uniform(-3000, 3000)), float(rng.uniform(-3000, 3000))),
+            reward=float(rng.uniform(10, 50)),
+        )
         for i in range(n)
     ]
     for t in ts:
@@ -66,7 +72,7 @@ def test_heuristic_is_close_to_exact_on_small_sets() -> None:
 
 
 def test_unknown_and_removed_tasks_are_ignored_and_it_is_a_task_valuer() -> None:
-    v, ts = _valuer(np.random.default_rng(2), 3)
+    v, _ts = _valuer(np.random.default_rng(2), 3)
     assert isinstance(v, TaskValuer)
     with_unknown = v.value_of(frozenset({"t0", "nope"}))
     assert with_unknown == v.value_of(frozenset({"t0"}))
