@@ -101,6 +101,7 @@ class Fleet:
         self.stats = Stats()
         self.events: list[tuple[str, MarketEvent]] = []
         self.acks: list[OperatorAck] = []
+        self.pending_requests: set[int] = set()  # operator commands not yet acknowledged
         self.completed: dict[str, str] = {}  # task -> vehicle that visited it
         self._heap: list[_Item] = []
         self._seq = itertools.count()
@@ -149,11 +150,17 @@ class Fleet:
         """The ground station broadcasts a command to every node it can reach, and repeats it
         every `retry_s` (default: one heartbeat) until the active coordinator acknowledges."""
         req = next(self._requests)
+        self.pending_requests.add(req)
         msg = replace(msg, request=req)
         every = retry_s if retry_s is not None else self.config.heartbeat_s
 
         def go() -> None:
-            if any(a.request == req for a in self.acks):
+            acked = {a.request for a in self.acks if a.ok}
+            if req in acked:
+                return
+            if not set(range(1, req)) <= acked:
+                # An operator sends its commands in order: wait for the earlier ones.
+                self.at(self.now + every, go)
                 return
             if isinstance(msg, LoadMission):
                 self._specs.update({s.id: s for s in msg.tasks})
@@ -207,7 +214,8 @@ class Fleet:
             c = f.coordinator()
             return (
                 c is not None
-                and c.coordinator.quiet >= q
+                and not f.pending_requests
+                and (c.coordinator.quiet >= q or not c.coordinator.live_tasks())
                 and not c.coordinator.unassigned()
                 and c.coordinator.phase == "idle"
             )
@@ -277,6 +285,8 @@ class Fleet:
                 msg = decode(data)
                 if isinstance(msg, OperatorAck):
                     self.acks.append(msg)
+                    if msg.ok:
+                        self.pending_requests.discard(msg.request)
                 return
             if to in self.crashed:
                 return

@@ -35,6 +35,7 @@ from ecops.market.messages import (
     Confirm,
     CoordinatorBroadcast,
     CoordinatorClaim,
+    EpochNotice,
     FinalResults,
     Heartbeat,
     InitialResults,
@@ -179,6 +180,14 @@ class CoordinatorAgent:
             return
         if isinstance(msg, LoadMission | Activate | AddTarget):
             self._operator(msg, now)
+            return
+        if isinstance(msg, EpochNotice):
+            if msg.epoch > self.epoch and msg.sender in self.view:
+                # Part of the team follows a newer term we never heard: start one above it
+                # (whoever holds that term steps down when it hears ours).
+                log.info("%s re-claims above epoch %d (from %s)", self.id, msg.epoch, msg.sender)
+                self.max_epoch_seen = max(self.max_epoch_seen, msg.epoch)
+                self.claim(now)
             return
         if not isinstance(msg, VehicleMessage) or msg.epoch != self.epoch:
             return  # stale or foreign: changes nothing
@@ -477,7 +486,9 @@ class CoordinatorAgent:
         for v in sorted(reports, key=self.roster.index):
             r = reports[v]
             self.members[v] = r.incarnation
-            self.learn_specs(r.tasks)
+            self.mission = self.mission or r.mission
+            if r.mission in ("", self.mission):  # not tasks of an older mission
+                self.learn_specs(r.tasks)
             self.done |= set(r.done)
             for c in r.claims:
                 if c.version > best.get(c.task_id, ((-1, -1), None))[0]:
@@ -496,7 +507,9 @@ class CoordinatorAgent:
         if self.members.get(msg.sender) == msg.incarnation:
             return  # a late duplicate: the member's claims are already in the table
         # A vehicle (re)joins: what it no longer claims is free, its newer claims win.
-        self.learn_specs(msg.tasks)
+        self.mission = self.mission or msg.mission
+        if msg.mission in ("", self.mission):  # not tasks of an older mission
+            self.learn_specs(msg.tasks)
         self.done |= set(msg.done)
         claimed = {c.task_id: c.version for c in msg.claims}
         for t, row in sorted(self.rows.items()):

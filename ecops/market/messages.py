@@ -205,8 +205,9 @@ class StateReport(Header):
 
     incarnation: Count
     claims: tuple[Ownership, ...]
-    tasks: tuple[TaskSpec, ...]
+    tasks: tuple[TaskSpec, ...]  # every unfinished task the sender knows
     done: tuple[Id, ...]
+    mission: Annotated[str, Meta(max_length=64)] = ""
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -270,6 +271,13 @@ class Confirm(Header):
 
 
 @dataclass(frozen=True, kw_only=True)
+class EpochNotice(Header):
+    """A vehicle that follows a newer term heard a broadcast of an older one: it tells that
+    broadcast's sender its `epoch`, so a coordinator cut off from the newer term (it never
+    heard its claim) re-claims above it instead of coordinating vehicles that ignore it."""
+
+
+@dataclass(frozen=True, kw_only=True)
 class TaskDone(Header):
     """The sender visited `task_id`; it leaves the market."""
 
@@ -326,6 +334,7 @@ Message = (
     | SellBid
     | BuyBid
     | Confirm
+    | EpochNotice
     | TaskDone
     | LoadMission
     | Activate
@@ -349,6 +358,7 @@ MESSAGE_TYPES: dict[str, type[Message]] = {
         SellBid,
         BuyBid,
         Confirm,
+        EpochNotice,
         TaskDone,
         LoadMission,
         Activate,

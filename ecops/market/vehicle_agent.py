@@ -23,6 +23,7 @@ from ecops.market.messages import (
     BuyBid,
     Confirm,
     CoordinatorBroadcast,
+    EpochNotice,
     FinalResults,
     InitialResults,
     ItemDelta,
@@ -70,11 +71,13 @@ class VehicleAgent:
         self.lease_until = float("-inf")
         self.pending_release: dict[str, tuple[int, int]] = {}  # task -> (epoch, round) sold in
         self.activated = False
+        self.mission = ""  # name of the mission the newest table belongs to
         self._planned: frozenset[str] = frozenset()
         self._market: dict[int, tuple[str, frozenset[str], float]] = {}  # item -> seller, tasks
         self._my_item: frozenset[str] = frozenset()
         self._my_bid: int | None = None
         self._unsent_done: set[str] = set()
+        self._noticed: dict[str, float] = {}  # coordinator of an older term -> last notice
         self._carried: dict[str, tuple[int, int]] = {}  # claims from the previous term
         self._out: list[Outgoing] = []
 
@@ -127,6 +130,7 @@ class VehicleAgent:
     def receive(self, msg: CoordinatorBroadcast, now: float) -> bool:
         """Handle a coordinator broadcast; returns whether it was accepted (not stale)."""
         if not self._accept_term(msg):
+            self._notice_stale(msg, now)
             return False
         me = Member(id=self.id, incarnation=self.incarnation)
         self.listed = me in msg.members
@@ -149,6 +153,17 @@ class VehicleAgent:
         return True
 
     # --- terms and tables -------------------------------------------------------------------
+    def _notice_stale(self, msg: CoordinatorBroadcast, now: float) -> None:
+        """Tell a coordinator of an older term about ours (at most once a heartbeat)."""
+        if msg.epoch == 0 or msg.epoch >= self.epoch:
+            return
+        if epoch_owner(msg.epoch, self.roster) != msg.sender:
+            return
+        if now < self._noticed.get(msg.sender, float("-inf")) + self.config.heartbeat_s:
+            return
+        self._noticed[msg.sender] = now
+        self._send(msg.sender, EpochNotice, "idle", msg.round)
+
     def _accept_term(self, msg: CoordinatorBroadcast) -> bool:
         if msg.epoch == 0 or epoch_owner(msg.epoch, self.roster) != msg.sender:
             return False  # nobody else may speak for this epoch
@@ -190,6 +205,12 @@ class VehicleAgent:
             self.table_seq = msg.table_seq
             self.rows = {r.task_id: r for r in msg.table}
             self._carried = {}
+            if msg.mission and self.mission and msg.mission != self.mission:
+                # A newly loaded mission replaces every task the table does not list.
+                for t in sorted(set(self.tasks) - self.rows.keys()):
+                    del self.tasks[t]
+                    self.valuer.remove_target(t)
+            self.mission = msg.mission or self.mission
         self._replan()
 
     def _replan(self) -> None:
@@ -205,7 +226,7 @@ class VehicleAgent:
             for t, v in sorted(versions.items())
             if t not in self.done
         )
-        known = tuple(self.tasks[t] for t in sorted(versions) if t in self.tasks)
+        known = tuple(self.tasks[t] for t in sorted(self.tasks) if t not in self.done)
         self._send(
             msg.sender,
             StateReport,
@@ -215,6 +236,7 @@ class VehicleAgent:
             claims=claims,
             tasks=known,
             done=tuple(sorted(self.done)),
+            mission=self.mission,
         )
         for t in sorted(self._unsent_done):
             self._send(msg.sender, TaskDone, "idle", msg.round, task_id=t)

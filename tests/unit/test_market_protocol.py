@@ -14,6 +14,7 @@ from ecops.market.messages import (
     OPERATOR,
     Activate,
     AddTarget,
+    EpochNotice,
     InitialResults,
     MarketItems,
     Member,
@@ -100,7 +101,10 @@ def test_stale_epoch_messages_change_nothing() -> None:
         for m in replay:
             node.receive(m, fleet.now)
         assert node.snapshot() == before, v
-        assert node.messages_to_send() == [], v
+        # At most a notice of the newer term, to the stale sender.
+        out = node.messages_to_send()
+        assert all(isinstance(o.msg, EpochNotice) and o.to == "uav1" for o in out), v
+        assert all(o.msg.epoch == new.coordinator.epoch for o in out), v
         assert node.drain_events() == [], v
 
 
