@@ -206,8 +206,9 @@ class Fleet:
         self.now = max(self.now, t_end)
 
     def run_until_quiet(self, t_max: float, quiet_rounds: int | None = None) -> bool:
-        """Run until the active coordinator has seen `quiet_rounds` rounds without a trade and
-        nothing is unassigned; False if `t_max` came first."""
+        """Run until the market has converged: nothing unassigned, no operator command pending,
+        and the active coordinator has seen `quiet_rounds` rounds without a trade, the last of
+        them with every member's sell offers exhausted. False if `t_max` came first."""
         q = quiet_rounds or self.config.quiet_rounds
 
         def done(f: Fleet) -> bool:
@@ -215,7 +216,10 @@ class Fleet:
             return (
                 c is not None
                 and not f.pending_requests
-                and (c.coordinator.quiet >= q or not c.coordinator.live_tasks())
+                and (
+                    (c.coordinator.quiet >= q and c.coordinator.converged)
+                    or not c.coordinator.live_tasks()
+                )
                 and not c.coordinator.unassigned()
                 and c.coordinator.phase == "idle"
             )

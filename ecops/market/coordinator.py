@@ -84,6 +84,9 @@ class CoordinatorAgent:
         self.deadline: float | None = None
         self.quiet = 0
         self.trading_rounds = 0  # completed trading rounds in this term
+        # The last round had no trade and every member had offered all it would sell.
+        self.converged = False
+        self._exhausted = False
         self._answers: dict[str, VehicleMessage] = {}
         self._expect_confirm: set[str] = set()
         self._items: dict[int, TradeItem] = {}
@@ -167,6 +170,7 @@ class CoordinatorAgent:
         self.seq = 0
         self.quiet = 0
         self.trading_rounds = 0
+        self.converged = self._exhausted = False
         self._answers = {}
         self.phase = "sync"
         self.deadline = now + self.config.phase_limit_s
@@ -275,6 +279,7 @@ class CoordinatorAgent:
         self.round += 1
         todo = self.unassigned()
         if todo:
+            self.converged = False  # new or orphaned tasks: the market changes
             deadline = self._enter("alloc", now)
             tasks = tuple(self.specs[t] for t in todo)
             self._broadcast(now, AuctionCall, tasks=tasks, deadline_s=deadline, **self._table())
@@ -305,6 +310,10 @@ class CoordinatorAgent:
 
     def _close_sell(self, now: float) -> None:
         self._items = {}
+        live = set(self.members) & self.view
+        self._exhausted = live <= set(self._answers) and all(
+            isinstance(b, SellBid) and b.exhausted for b in self._answers.values()
+        )
         for v in sorted(self._answers, key=self.roster.index):
             bid = self._answers[v]
             if not isinstance(bid, SellBid) or not bid.task_ids:
@@ -455,6 +464,7 @@ class CoordinatorAgent:
         self._broadcast(now, FinalResults, transferred=moved, **self._table())
         self.trading_rounds += 1
         self.quiet = 0 if moved else self.quiet + 1
+        self.converged = not moved and self._exhausted
         self._event(now, "round", round=self.round, trades=len(moved), quiet=self.quiet)
         self.phase = "idle"
         self.deadline = now if moved else now + self.config.round_gap_s

@@ -227,6 +227,9 @@ class SellBid(Header):
 
     task_ids: tuple[Id, ...]
     reserve: float
+    # The seller has now offered every item it would sell since the last trade anywhere:
+    # a trade-free round in which every member says so is a converged market.
+    exhausted: bool = False
 
     def __post_init__(self) -> None:
         _finite(self.reserve)

@@ -77,6 +77,8 @@ class VehicleAgent:
         self._my_item: frozenset[str] = frozenset()
         self._my_bid: int | None = None
         self._unsent_done: set[str] = set()
+        self._offered: set[tuple[str, ...]] = set()  # items offered since the last change
+        self._offered_for: frozenset[str] = frozenset()  # ... of this holding
         self._noticed: dict[str, float] = {}  # coordinator of an older term -> last notice
         self._carried: dict[str, tuple[int, int]] = {}  # claims from the previous term
         self._out: list[Outgoing] = []
@@ -196,6 +198,8 @@ class VehicleAgent:
         # A sale we confirmed is settled by that round's final results (or anything later),
         # even when the trade fell through and the table did not change.
         final = isinstance(msg, FinalResults)
+        if final and msg.transferred:
+            self._offered.clear()  # the market changed: every item is worth offering again
         self.pending_release = {
             t: (e, r)
             for t, (e, r) in self.pending_release.items()
@@ -269,7 +273,9 @@ class VehicleAgent:
         mine = self.owned(now) if self._active(now) else frozenset()
         self._my_item = frozenset()
         if not mine:
-            self._send(msg.sender, SellBid, "sell", msg.round, task_ids=(), reserve=0.0)
+            self._send(
+                msg.sender, SellBid, "sell", msg.round, task_ids=(), reserve=0.0, exhausted=True
+            )
             return
         base = self.valuer.value_of(mine)
         # Items: each task with its nearest own tasks (bundles up to max_bundle), and the whole
@@ -284,11 +290,26 @@ class VehicleAgent:
         priced = sorted(
             ((base - self.valuer.value_of(mine - c), tuple(sorted(c))) for c in cands),
         )
-        # Rotate through the candidates, cheapest first, so every item reaches the market.
-        pick = (msg.round + self.roster.index(self.id)) % len(priced)
-        reserve, ids = priced[pick]
+        # Offer each candidate once (cheapest first) since the holding or the market last
+        # changed, so every item reaches the market; then rotate.
+        if mine != self._offered_for:
+            self._offered_for, self._offered = mine, set()
+        fresh = [p for p in priced if p[1] not in self._offered]
+        if fresh:
+            reserve, ids = fresh[0]
+        else:
+            reserve, ids = priced[(msg.round + self.roster.index(self.id)) % len(priced)]
+        self._offered.add(ids)
         self._my_item = frozenset(ids)
-        self._send(msg.sender, SellBid, "sell", msg.round, task_ids=ids, reserve=reserve)
+        self._send(
+            msg.sender,
+            SellBid,
+            "sell",
+            msg.round,
+            task_ids=ids,
+            reserve=reserve,
+            exhausted=len(fresh) <= 1,
+        )
 
     def _nearest(self, t: str, others: frozenset[str] | set[str]) -> str:
         a = self.tasks.get(t)
