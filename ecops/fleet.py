@@ -108,6 +108,7 @@ class Fleet:
         self._timer_at: dict[str, float] = {}
         self._link_t: dict[tuple[str, str], float] = {}
         self._kin: tuple[float, float, dict[str, float]] | None = None
+        self._planning: tuple[float, int] | None = None
         self._positions: dict[str, NE] = {}
         self._specs: dict[str, TaskSpec] = {}
         self._observers: list[Callable[[Fleet, str], None]] = []
@@ -192,6 +193,13 @@ class Fleet:
         """Vehicles fly their valuer's route at `speed_mps` once the team is activated."""
         self._kin = (visit_radius_m, dt_s, dict(speed_mps))
         self._push(self.now + dt_s, "kinematics", ())
+
+    def enable_planning(self, every_s: float, generations: int) -> None:
+        """Every `every_s` of simulated time, each live vehicle's planner (a valuer with
+        `step`, e.g. `PlannerValuer`) runs `generations` generations, as the daemon's planning
+        cycle does between market messages."""
+        self._planning = (every_s, generations)
+        self._push(self.now + every_s, "plan", ())
 
     # --- running ----------------------------------------------------------------------------
     def run_until(self, t_end: float, stop: Callable[[Fleet], bool] | None = None) -> None:
@@ -324,6 +332,14 @@ class Fleet:
             self._refresh_presence(initial=True)
         elif item.kind == "kinematics":
             self._fly()
+        elif item.kind == "plan":
+            assert self._planning is not None
+            every, gens = self._planning
+            self._push(self.now + every, "plan", ())
+            for v in self.live():
+                step = getattr(self.valuers[v], "step", None)
+                if step is not None:
+                    step(gens)
 
     def _after(self, v: str) -> None:
         node = self.nodes[v]
@@ -392,7 +408,18 @@ class Fleet:
         for v in self.live():
             node = self.nodes[v]
             val = self.valuers[v]
-            if not node.activated or not hasattr(val, "route"):
+            if not node.activated:
+                continue
+            advance = getattr(val, "advance_to", None)
+            if advance is not None:
+                # A real planner: the vehicle flies its best plan (re-rooted as it goes).
+                for t in advance(self.now):
+                    if t in node.owned(self.now):
+                        self.completed.setdefault(t, v)
+                        node.task_completed(t, self.now)
+                self._after(v)
+                continue
+            if not hasattr(val, "route"):
                 continue
             route_fn: Route = val  # type: ignore[assignment]
             _, path = route_fn.route(node.owned(self.now))

@@ -28,6 +28,11 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    args = sys.argv[1:] if argv is None else argv
+    if args[:1] == ["plan"]:  # its options belong to groundstation.plan, passed through as is
+        from groundstation.plan import main as plan_main
+
+        return plan_main(args[1:])
     ns = build_parser().parse_args(argv)
     sys.stderr.write(f"groundstation: '{ns.command}' is not built yet\n")
     return EXIT_USAGE

@@ -198,7 +198,7 @@ class VehicleAgent:
         # A sale we confirmed is settled by that round's final results (or anything later),
         # even when the trade fell through and the table did not change.
         final = isinstance(msg, FinalResults)
-        if final and msg.transferred:
+        if isinstance(msg, FinalResults) and msg.transferred:
             self._offered.clear()  # the market changed: every item is worth offering again
         self.pending_release = {
             t: (e, r)

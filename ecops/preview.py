@@ -1,0 +1,154 @@
+"""The operator's plan preview (SPEC 5.3): trading + planning to convergence, in memory.
+
+`plan_mission(mission, seed)` runs the whole market protocol between one `MarketNode` per
+vehicle in the fleet harness (real codec, simulated clock and network), each vehicle valuing
+bids with its own evolutionary planner, until the market has converged; then polishes every
+vehicle's plan and returns the allocation, the routes and the objective as the JSON object of
+SPEC 5.3 (`PlanPreview.to_json`). Pop-up targets (`appears_at_s > 0`) are left out.
+
+Deterministic for a seed. A wall-clock budget can be imposed by passing `clock` (a callable
+returning seconds, e.g. `time.monotonic`) with `budget_s`: `ecops` itself reads no clock.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ecops.fleet import Fleet, NetConfig
+from ecops.market.config import MarketConfig
+from ecops.market.planner_valuer import PlannerValuer
+from ecops.market.tasks import spec_of
+from ecops.mission import Mission
+from ecops.planner import Plan, PlannerConfig, VehiclePlanner
+
+ROUTE_STEP_M = 15.0
+"""Route points are at most this far apart (SPEC 5.3 asks <= 20 m; a 15 m chord of a 60 m
+radius turn is 0.5 m from the arc)."""
+
+
+@dataclass(frozen=True)
+class PreviewConfig:
+    market: MarketConfig = field(
+        # Planner values carry search noise: a trade must gain a little more than that.
+        default_factory=lambda: MarketConfig(min_gain=0.5, quiet_rounds=2)
+    )
+    planner: PlannerConfig = field(default_factory=PlannerConfig)
+    plan_every_s: float = 0.25  # simulated planning cycle between market messages
+    generations_per_cycle: int = 3
+    polish_generations: int = 150  # per vehicle, once the market has converged
+    max_market_s: float = 120.0  # simulated; the market normally converges in a few seconds
+
+
+@dataclass(frozen=True)
+class PlanPreview:
+    scenario: str
+    assignments: Mapping[str, tuple[str, ...]]  # visiting order
+    routes: Mapping[str, list[list[float]]]  # lat/lon polylines, start -> targets -> home
+    per_vehicle_j: Mapping[str, float]
+    planning_time_s: float
+    plans: Mapping[str, Plan]
+    converged: bool
+    market: Mapping[str, float | int]  # rounds, messages, bytes, sim seconds to converge
+    skipped: Mapping[str, tuple[str, ...]]
+
+    @property
+    def j(self) -> float:
+        return float(sum(self.per_vehicle_j.values()))
+
+    def to_json(self) -> dict[str, object]:
+        """The SPEC 5.3 object (plus the additive keys `market`, `feasible`, `skipped`)."""
+        return {
+            "scenario": self.scenario,
+            "assignments": {v: list(ts) for v, ts in self.assignments.items()},
+            "routes": dict(self.routes),
+            "objective": {
+                "J": round(self.j, 3),
+                "per_vehicle": {v: round(j, 3) for v, j in self.per_vehicle_j.items()},
+            },
+            "planning_time_s": round(self.planning_time_s, 3),
+            "feasible": {v: p.feasible for v, p in self.plans.items()},
+            "skipped": {v: list(ts) for v, ts in self.skipped.items()},
+            "market": dict(self.market),
+        }
+
+
+def plan_mission(
+    mission: Mission,
+    seed: int = 0,
+    *,
+    config: PreviewConfig | None = None,
+    budget_s: float | None = None,
+    clock: Callable[[], float] | None = None,
+) -> PlanPreview:
+    cfg = config or PreviewConfig()
+    t0 = clock() if clock is not None else 0.0
+
+    def over_budget() -> bool:
+        return budget_s is not None and clock is not None and clock() - t0 >= budget_s
+
+    roster = tuple(v.id for v in mission.vehicles)
+    seeds = np.random.SeedSequence(seed).spawn(len(roster) + 1)
+    rngs = {v: np.random.default_rng(s) for v, s in zip(roster, seeds, strict=False)}
+    # Not a factory: one planner per vehicle, made once (a restarted node would get a fresh one).
+    valuers = {
+        v: PlannerValuer(VehiclePlanner(mission, v, rngs[v], cfg.planner)) for v in roster
+    }
+    fleet = Fleet(
+        roster,
+        lambda v: valuers[v],
+        np.random.default_rng(seeds[-1]),
+        cfg.market,
+        NetConfig(presence_timeout_s=cfg.market.presence_timeout_s),
+    )
+    fleet.enable_planning(cfg.plan_every_s, cfg.generations_per_cycle)
+    known = mission.known_targets(0.0)
+    fleet.load(0.0, mission.name, [spec_of(t) for t in known])
+    converged = False
+    t = 0.0
+    while t < cfg.max_market_s and not over_budget():
+        t = min(t + 1.0, cfg.max_market_s)
+        if fleet.run_until_quiet(t):
+            converged = True
+            break
+    coordinator = fleet.coordinator()
+    market_s = fleet.now
+    allocation = {v: fleet.nodes[v].owned(fleet.now) for v in roster}
+    plans: dict[str, Plan] = {}
+    for v in roster:
+        val = valuers[v]
+        val.set_tasks(allocation[v])
+        done = 0
+        while done < cfg.polish_generations and not (done and over_budget()):
+            val.step(10)
+            done += 10
+        plans[v] = val.plan()
+    routes = {v: _latlon(mission, p) for v, p in plans.items()}
+    elapsed = (clock() - t0) if clock is not None else 0.0
+    return PlanPreview(
+        scenario=mission.name,
+        assignments={v: p.task_order for v, p in plans.items()},
+        routes=routes,
+        per_vehicle_j={v: float(p.J) for v, p in plans.items()},
+        planning_time_s=elapsed,
+        plans=plans,
+        converged=converged,
+        market={
+            "converged": converged,
+            "rounds": 0 if coordinator is None else coordinator.coordinator.round,
+            "messages": fleet.stats.messages,
+            "bytes": fleet.stats.bytes,
+            "sim_time_s": round(market_s, 3),
+        },
+        skipped={v: p.skipped for v, p in plans.items()},
+    )
+
+
+def _latlon(mission: Mission, plan: Plan) -> list[list[float]]:
+    step = ROUTE_STEP_M if plan.length_m > 0 else 1.0
+    _, ne = plan.sample_every(step)
+    ll = mission.frame.to_geo(ne)
+    return [[round(float(a), 7), round(float(b), 7)] for a, b in ll if math.isfinite(a)]

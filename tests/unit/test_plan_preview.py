@@ -1,0 +1,127 @@
+"""`groundstation plan` and `ecops.preview`: the SPEC 5.3 contract on the paper scenarios."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+from shapely.geometry import LineString, Polygon
+
+from ecops.mission import Mission
+from ecops.preview import PreviewConfig, plan_mission
+from ecops.scenario import parse_scenario
+from groundstation import cli
+from groundstation.plan import main as plan_main
+
+SCENARIOS = Path(__file__).resolve().parents[2] / "scenarios"
+FIG11 = SCENARIOS / "paper-fig11.toml"
+LIGHT = PreviewConfig(polish_generations=30)
+
+
+def _mission(name: str) -> Mission:
+    path = SCENARIOS / f"{name}.toml"
+    return parse_scenario(path.read_bytes(), str(path))
+
+
+def _check_contract(mission: Mission, obj: dict[str, object]) -> None:
+    assert obj["scenario"] == mission.name
+    assignments = obj["assignments"]
+    routes = obj["routes"]
+    objective = obj["objective"]
+    assert isinstance(assignments, dict) and isinstance(routes, dict)
+    assert isinstance(objective, dict)
+    ids = sorted(v.id for v in mission.vehicles)
+    assert sorted(assignments) == ids and sorted(routes) == ids
+    known = sorted(t.id for t in mission.targets if not t.is_popup)
+    assert sorted(t for ts in assignments.values() for t in ts) == known  # each exactly once
+    per = objective["per_vehicle"]
+    assert objective["J"] == pytest.approx(sum(per.values()), abs=1e-2)
+    assert isinstance(obj["planning_time_s"], float)
+    field = Polygon(mission.field_ne)
+    nofly = [Polygon(z.polygon_ne) for z in mission.no_fly]
+    for v, pts in routes.items():
+        ll = np.asarray(pts, float)
+        ne = mission.frame.to_local(ll[:, 0], ll[:, 1])
+        spec = mission.vehicle(v)
+        assert np.linalg.norm(ne[0] - np.asarray(spec.start_ne)) < 1.0  # from the start...
+        assert np.linalg.norm(ne[-1] - np.asarray(mission.home_ne)) < 1.0  # ... to home
+        steps = np.linalg.norm(np.diff(ne, axis=0), axis=1)
+        assert steps.max() <= 20.0
+        line = LineString(ne)
+        assert field.contains(line), v
+        assert all(not line.intersects(z) for z in nofly), v
+        for t in assignments[v]:  # the route passes each of its targets
+            tgt = np.asarray(mission.target(t).position_ne)
+            assert np.linalg.norm(ne - tgt, axis=1).min() <= mission.visit_radius_m
+
+
+def test_fig11_preview_keeps_the_contract_and_is_repeatable() -> None:
+    mission = _mission("paper-fig11")
+    a = plan_mission(mission, 3, config=LIGHT)
+    assert a.converged
+    obj = a.to_json()
+    _check_contract(mission, obj)
+    assert all(a.plans[v].feasible for v in a.plans)
+    b = plan_mission(mission, 3, config=LIGHT).to_json()
+    assert json.dumps(b, sort_keys=True) == json.dumps(obj, sort_keys=True)
+
+
+def test_fig12_popup_is_left_out() -> None:
+    mission = _mission("paper-fig12")
+    popups = {t.id for t in mission.targets if t.is_popup}
+    assert popups
+    obj = plan_mission(mission, 0, config=LIGHT).to_json()
+    _check_contract(mission, obj)
+    assignments = obj["assignments"]
+    assert isinstance(assignments, dict)
+    assert not popups & {t for ts in assignments.values() for t in ts}
+
+
+def test_cli_json_out_and_png(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    out, png = tmp_path / "plan.json", tmp_path / "plan.png"
+    rc = cli.main(["plan", str(FIG11), "--seed", "1", "--json", "--out", str(out),
+                   "--png", str(png), "--budget-s", "60"])
+    assert rc == 0
+    printed = json.loads(capsys.readouterr().out)
+    assert json.loads(out.read_text()) == printed
+    _check_contract(_mission("paper-fig11"), printed)
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert not list(tmp_path.glob(".*"))  # no temporary files left
+
+
+@pytest.mark.parametrize(
+    ("args", "needle"),
+    [
+        (["missing.toml"], "missing.toml"),
+        (["BAD", "--seed", "-1"], "seed"),
+        (["BAD", "--budget-s", "nan"], "budget"),
+        (["BAD"], "vehicles[0].cruise_speed_mps"),
+        ([str(FIG11), "--out", "/nonexistent/dir/plan.json"], "--out"),
+        ([], "scenario"),
+    ],
+)
+def test_bad_input_is_one_line_and_exit_2(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], args: list[str], needle: str
+) -> None:
+    bad = tmp_path / "bad.toml"
+    bad.write_text(FIG11.read_text().replace("cruise_speed_mps = 18.0", "cruise_speed_mps = -5",
+                                             1))
+    argv = [str(bad) if a == "BAD" else a for a in args]
+    with pytest.raises(SystemExit) as exc:
+        raise SystemExit(plan_main(argv))
+    assert exc.value.code == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and needle in err and "Traceback" not in err
+    if needle.startswith("vehicles"):
+        assert str(bad) in err and "-5" in err
+
+
+def test_route_spacing_constant_matches_the_spec() -> None:
+    from ecops.preview import ROUTE_STEP_M
+
+    assert ROUTE_STEP_M <= 20.0
+    # chord error of a ROUTE_STEP_M chord on the tightest turn of the paper's aircraft
+    assert 60.0 - math.sqrt(60.0**2 - (ROUTE_STEP_M / 2) ** 2) < 2.0
