@@ -1,5 +1,7 @@
 """Planner benchmark: `python -m ecops.bench {speed,paths,tour,all}` (CPU time, one core).
 
+(`python -m ecops.bench market ...` runs the market benchmark, `ecops.bench.market`.)
+
 * `speed`: the paper's case (3 targets, 3 no-fly areas): generations per second, ms per
   generation, generations that fit a 100 ms planning cycle, ms per marginal-value query.
 * `paths`: start -> home crossings of random obstacle fields (`ecops.bench.instances`): best
@@ -151,6 +153,11 @@ def bench_tour(instances: int, generations: tuple[int, ...]) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
+    args_in = sys.argv[1:] if argv is None else argv
+    if args_in[:1] == ["market"]:  # the market's own bench (ecops/bench/market.py)
+        from ecops.bench.market import main as market_main
+
+        return market_main(args_in[1:])
     ap = argparse.ArgumentParser(prog="python -m ecops.bench", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("what", choices=["speed", "paths", "tour", "all"])
