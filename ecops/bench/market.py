@@ -6,7 +6,8 @@ MarketConfig: 1 s phase limit, 0.5 s round gap; 2-20 ms one-way delay, no loss):
 * `quality`: random obstacle-free instances (`ecops.market.instances`, TourValuer) for 2, 4,
   8 and 16 vehicles: final team J over the exhaustive optimum (2 vehicles, 8 targets) or over
   a sequential single-item greedy auction (larger teams); initial-allocation and trading
-  rounds, messages, bytes on the wire per round (of either kind) and simulated seconds to convergence.
+  rounds, messages, bytes on the wire per round (of either kind), simulated seconds to
+  convergence.
 * `paper`: the paper's Fig. 11 / Fig. 12 scenarios with each vehicle's real evolutionary planner
   (`ecops.preview.plan_mission`): rounds, messages, bytes and time to converge.
 * `faults`: a non-coordinator vehicle crashes (trading rounds until its tasks have owners) and
@@ -75,7 +76,8 @@ def bench_quality(instances: int) -> None:
             sim.append(fleet.now if ok else float("nan"))
         name = "optimum" if nv == 2 else "greedy"
         _out(f"  {nv:>8} {nt:>7} {np.mean(ratios):>7.4f} {min(ratios):>7.4f} {name:>10} "
-             f"{np.mean(rounds):>5.1f} {np.mean(trades):>5.1f} {np.mean(msgs):>6.0f} {np.mean(bpr):>8.0f} "
+             f"{np.mean(rounds):>5.1f} {np.mean(trades):>5.1f} {np.mean(msgs):>6.0f} "
+             f"{np.mean(bpr):>8.0f} "
              f"{np.mean(sim):>6.1f} {np.mean(wall):>6.2f}")
 
 
