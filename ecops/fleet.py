@@ -109,6 +109,7 @@ class Fleet:
         self._link_t: dict[tuple[str, str], float] = {}
         self._kin: tuple[float, float, dict[str, float]] | None = None
         self._planning: tuple[float, int] | None = None
+        self._flight_t: dict[str, float] = {}  # mission time of each flying vehicle
         self._positions: dict[str, NE] = {}
         self._specs: dict[str, TaskSpec] = {}
         self._observers: list[Callable[[Fleet, str], None]] = []
@@ -412,8 +413,10 @@ class Fleet:
                 continue
             advance = getattr(val, "advance_to", None)
             if advance is not None:
-                # A real planner: the vehicle flies its best plan (re-rooted as it goes).
-                for t in advance(self.now):
+                # A real planner: the vehicle flies its best plan (re-rooted as it goes), in
+                # mission time (0 at activation, as target windows count).
+                self._flight_t[v] = self._flight_t.get(v, 0.0) + dt
+                for t in advance(self._flight_t[v]):
                     if t in node.owned(self.now):
                         self.completed.setdefault(t, v)
                         node.task_completed(t, self.now)

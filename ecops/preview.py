@@ -39,7 +39,7 @@ class PreviewConfig:
     planner: PlannerConfig = field(default_factory=PlannerConfig)
     plan_every_s: float = 0.25  # simulated planning cycle between market messages
     generations_per_cycle: int = 3
-    polish_generations: int = 150  # per vehicle, once the market has converged
+    polish_generations: int = 60  # per vehicle, once the market has converged
     max_market_s: float = 120.0  # simulated; the market normally converges in a few seconds
 
 
