@@ -43,6 +43,9 @@ class Invariants:
     """Observer checking the protocol's safety properties after every simulated event."""
 
     violations: list[str] = field(default_factory=list)
+    # Also across terms: no two live vehicles claim one task, whatever epoch they follow (holds
+    # without partitions; with one, each side may own a task until the partition heals).
+    strict: bool = False
     epoch_holders: dict[int, str] = field(default_factory=dict)
     trades: int = 0
     transfers: int = 0
@@ -74,6 +77,13 @@ class Invariants:
                         f"{now:.3f}: {t} owned by {seen[t]} and {v} (epoch {node.vehicle.epoch})"
                     )
                 seen[t] = v
+        if self.strict:
+            seen_any: dict[str, str] = {}
+            for v in fleet.live():
+                for t in fleet.nodes[v].owned(now):
+                    if t in seen_any:
+                        self.violations.append(f"{now:.3f}: {t} owned by {seen_any[t]} and {v}")
+                    seen_any[t] = v
         # Accepted trades never lower J, by the agents' own valuations.
         for v, ev in fleet.events[self._seen_events :]:
             if ev.kind == "round":

@@ -67,7 +67,7 @@ def test_a_lost_coordinator_is_replaced_by_exactly_one_within_timeout_plus_a_pha
 
 def test_a_restarted_vehicle_rejoins_without_two_owners() -> None:
     fleet, _ = make_fleet(7, 3, 8, CFG)
-    inv = Invariants()
+    inv = Invariants(strict=True)
     fleet.observe(inv)
     assert fleet.run_until_quiet(120.0)
     victim = "uav2"
@@ -161,6 +161,42 @@ def test_invariants_hold_under_random_faults(
     fleet.run_until(30.0)
     # Then the network recovers: everyone back, no loss, no partition.
     fleet.heal(30.0)
+    fleet.set_loss(30.0, 0.0)
+    for v in fleet.roster:
+        fleet.restart(30.0, v)
+    fleet.run_until(40.0)
+    assert fleet.run_until_quiet(200.0), "never converged"
+    assert not inv.violations, inv.violations[:5]
+    assert single_owner_everywhere(fleet) == []
+
+
+no_partition = st.builds(
+    Fault,
+    at_s=st.floats(0.0, 25.0, allow_nan=False),
+    kind=st.sampled_from(["crash", "restart", "popup", "loss"]),
+    vehicle=st.integers(0, 3),
+    split=st.integers(1, 3),
+)
+
+
+@settings(max_examples=EXAMPLES // 2, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(
+    seed=st.integers(0, 10_000),
+    n=st.integers(2, 4),
+    tasks=st.integers(1, 6),
+    delay_hi=st.floats(0.002, 0.4),
+    fifo=st.booleans(),
+    schedule=st.lists(no_partition, max_size=6),
+)
+def test_without_partitions_no_task_ever_has_two_owners(
+    seed: int, n: int, tasks: int, delay_hi: float, fifo: bool, schedule: list[Fault]
+) -> None:
+    """Crashes, restarts, pop-ups, loss and delay, but one network: never two owners for a
+    task among live vehicles, whatever terms they follow, at any moment."""
+    fleet = _run(seed, n, tasks, NetConfig(delay_s=(0.001, delay_hi), fifo=fifo), schedule)
+    inv = Invariants(strict=True)
+    fleet.observe(inv)
+    fleet.run_until(30.0)
     fleet.set_loss(30.0, 0.0)
     for v in fleet.roster:
         fleet.restart(30.0, v)

@@ -31,7 +31,7 @@ CFG = MarketConfig(quiet_rounds=4)
 
 def test_fleet_allocates_every_task_once_and_converges() -> None:
     fleet, inst = make_fleet(3, 3, 8, CFG)
-    inv = Invariants()
+    inv = Invariants(strict=True)
     fleet.observe(inv)
     assert fleet.run_until_quiet(120.0)
     assert not inv.violations
