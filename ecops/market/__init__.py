@@ -9,6 +9,7 @@ from ecops.market.config import MarketConfig
 from ecops.market.messages import PROTOCOL_VERSION, Message
 from ecops.market.node import MarketNode
 from ecops.market.outbox import MarketEvent, Outgoing
+from ecops.market.planner_valuer import PlannerValuer
 from ecops.market.valuation import TaskValuer, TourValuer
 
 __all__ = [
@@ -20,6 +21,7 @@ __all__ = [
     "MarketNode",
     "Message",
     "Outgoing",
+    "PlannerValuer",
     "TaskValuer",
     "TourValuer",
     "decode",

@@ -1,0 +1,33 @@
+"""The installed `groundstation plan` console script prints the SPEC 5.3 object."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from ecops.scenario import parse_scenario
+from tests.unit.test_plan_preview import FIG11, _check_contract
+
+pytestmark = pytest.mark.slow
+
+
+def test_console_script_plan_json(tmp_path: Path) -> None:
+    exe = shutil.which("groundstation", path=str(Path(sys.executable).parent))
+    assert exe
+    proc = subprocess.run(
+        [exe, "plan", str(FIG11), "--json", "--seed", "2"],
+        capture_output=True, text=True, timeout=300, cwd=tmp_path,
+    )
+    assert proc.returncode == 0, proc.stderr
+    obj = json.loads(proc.stdout)
+    _check_contract(parse_scenario(FIG11.read_bytes(), str(FIG11)), obj)
+    assert not list(tmp_path.iterdir())  # writes nothing unless asked
+    bad = subprocess.run([exe, "plan", str(tmp_path / "none.toml")], capture_output=True,
+                         text=True, timeout=60)
+    assert bad.returncode == 2 and "Traceback" not in bad.stderr
+    assert bad.stderr.count("\n") == 1
