@@ -204,3 +204,47 @@ def test_node_refuses_to_settle_never_on_input() -> None:
     inst_node.presence_changed(frozenset({"uav1"}), 0.0)
     inst_node.handle_timer(10.0)
     assert inst_node.is_coordinator and inst_node.epoch >= 1
+
+
+def test_bundles_reach_the_market_and_trade() -> None:
+    sizes: list[int] = []
+    traded: list[int] = []
+    for seed in range(3000, 3004):
+        fleet, _ = make_fleet(seed, 3, 8, MarketConfig())
+        fleet.tap(
+            lambda to, m, now: sizes.extend(len(i.task_ids) for i in m.items)
+            if isinstance(m, MarketItems)
+            else None
+        )
+        assert fleet.run_until_quiet(300.0)
+        traded += [
+            len(it["tasks"])  # type: ignore[index]
+            for _, e in fleet.events
+            if e.kind == "trade"
+            for it in e.data["items"]  # type: ignore[attr-defined]
+        ]
+    assert max(sizes) >= 3  # whole holdings and nearest-task bundles are offered
+    assert max(traded) >= 2  # and a bundle changed hands as one item
+
+
+def test_phases_close_early_once_everyone_answered() -> None:
+    fleet, _ = make_fleet(11, 4, 8, CFG)
+    spans: list[tuple[str, float]] = []
+    state: dict[str, tuple[str, int, float]] = {}
+
+    def watch(f: Fleet, kind: str) -> None:
+        c = f.coordinator()
+        if c is None:
+            return
+        phase, rnd = c.coordinator.phase, c.coordinator.round
+        prev = state.get("p")
+        if prev is None or prev[:2] != (phase, rnd):
+            if prev is not None and prev[0] in ("alloc", "sell", "buy", "confirm"):
+                spans.append((prev[0], f.now - prev[2]))
+            state["p"] = (phase, rnd, f.now)
+
+    fleet.observe(watch)
+    assert fleet.run_until_quiet(120.0)
+    assert {p for p, _ in spans} >= {"alloc", "sell", "buy"}
+    # One-way delays are at most 20 ms: every phase closed long before its 1 s limit.
+    assert max(d for _, d in spans) < 0.1 * CFG.phase_limit_s, [s for s in spans if s[1] > 0.05]
