@@ -430,7 +430,7 @@ class Fleet:
                 continue
             pos = self._advance(path, speeds[v] * dt)
             route_fn.set_start((float(pos[0]), float(pos[1])))
-            for t in list(node.owned(self.now)):
+            for t in sorted(node.owned(self.now)):
                 spec = node.vehicle.tasks.get(t)
                 if (
                     spec is not None

@@ -399,11 +399,15 @@ class CoordinatorAgent:
                 ks = [k for k, _ in singles]
                 gain = sum(g for _, g in singles)
                 names = {self._awards[k].buyer for k in ks} | {self._items[k].seller for k in ks}
-            before = {v: sorted(t for t, r in self.rows.items() if r.owner == v) for v in names}
+            before = {
+                v: sorted(t for t, r in self.rows.items() if r.owner == v) for v in sorted(names)
+            }
             for k in ks:
                 for t in self._items[k].task_ids:
                     self._set_owner(t, self._awards[k].buyer)
-            after = {v: sorted(t for t, r in self.rows.items() if r.owner == v) for v in names}
+            after = {
+                v: sorted(t for t, r in self.rows.items() if r.owner == v) for v in sorted(names)
+            }
             moved.extend(ks)
             self._event(
                 now,

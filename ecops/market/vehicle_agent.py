@@ -281,14 +281,17 @@ class VehicleAgent:
         # Items: each task with its nearest own tasks (bundles up to max_bundle), and the whole
         # set (so a team can move from one vehicle doing everything to another doing so).
         cands = {mine}
-        for t in mine:
+        for t in sorted(mine):  # sorted: a planner's queries draw on its rng, in call order
             cluster = {t}
             cands.add(frozenset(cluster))
             while len(cluster) < min(self.config.max_bundle, len(mine)):
                 cluster.add(self._nearest(t, mine - cluster))
                 cands.add(frozenset(cluster))
         priced = sorted(
-            ((base - self.valuer.value_of(mine - c), tuple(sorted(c))) for c in cands),
+            (
+                (base - self.valuer.value_of(mine - frozenset(c)), c)
+                for c in sorted(tuple(sorted(c)) for c in cands)
+            ),
         )
         # Offer each candidate once (cheapest first) since the holding or the market last
         # changed, so every item reaches the market; then rotate.
