@@ -107,6 +107,7 @@ class Fleet:
         self._seq = itertools.count()
         self._timer_at: dict[str, float] = {}
         self._link_t: dict[tuple[str, str], float] = {}
+        self._down_since: dict[tuple[str, str], float] = {}  # link -> cut since
         self._kin: tuple[float, float, dict[str, float]] | None = None
         self._planning: tuple[float, int] | None = None
         self._flight_t: dict[str, float] = {}  # mission time of each flying vehicle
@@ -323,6 +324,15 @@ class Fleet:
             assert isinstance(v, str) and isinstance(peer, str)
             if v in self.crashed or self.reachable(v, peer) != present:
                 return
+            if not present:
+                # Only a link down for the whole detection lag counts (a report scheduled by
+                # an earlier, healed cut must not shorten a new one).
+                lag = (
+                    self.net.crash_detect_s if peer in self.crashed else self.net.presence_timeout_s
+                )
+                since = self._down_since.get((v, peer), self.now)
+                if self.now < since + lag - 1e-9:
+                    return
             view = self.views[v]
             if present == (peer in view):
                 return
@@ -365,6 +375,12 @@ class Fleet:
             self._push(max(d, self.now), "timer", (v,))
 
     def _refresh_presence(self, initial: bool = False) -> None:
+        for a in self.roster:
+            for b in self.roster:
+                if a == b or self.reachable(a, b):
+                    self._down_since.pop((a, b), None)
+                else:
+                    self._down_since.setdefault((a, b), self.now)
         for v in self.live():
             truth = {u for u in self.roster if self.reachable(v, u)}
             if initial and not self.views[v]:
