@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import json
 import logging
 import math
 import sys
@@ -133,6 +134,9 @@ def add_run_arguments(run: argparse.ArgumentParser) -> None:
     run.add_argument("--mission-capacity", type=int, default=256, metavar="N")
     run.add_argument("--duration", type=_positive, default=None, metavar="S",
                      help="stop after this much simulation time")
+    run.add_argument("--stats", type=Path, default=None, metavar="PATH",
+                     help="write run statistics (sim/wall/CPU seconds, real-time factor, "
+                          "packets) as JSON here on exit")
     run.add_argument("--log-level", default="INFO",
                      choices=("DEBUG", "INFO", "WARNING", "ERROR"))
 
@@ -224,9 +228,14 @@ def run_main(ns: argparse.Namespace) -> int:
         stats = runner.run()
     finally:
         runner.close()
-    log.info("stopped at sim %.1f s after %.1f s wall (cpu %.1f s, %d sent, %d received, "
-             "%d dropped)", stats.sim_s, stats.wall_s, stats.cpu_s, stats.sent,
-             stats.received, stats.dropped)
+    log.info("stopped at sim %.1f s after %.1f s wall (real-time factor %.3f, cpu %.1f s, "
+             "%d sent, %d received, %d dropped)", stats.sim_s, stats.wall_s,
+             stats.realtime_factor, stats.cpu_s, stats.sent, stats.received, stats.dropped)
+    if ns.stats is not None:
+        try:
+            ns.stats.write_text(json.dumps(stats.as_dict(), indent=1) + "\n")
+        except OSError as exc:
+            return fail(f"cannot write --stats {ns.stats}: {exc.strerror or exc}")
     return 0
 
 

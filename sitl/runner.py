@@ -52,6 +52,22 @@ class RunStats:
     sent: int = 0
     received: int = 0
     dropped: int = 0
+    max_lag_s: float = 0.0  # worst wall-clock lateness of a step against its schedule
+
+    @property
+    def realtime_factor(self) -> float:
+        return self.sim_s / self.wall_s if self.wall_s > 0 else 0.0
+
+    @property
+    def cpu_fraction(self) -> float:
+        return self.cpu_s / self.wall_s if self.wall_s > 0 else 0.0
+
+    def as_dict(self) -> dict[str, float]:
+        return {"sim_s": self.sim_s, "wall_s": self.wall_s, "cpu_s": self.cpu_s,
+                "steps": self.steps, "rebased": self.rebased, "sent": self.sent,
+                "received": self.received, "dropped": self.dropped,
+                "max_lag_s": self.max_lag_s, "realtime_factor": self.realtime_factor,
+                "cpu_fraction": self.cpu_fraction}
 
 
 class Runner:
@@ -184,6 +200,7 @@ class Runner:
             self._flush_outgoing()
             if speed > 0:
                 target = base + v.t_s / speed
+                self.stats.max_lag_s = max(self.stats.max_lag_s, now - target)
                 if now - target > MAX_LAG_S:
                     base += now - target
                     self.stats.rebased += 1

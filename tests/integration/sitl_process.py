@@ -85,15 +85,65 @@ def connect(port: int, sysid: int = 1, compid: int = 191) -> Any:
     return conn
 
 
-def expect(conn: Any, mtype: str | list[str], timeout_s: float = 5.0,
-           cond: Any = None) -> Any:
-    """Next message of `mtype` (satisfying `cond`), or fail."""
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
+# Wall-clock ceiling for waits expressed in simulation seconds: only reached when the SITL
+# is starved of CPU for minutes (then the test should fail rather than hang).
+WALL_CAP_S = 240.0
+
+
+def sim_time_s(conn: Any) -> float:
+    """The SITL's simulation clock as last reported (time_boot_ms of any streamed message)."""
+    best = 0.0
+    for name in ("ATTITUDE", "GLOBAL_POSITION_INT", "SYSTEM_TIME", "LOCAL_POSITION_NED"):
+        msg = conn.messages.get(name)
+        if msg is not None:
+            best = max(best, msg.time_boot_ms / 1000.0)
+    return best
+
+
+def expect(conn: Any, mtype: str | list[str], timeout_s: float = 15.0,
+           cond: Any = None, sim_s: float | None = None) -> Any:
+    """Next message of `mtype` (satisfying `cond`), or fail.
+
+    `timeout_s` is a generous wall budget for protocol replies (they need no simulated time,
+    only CPU); waits for something the aircraft must *fly* give `sim_s`, a budget in
+    simulation seconds, so that a CPU-starved SITL (slower than its speed-up) does not fail
+    the test.
+    """
+    wall_deadline = time.monotonic() + (timeout_s if sim_s is None else WALL_CAP_S)
+    sim_deadline = None if sim_s is None else sim_time_s(conn) + sim_s
+    while time.monotonic() < wall_deadline:
         msg = conn.recv_match(type=mtype, blocking=True, timeout=0.1)
         if msg is not None and (cond is None or cond(msg)):
             return msg
-    raise AssertionError(f"no {mtype} within {timeout_s} s")
+        if sim_deadline is not None and sim_time_s(conn) > sim_deadline:
+            raise AssertionError(f"no {mtype} within {sim_s} s of simulation")
+    raise AssertionError(f"no {mtype} within {timeout_s if sim_s is None else WALL_CAP_S} s")
+
+
+def wait_sim(conn: Any, sim_s: float) -> None:
+    """Let `sim_s` seconds of simulation pass (reading, and dropping, what arrives)."""
+    start = sim_time_s(conn)
+    wall_deadline = time.monotonic() + WALL_CAP_S
+    while sim_time_s(conn) < start + sim_s:
+        conn.recv_match(blocking=True, timeout=0.1)
+        assert time.monotonic() < wall_deadline, "the SITL stopped advancing"
+
+
+def expect_request(conn: Any, seq: int, target: int | None = None) -> Any:
+    """The SITL's MISSION_REQUEST_INT for `seq`.
+
+    The SITL re-requests an item after 0.4 s wall without an answer, so under CPU contention
+    a repeat of the previous request can still be queued: skip requests for `seq - 1`, fail on
+    any other sequence number or on a MISSION_ACK.
+    """
+    while True:
+        msg = expect(conn, ["MISSION_REQUEST_INT", "MISSION_ACK"],
+                     cond=lambda m: target is None or m.target_system == target)
+        if msg.get_type() == "MISSION_ACK":
+            raise AssertionError(f"MISSION_ACK {msg.type} while waiting for request {seq}")
+        if msg.seq == seq:
+            return msg
+        assert msg.seq == seq - 1, f"requested item {msg.seq}, expected {seq}"
 
 
 class Heartbeater:
@@ -126,10 +176,15 @@ def upload(conn: Any, items: list[tuple[int, int, float]], target: int = 1,
            accept_m: float = 25.0) -> int:
     """Upload (lat_e7, lon_e7, rel_alt_m) waypoints with the MISSION_INT protocol; ACK type."""
     conn.mav.mission_count_send(target, 1, len(items), 0)
+    answered: set[int] = set()
     while True:
-        msg = expect(conn, ["MISSION_REQUEST_INT", "MISSION_ACK"], 5.0)
+        msg = expect(conn, ["MISSION_REQUEST_INT", "MISSION_ACK"],
+                     cond=lambda m: m.target_system == conn.source_system)
         if msg.get_type() == "MISSION_ACK":
             return int(msg.type)
+        if msg.seq in answered and msg.seq + 1 in answered:
+            continue  # a stale repeat (see expect_request)
+        answered.add(msg.seq)
         lat, lon, alt = items[msg.seq]
         conn.mav.mission_item_int_send(target, 1, msg.seq, 6, 16, int(msg.seq == 1), 1, 0.0,
                                        accept_m, 0.0, 0.0, lat, lon, alt, 0)

@@ -7,7 +7,6 @@ sends heartbeats at 10 Hz wall. About 25 s wall for both tests (speed-up 10).
 from __future__ import annotations
 
 import math
-import time
 from collections.abc import Callable
 from pathlib import Path
 
@@ -23,6 +22,7 @@ from tests.integration.sitl_process import (
     read_tlog,
     run_sitl,
     upload,
+    wait_sim,
 )
 
 pytestmark = pytest.mark.slow
@@ -35,7 +35,7 @@ MISSION = [(*ll(0, 0), 0.0), (*ll(800, 0), 100.0), (*ll(800, 2500), 100.0), (*ll
 def _start(conn: object) -> None:
     assert upload(conn, MISSION) == ML.MAV_MISSION_ACCEPTED
     conn.mav.command_long_send(1, 1, ML.MAV_CMD_MISSION_START, 0, 0, 0, 0, 0, 0, 0, 0)  # type: ignore[attr-defined]
-    expect(conn, "HEARTBEAT", cond=lambda m: m.custom_mode == AUTO)
+    expect(conn, "HEARTBEAT", sim_s=10.0, cond=lambda m: m.custom_mode == AUTO)
 
 
 def _set_auto(conn: object) -> None:
@@ -64,19 +64,19 @@ def test_heartbeat_loss_rtl_then_resume(tmp_path: Path, free_port: Callable[[], 
         conn = connect(port)
         with Heartbeater(conn, rate_hz=10.0) as hb:
             _start(conn)
-            expect(conn, "MISSION_CURRENT", timeout_s=15.0, cond=lambda m: m.seq == 2)
-            time.sleep(0.5)
+            expect(conn, "MISSION_CURRENT", sim_s=150.0, cond=lambda m: m.seq == 2)
+            wait_sim(conn, 5.0)
             hb.paused.set()  # the companion falls silent
-            expect(conn, "HEARTBEAT", timeout_s=10.0, cond=lambda m: m.custom_mode == RTL)
-            time.sleep(2.5)  # 25 s of simulation in RTL
+            expect(conn, "HEARTBEAT", sim_s=TIMEOUT_S + 10.0, cond=lambda m: m.custom_mode == RTL)
+            wait_sim(conn, 25.0)  # in RTL, flying home
             hb.paused.clear()
-            expect(conn, "STATUSTEXT", timeout_s=5.0, cond=lambda m: "regained" in m.text)
-            cur = expect(conn, "MISSION_CURRENT")
+            expect(conn, "STATUSTEXT", sim_s=10.0, cond=lambda m: "regained" in m.text)
+            cur = expect(conn, "MISSION_CURRENT", sim_s=5.0)
             assert cur.seq == 2 and cur.mission_state == ML.MISSION_STATE_PAUSED
             _set_auto(conn)
-            expect(conn, "HEARTBEAT", cond=lambda m: m.custom_mode == AUTO)
-            assert expect(conn, "MISSION_CURRENT").seq == 2  # resumed where it was
-            reached = expect(conn, "MISSION_ITEM_REACHED", timeout_s=30.0)
+            expect(conn, "HEARTBEAT", sim_s=5.0, cond=lambda m: m.custom_mode == AUTO)
+            assert expect(conn, "MISSION_CURRENT", sim_s=5.0).seq == 2  # resumed where it was
+            reached = expect(conn, "MISSION_ITEM_REACHED", sim_s=400.0)
             assert reached.seq == 2
         assert "Failsafe: GCS long" in sitl.output()
 
@@ -103,12 +103,13 @@ def test_scheduled_dropout_blacks_out_both_ways(
         with Heartbeater(conn, rate_hz=10.0):
             _start(conn)
             # The failsafe fires inside the blackout, so RTL is first seen after it ends.
-            expect(conn, "HEARTBEAT", timeout_s=20.0, cond=lambda m: m.custom_mode == RTL)
-            boot = expect(conn, "SYSTEM_TIME").time_boot_ms / 1000.0
+            expect(conn, "HEARTBEAT", sim_s=start_s + duration_s + 20.0,
+                   cond=lambda m: m.custom_mode == RTL)
+            boot = expect(conn, "SYSTEM_TIME", sim_s=5.0).time_boot_ms / 1000.0
             assert boot >= start_s + duration_s - 1.0
             _set_auto(conn)
-            cur = expect(conn, "MISSION_CURRENT", cond=lambda m: m.mission_state == 3)
-            reached = expect(conn, "MISSION_ITEM_REACHED", timeout_s=30.0)
+            cur = expect(conn, "MISSION_CURRENT", sim_s=5.0, cond=lambda m: m.mission_state == 3)
+            reached = expect(conn, "MISSION_ITEM_REACHED", sim_s=400.0)
             assert reached.seq == cur.seq  # rejoined the plan at the item it was flying
 
     records = read_tlog(tlog)

@@ -62,7 +62,9 @@ async def _until(pred: Callable[[], object], timeout_s: float, what: str) -> Non
 def _mavproxy_wp_list(port: int, cwd: Path) -> list[tuple[float, float, float]]:
     exe = shutil.which("mavproxy.py", path=str(Path(sys.executable).parent))
     assert exe, "mavproxy.py is not installed (test extra)"
-    proc = subprocess.Popen([exe, f"--master=udpin:127.0.0.1:{port}", "--source-system=250"],
+    # MAVProxy writes its own tlog and mav.parm: keep them in the test's directory.
+    proc = subprocess.Popen([exe, f"--master=udpin:127.0.0.1:{port}", "--source-system=250",
+                             f"--state-basedir={cwd}", f"--logfile={cwd / 'mavproxy.tlog'}"],
                             stdin=subprocess.PIPE, stdout=subprocess.PIPE,
                             stderr=subprocess.STDOUT, cwd=cwd)
     try:
@@ -94,7 +96,7 @@ async def _fly(port: int, mavproxy_port: int | None, autopilot: str, tmp_path: P
         async def progressed_to_next() -> bool:
             return (await mission.mission_progress()).current >= 2
 
-        await _until(progressed_to_next, 30.0, "waypoint 1 of mission A")
+        await _until(progressed_to_next, 120.0, "waypoint 1 of mission A")
         pos = await telemetry.position()
         n, _e = ne(round(pos.latitude_deg * 1e7), round(pos.longitude_deg * 1e7))
         assert n > 600.0 and abs(pos.relative_altitude_m - 100.0) < 15.0
@@ -108,7 +110,7 @@ async def _fly(port: int, mavproxy_port: int | None, autopilot: str, tmp_path: P
             p = await mission.mission_progress()
             return (p.current, p.total) == (1, 4)
 
-        await _until(restarted_at_current, 5.0, "progress 1/4 on the new mission")
+        await _until(restarted_at_current, 15.0, "progress 1/4 on the new mission")
         if mavproxy_port is not None:
             rows = await asyncio.to_thread(_mavproxy_wp_list, mavproxy_port, tmp_path)
             want = [(lat / 1e7, lon / 1e7, alt) for (lat, lon), (_, _, alt)
@@ -121,11 +123,14 @@ async def _fly(port: int, mavproxy_port: int | None, autopilot: str, tmp_path: P
             p = await mission.mission_progress()
             return p.total == 4 and p.current == 4
 
-        await _until(finished, 60.0, "the end of mission B")
-        await asyncio.sleep(3.0)  # 30 s of simulation: back over home
-        pos = await telemetry.position()
-        dist_home = math.hypot(*ne(round(pos.latitude_deg * 1e7), round(pos.longitude_deg * 1e7)))
-        assert dist_home < 130.0
+        await _until(finished, 120.0, "the end of mission B")
+
+        async def over_home() -> bool:
+            pos = await telemetry.position()
+            return math.hypot(*ne(round(pos.latitude_deg * 1e7),
+                                  round(pos.longitude_deg * 1e7))) < 130.0
+
+        await _until(over_home, 60.0, "the aircraft back over home")
         mode = FlightMode(await telemetry.flight_mode())
         # ArduPlane goes RTL at the end of a mission; PX4 stays in MISSION, loitering.
         assert mode is (FlightMode.RETURN_TO_LAUNCH if autopilot == "ardupilot"

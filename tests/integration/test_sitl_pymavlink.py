@@ -1,6 +1,7 @@
 """Protocol edges of `ecops-sitl run` seen by a raw pymavlink client (a real process, real UDP).
 
-Costs about 15 s wall in total (SITL at speed-up 10).
+Costs about 15 s wall in total (SITL at speed-up 10). Waits for flying are in simulation
+seconds (`sim_s`), so a CPU-starved SITL makes the test slower, not failed.
 """
 
 from __future__ import annotations
@@ -15,10 +16,12 @@ from tests.integration.sitl_process import (
     connect,
     download,
     expect,
+    expect_request,
     ll,
     mavutil,
     run_sitl,
     upload,
+    wait_sim,
 )
 
 pytestmark = pytest.mark.slow
@@ -37,19 +40,19 @@ def test_mission_protocol_edges(tmp_path: Path, free_port: Callable[[], int]) ->
         with Heartbeater(conn):
             # Items sent out of order and repeated: the SITL keeps asking for the one it needs.
             conn.mav.mission_count_send(1, 1, 4, 0)
-            assert expect(conn, "MISSION_REQUEST_INT").seq == 0
+            expect_request(conn, 0)
             send = lambda seq: conn.mav.mission_item_int_send(  # noqa: E731
                 1, 1, seq, 6, 16, int(seq == 1), 1, 0.0, 25.0, 0.0, 0.0, *MISSION_A[seq], 0)
             send(1)  # out of order
-            assert expect(conn, "MISSION_REQUEST_INT").seq == 0
+            expect_request(conn, 0)
             send(0)
-            assert expect(conn, "MISSION_REQUEST_INT").seq == 1
+            expect_request(conn, 1)
             send(0)  # repeated
-            assert expect(conn, "MISSION_REQUEST_INT").seq == 1
+            expect_request(conn, 1)
             for seq in (1, 2, 3):
                 send(seq)
                 if seq < 3:
-                    assert expect(conn, "MISSION_REQUEST_INT").seq == seq + 1
+                    expect_request(conn, seq + 1)
             ack = expect(conn, "MISSION_ACK")
             assert (ack.type, ack.mission_type) == (ML.MAV_MISSION_ACCEPTED, 0)
 
@@ -74,12 +77,12 @@ def test_mission_protocol_edges(tmp_path: Path, free_port: Callable[[], int]) ->
             # An upload abandoned half-way: the SITL retries, gives up, keeps the old mission.
             conn.mav.mission_count_send(1, 1, 4, 0)
             for seq in (0, 1):
-                assert expect(conn, "MISSION_REQUEST_INT").seq == seq
+                expect_request(conn, seq)
                 conn.mav.mission_item_int_send(1, 1, seq, 6, 16, int(seq == 1), 1, 0.0, 25.0,
                                                0.0, 0.0, *MISSION_B[seq], 0)
-            assert expect(conn, "MISSION_REQUEST_INT").seq == 2
+            expect_request(conn, 2)
             assert expect(conn, "MISSION_REQUEST_INT").seq == 2  # retried
-            ack = expect(conn, "MISSION_ACK", timeout_s=10.0)
+            ack = expect(conn, "MISSION_ACK", cond=lambda m: m.type != 0)
             assert ack.type == ML.MAV_MISSION_OPERATION_CANCELLED
             items = download(conn)
             assert [(i.x, i.y, i.z) for i in items] == MISSION_A
@@ -111,17 +114,22 @@ def test_mission_protocol_edges(tmp_path: Path, free_port: Callable[[], int]) ->
             conn.mav.command_long_send(1, 1, ML.MAV_CMD_SET_MESSAGE_INTERVAL, 0,
                                        ML.MAVLINK_MSG_ID_BATTERY_STATUS, -1, 0, 0, 0, 0, 0)
             assert expect(conn, "COMMAND_ACK", cond=lambda m: m.command == 511).result == 0
-            conn.recv_match(type="BATTERY_STATUS", blocking=True, timeout=1.0)  # in flight
-            assert conn.recv_match(type="BATTERY_STATUS", blocking=True, timeout=1.5) is None
+            wait_sim(conn, 2.0)  # one may have been in flight
+            seen: list[str] = []
+            hook = lambda _c, m: seen.append(m.get_type())  # noqa: E731
+            conn.message_hooks.append(hook)
+            wait_sim(conn, 5.0)  # five periods of the default 1 Hz stream
+            conn.message_hooks.remove(hook)
+            assert "BATTERY_STATUS" not in seen and "SYS_STATUS" in seen
 
             # The mission the abandoned upload did not replace is still flown.
-            reached = expect(conn, "MISSION_ITEM_REACHED", timeout_s=20.0)
+            reached = expect(conn, "MISSION_ITEM_REACHED", sim_s=300.0)
             assert reached.seq == 1
 
             # Clear: the mission is gone, ArduPlane falls back to RTL.
             conn.mav.mission_clear_all_send(1, 1, 0)
             assert expect(conn, "MISSION_ACK").type == ML.MAV_MISSION_ACCEPTED
-            assert expect(conn, "HEARTBEAT", cond=lambda m: m.custom_mode == 11)
+            assert expect(conn, "HEARTBEAT", sim_s=5.0, cond=lambda m: m.custom_mode == 11)
             assert download(conn) == []
 
 
@@ -136,7 +144,7 @@ def test_second_uploader_is_denied_while_a_transfer_runs(
         assert hb.autopilot == ML.MAV_AUTOPILOT_PX4
         assert conn.target_system == 7
         conn.mav.mission_count_send(7, 1, 4, 0)
-        assert expect(conn, "MISSION_REQUEST_INT").seq == 0
+        expect_request(conn, 0)
         other = ML.MAVLink(conn, srcSystem=255, srcComponent=190)
         conn.write(other.mission_count_encode(7, 1, 2, 0).pack(other))
         ack = expect(conn, "MISSION_ACK", cond=lambda m: m.target_system == 255)
@@ -145,9 +153,10 @@ def test_second_uploader_is_denied_while_a_transfer_runs(
         for seq in range(4):
             conn.mav.mission_item_int_send(7, 1, seq, 6, 16, int(seq == 1), 1, 0.0, 25.0, 0.0,
                                            0.0, *MISSION_B[seq], 0)
-            msg = expect(conn, ["MISSION_REQUEST_INT", "MISSION_ACK"],
-                         cond=lambda m: m.target_system == 7)
-        assert msg.get_type() == "MISSION_ACK" and msg.type == ML.MAV_MISSION_ACCEPTED
+            if seq < 3:
+                expect_request(conn, seq + 1, target=7)
+        ack = expect(conn, "MISSION_ACK", cond=lambda m: m.target_system == 7)
+        assert ack.type == ML.MAV_MISSION_ACCEPTED
         # PX4 personality: current stays 0 after upload, item 0 is flown.
         assert expect(conn, "MISSION_CURRENT").seq == 0
         main_auto, sub_mission = 4, 4
