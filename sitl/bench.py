@@ -46,6 +46,7 @@ class PacingResult:
     error_pct: float
     max_lag_s: float
     cpu_pct: float
+    sim_per_cpu_s: float  # simulation seconds per CPU second: the speed one whole core gives
     rebased: int
 
 
@@ -81,6 +82,7 @@ def run_instances(n: int, speedup: float, sim_s: float, workdir: Path) -> list[P
                 wall_s=st["wall_s"], realtime_factor=rtf,
                 error_pct=100.0 * (rtf / speedup - 1.0) if speedup > 0 else math.nan,
                 max_lag_s=st["max_lag_s"], cpu_pct=100.0 * st["cpu_fraction"],
+                sim_per_cpu_s=st["sim_s"] / max(st["cpu_s"], 1e-9),
                 rebased=int(st["rebased"])))
         return out
     finally:
@@ -95,9 +97,12 @@ def run_instances(n: int, speedup: float, sim_s: float, workdir: Path) -> list[P
 @dataclass(frozen=True)
 class QualityResult:
     speed_mps: float
-    xtrack_max_m: float
+    capture_s: float  # worst time after a 90-degree turn until |xtrack| stays < 10 m
+    xtrack_turn_max_m: float  # worst cross-track overshoot anywhere on a leg
+    xtrack_max_m: float  # after capture (from `capture_s` on, the bar)
     xtrack_rms_m: float
-    alt_err_max_m: float
+    alt_err_turn_max_m: float  # anywhere on the mission, turns included
+    alt_err_max_m: float  # level straight flight after capture (the bar)
     speed_err_max_mps: float
     bank_max_deg: float
     loiter_radius_err_max_m: float
@@ -133,11 +138,19 @@ def flight_quality(speed_mps: float, capture_s: float = 40.0) -> QualityResult:
     alt: list[float] = []
     spd: list[float] = []
     leg_start: dict[int, float] = {}
+    last_out: dict[int, float] = {}  # per leg: last time |xtrack| was >= 10 m
+    turn_max = alt_turn_max = 0.0
     for _ in range(round((5600.0 / speed_mps + 60.0) / v.ctrl_dt_s)):
         v.step()
         v.drain_events()
         bank_max = max(bank_max, abs(v.state.roll_rad))
         leg_start.setdefault(v.current_seq, v.t_s)
+        if v.current_seq >= 2:
+            alt_turn_max = max(alt_turn_max, abs(v.rel_alt_m - 100.0))
+        if v.nav.on_leg and v.current_seq >= 2:
+            turn_max = max(turn_max, abs(v.nav.xtrack_m))
+            if abs(v.nav.xtrack_m) >= 10.0:
+                last_out[v.current_seq] = v.t_s - leg_start[v.current_seq]
         # The first leg starts inside the loiter circle: measure legs 2.. only.
         if v.nav.on_leg and v.current_seq >= 2 and v.t_s - leg_start[v.current_seq] > capture_s:
             xt.append(v.nav.xtrack_m)
@@ -147,8 +160,10 @@ def flight_quality(speed_mps: float, capture_s: float = 40.0) -> QualityResult:
         raise RuntimeError("the mission produced no captured straight-leg samples")
     return QualityResult(
         speed_mps=speed_mps,
+        capture_s=max(last_out.values(), default=0.0), xtrack_turn_max_m=turn_max,
         xtrack_max_m=max(abs(x) for x in xt),
         xtrack_rms_m=math.sqrt(sum(x * x for x in xt) / len(xt)),
+        alt_err_turn_max_m=alt_turn_max,
         alt_err_max_m=max(alt), speed_err_max_mps=max(spd),
         bank_max_deg=math.degrees(bank_max),
         loiter_radius_err_max_m=max(loiter_r), loiter_alt_err_max_m=max(loiter_h))
@@ -181,8 +196,8 @@ def _table(rows: Sequence[object]) -> str:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m sitl.bench", description=__doc__.split(
         "\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("what", nargs="*", choices=("pacing", "maxspeed", "quality"),
-                        default=None, help="which measurements (default: all three)")
+    parser.add_argument("what", nargs="*", metavar="pacing|maxspeed|quality",
+                        help="which measurements (default: all three)")
     parser.add_argument("--speedups", type=_floats, default=[1.0, 10.0, 50.0])
     parser.add_argument("--instances", type=_ints, default=[1, 2, 3, 4])
     parser.add_argument("--wall-s", type=float, default=20.0,
@@ -192,6 +207,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--json", action="store_true", help="one JSON object on stdout")
     ns = parser.parse_args(argv)
     what = ns.what or ["pacing", "maxspeed", "quality"]
+    unknown = set(what) - {"pacing", "maxspeed", "quality"}
+    if unknown:
+        parser.error(f"unknown measurement {sorted(unknown)[0]!r}")
     report: dict[str, list[dict[str, Any]]] = {}
     out = sys.stdout
 

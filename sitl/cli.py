@@ -115,8 +115,9 @@ def add_run_arguments(run: argparse.ArgumentParser) -> None:
     run.add_argument("--failsafe-timeout", type=_positive, default=5.0, metavar="SECONDS",
                      help="controller heartbeat silence (simulation s) before RTL (default 5)")
     run.add_argument("--controller", type=_controller, default=None, metavar="SYSID[:COMPID]",
-                     help="the controlling component watched by the failsafe (default: "
-                          "whichever component last commanded the vehicle)")
+                     help="the controlling component watched by the failsafe; COMPID 0 or "
+                          "none: any component of SYSID (default: whichever component last "
+                          "commanded the vehicle)")
     run.add_argument("--dropout", type=_dropout, action="append", default=[],
                      metavar="START_S:DURATION_S[:OUT_INDEX]",
                      help="link blackout in simulation time, both directions, repeatable")

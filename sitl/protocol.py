@@ -206,11 +206,21 @@ class AutopilotServer:
             elif isinstance(ev, Text):
                 self.statustext(ev.severity, ev.text)
 
-    def _check_failsafe(self) -> None:
+    def _is_controller(self, src: tuple[int, int]) -> bool:
         ctrl = self.controller
-        if ctrl is None or ctrl not in self.last_heartbeat_s:
+        # Component 0 in --controller means any component of that system (ArduPlane's
+        # SYSID_MYGCS counts heartbeats by system id alone).
+        return ctrl is not None and src[0] == ctrl[0] and ctrl[1] in (0, src[1])
+
+    def _controller_heartbeat_s(self) -> float | None:
+        times = [t for src, t in self.last_heartbeat_s.items() if self._is_controller(src)]
+        return max(times) if times else None
+
+    def _check_failsafe(self) -> None:
+        last = self._controller_heartbeat_s()
+        if last is None:
             return
-        silent_s = self.v.t_s - self.last_heartbeat_s[ctrl]
+        silent_s = self.v.t_s - last
         if not self.failsafe and silent_s > self.cfg.failsafe_timeout_s:
             self.failsafe = True
             self.failsafe_count += 1
@@ -228,7 +238,7 @@ class AutopilotServer:
             if self.controller != src:
                 log.info("controller is now %d:%d", *src)
             self.controller = src
-        if src == self.controller:
+        if self._is_controller(src):
             self.controller_link = link
 
     # ----- incoming: link --------------------------------------------------------------
@@ -236,7 +246,7 @@ class AutopilotServer:
         if msg.type in (ML.MAV_TYPE_FIXED_WING,) and msg.autopilot != ML.MAV_AUTOPILOT_INVALID:
             return  # another autopilot
         self.last_heartbeat_s[src] = self.v.t_s
-        if src == self.controller:
+        if self._is_controller(src):
             self._check_failsafe()
 
     def _on_timesync(self, msg: Message, src: tuple[int, int], link: int, wall_s: float) -> None:

@@ -6,6 +6,7 @@ seconds (`sim_s`), so a CPU-starved SITL makes the test slower, not failed.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from pathlib import Path
 
@@ -19,6 +20,7 @@ from tests.integration.sitl_process import (
     expect_request,
     ll,
     mavutil,
+    ne,
     run_sitl,
     upload,
     wait_sim,
@@ -167,3 +169,58 @@ def test_second_uploader_is_denied_while_a_transfer_runs(
         hb = expect(conn, "HEARTBEAT", cond=lambda m: m.custom_mode == (4 << 16) | (4 << 24))
         assert hb.base_mode & ML.MAV_MODE_FLAG_SAFETY_ARMED
         assert upload(conn, MISSION_B, target=7) == ML.MAV_MISSION_ACCEPTED
+
+
+def _command(conn: object, cmd: int, *params: float) -> int:
+    p = [*params, *[0.0] * (7 - len(params))]
+    conn.mav.command_long_send(1, 1, cmd, 0, *p)  # type: ignore[attr-defined]
+    return int(expect(conn, "COMMAND_ACK", cond=lambda m: m.command == cmd).result)
+
+
+def test_takeoff_from_the_ground_then_loiter_and_rtl_commands(
+    tmp_path: Path, free_port: Callable[[], int]
+) -> None:
+    port = free_port()
+    with run_sitl(tmp_path, "--out", f"udpout:127.0.0.1:{port}", "--speedup", "20",
+                  "--on-ground"):
+        conn = connect(port)
+        with Heartbeater(conn):
+            state = expect(conn, "EXTENDED_SYS_STATE")
+            assert state.landed_state == ML.MAV_LANDED_STATE_ON_GROUND
+            hb = expect(conn, "HEARTBEAT")
+            assert not hb.base_mode & ML.MAV_MODE_FLAG_SAFETY_ARMED
+            assert _command(conn, ML.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 40.0) \
+                == ML.MAV_RESULT_DENIED  # disarmed
+            assert _command(conn, ML.MAV_CMD_COMPONENT_ARM_DISARM, 1) == ML.MAV_RESULT_ACCEPTED
+            assert _command(conn, ML.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 40.0) \
+                == ML.MAV_RESULT_ACCEPTED
+            expect(conn, "HEARTBEAT", sim_s=2.0, cond=lambda m: m.custom_mode == 13)
+            # ArduPlane: TAKEOFF climbs to the altitude, then loiters there.
+            expect(conn, "HEARTBEAT", sim_s=120.0, cond=lambda m: m.custom_mode == 12)
+            pos = expect(conn, "GLOBAL_POSITION_INT")
+            assert 30_000 <= pos.relative_alt <= 50_000
+            assert expect(conn, "EXTENDED_SYS_STATE").landed_state == ML.MAV_LANDED_STATE_IN_AIR
+            assert _command(conn, ML.MAV_CMD_COMPONENT_ARM_DISARM, 0) == ML.MAV_RESULT_DENIED
+
+            # Loiter at a commanded point (COMMAND_INT, relative altitude).
+            lat, lon = ll(600, 400)
+            conn.mav.command_int_send(1, 1, 6, ML.MAV_CMD_NAV_LOITER_UNLIM, 0, 0, 0, 0, 0, 0,
+                                      lat, lon, 80.0)
+            ack = expect(conn, "COMMAND_ACK",
+                         cond=lambda m: m.command == ML.MAV_CMD_NAV_LOITER_UNLIM)
+            assert ack.result == ML.MAV_RESULT_ACCEPTED
+
+            def near(n: float, e: float, radius_m: float) -> Callable[[object], bool]:
+                def check(m: object) -> bool:
+                    pn, pe = ne(m.lat, m.lon)  # type: ignore[attr-defined]
+                    return bool(math.hypot(pn - n, pe - e) < radius_m)
+                return check
+
+            pos = expect(conn, "GLOBAL_POSITION_INT", sim_s=120.0, cond=near(600, 400, 100.0))
+            wait_sim(conn, 30.0)
+            pos = expect(conn, "GLOBAL_POSITION_INT", cond=near(600, 400, 100.0))
+            assert abs(pos.relative_alt / 1000 - 80.0) < 10.0
+
+            assert _command(conn, ML.MAV_CMD_NAV_RETURN_TO_LAUNCH) == ML.MAV_RESULT_ACCEPTED
+            expect(conn, "HEARTBEAT", sim_s=2.0, cond=lambda m: m.custom_mode == 11)
+            expect(conn, "GLOBAL_POSITION_INT", sim_s=120.0, cond=near(0, 0, 120.0))
