@@ -1,7 +1,7 @@
 """Link-loss failsafe and scheduled dropouts of `ecops-sitl run` against a pymavlink controller.
 
 The controller is a raw pymavlink client (system 1, component 191, like a companion) that
-sends heartbeats at 10 Hz wall. About 25 s wall for both tests (speed-up 10).
+sends heartbeats at 10 Hz wall. About 20 s wall for both tests (speed-up 20).
 """
 
 from __future__ import annotations
@@ -28,7 +28,8 @@ from tests.integration.sitl_process import (
 pytestmark = pytest.mark.slow
 ML = mavutil.mavlink
 AUTO, RTL = 10, 11
-TIMEOUT_S = 30.0  # sim seconds; >= 3 heartbeat periods of a 1 Hz-wall sender at speed-up 10
+SPEEDUP = "20"
+TIMEOUT_S = 60.0  # sim seconds = 3 s wall: >= 3 periods of a 1 Hz-wall sender at speed-up 20
 MISSION = [(*ll(0, 0), 0.0), (*ll(800, 0), 100.0), (*ll(800, 2500), 100.0), (*ll(0, 0), 100.0)]
 
 
@@ -59,7 +60,7 @@ def _heading_home(records: list, t0: float, t1: float) -> None:
 def test_heartbeat_loss_rtl_then_resume(tmp_path: Path, free_port: Callable[[], int]) -> None:
     port = free_port()
     tlog = tmp_path / "fs.tlog"
-    with run_sitl(tmp_path, "--out", f"udpout:127.0.0.1:{port}", "--speedup", "10",
+    with run_sitl(tmp_path, "--out", f"udpout:127.0.0.1:{port}", "--speedup", SPEEDUP,
                   "--failsafe-timeout", str(TIMEOUT_S), "--tlog", str(tlog)) as sitl:
         conn = connect(port)
         with Heartbeater(conn, rate_hz=10.0) as hb:
@@ -95,8 +96,8 @@ def test_scheduled_dropout_blacks_out_both_ways(
 ) -> None:
     port = free_port()
     tlog = tmp_path / "dropout.tlog"
-    start_s, duration_s = 20.0, 45.0
-    with run_sitl(tmp_path, "--out", f"udpout:127.0.0.1:{port}", "--speedup", "10",
+    start_s, duration_s = 20.0, TIMEOUT_S + 10.0
+    with run_sitl(tmp_path, "--out", f"udpout:127.0.0.1:{port}", "--speedup", SPEEDUP,
                   "--failsafe-timeout", str(TIMEOUT_S), "--tlog", str(tlog),
                   "--dropout", f"{start_s}:{duration_s}"):
         conn = connect(port)

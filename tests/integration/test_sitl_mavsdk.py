@@ -2,7 +2,7 @@
 
 Each case: discover, upload Home/Current/Next/Home, start, read position and progress, replace
 the mission in flight, fly it to the end and go home; afterwards the tlog shows every waypoint
-passed inside its acceptance radius. About 25 s wall per personality (speed-up 10).
+passed inside its acceptance radius. About 15 s wall per personality (speed-up 20).
 """
 
 from __future__ import annotations
@@ -147,7 +147,7 @@ def test_mavsdk_flies_four_item_missions(
     outs = ["--out", f"udpout:127.0.0.1:{port}"]
     if mavproxy_port is not None:
         outs += ["--out", f"udpout:127.0.0.1:{mavproxy_port}"]
-    with run_sitl(tmp_path, *outs, "--speedup", "10", "--autopilot", autopilot,
+    with run_sitl(tmp_path, *outs, "--speedup", "20", "--autopilot", autopilot,
                   "--instance", str(SYSID), "--tlog", str(tlog)):
         asyncio.run(_fly(port, mavproxy_port, autopilot, tmp_path))
 

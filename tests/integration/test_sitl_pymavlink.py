@@ -1,6 +1,6 @@
 """Protocol edges of `ecops-sitl run` seen by a raw pymavlink client (a real process, real UDP).
 
-Costs about 15 s wall in total (SITL at speed-up 10). Waits for flying are in simulation
+Costs about 15 s wall in total (SITL at speed-up 20). Waits for flying are in simulation
 seconds (`sim_s`), so a CPU-starved SITL makes the test slower, not failed.
 """
 
@@ -36,7 +36,7 @@ MISSION_B = [(*ll(0, 0), 0.0), (*ll(-900, 300), 120.0), (*ll(-900, -300), 120.0)
 
 def test_mission_protocol_edges(tmp_path: Path, free_port: Callable[[], int]) -> None:
     port = free_port()
-    with run_sitl(tmp_path, "--out", f"udpout:127.0.0.1:{port}", "--speedup", "10",
+    with run_sitl(tmp_path, "--out", f"udpout:127.0.0.1:{port}", "--speedup", "20",
                   "--mission-capacity", "16"):
         conn = connect(port)
         with Heartbeater(conn):
