@@ -12,8 +12,10 @@ Three measurements, each printed as a table (or `--json`):
   and 22 m/s: cross-track, altitude and airspeed error on straight legs after capture, the
   worst bank angle, and loiter radius/altitude error.
 
-Each instance streams telemetry to a UDP socket the benchmark holds open but never reads, so
-packing and sending are part of the measured cost. Run it under `nice` on a shared machine.
+Each instance streams telemetry to a UDP socket that a thread of the benchmark reads like a
+client, so packing and sending are part of the measured cost, and the real-time factor is also
+measured from outside (`client_rtf`: ATTITUDE.time_boot_ms against arrival time). Run it
+under `nice` on a shared machine.
 """
 
 from __future__ import annotations
@@ -22,10 +24,12 @@ import argparse
 import json
 import math
 import os
+import select
 import socket
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass
@@ -48,21 +52,76 @@ class PacingResult:
     cpu_pct: float
     sim_per_cpu_s: float  # simulation seconds per CPU second: the speed one whole core gives
     rebased: int
+    client_rtf: float  # the same factor seen by a client: ATTITUDE time_boot_ms vs arrival
 
 
-def _free_udp_socket() -> socket.socket:
-    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    sock.bind(("127.0.0.1", 0))
-    return sock
+class _Sinks:
+    """UDP sockets the instances stream to; a thread reads them like a client would.
+
+    For each socket it keeps the first and last (arrival wall time, time_boot_ms) of ATTITUDE,
+    which gives the real-time factor as seen from outside the process.
+    """
+
+    def __init__(self, n: int) -> None:
+        from pymavlink.dialects.v20 import common as mavlink
+
+        self.socks = []
+        self.parsers = []
+        for _ in range(n):
+            sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            sock.bind(("127.0.0.1", 0))
+            sock.setblocking(False)
+            self.socks.append(sock)
+            parser = mavlink.MAVLink(None)
+            parser.robust_parsing = True
+            self.parsers.append(parser)
+        self.first: list[tuple[float, float] | None] = [None] * n
+        self.last: list[tuple[float, float] | None] = [None] * n
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def port(self, i: int) -> int:
+        return int(self.socks[i].getsockname()[1])
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            ready = select.select(self.socks, [], [], 0.1)[0]
+            now = time.monotonic()
+            for sock in ready:
+                i = self.socks.index(sock)
+                while True:
+                    try:
+                        data = sock.recv(65536)
+                    except BlockingIOError:
+                        break
+                    for msg in self.parsers[i].parse_buffer(data) or []:
+                        if msg.get_type() == "ATTITUDE":
+                            point = (now, msg.time_boot_ms / 1000.0)
+                            if self.first[i] is None:
+                                self.first[i] = point
+                            self.last[i] = point
+
+    def rtf(self, i: int) -> float:
+        a, b = self.first[i], self.last[i]
+        if a is None or b is None or b[0] <= a[0]:
+            return math.nan
+        return (b[1] - a[1]) / (b[0] - a[0])
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=5)
+        for sock in self.socks:
+            sock.close()
 
 
 def run_instances(n: int, speedup: float, sim_s: float, workdir: Path) -> list[PacingResult]:
     """Start `n` SITL processes together, wait for them to stop at `sim_s`, read their stats."""
-    sinks = [_free_udp_socket() for _ in range(n)]
+    sinks = _Sinks(n)
     procs = []
     try:
         for i in range(n):
-            port = sinks[i].getsockname()[1]
+            port = sinks.port(i)
             stats = workdir / f"stats-{n}-{speedup:g}-{i + 1}.json"
             args = [sys.executable, "-m", "sitl.cli", "run", "--home", HOME,
                     "--instance", str(i + 1), "--out", f"udpout:127.0.0.1:{port}",
@@ -71,10 +130,12 @@ def run_instances(n: int, speedup: float, sim_s: float, workdir: Path) -> list[P
             procs.append((subprocess.Popen(args, stdout=subprocess.DEVNULL,
                                            stderr=subprocess.PIPE), stats))
         out = []
-        for i, (proc, stats) in enumerate(procs):
+        for i, (proc, _) in enumerate(procs):
             _, err = proc.communicate()
             if proc.returncode != 0:
                 raise RuntimeError(f"SITL {i + 1} exited {proc.returncode}: {err.decode()}")
+        sinks.close()
+        for i, (_, stats) in enumerate(procs):
             st: dict[str, Any] = json.loads(stats.read_text())
             rtf = float(st["realtime_factor"])
             out.append(PacingResult(
@@ -83,15 +144,14 @@ def run_instances(n: int, speedup: float, sim_s: float, workdir: Path) -> list[P
                 error_pct=100.0 * (rtf / speedup - 1.0) if speedup > 0 else math.nan,
                 max_lag_s=st["max_lag_s"], cpu_pct=100.0 * st["cpu_fraction"],
                 sim_per_cpu_s=st["sim_s"] / max(st["cpu_s"], 1e-9),
-                rebased=int(st["rebased"])))
+                rebased=int(st["rebased"]), client_rtf=sinks.rtf(i)))
         return out
     finally:
         for proc, _ in procs:
             if proc.poll() is None:
                 proc.kill()
                 proc.wait()
-        for sock in sinks:
-            sock.close()
+        sinks.close()
 
 
 @dataclass(frozen=True)
