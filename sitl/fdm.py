@@ -15,7 +15,7 @@ from pathlib import Path
 import jsbsim
 
 # JSBSim prints a banner on stdout unless this is set before the first FGFDMExec.
-jsbsim.FGJSBBase().debug_lvl = 0
+jsbsim.FGJSBBase().debug_lvl = 0  # type: ignore[no-untyped-call]
 
 FT = 0.3048
 FDM_RATE_HZ = 120

@@ -677,12 +677,16 @@ class AutopilotServer:
     def mission_state(self) -> int:
         v = self.v
         if not v.mission:
-            return ML.MISSION_STATE_NO_MISSION
-        if v.mission_complete:
-            return ML.MISSION_STATE_COMPLETE
-        if v.mode is Mode.AUTO:
-            return ML.MISSION_STATE_ACTIVE
-        return ML.MISSION_STATE_PAUSED if v.mode is Mode.RTL else ML.MISSION_STATE_NOT_STARTED
+            state = ML.MISSION_STATE_NO_MISSION
+        elif v.mission_complete:
+            state = ML.MISSION_STATE_COMPLETE
+        elif v.mode is Mode.AUTO:
+            state = ML.MISSION_STATE_ACTIVE
+        elif v.mode is Mode.RTL:
+            state = ML.MISSION_STATE_PAUSED
+        else:
+            state = ML.MISSION_STATE_NOT_STARTED
+        return int(state)
 
     def _mission_current(self) -> Message:
         v = self.v

@@ -168,3 +168,49 @@ def test_a_count_above_capacity_is_refused_and_changes_nothing(count: int) -> No
     acks = [m for _, m in server.take_outgoing() if m.get_type() == "MISSION_ACK"]
     assert [a.type for a in acks] == [ML.MAV_MISSION_NO_SPACE]
     assert v.mission == ()
+
+
+def test_failsafe_watches_the_configured_system_only() -> None:
+    """--controller 1 (any component of system 1): another GCS's heartbeats do not count."""
+    from sitl import missions as mi
+    from sitl.vehicle import Mode
+
+    v = Vehicle(VehicleConfig(home=Home(37.7405, -92.1402, 0.0, 0.0)))
+    server = AutopilotServer(v, ServerConfig(failsafe_timeout_s=5.0, controller=(1, 0)))
+    legs = [(0, 0), (3000, 0), (3000, 3000)]
+    items = []
+    for seq, (n, e) in enumerate(legs):
+        lat, lon = v.frame.to_geo(n, e)
+        items.append(mi.MissionItem(seq, 6, 16, 0, 1, 0, 0, 0, 0, round(lat * 1e7),
+                                    round(lon * 1e7), 100.0))
+    v.replace_mission(tuple(items))
+    assert v.start_mission()
+    companion, other_gcs, companion2 = Client(1, 191), Client(255, 190), Client(1, 192)
+
+    def fly(seconds: float, beating: list[Client]) -> list[tuple[float, Mode]]:
+        modes = []
+        next_beat = v.t_s
+        for _ in range(round(seconds / v.ctrl_dt_s)):
+            if v.t_s >= next_beat:
+                for c in beating:
+                    _deliver(server, c, ML.MAVLink_heartbeat_message(
+                        ML.MAV_TYPE_GCS, ML.MAV_AUTOPILOT_INVALID, 0, 0, 0, 3), v.t_s)
+                next_beat += 1.0
+            v.step()
+            server.tick(v.t_s)
+            server.take_outgoing()
+            modes.append((v.t_s, v.mode))
+        return modes
+
+    assert all(m is Mode.AUTO for _, m in fly(20.0, [companion, other_gcs]))
+    seq = v.current_seq
+    t_silent = v.t_s - 1.0  # the last companion heartbeat went out on the whole second
+    modes = fly(10.0, [other_gcs])
+    t_rtl = next(t for t, m in modes if m is Mode.RTL)
+    assert 5.0 < t_rtl - t_silent <= 5.0 + 2 * v.ctrl_dt_s
+    assert server.failsafe
+    fly(3.0, [other_gcs, companion2])  # back, from another component of system 1
+    assert not server.failsafe and v.mode is Mode.RTL  # waits for the controller's AUTO
+    _deliver(server, companion2, ML.MAVLink_command_long_message(
+        1, 1, ML.MAV_CMD_DO_SET_MODE, 0, 1, 10, 0, 0, 0, 0, 0), v.t_s)
+    assert v.mode is Mode.AUTO and v.current_seq == seq
