@@ -9,8 +9,9 @@ Three measurements, each printed as a table (or `--json`):
 - `maxspeed`: one process with `--max-speed` for `--sim-s` simulation seconds: the highest
   real-time factor this machine gives (controller + JSBSim + MAVLink streams).
 - `quality`: the vehicle core (no sockets) flying a square mission of 1.4 km legs at 14, 18
-  and 22 m/s: cross-track, altitude and airspeed error on straight legs after capture, the
-  worst bank angle, and loiter radius/altitude error.
+  and 22 m/s in calm air, and at 18 m/s in 6 and 8 m/s of steady wind: cross-track, altitude
+  and airspeed error on straight legs after capture, the worst bank angle, and loiter
+  radius/altitude error.
 
 Each instance streams telemetry to a UDP socket that a thread of the benchmark reads like a
 client, so packing and sending are part of the measured cost, and the real-time factor is also
@@ -157,6 +158,7 @@ def run_instances(n: int, speedup: float, sim_s: float, workdir: Path) -> list[P
 @dataclass(frozen=True)
 class QualityResult:
     speed_mps: float
+    wind: str  # SPEED_MPS/FROM_DEG
     capture_s: float  # worst time after a 90-degree turn until |xtrack| stays < 10 m
     xtrack_turn_max_m: float  # worst cross-track overshoot anywhere on a leg
     xtrack_max_m: float  # after capture (from `capture_s` on, the issue's bar)
@@ -169,13 +171,15 @@ class QualityResult:
     loiter_alt_err_max_m: float
 
 
-def flight_quality(speed_mps: float, capture_s: float = 40.0) -> QualityResult:
-    """Fly a 1.4 km square at `speed_mps` (calm air) and measure tracking after capture."""
+def flight_quality(speed_mps: float, wind_mps: float = 0.0, wind_from_deg: float = 0.0,
+                   capture_s: float = 40.0) -> QualityResult:
+    """Fly a 1.4 km square at `speed_mps` in a steady wind and measure tracking."""
     from sitl import missions as mi
     from sitl.vehicle import Home, Vehicle, VehicleConfig
 
     v = Vehicle(VehicleConfig(home=Home(37.7405, -92.1402, 0.0, 0.0),
-                              cruise_speed_mps=speed_mps))
+                              cruise_speed_mps=speed_mps, wind_speed_mps=wind_mps,
+                              wind_from_deg=wind_from_deg))
     bank_max = 0.0
     loiter_r: list[float] = []
     loiter_h: list[float] = []
@@ -200,7 +204,7 @@ def flight_quality(speed_mps: float, capture_s: float = 40.0) -> QualityResult:
     leg_start: dict[int, float] = {}
     last_out: dict[int, float] = {}  # per leg: last time |xtrack| was >= 10 m
     turn_max = alt_turn_max = 0.0
-    for _ in range(round((5600.0 / speed_mps + 60.0) / v.ctrl_dt_s)):
+    for _ in range(round((5600.0 / max(speed_mps - wind_mps, 5.0) + 60.0) / v.ctrl_dt_s)):
         v.step()
         v.drain_events()
         bank_max = max(bank_max, abs(v.state.roll_rad))
@@ -219,7 +223,7 @@ def flight_quality(speed_mps: float, capture_s: float = 40.0) -> QualityResult:
     if not xt:
         raise RuntimeError("the mission produced no captured straight-leg samples")
     return QualityResult(
-        speed_mps=speed_mps,
+        speed_mps=speed_mps, wind=f"{wind_mps:g}/{wind_from_deg:g}",
         capture_s=max(last_out.values(), default=0.0), xtrack_turn_max_m=turn_max,
         xtrack_max_m=max(abs(x) for x in xt),
         xtrack_rms_m=math.sqrt(sum(x * x for x in xt) / len(xt)),
@@ -297,7 +301,8 @@ def main(argv: list[str] | None = None) -> int:
         if "maxspeed" in what:
             emit("maxspeed", run_instances(1, 0.0, ns.sim_s, work))
         if "quality" in what:
-            emit("quality", [flight_quality(v) for v in (14.0, 18.0, 22.0)])
+            emit("quality", [flight_quality(v) for v in (14.0, 18.0, 22.0)]
+                 + [flight_quality(18.0, 6.0, 270.0), flight_quality(18.0, 8.0, 45.0)])
     if ns.json:
         out.write(json.dumps(report, indent=1) + "\n")
     return 0

@@ -59,6 +59,15 @@ def parse_start(text: str) -> tuple[float, float, float]:
     return lat, lon, alt
 
 
+def parse_wind(text: str) -> tuple[float, float]:
+    speed, from_deg = _floats(text, 2, "SPEED_MPS,FROM_DEG")
+    if not 0 <= speed <= 15:
+        raise argparse.ArgumentTypeError(f"wind speed must be 0-15 m/s in {text!r}")
+    if not 0 <= from_deg <= 360:
+        raise argparse.ArgumentTypeError(f"wind direction must be 0-360 degrees in {text!r}")
+    return speed, from_deg
+
+
 def _dropout(text: str) -> object:
     from sitl.link import parse_dropout
 
@@ -132,6 +141,8 @@ def add_run_arguments(run: argparse.ArgumentParser) -> None:
                      help="RTL altitude above home")
     run.add_argument("--endurance", type=_positive, default=3600.0, metavar="S",
                      help="battery endurance at cruise, seconds")
+    run.add_argument("--wind", type=parse_wind, default=(0.0, 0.0), metavar="SPEED_MPS,FROM_DEG",
+                     help="steady wind blowing from FROM_DEG (compass), default calm")
     run.add_argument("--mission-capacity", type=int, default=256, metavar="N")
     run.add_argument("--duration", type=_positive, default=None, metavar="S",
                      help="stop after this much simulation time")
@@ -200,6 +211,8 @@ def run_main(ns: argparse.Namespace) -> int:
         loiter_radius_m=ns.loiter_radius,
         rtl_rel_alt_m=ns.rtl_alt,
         endurance_s=ns.endurance,
+        wind_speed_mps=ns.wind[0],
+        wind_from_deg=ns.wind[1],
         item0_is_home=personality.item0_is_home,
         rtl_at_mission_end=personality.rtl_at_mission_end,
     )

@@ -81,8 +81,15 @@ class Fdm:
         heading_deg: float,
         airspeed_mps: float,
         on_ground: bool = False,
+        wind_ne_mps: tuple[float, float] = (0.0, 0.0),
     ) -> None:
+        """Place the aircraft; `wind_ne_mps` is the steady wind (where the air moves to)."""
         f = self._fdm
+        # In the air the initial-condition wind makes `vt-fps` an airspeed (on the ground the
+        # aircraft starts at rest); the atmosphere's wind keeps blowing afterwards.
+        ic_wind = (0.0, 0.0) if on_ground else wind_ne_mps
+        f["ic/vw-north-fps"] = ic_wind[0] / FT
+        f["ic/vw-east-fps"] = ic_wind[1] / FT
         f["ic/terrain-elevation-ft"] = self.terrain_alt_m / FT
         f["ic/lat-geod-deg"] = lat_deg
         f["ic/long-gc-deg"] = lon_deg
@@ -97,6 +104,8 @@ class Fdm:
             f["ic/alpha-deg"] = 3.0
         if not f.run_ic():
             raise RuntimeError("JSBSim rejected the initial conditions")
+        f["atmosphere/wind-north-fps"] = wind_ne_mps[0] / FT
+        f["atmosphere/wind-east-fps"] = wind_ne_mps[1] / FT
         f["propulsion/set-running"] = -1
         self._throttle = 0.0
 

@@ -58,6 +58,8 @@ class VehicleConfig:
     min_nav_rel_alt_m: float = 20.0
     takeoff_rel_alt_m: float = 50.0
     endurance_s: float = 3600.0
+    wind_speed_mps: float = 0.0  # steady wind, blowing from `wind_from_deg` (compass)
+    wind_from_deg: float = 0.0
     ctrl_rate_hz: int = 40
     item0_is_home: bool = True  # ArduPilot: item 0 is home and never flown
     rtl_at_mission_end: bool = True  # ArduPlane goes RTL; PX4 loiters at the last item
@@ -66,6 +68,12 @@ class VehicleConfig:
     def __post_init__(self) -> None:
         if FDM_RATE_HZ % self.ctrl_rate_hz:
             raise ValueError(f"controller rate must divide {FDM_RATE_HZ} Hz")
+
+    @property
+    def wind_ne_mps(self) -> tuple[float, float]:
+        """Wind velocity (north, east): the air moves away from `wind_from_deg`."""
+        to = math.radians(self.wind_from_deg + 180.0)
+        return (self.wind_speed_mps * math.cos(to), self.wind_speed_mps * math.sin(to))
 
 
 @dataclass(frozen=True)
@@ -165,14 +173,16 @@ class Vehicle:
         self._takeoff_alt_msl = 0.0
         if cfg.on_ground:
             self.fdm.init(cfg.home.lat_deg, cfg.home.lon_deg, cfg.home.alt_msl_m,
-                          cfg.home.heading_deg, 0.0, on_ground=True)
+                          cfg.home.heading_deg, 0.0, on_ground=True,
+                          wind_ne_mps=cfg.wind_ne_mps)
             self.armed = False
             self.mode = Mode.MANUAL
         else:
             lat = cfg.home.lat_deg if cfg.start_lat_deg is None else cfg.start_lat_deg
             lon = cfg.home.lon_deg if cfg.start_lon_deg is None else cfg.start_lon_deg
             alt = cfg.home.alt_msl_m + cfg.start_rel_alt_m
-            self.fdm.init(lat, lon, alt, cfg.home.heading_deg, cfg.cruise_speed_mps)
+            self.fdm.init(lat, lon, alt, cfg.home.heading_deg, cfg.cruise_speed_mps,
+                          wind_ne_mps=cfg.wind_ne_mps)
             self.armed = True
             self.mode = Mode.LOITER
             self._loiter_centre = self.frame.to_ne(lat, lon)

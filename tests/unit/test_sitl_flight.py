@@ -132,3 +132,14 @@ def test_failsafe_resume_keeps_current_item() -> None:
     assert v.set_mode(Mode.AUTO)
     _, reached = _fly(v, 150.0)
     assert reached[0] == 2
+
+
+def test_tracking_bars_hold_in_a_steady_wind() -> None:
+    from sitl.bench import flight_quality
+
+    q = flight_quality(18.0, wind_mps=6.0, wind_from_deg=270.0)
+    assert q.xtrack_max_m < 10.0
+    assert q.speed_err_max_mps <= 2.0
+    assert q.alt_err_max_m <= 5.0
+    assert q.bank_max_deg <= 35.0
+    assert q.capture_s < 40.0  # the bars are measured from 40 s after each turn
