@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import json
 import logging
 import math
 import sys
@@ -56,6 +57,15 @@ def parse_start(text: str) -> tuple[float, float, float]:
     if alt < 10:
         raise argparse.ArgumentTypeError(f"start altitude must be >= 10 m above home: {text!r}")
     return lat, lon, alt
+
+
+def parse_wind(text: str) -> tuple[float, float]:
+    speed, from_deg = _floats(text, 2, "SPEED_MPS,FROM_DEG")
+    if not 0 <= speed <= 15:
+        raise argparse.ArgumentTypeError(f"wind speed must be 0-15 m/s in {text!r}")
+    if not 0 <= from_deg <= 360:
+        raise argparse.ArgumentTypeError(f"wind direction must be 0-360 degrees in {text!r}")
+    return speed, from_deg
 
 
 def _dropout(text: str) -> object:
@@ -114,8 +124,9 @@ def add_run_arguments(run: argparse.ArgumentParser) -> None:
     run.add_argument("--failsafe-timeout", type=_positive, default=5.0, metavar="SECONDS",
                      help="controller heartbeat silence (simulation s) before RTL (default 5)")
     run.add_argument("--controller", type=_controller, default=None, metavar="SYSID[:COMPID]",
-                     help="the controlling component watched by the failsafe (default: "
-                          "whichever component last commanded the vehicle)")
+                     help="the controlling component watched by the failsafe; COMPID 0 or "
+                          "none: any component of SYSID (default: whichever component last "
+                          "commanded the vehicle)")
     run.add_argument("--dropout", type=_dropout, action="append", default=[],
                      metavar="START_S:DURATION_S[:OUT_INDEX]",
                      help="link blackout in simulation time, both directions, repeatable")
@@ -130,9 +141,14 @@ def add_run_arguments(run: argparse.ArgumentParser) -> None:
                      help="RTL altitude above home")
     run.add_argument("--endurance", type=_positive, default=3600.0, metavar="S",
                      help="battery endurance at cruise, seconds")
+    run.add_argument("--wind", type=parse_wind, default=(0.0, 0.0), metavar="SPEED_MPS,FROM_DEG",
+                     help="steady wind blowing from FROM_DEG (compass), default calm")
     run.add_argument("--mission-capacity", type=int, default=256, metavar="N")
     run.add_argument("--duration", type=_positive, default=None, metavar="S",
                      help="stop after this much simulation time")
+    run.add_argument("--stats", type=Path, default=None, metavar="PATH",
+                     help="write run statistics (sim/wall/CPU seconds, real-time factor, "
+                          "packets) as JSON here on exit")
     run.add_argument("--log-level", default="INFO",
                      choices=("DEBUG", "INFO", "WARNING", "ERROR"))
 
@@ -195,6 +211,8 @@ def run_main(ns: argparse.Namespace) -> int:
         loiter_radius_m=ns.loiter_radius,
         rtl_rel_alt_m=ns.rtl_alt,
         endurance_s=ns.endurance,
+        wind_speed_mps=ns.wind[0],
+        wind_from_deg=ns.wind[1],
         item0_is_home=personality.item0_is_home,
         rtl_at_mission_end=personality.rtl_at_mission_end,
     )
@@ -224,9 +242,14 @@ def run_main(ns: argparse.Namespace) -> int:
         stats = runner.run()
     finally:
         runner.close()
-    log.info("stopped at sim %.1f s after %.1f s wall (cpu %.1f s, %d sent, %d received, "
-             "%d dropped)", stats.sim_s, stats.wall_s, stats.cpu_s, stats.sent,
-             stats.received, stats.dropped)
+    log.info("stopped at sim %.1f s after %.1f s wall (real-time factor %.3f, cpu %.1f s, "
+             "%d sent, %d received, %d dropped)", stats.sim_s, stats.wall_s,
+             stats.realtime_factor, stats.cpu_s, stats.sent, stats.received, stats.dropped)
+    if ns.stats is not None:
+        try:
+            ns.stats.write_text(json.dumps(stats.as_dict(), indent=1) + "\n")
+        except OSError as exc:
+            return fail(f"cannot write --stats {ns.stats}: {exc.strerror or exc}")
     return 0
 
 
