@@ -47,6 +47,7 @@ def main(argv: list[str] | None = None) -> int:
     except ConfigError as exc:
         return _fail(str(exc))
     mission = None
+    text = None
     if cfg.vehicle.scenario is not None:
         from ecops.scenario import parse_scenario
 
@@ -69,7 +70,7 @@ def main(argv: list[str] | None = None) -> int:
     from companion.daemon import Daemon
 
     route_mavsdk_logs()
-    return asyncio.run(Daemon(cfg, mission=mission).run())
+    return asyncio.run(Daemon(cfg, mission=mission, mission_text=text).run())
 
 
 if __name__ == "__main__":

@@ -79,7 +79,7 @@ class TimingConfig:
     waypoint_hz: float = 1.0
     recommit_ticks: int = 40
     standard_waypoints: int = 24  # waypoints across the field's diagonal
-    commit_horizon_s: float = 30.0  # flight time ahead that is committed at each re-commit
+    commit_horizon_s: float = 50.0  # flight time committed ahead (> the 40 s re-commit period)
     near_waypoint_m: float = 40.0  # "near the next waypoint": advance Current
     planning_cpu_fraction: float = 0.35  # share of each planning tick's wall time for the planner
 
@@ -306,7 +306,7 @@ def parse_config(text: str, source: str = "<string>", *, base_dir: Path | None =
         recommit_ticks=int(t.integer("recommit_ticks", 40, allowed=range(1, 10001)) or 40),
         standard_waypoints=int(t.integer("standard_waypoints", 24, allowed=range(2, 1001))
                                or 24),
-        commit_horizon_s=_f(t.number("commit_horizon_s", 30.0, lo=0.0, hi=3600.0)),
+        commit_horizon_s=_f(t.number("commit_horizon_s", 50.0, lo=0.0, hi=3600.0)),
         near_waypoint_m=_f(t.number("near_waypoint_m", 40.0, lo=1.0, hi=10000.0)),
         planning_cpu_fraction=_f(t.number("planning_cpu_fraction", 0.35, lo=0.0, lo_open=True,
                                           hi=1.0)),

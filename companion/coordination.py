@@ -1,81 +1,178 @@
-"""Team coordination as the daemon sees it: which tasks this vehicle has, and market traffic.
+"""Team coordination in the daemon: the market node (vehicle + coordinator agents) fed by zenoh.
 
-The daemon talks to a `Coordination`: market bytes and presence changes in, market bytes out
-on the 10 Hz tick, the vehicle's current tasks out. `MarketCoordination` wraps the sans-I/O
-vehicle and coordinator agents of `ecops.market`; `SoloCoordination` is what a vehicle uses
-when no market is available (it takes every known target), so one aircraft can fly alone.
+`ecops.market.MarketNode` is sans-I/O; this module moves bytes and time in and out of it on the
+10 Hz tick (SPEC 2.1): market bytes heard since the last tick are decoded with the codec and
+handed in, presence changes (zenoh liveliness) reported, the node's timers run, and what it
+wants to send comes back as encoded bytes for the network. Like the planner (its valuer), the
+node lives on the worker thread; `step` runs there and returns a plain `MarketView` snapshot
+that the event loop may read freely.
+
+Operator commands (mission, activation, pop-up targets) reach the team through the active
+coordinator (SPEC 2.3). A daemon that gets one from the ground station hands it to its own node
+*and* broadcasts it on the market, and repeats both every heartbeat until the team shows it
+took it (tasks known, table activated), so the command lands wherever the coordinator is and
+survives an election in between. The coordinator's handling is idempotent.
+
+Market time is the daemon's clock (sim seconds since the daemon started): the agents only
+compare their own deadlines with it. Time limits are sim seconds, but never shorter than a
+fraction of a wall second (`market_config`): on a shared CPU, wall-clock hiccups are
+multiplied by the speed-up.
 """
 
 from __future__ import annotations
 
 import logging
-from typing import Protocol
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field, replace
 
+from ecops.fleet import op
+from ecops.market import CodecError, MarketConfig, MarketEvent, MarketNode, decode, encode
+from ecops.market.messages import (
+    OPERATOR,
+    Activate,
+    AddTarget,
+    LoadMission,
+    Message,
+    OperatorAck,
+    TaskSpec,
+)
+from ecops.market.tasks import spec_of
+from ecops.market.valuation import TaskValuer
 from ecops.mission import Mission
 
 log = logging.getLogger(__name__)
 
-
-class Coordination(Protocol):
-    def receive(self, sender: str, payload: bytes, now_s: float) -> None: ...
-
-    def presence(self, vehicle: str, alive: bool, now_s: float) -> None: ...
-
-    def tick(self, now_s: float) -> list[bytes]:
-        """Run the protocol's timers; return the messages to broadcast."""
-        ...
-
-    def tasks(self) -> tuple[str, ...]:
-        """This vehicle's tasks (target ids), not yet visited."""
-        ...
-
-    def coordinator(self) -> str | None:
-        """The vehicle whose coordinator agent is active, as far as this vehicle knows."""
-        ...
-
-    def activate(self, now_s: float) -> None: ...
-
-    def visited(self, target_id: str, now_s: float) -> None: ...
-
-    def add_target(self, target_id: str, now_s: float) -> None: ...
+OperatorMessage = LoadMission | Activate | AddTarget
 
 
-class SoloCoordination:
-    """No market: this vehicle does every known target (a one-vehicle team)."""
+def market_config(speedup: float, lease_s: float) -> MarketConfig:
+    """Trading time limits in sim seconds for this speed-up and zenoh lease (wall seconds)."""
+    presence = max(3.0, lease_s * speedup)  # a silent peer is seen gone after its lease
+    heartbeat = max(1.0, 0.1 * speedup)
+    return MarketConfig(
+        phase_limit_s=max(1.0, 0.3 * speedup),
+        round_gap_s=max(0.5, 0.1 * speedup),
+        heartbeat_s=heartbeat,
+        presence_timeout_s=presence,
+        claim_lease_s=min(presence, max(3.0 * heartbeat, 0.5 * speedup)),
+    )
 
-    def __init__(self, mission: Mission, vehicle_id: str) -> None:
+
+@dataclass(frozen=True)
+class MarketView:
+    """The node as the event loop sees it after a step."""
+
+    tasks: tuple[str, ...] = ()  # what this vehicle flies for (its claims, sorted)
+    specs: Mapping[str, TaskSpec] = field(default_factory=dict)  # of those tasks
+    coordinator: str | None = None  # the coordinator this vehicle follows
+    is_coordinator: bool = False
+    epoch: int = 0
+    activated: bool = False
+    events: tuple[MarketEvent, ...] = ()
+    acks: tuple[OperatorAck, ...] = ()
+    bad_messages: int = 0
+
+
+@dataclass
+class _Pending:
+    msg: OperatorMessage
+    done: Callable[[MarketNode], bool]
+    next_s: float = float("-inf")
+
+
+def _known(node: MarketNode) -> set[str]:
+    v, c = node.vehicle, node.coordinator
+    return set(v.tasks) | set(v.rows) | v.done | set(c.specs) | c.done
+
+
+class MarketCoordination:
+    """One vehicle's market node and its plumbing. Every method runs on the worker thread."""
+
+    def __init__(self, mission: Mission, vehicle_id: str, valuer: TaskValuer,
+                 config: MarketConfig, *, incarnation: int = 0) -> None:
         self.mission = mission
         self.vehicle_id = vehicle_id
-        self.active_since: float | None = None
-        self.done: set[str] = set()
-        self.extra: list[str] = []
-        if len(mission.vehicles) > 1:
-            log.warning("no market available: %s takes every target of a %d-vehicle mission",
-                        vehicle_id, len(mission.vehicles))
+        self.roster = tuple(v.id for v in mission.vehicles)
+        self.node = MarketNode(vehicle_id, self.roster, valuer, config, incarnation)
+        self.config = config
+        self._pending: list[_Pending] = []
+        self._request = 0
+        self.bad_messages = 0
+        self.sent = 0
+        self.received = 0
 
-    def receive(self, sender: str, payload: bytes, now_s: float) -> None:
-        return None
+    # --- operator commands -------------------------------------------------------------------
+    def load_mission(self) -> None:
+        specs = tuple(spec_of(t) for t in self.mission.targets if not t.is_popup)
+        ids = {s.id for s in specs}
+        self._queue(op(LoadMission, name=self.mission.name, tasks=specs),
+                    lambda n: ids <= _known(n))
 
-    def presence(self, vehicle: str, alive: bool, now_s: float) -> None:
-        return None
+    def activate(self) -> None:
+        self._queue(op(Activate), lambda n: n.activated)
 
-    def tick(self, now_s: float) -> list[bytes]:
-        return []
+    def add_target(self, spec: TaskSpec) -> None:
+        self._queue(op(AddTarget, task=spec), lambda n: spec.id in _known(n))
 
-    def tasks(self) -> tuple[str, ...]:
-        t = 0.0 if self.active_since is None else 1e18  # once active, pop-ups are known as added
-        known = [x.id for x in self.mission.known_targets(t) if x.appears_at_s <= 0.0]
-        return tuple(x for x in [*known, *self.extra] if x not in self.done)
+    def _queue(self, msg: OperatorMessage, done: Callable[[MarketNode], bool]) -> None:
+        self._request += 1
+        self._pending.append(_Pending(replace(msg, request=self._request), done))
 
-    def coordinator(self) -> str | None:
-        return self.vehicle_id
+    # --- the 10 Hz step ----------------------------------------------------------------------
+    def step(self, inbox: list[bytes], alive: frozenset[str] | None, visited: list[str],
+             now: float) -> tuple[list[bytes], MarketView]:
+        node = self.node
+        if alive is not None:
+            node.presence_changed(frozenset(a for a in alive if a in self.roster), now)
+        for data in inbox:
+            try:
+                msg = decode(data)
+            except CodecError as exc:
+                self.bad_messages += 1
+                log.warning("dropped a market message: %s", exc)
+                continue
+            self.received += 1
+            if msg.sender == self.vehicle_id:
+                continue
+            node.receive(msg, now)
+        for t in visited:
+            node.task_completed(t, now)
+        out: list[bytes] = []
+        self._operator(now, out)
+        d = node.next_deadline()
+        if d is not None and d <= now:
+            node.handle_timer(now)
+        acks: list[OperatorAck] = []
+        for o in node.messages_to_send():
+            if o.to == OPERATOR:
+                if isinstance(o.msg, OperatorAck):
+                    acks.append(o.msg)
+                continue
+            out.append(encode(o.msg))
+        self.sent += len(out)
+        return out, self._view(acks)
 
-    def activate(self, now_s: float) -> None:
-        self.active_since = now_s
+    def _operator(self, now: float, out: list[bytes]) -> None:
+        keep = []
+        for p in self._pending:
+            if p.done(self.node):
+                continue
+            keep.append(p)
+            if now >= p.next_s:
+                p.next_s = now + self.config.heartbeat_s
+                self.node.operator(p.msg, now)
+                out.append(encode(p.msg))  # for the coordinator, wherever it is
+        self._pending = keep
 
-    def visited(self, target_id: str, now_s: float) -> None:
-        self.done.add(target_id)
+    def _view(self, acks: list[OperatorAck]) -> MarketView:
+        node = self.node
+        v = node.vehicle
+        tasks = tuple(sorted(v.claims() | v.pending_release.keys()))
+        specs = {t: v.tasks[t] for t in tasks if t in v.tasks}
+        return MarketView(
+            tasks=tasks, specs=specs, coordinator=v.coordinator,
+            is_coordinator=node.is_coordinator, epoch=node.epoch, activated=node.activated,
+            events=tuple(node.drain_events()), acks=tuple(acks), bad_messages=self.bad_messages)
 
-    def add_target(self, target_id: str, now_s: float) -> None:
-        if target_id not in self.extra:
-            self.extra.append(target_id)
+
+__all__ = ["MarketCoordination", "MarketView", "Message", "market_config"]

@@ -4,28 +4,32 @@ Named coroutines (SPEC 2.1, issue 6):
     autopilot-link      connect to the autopilot, start telemetry streams, watch link health
     autopilot-commands  upload the latest 4-item mission, command AUTO (activation, rejoin)
     zenoh-pump          inbound market bytes, presence, missions and ground-station commands
-    coordination-10hz   the trading protocol's timers; market bytes out
+    coordination-10hz   the market node: messages heard, presence, timers; market bytes out;
+                        target visits
     offline-5hz         off-line planning while holding, before activation
-    waypoints-1hz       on-line planning, the waypoint counter, uploads, state for the GS
+    waypoints-1hz       the waypoint counter, uploads, the plan for display; on-line planning
+                        from the commit point; state for the ground station
     watchdog            sd_notify WATCHDOG=1 while every tick is alive
     shutdown            waits for SIGTERM/SIGINT, then ends the group
 
-The thinking happens in sans-I/O parts (`ecops.waypoints`, the planner, the market agents); this
-module only feeds them time (`SimClock`: monotonic x speed-up) and moves their output.
+The thinking happens in sans-I/O parts: `ecops.waypoints` (on the loop: cheap), the planner and
+the market node (on one worker thread, `companion.planning.Worker`, as they are costly and the
+planner is the market's valuer). This module feeds them time (`SimClock`: monotonic x
+speed-up) and moves their output.
 
-Autopilot link loss (SPEC 2.6): planning goes on while the link is down; the vehicle's own
+Autopilot link loss (SPEC 2.6): planning goes on while the link is down, but the waypoint
+counter stands still (nothing can be sent, and the vehicle is off the plan); the vehicle's own
 fallback takes it home (Next -> Home, or the autopilot's link-loss failsafe). When the link is
-back, Current is chosen again from where the vehicle is now, the mission re-uploaded and AUTO
-commanded, so the vehicle rejoins its plan. MAVSDK's 3 s heartbeat timeout is wall time, so
-the daemon also watches telemetry freshness in sim time (a 20 s sim dropout is 2 s of wall
-time at speed-up 10).
+back, Current is chosen again from where the vehicle is now, the plan re-timed by how late the
+vehicle is, the mission re-uploaded and AUTO commanded, so the vehicle rejoins its plan.
+MAVSDK's 3 s heartbeat timeout is wall time, so the daemon also watches telemetry freshness in
+sim time (a 20 s sim dropout is 2 s of wall time at speed-up 10).
 """
 
 from __future__ import annotations
 
 import asyncio
 import contextlib
-import dataclasses
 import logging
 import math
 import signal
@@ -44,17 +48,30 @@ from companion.autopilot import (
     LinkState,
 )
 from companion.config import CompanionConfig
-from companion.coordination import Coordination, SoloCoordination
+from companion.coordination import MarketCoordination, MarketView, market_config
 from companion.network import Command, MarketBytes, MissionText, Network, PeerPresence
 from companion.notify import Notifier
-from companion.planning import DirectRoutePlanner, Planner, PlanningRunner, PlanStart
-from ecops.mission import Mission, Target, VehicleSpec
-from ecops.waypoints import FourItemMission, WaypointGenerator, WaypointParams, field_size_m
+from companion.planning import PlanningRunner, PlanResult, Worker, fuel_left, make_planner
+from companion.state import StateDir
+from ecops.market.messages import TaskSpec
+from ecops.market.tasks import target_of
+from ecops.mission import Mission, VehicleSpec
+from ecops.planner import VehicleState
+from ecops.waypoints import (
+    CommitPoint,
+    FourItemMission,
+    Trajectory,
+    WaypointGenerator,
+    WaypointParams,
+    field_size_m,
+)
 
 log = logging.getLogger("companion")
 
 LINK_STALE_SIM_S = 3.0  # no telemetry for this long (sim) = link down, like MAVSDK's 3 s
 LINK_STALE_MIN_WALL_S = 0.75  # ...but never react to less than this much wall-clock silence
+STATE_SAVE_WALL_S = 5.0  # state.json in the state directory at most this often
+MAX_INBOX = 5000  # market messages buffered between two coordination ticks
 
 
 class SimClock:
@@ -78,21 +95,15 @@ class Shutdown(Exception):
     """Raised inside the TaskGroup to end it on SIGTERM/SIGINT."""
 
 
-PlannerFactory = Callable[[Mission, VehicleSpec], Planner]
-CoordinationFactory = Callable[[Mission, str], Coordination]
-
-
 class Daemon:
     def __init__(self, cfg: CompanionConfig, *, mission: Mission | None = None,
-                 planner_factory: PlannerFactory | None = None,
-                 coordination_factory: CoordinationFactory | None = None,
-                 notifier: Notifier | None = None) -> None:
+                 mission_text: str | None = None, notifier: Notifier | None = None) -> None:
         self.cfg = cfg
         self.vid = cfg.vehicle.id
         self.clock = SimClock(cfg.runtime.speedup)
         self.notifier = notifier or Notifier()
-        self.planner_factory = planner_factory or DirectRoutePlanner
-        self.coordination_factory = coordination_factory or SoloCoordination
+        self.state_dir = StateDir(cfg.runtime.state_dir)
+        self.incarnation = 0
         self.autopilot = AutopilotLink(
             cfg.mavlink.url, system_id=cfg.mavlink.system_id,
             component_id=cfg.mavlink.component_id,
@@ -100,11 +111,14 @@ class Daemon:
             command_timeout_s=cfg.mavlink.command_timeout_s,
             upload_timeout_s=cfg.mavlink.upload_timeout_s)
         self.network: Network | None = None
+        self._initial_mission = (mission, mission_text)
         self.mission: Mission | None = None
         self.spec: VehicleSpec | None = None
-        self.coordination: Coordination | None = None
+        self.worker: Worker | None = None
+        self.market: MarketCoordination | None = None
         self.planning: PlanningRunner | None = None
         self.generator: WaypointGenerator | None = None
+        self.view = MarketView()
         self.active = False
         self.activated_at_s: float | None = None
         self.link_up = False
@@ -117,30 +131,53 @@ class Daemon:
         self._stop = asyncio.Event()
         self._beats: dict[str, float] = {}
         self._tg: asyncio.TaskGroup | None = None
-        self._last_tasks: tuple[str, ...] = ()
-        self._last_coordinator: str | None = None
+        self._inbox: list[bytes] = []
+        self._presence_dirty = True
+        self._visited_q: list[str] = []
+        self.visited: dict[str, float] = {}  # target -> mission time of the visit
+        self._last_pos: tuple[float, float] | None = None
+        self._rooted_cp: CommitPoint | None = None
+        self._shift_seen = 0.0
+        self._last_save = -math.inf
+        self._loading = False
         self.uploads = 0
+        self.upload_ms: list[float] = []
         self.peers: set[str] = set()
-        if mission is not None:
-            self.load_mission(mission)
 
     # --- mission -----------------------------------------------------------------------------
 
-    def load_mission(self, mission: Mission) -> None:
+    async def load_mission(self, mission: Mission, text: str | None = None) -> None:
+        """Take a mission: planner and market node for it, built on the worker thread."""
         if self.active:
             raise ValueError("mission already active; restart the daemon to load another one")
         try:
             spec = mission.vehicle(self.vid)
         except KeyError:
             raise ValueError(f"vehicle {self.vid!r} is not in mission {mission.name!r}") from None
-        self.mission = mission
-        self.spec = spec
-        self.coordination = self.coordination_factory(mission, self.vid)
-        if self.planning is not None:
-            self.planning.close()
-        self.planning = PlanningRunner(self.planner_factory(mission, spec),
-                                       speedup=self.cfg.runtime.speedup,
+        if self._loading:
+            raise ValueError("another mission is being loaded")
+        self._loading = True
+        try:
+            worker = Worker()
+            seed = self.cfg.mavlink.system_id * 1000 + self.incarnation
+            valuer = await worker.run(make_planner, mission, self.vid, seed)
+            mcfg = market_config(self.cfg.runtime.speedup, self.cfg.zenoh.lease_s)
+            market = await worker.run(lambda: MarketCoordination(
+                mission, self.vid, valuer, mcfg, incarnation=self.incarnation))
+            await worker.run(market.load_mission)
+        finally:
+            self._loading = False
+        if self.active:  # activated by the team while we were building
+            worker.close()
+            raise ValueError("mission already active")
+        if self.worker is not None:
+            self.worker.close()
+        self.worker, self.market = worker, market
+        self.planning = PlanningRunner(valuer, worker, speedup=self.cfg.runtime.speedup,
                                        cpu_fraction=self.cfg.timing.planning_cpu_fraction)
+        self.mission, self.spec = mission, spec
+        self.view = MarketView()
+        self._presence_dirty = True
         t = self.cfg.timing
         alt = self.cfg.vehicle.altitude_m
         if alt is None:
@@ -152,6 +189,8 @@ class Daemon:
             near_waypoint_m=t.near_waypoint_m,
             acceptance_radius_m=self.cfg.mavlink.acceptance_radius_m)
         self.generator = WaypointGenerator(params, mission.frame, mission.home)
+        if text is not None:
+            self.state_dir.save_mission(text)
         self.event("mission_loaded", mission=mission.name, source=mission.source,
                    targets=len(mission.targets), altitude_m=round(alt, 1))
 
@@ -163,7 +202,8 @@ class Daemon:
         detail = " ".join(f"{k}={v}" for k, v in fields.items())
         log.info("%s %s%s", kind, detail, f" (t={t:.1f})" if t is not None else "")
         if self.network is not None and self.network.is_open:
-            self.network.publish_event({"t": t, "kind": kind, "vehicle": self.vid, **fields})
+            self.network.publish_event({"t": None if t is None else round(t, 2), "kind": kind,
+                                        "vehicle": self.vid, **fields})
 
     def mission_time(self) -> float | None:
         if self.activated_at_s is None:
@@ -172,24 +212,24 @@ class Daemon:
 
     def position_ne(self) -> tuple[float, float] | None:
         tel = self.autopilot.telemetry
-        if self.mission is None:
+        if self.mission is None or not tel.has_position:
             return None
-        if tel.has_position:
-            p = self.mission.frame.to_local(tel.lat, tel.lon)
-            return float(p[0]), float(p[1])
-        return self.spec.start_ne if self.spec is not None else None
+        p = self.mission.frame.to_local(tel.lat, tel.lon)
+        return float(p[0]), float(p[1])
 
     def state(self) -> dict[str, Any]:
         tel = self.autopilot.telemetry
         gen = self.generator
+        best = self.planning.best if self.planning else None
 
         def fin(x: float, nd: int = 1) -> float | None:
             return round(x, nd) if math.isfinite(x) else None
 
+        t = self.mission_time()
         return {
             "vehicle": self.vid,
             "team": self.cfg.vehicle.team,
-            "t": self.mission_time(),
+            "t": None if t is None else round(t, 2),
             "clock_s": round(self.clock.now(), 2),
             "mission": self.mission.name if self.mission else None,
             "active": self.active,
@@ -199,11 +239,22 @@ class Daemon:
             "ground_speed_mps": fin(tel.ground_speed_mps), "heading_deg": fin(tel.heading_deg),
             "mode": tel.mode.value, "armed": tel.armed,
             "mission_item": tel.mission_current, "battery_percent": fin(tel.battery_percent),
-            "tasks": list(self.coordination.tasks()) if self.coordination else [],
-            "coordinator": self.coordination.coordinator() if self.coordination else None,
+            "tasks": list(self.view.tasks),
+            "visited": sorted(self.visited),
+            "coordinator": self.view.coordinator,
+            "is_coordinator": self.view.is_coordinator,
+            "epoch": self.view.epoch,
             "peers": sorted(self.peers),
             "current_waypoint": gen.current_index if gen and gen.active else None,
             "uploads": self.uploads,
+            "plan": None if best is None else {
+                "order": list(best.task_order), "J": round(best.J, 2),
+                "feasible": best.feasible},
+            "planning": None if self.planning is None else {
+                "ticks": self.planning.ticks, "generations": self.planning.generations,
+                "cpu_s": round(self.planning.cpu_s, 3),
+                "last_tick_ms": round(self.planning.last_tick_ms, 1)},
+            "incarnation": self.incarnation,
         }
 
     # --- main --------------------------------------------------------------------------------
@@ -214,10 +265,18 @@ class Daemon:
             loop.add_signal_handler(sig, self._stop.set)
         self.network = Network(self.cfg.zenoh, self.cfg.vehicle.team, self.vid, loop)
         try:
+            self.state_dir.prepare()
+            self.incarnation = self.state_dir.next_incarnation()
             self.network.open()
+            mission, text = self._initial_mission
+            if mission is None:
+                mission, text = self._mission_from_state_dir()
+            if mission is not None:
+                await self.load_mission(mission, text)
             self.notifier.ready(f"{self.vid}: waiting for autopilot")
-            log.info("ecops-companion %s (team %s) up; speed-up %g", self.vid,
-                     self.cfg.vehicle.team, self.cfg.runtime.speedup)
+            log.info("ecops-companion %s (team %s) up; speed-up %g; incarnation %d", self.vid,
+                     self.cfg.vehicle.team, self.cfg.runtime.speedup, self.incarnation)
+            t = self.cfg.timing
             try:
                 async with asyncio.TaskGroup() as tg:
                     self._tg = tg
@@ -226,26 +285,52 @@ class Daemon:
                     self._spawn("autopilot-commands", self._autopilot_commands())
                     self._spawn("zenoh-pump", self._zenoh_pump())
                     self._spawn("coordination-10hz", self._every(
-                        "coordination-10hz", self.cfg.timing.coordination_hz, self._coordinate))
+                        "coordination-10hz", t.coordination_hz, self._coordinate))
                     self._spawn("offline-5hz", self._every(
-                        "offline-5hz", self.cfg.timing.offline_planning_hz, self._offline))
+                        "offline-5hz", t.offline_planning_hz, self._offline))
                     self._spawn("waypoints-1hz", self._every(
-                        "waypoints-1hz", self.cfg.timing.waypoint_hz, self._waypoints))
+                        "waypoints-1hz", t.waypoint_hz, self._waypoints))
                     self._spawn("watchdog", self._watchdog())
             except* Shutdown:
                 pass
         finally:
             self.notifier.stopping()
-            if self.planning is not None:
-                self.planning.close()
+            if self.worker is not None:
+                self.worker.close()
             self.autopilot.close()
             if self.network is not None:
                 self.network.close()
             self.notifier.close()
             for sig in (signal.SIGTERM, signal.SIGINT):
                 loop.remove_signal_handler(sig)
+        self._log_summary()
         log.info("ecops-companion %s stopped", self.vid)
         return 0
+
+    def _mission_from_state_dir(self) -> tuple[Mission | None, str | None]:
+        text = self.state_dir.load_mission()
+        if text is None:
+            return None, None
+        from ecops.scenario import parse_scenario
+
+        try:
+            mission = parse_scenario(text, str(self.state_dir.root / "mission.toml"))
+            mission.vehicle(self.vid)
+        except (ValueError, KeyError) as exc:
+            log.warning("ignoring the saved mission: %s", exc)
+            return None, None
+        log.info("mission %s from the state directory", mission.name)
+        return mission, None
+
+    def _log_summary(self) -> None:
+        p = self.planning
+        if p is None or p.ticks == 0:
+            return
+        ms = sorted(self.upload_ms)
+        log.info("summary: planning %d ticks, %d generations, %.2f s CPU (%.1f ms/tick); "
+                 "%d uploads (median %.0f ms); visited %s", p.ticks, p.generations, p.cpu_s,
+                 1000 * p.cpu_s / p.ticks, self.uploads, ms[len(ms) // 2] if ms else math.nan,
+                 ",".join(self.visited) or "-")
 
     def _spawn(self, name: str, coro: Awaitable[None]) -> None:
         assert self._tg is not None
@@ -267,6 +352,8 @@ class Daemon:
                 await body(now)
             except (AutopilotError, ValueError, KeyError) as exc:
                 log.warning("%s: %s", name, exc)
+            except Exception:  # a bug in one tick must not bring the aircraft's daemon down
+                log.exception("%s failed", name)
             next_t += period
             now = self.clock.now()
             if next_t < now:
@@ -335,11 +422,14 @@ class Daemon:
                 if mission is not None:
                     self._pending = mission
                     self._need_auto = True
-                    self.event("rejoin", current=mission.current_index)
+                    self.event("rejoin", current=mission.current_index,
+                               late_s=round(self.generator.time_shift_s - self._shift_seen, 1))
             try:
                 pending = self._pending
                 if pending is not None:
+                    t0 = time.monotonic()
                     await self.autopilot.upload(pending)
+                    self.upload_ms.append(1000 * (time.monotonic() - t0))
                     self.uploads += 1
                     if self._pending is pending:
                         self._pending = None
@@ -369,167 +459,236 @@ class Daemon:
         while True:
             item = await inbox.get()
             self._beats["zenoh-pump"] = time.monotonic()
-            now = self.clock.now()
             if isinstance(item, MarketBytes):
-                if self.coordination is not None:
-                    self.coordination.receive(item.sender, item.payload, self._mt(now))
+                if len(self._inbox) < MAX_INBOX:
+                    self._inbox.append(item.payload)
             elif isinstance(item, PeerPresence):
                 if item.vehicle == self.vid:
                     continue
-                if item.alive:
-                    self.peers.add(item.vehicle)
-                else:
-                    self.peers.discard(item.vehicle)
+                if item.alive == (item.vehicle in self.peers):
+                    continue
+                (self.peers.add if item.alive else self.peers.discard)(item.vehicle)
+                self._presence_dirty = True
                 self.event("peer", peer=item.vehicle, alive=item.alive)
-                if self.coordination is not None:
-                    self.coordination.presence(item.vehicle, item.alive, self._mt(now))
             elif isinstance(item, MissionText):
-                self._load_text(item.scenario, f"zenoh:{item.sender}")
+                await self._load_text(item.scenario, f"zenoh:{item.sender}")
             elif isinstance(item, Command):
-                item.reply(self._command(item.body))
+                try:
+                    answer = await self._command(item.body)
+                except Exception as exc:  # the ground station gets an answer whatever happens
+                    log.exception("command %s failed", item.name)
+                    answer = {"vehicle": self.vid, "cmd": item.name, "ok": False,
+                              "error": f"internal error: {exc}"}
+                item.reply(answer)
 
-    def _mt(self, now: float) -> float:
-        """Mission time for the agents: sim seconds since activation (before it: since start)."""
-        return now - (self.activated_at_s or 0.0)
-
-    def _load_text(self, text: str, source: str) -> dict[str, Any]:
+    async def _load_text(self, text: str, source: str) -> dict[str, Any]:
         from ecops.scenario import parse_scenario  # only needed when a mission arrives
 
         try:
-            self.load_mission(parse_scenario(text, source))
+            mission = parse_scenario(text, source)
+            if self.mission is not None and mission == self.mission:
+                return {"ok": True, "mission": mission.name, "known": True}
+            await self.load_mission(mission, text)
         except ValueError as exc:
             log.warning("mission rejected: %s", exc)
-            return {"ok": False, "vehicle": self.vid, "error": str(exc)}
-        return {"ok": True, "vehicle": self.vid, "mission": self.mission.name if self.mission
-                else None}
+            return {"ok": False, "error": str(exc)}
+        return {"ok": True, "mission": mission.name}
 
-    def _command(self, body: dict[str, Any]) -> dict[str, Any]:
+    async def _command(self, body: dict[str, Any]) -> dict[str, Any]:
         name = str(body.get("cmd", ""))
         base = {"vehicle": self.vid, "cmd": name}
         if name == "activate":
-            if self.mission is None:
+            if self.mission is None or self.market is None or self.worker is None:
                 return {**base, "ok": False, "error": "no mission loaded"}
-            if not self.active:
-                self.active = True
-                self.activated_at_s = self.clock.now()
-                if self.coordination is not None:
-                    self.coordination.activate(0.0)
-                self.event("activated", mission=self.mission.name)
+            self._activate("groundstation")
+            await self.worker.run(self.market.activate)
             return {**base, "ok": True, "t": self.mission_time()}
         if name == "mission_load":
-            return {**base, **self._load_text(str(body.get("scenario", "")), "groundstation")}
+            return {**base, **await self._load_text(str(body.get("scenario", "")),
+                                                   "groundstation")}
         if name == "status":
             return {**base, "ok": True, "state": self.state()}
         if name == "target_add":
-            return {**base, **self._add_target(body)}
+            return {**base, **await self._add_target(body)}
         if name == "ping":
             return {**base, "ok": True}
         return {**base, "ok": False, "error": f"unknown command {name!r}"}
 
-    def _add_target(self, body: dict[str, Any]) -> dict[str, Any]:
-        if self.mission is None or self.coordination is None:
+    def _activate(self, source: str) -> None:
+        if self.active:
+            return
+        self.active = True
+        self.activated_at_s = self.clock.now()
+        assert self.mission is not None
+        self.event("activated", mission=self.mission.name, source=source)
+
+    async def _add_target(self, body: dict[str, Any]) -> dict[str, Any]:
+        if self.mission is None or self.market is None or self.worker is None:
             return {"ok": False, "error": "no mission loaded"}
         try:
             tid = str(body["id"])
             lat, lon = float(body["lat"]), float(body["lon"])
             reward = float(body.get("reward", 100.0))
+            ne = self.mission.frame.to_local(lat, lon)
+            spec = TaskSpec(id=tid, lat=lat, lon=lon, north_m=float(ne[0]),
+                            east_m=float(ne[1]), reward=reward)
         except (KeyError, TypeError, ValueError) as exc:
             return {"ok": False, "error": f"bad target: {exc}"}
-        if any(t.id == tid for t in self.mission.targets):
+        if tid in self.visited or any(t.id == tid and not t.is_popup
+                                      for t in self.mission.targets):
             return {"ok": True, "known": True}
-        from ecops.geo import GeoPoint
-
-        ne = self.mission.frame.to_local(lat, lon)
-        target = Target(id=tid, position=GeoPoint(lat, lon), position_ne=(float(ne[0]),
-                        float(ne[1])), reward=reward)
-        self.mission = dataclasses.replace(self.mission, targets=(*self.mission.targets, target))
-        if isinstance(self.planning, PlanningRunner) and isinstance(
-                self.planning.planner, DirectRoutePlanner):
-            self.planning.planner.mission = self.mission
-        self.coordination.add_target(tid, self._mt(self.clock.now()))
-        self.event("target_added", target=tid)
+        await self.worker.run(self.market.add_target, spec)
+        self.event("target_added", target=tid, lat=round(lat, 7), lon=round(lon, 7))
         return {"ok": True}
 
     # --- behaviours --------------------------------------------------------------------------
 
     async def _coordinate(self, now: float) -> None:
-        if self.coordination is None or self.network is None:
+        """10 Hz: the trading protocol (SPEC 2.1), and target visits from telemetry."""
+        market, worker, network = self.market, self.worker, self.network
+        if market is None or worker is None or network is None:
             return
-        for payload in self.coordination.tick(self._mt(now)):
-            self.network.publish_market(payload)
-        tasks = self.coordination.tasks()
-        if tasks != self._last_tasks:
-            self._last_tasks = tasks
-            self.event("allocation", tasks=",".join(tasks) or "-")
-        coord = self.coordination.coordinator()
-        if coord != self._last_coordinator:
-            self._last_coordinator = coord
-            self.event("coordinator", coordinator=coord)
+        self._check_visits()
+        inbox, self._inbox = self._inbox, []
+        alive = frozenset(self.peers | {self.vid}) if self._presence_dirty else None
+        self._presence_dirty = False
+        visited, self._visited_q = self._visited_q, []
+        out, view = await worker.run(market.step, inbox, alive, visited, now)
+        if market is not self.market:
+            return  # a new mission replaced this one meanwhile
+        for payload in out:
+            network.publish_market(payload)
+        old, self.view = self.view, view
+        if view.tasks != old.tasks:
+            self.event("allocation", tasks=",".join(view.tasks) or "-")
+        if view.coordinator != old.coordinator:
+            self.event("coordinator", coordinator=view.coordinator, epoch=view.epoch,
+                       me=view.is_coordinator)
+        for ev in view.events:
+            self.event(f"market_{ev.kind}", **{k: _plain(v) for k, v in ev.data.items()})
+        for ack in view.acks:
+            log.info("operator command taken: %s (ok=%s)", ack.detail, ack.ok)
+        if view.activated and not self.active:
+            self._activate("team")
 
-    def _start_here(self, now: float) -> PlanStart | None:
+    def _check_visits(self) -> None:
+        """A target counts as visited when the track since the last check passes within the
+        visit radius (telemetry arrives in steps of tens of metres at a high speed-up)."""
+        pos = self.position_ne()
+        t = self.mission_time()
+        if pos is None or self.mission is None or t is None or not self.active:
+            self._last_pos = pos
+            return
+        a = np.asarray(self._last_pos if self._last_pos is not None else pos, dtype=float)
+        b = np.asarray(pos, dtype=float)
+        self._last_pos = pos
+        for tid in self.view.tasks:
+            if tid in self.visited:
+                continue
+            spec = self.view.specs.get(tid)
+            if spec is not None:
+                target = target_of(spec)
+            else:
+                try:
+                    target = self.mission.target(tid)
+                except KeyError:
+                    continue
+            p = np.asarray(target.position_at(max(t, 0.0)), dtype=float)
+            if _dist_to_segment(p, a, b) <= self.mission.visit_radius_m:
+                self.visited[tid] = t
+                self._visited_q.append(tid)
+                self.event("visited", target=tid)
+
+    def _vehicle_state(self, t_s: float) -> VehicleState | None:
         pos = self.position_ne()
         if pos is None or self.spec is None:
             return None
-        tel = self.autopilot.telemetry
-        heading = math.radians(tel.heading_deg) if math.isfinite(tel.heading_deg) else 0.0
-        speed = tel.ground_speed_mps if math.isfinite(tel.ground_speed_mps) else 0.0
-        return PlanStart(now, pos, heading, speed or self.spec.cruise_speed_mps)
+        hdg = self.autopilot.telemetry.heading_deg
+        heading = math.radians(hdg) % (2 * math.pi) if math.isfinite(hdg) else 0.0
+        return VehicleState(pos[0], pos[1], heading, t_s, fuel_left(t_s, self.spec.endurance_s))
 
     async def _offline(self, now: float) -> None:
-        if self.active or self.planning is None or self.coordination is None:
+        """5 Hz before activation: plan from where the vehicle holds, as if starting now."""
+        if self.active or self.planning is None:
             return
-        start = self._start_here(now)
+        start = self._vehicle_state(0.0)
         if start is not None:
-            await self.planning.step(start, self.coordination.tasks(), now,
-                                     1.0 / self.cfg.timing.offline_planning_hz)
+            await self.planning.tick(1.0 / self.cfg.timing.offline_planning_hz, reroot=start)
 
     async def _waypoints(self, now: float) -> None:
+        """1 Hz: the waypoint behaviour (SPEC 2.2), then on-line planning from the commit point."""
         if self.network is not None:
-            self.network.publish_state(self.state())
-        gen, planning, coord = self.generator, self.planning, self.coordination
-        if not self.active or gen is None or planning is None or coord is None:
+            state = self.state()
+            self.network.publish_state(state)
+            if time.monotonic() - self._last_save >= STATE_SAVE_WALL_S:
+                self._last_save = time.monotonic()
+                self.state_dir.save_state(state)
+        gen, planning = self.generator, self.planning
+        if gen is None or planning is None or self.spec is None:
             return
-        pos = self.position_ne()
-        if pos is None:
+        if not self.active or self.activated_at_s is None:
+            if planning.best is not None and self.network is not None:
+                self._publish_plan(planning.best.trajectory, "offline", planning.best)
             return
-        self._check_visits(pos, now)
-        was_active = gen.active
-        out = gen.tick(now, pos, planning.best)
+        t0 = self.activated_at_s
+        period = 1.0 / self.cfg.timing.waypoint_hz
+        if not gen.active:
+            # Activation: the first plan starts where the vehicle is now.
+            start = self._vehicle_state(now - t0)
+            if start is None:
+                return
+            result = await planning.tick(period, reroot=start)
+            pos = self.position_ne()
+            if result is None or pos is None or not self.link_up:
+                return
+            self._apply(gen.tick(self.clock.now(), pos, result.trajectory.shifted(t0)), result)
+            self._need_auto = True
+            self._command_wake.set()
+        elif self.link_up:
+            pos = self.position_ne()
+            best = planning.best
+            if pos is not None:
+                evolving = best.trajectory.shifted(t0) if best is not None else None
+                self._apply(gen.tick(now, pos, evolving), best)
+        # The planner follows the committed trajectory: re-timed when the vehicle ran late,
+        # re-rooted at the commit point when it moved.
+        retime = None
+        shift = gen.time_shift_s - self._shift_seen
+        if shift != 0.0:
+            self._shift_seen = gen.time_shift_s
+            retime = planning.state_of_root().t_s + shift
+        cp = gen.commit_point()
+        reroot = None
+        if cp is not None and cp != self._rooted_cp:
+            self._rooted_cp = cp
+            t_cp = cp.t_s - t0
+            reroot = VehicleState(cp.ne[0], cp.ne[1], cp.heading_rad, t_cp,
+                                  fuel_left(t_cp, self.spec.endurance_s))
+        await planning.tick(period, reroot=reroot, retime_s=retime)
+
+    def _apply(self, out: Any, best: PlanResult | None) -> None:
         if out.rejected_evolving:
             log.info("evolving path did not start at the commit point; kept the old plan")
         if out.upload is not None:
             self._send(out.upload)
-            if not was_active:
-                self._need_auto = True  # activation: fly the first plan
-        if out.display is not None and self.network is not None and self.mission is not None:
-            geo = self.mission.frame.to_geo(out.display.ne)
-            self.network.publish_plan({
-                "vehicle": self.vid, "t": self.mission_time(),
-                "waypoints": np.round(geo, 7).tolist(),
-                "times_s": np.round(out.display.times_s - (self.activated_at_s or 0.0), 2)
-                .tolist(),
-                "current": gen.current_index})
-            self.event("recommit", waypoints=len(out.display), current=gen.current_index)
-        # Plan on from the commit point for the next re-commit (off the loop).
-        cp = gen.commit_point()
-        if cp is not None and self.spec is not None:
-            start = PlanStart(cp.t_s, cp.ne, cp.heading_rad, self.spec.cruise_speed_mps)
-            await planning.step(start, coord.tasks(), now, 1.0 / self.cfg.timing.waypoint_hz)
-        elif not gen.active:
-            start_here = self._start_here(now)
-            if start_here is not None:
-                await planning.step(start_here, coord.tasks(), now,
-                                    1.0 / self.cfg.timing.waypoint_hz)
+        if out.display is not None and best is not None:
+            self._publish_plan(out.display, "online", best)
+            self.event("recommit", waypoints=len(out.display),
+                       current=self.generator.current_index if self.generator else None,
+                       order=",".join(best.task_order) or "-", J=round(best.J, 1))
 
-    def _check_visits(self, pos: tuple[float, float], now: float) -> None:
-        assert self.mission is not None and self.coordination is not None
-        t = self._mt(now)
-        for tid in self.coordination.tasks():
-            target = self.mission.target(tid)
-            tp = target.position_at(max(t, 0.0))
-            if math.hypot(pos[0] - tp[0], pos[1] - tp[1]) <= self.mission.visit_radius_m:
-                self.coordination.visited(tid, t)
-                self.event("visited", target=tid)
+    def _publish_plan(self, traj: Trajectory, phase: str, best: PlanResult) -> None:
+        if self.network is None or self.mission is None:
+            return
+        geo = self.mission.frame.to_geo(traj.ne)
+        t0 = self.activated_at_s or 0.0
+        times = traj.times_s - t0 if phase == "online" else traj.times_s
+        gen = self.generator
+        self.network.publish_plan({
+            "vehicle": self.vid, "t": self.mission_time(), "phase": phase,
+            "waypoints": np.round(geo, 7).tolist(), "times_s": np.round(times, 2).tolist(),
+            "current": gen.current_index if gen is not None and gen.active else None,
+            "order": list(best.task_order), "J": round(best.J, 2), "feasible": best.feasible})
 
     async def _watchdog(self) -> None:
         period = self.cfg.runtime.watchdog_s or self.notifier.watchdog_s
@@ -547,3 +706,22 @@ class Daemon:
             else:
                 self.notifier.watchdog()
             await asyncio.sleep(period / 2)
+
+
+def _dist_to_segment(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> float:
+    ab = b - a
+    den = float(ab @ ab)
+    u = 0.0 if den <= 0.0 else min(max(float((p - a) @ ab) / den, 0.0), 1.0)
+    return float(np.hypot(*(a + u * ab - p)))
+
+
+def _plain(value: object) -> object:
+    """Market event data as JSON-friendly values."""
+    if isinstance(value, dict):
+        return {str(k): _plain(v) for k, v in value.items()}
+    if isinstance(value, list | tuple | set | frozenset):
+        items = sorted(value) if isinstance(value, set | frozenset) else value
+        return [_plain(v) for v in items]
+    if isinstance(value, float):
+        return round(value, 3)
+    return value

@@ -1,14 +1,18 @@
-"""Planning inside the daemon: runs a planner off the event loop with a CPU budget per tick.
+"""Planning inside the daemon: the evolutionary planner, off the event loop, on a CPU budget.
 
-The planner itself lives in `ecops` and is pure; this module only decides how much wall time
-each planning tick may use and runs the work in a one-thread executor, so the 1/5/10 Hz timers
-never stall behind it. The budget shrinks with the speed-up: a tick that is 200 ms of sim time
-is 20 ms of wall time at speed-up 10, and the planner gets `cpu_fraction` of that, so a sped-up
-run keeps the same planning per simulated second as far as the CPU allows.
+`ecops.planner.VehiclePlanner` (pure) does the thinking. It is also the market's valuer, and it
+is not thread-safe, so it lives on one worker thread (`Worker`) together with the market node
+(`companion.coordination`): every call into either runs there, one at a time, and the asyncio
+loop only awaits the results, so the 1/5/10 Hz timers never stall behind planning.
 
-`DirectRoutePlanner` is the stand-in used until (or when) the evolutionary planner is not
-available: straight legs from the commit point through the assigned targets to home. It does
-not avoid obstacles; it lets the whole daemon fly end to end.
+The budget per planning tick shrinks with the speed-up: a 1 s (sim) tick at speed-up 10 is
+0.1 s of wall time, and the planner gets `cpu_fraction` of that (at least one generation), so a
+sped-up run keeps the same planning per simulated second as far as the CPU allows. Generations
+are run in small batches, each its own worker job, so market work queued meanwhile (value
+queries for bids) waits for one batch at most.
+
+Times: the planner works in *mission time* (seconds since activation, what target windows are
+relative to); the daemon converts to its own clock at the edge (`to_trajectory`).
 """
 
 from __future__ import annotations
@@ -17,137 +21,194 @@ import asyncio
 import logging
 import math
 import time
-from collections.abc import Sequence
+from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
-from typing import Protocol
+from typing import Any, TypeVar
 
 import numpy as np
 
-from ecops.mission import Mission, VehicleSpec
+from ecops.mission import Mission, Target
+from ecops.planner import Plan, PlannerConfig, VehiclePlanner, VehicleState
 from ecops.waypoints import Trajectory
 
 log = logging.getLogger(__name__)
 
+T = TypeVar("T")
+
+
+class Worker:
+    """The one thread that owns the planner and the market node (neither is thread-safe)."""
+
+    def __init__(self, name: str = "brain") -> None:
+        self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix=name)
+        self._closed = False
+
+    async def run(self, fn: Callable[..., T], *args: Any) -> T:
+        loop = asyncio.get_running_loop()
+        return await loop.run_in_executor(self._executor, fn, *args)
+
+    def close(self) -> None:
+        if not self._closed:
+            self._closed = True
+            self._executor.shutdown(wait=False, cancel_futures=True)
+
+
+class PlannerValuer:
+    """`VehiclePlanner` as the market's `TaskValuer`, aware of the committed trajectory.
+
+    When the planner is re-rooted at the end of the committed trajectory, tasks the committed
+    part already flies through leave the planner (`committed_tasks`): the vehicle will visit
+    them whatever the evolving path does. For the market they are still this vehicle's, worth
+    their full reward, so they are never sold cheaply to a vehicle that would fly there too.
+    Runs on the worker thread only.
+    """
+
+    def __init__(self, planner: VehiclePlanner) -> None:
+        self.planner = planner
+        self.committed: dict[str, float] = {}  # task -> reward, flown by the committed part
+        self.owned: frozenset[str] = frozenset()
+
+    # --- TaskValuer ----------------------------------------------------------------------
+    def value_of(self, task_ids: frozenset[str]) -> float:
+        ids = frozenset(task_ids)
+        fixed = sum(r for t, r in self.committed.items() if t in ids)
+        return float(self.planner.value_of(ids - self.committed.keys()) + fixed)
+
+    def update_target(self, target: Target) -> None:
+        self.planner.update_target(target)
+
+    def remove_target(self, target_id: str) -> None:
+        self.committed.pop(target_id, None)
+        self.owned = self.owned - {target_id}
+        self.planner.remove_target(target_id)
+
+    def set_tasks(self, task_ids: frozenset[str]) -> None:
+        self.owned = frozenset(task_ids)
+        # a committed task sold anyway is no longer ours to count
+        for t in [t for t in self.committed if t not in self.owned]:
+            del self.committed[t]
+        self.planner.set_tasks(sorted(self.owned - self.committed.keys()))
+
+    # --- planning ------------------------------------------------------------------------
+    def reroot(self, state: VehicleState) -> None:
+        self.planner.reroot(state)
+        for t in self.planner.committed_tasks:
+            self.committed[t] = self.planner.known_target(t).reward
+
+    def retime(self, t_s: float) -> None:
+        self.planner.retime(t_s)
+
 
 @dataclass(frozen=True)
-class PlanStart:
-    """Where a plan starts: the commit point (on-line) or the vehicle itself (off-line)."""
+class PlanResult:
+    """What one planning tick hands back to the event loop (plain data, safe to share)."""
 
-    t_s: float  # mission time (seconds since activation; negative before it)
-    ne: tuple[float, float]
-    heading_rad: float
-    speed_mps: float
-
-
-class Planner(Protocol):
-    def improve(self, start: PlanStart, tasks: Sequence[str], now_s: float,
-                budget_s: float) -> Trajectory | None:
-        """Spend about `budget_s` of CPU improving the plan; return the best path so far."""
-        ...
-
-    def task_value(self, tasks: frozenset[str]) -> float:
-        """J_v of doing exactly `tasks` (for the market's prices)."""
-        ...
+    trajectory: Trajectory  # mission time
+    task_order: tuple[str, ...]
+    committed: tuple[str, ...]
+    J: float
+    feasible: bool
+    generations: int
+    cpu_s: float
 
 
-class DirectRoutePlanner:
-    """Straight legs through the tasks in the given order, then home, at cruise speed."""
-
-    def __init__(self, mission: Mission, vehicle: VehicleSpec, *, step_m: float = 20.0) -> None:
-        self.mission = mission
-        self.vehicle = vehicle
-        self.step_m = step_m
-
-    def improve(self, start: PlanStart, tasks: Sequence[str], now_s: float,
-                budget_s: float) -> Trajectory:
-        points = [start.ne]
-        for tid in ordered_nearest_first(start.ne, tasks, self.mission):
-            target = self.mission.target(tid)
-            points.append(target.position_at(max(start.t_s, 0.0)))
-        points.append(self.mission.home_ne)
-        return route_through(points, start.t_s, self.vehicle.cruise_speed_mps, self.step_m)
-
-    def task_value(self, tasks: frozenset[str]) -> float:
-        return float(sum(self.mission.target(t).reward for t in tasks))
-
-
-def route_through(points: Sequence[tuple[float, float]], t0_s: float, speed_mps: float,
-                  step_m: float = 20.0) -> Trajectory:
-    """A polyline flown at constant speed, sampled every `step_m`; inner vertices marked."""
-    pts = np.asarray(points, dtype=float).reshape(-1, 2)
-    keep = np.concatenate([[True], np.hypot(*np.diff(pts, axis=0).T) > 1e-6])
-    pts = pts[keep]
-    if pts.shape[0] == 1:
-        return Trajectory.of([t0_s, t0_s + 1.0], np.vstack([pts, pts]))
-    legs = np.hypot(*np.diff(pts, axis=0).T)
-    s = np.concatenate([[0.0], np.cumsum(legs)])
-    n = max(2, math.ceil(s[-1] / step_m) + 1)
-    ss = np.unique(np.concatenate([np.linspace(0.0, s[-1], n), s]))
-    ne = np.stack([np.interp(ss, s, pts[:, 0]), np.interp(ss, s, pts[:, 1])], axis=1)
-    # The inner vertices are the targets: discretisation must keep them as waypoints.
-    marks = tuple(float(t0_s + x / speed_mps) for x in s[1:-1])
-    return Trajectory.of(t0_s + ss / speed_mps, ne, marks)
+def to_trajectory(plan: Plan, offset_s: float = 0.0) -> Trajectory:
+    """The plan's sampled path as a timed trajectory (+ `offset_s`); visits become marks."""
+    times = np.asarray(plan.times_s, dtype=float) + offset_s
+    ne = np.asarray(plan.path_ne, dtype=float).reshape(-1, 2)
+    keep = np.concatenate([[True], np.diff(times) > 1e-9]) if times.size else np.zeros(0, bool)
+    times, ne = times[keep], ne[keep]
+    if times.size == 1:
+        times = np.array([times[0], times[0] + 1.0])
+        ne = np.vstack([ne, ne])
+    marks = tuple(float(t) + offset_s for t in plan.visit_times_s.values())
+    return Trajectory.of(times, ne, marks)
 
 
 class PlanningRunner:
-    """Runs one planner in a dedicated thread, one job at a time."""
+    """Drives one `PlannerValuer` on the worker: re-root, re-time, evolve for a CPU budget."""
 
-    def __init__(self, planner: Planner, *, speedup: float, cpu_fraction: float) -> None:
-        self.planner = planner
+    def __init__(self, valuer: PlannerValuer, worker: Worker, *, speedup: float,
+                 cpu_fraction: float, batch_generations: int = 2) -> None:
+        self.valuer = valuer
+        self.worker = worker
         self.speedup = speedup
         self.cpu_fraction = cpu_fraction
-        self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="planner")
+        self.batch_generations = batch_generations
+        self.best: PlanResult | None = None
+        self.cpu_s = 0.0  # planner CPU so far (thread time)
+        self.generations = 0
+        self.ticks = 0
+        self.last_tick_ms = 0.0
         self._busy = False
-        self.best: Trajectory | None = None
-        self.cpu_s = 0.0
-        self.steps = 0
 
     def budget_s(self, period_sim_s: float) -> float:
+        """Wall (CPU) seconds one tick of `period_sim_s` may spend planning."""
         return period_sim_s / self.speedup * self.cpu_fraction
 
-    async def step(self, start: PlanStart, tasks: Sequence[str], now_s: float,
-                   period_sim_s: float) -> Trajectory | None:
-        """One planning tick; skipped (returns the last best) if the previous one still runs."""
+    @property
+    def busy(self) -> bool:
+        return self._busy
+
+    async def tick(self, period_sim_s: float, *, reroot: VehicleState | None = None,
+                   retime_s: float | None = None) -> PlanResult | None:
+        """One planning tick; skipped (returns the last result) if the previous one still runs."""
         if self._busy:
             return self.best
         self._busy = True
-        budget = self.budget_s(period_sim_s)
-        loop = asyncio.get_running_loop()
         try:
-            result, used = await loop.run_in_executor(
-                self._executor, self._run, start, tuple(tasks), now_s, budget)
+            if retime_s is not None:
+                await self.worker.run(self.valuer.retime, retime_s)
+            if reroot is not None:
+                await self.worker.run(self.valuer.reroot, reroot)
+            budget = self.budget_s(period_sim_s)
+            used = 0.0
+            gens = 0
+            # At least one batch per tick, then batches while the budget lasts.
+            while True:
+                used += await self.worker.run(self._evolve, self.batch_generations)
+                gens += self.batch_generations
+                if used >= budget:
+                    break
+            result = await self.worker.run(self._result, gens, used)
         finally:
             self._busy = False
         self.cpu_s += used
-        self.steps += 1
-        if result is not None:
-            self.best = result
-        return self.best
+        self.generations += gens
+        self.ticks += 1
+        self.last_tick_ms = used * 1000.0
+        self.best = result
+        return result
 
-    def _run(self, start: PlanStart, tasks: tuple[str, ...], now_s: float,
-             budget: float) -> tuple[Trajectory | None, float]:
+    def _evolve(self, generations: int) -> float:
         t0 = time.thread_time()
-        result = self.planner.improve(start, tasks, now_s, budget)
-        return result, time.thread_time() - t0
+        self.valuer.planner.step(generations)
+        return time.thread_time() - t0
 
-    def close(self) -> None:
-        self._executor.shutdown(wait=False, cancel_futures=True)
+    def _result(self, generations: int, cpu_s: float) -> PlanResult:
+        t0 = time.thread_time()
+        plan = self.valuer.planner.best()
+        traj = to_trajectory(plan)
+        return PlanResult(traj, plan.task_order, tuple(self.valuer.committed), plan.J,
+                          plan.feasible, generations, cpu_s + time.thread_time() - t0)
 
-
-def ordered_nearest_first(start: tuple[float, float], ids: Sequence[str],
-                          mission: Mission) -> tuple[str, ...]:
-    """Greedy nearest-neighbour order from `start` (the stand-in planner's sequencing)."""
-    left = list(ids)
-    here = start
-    out: list[str] = []
-    while left:
-        best = min(left, key=lambda i: _d2(here, mission.target(i).position_ne))
-        out.append(best)
-        left.remove(best)
-        here = mission.target(best).position_ne
-    return tuple(out)
+    def state_of_root(self) -> VehicleState:
+        return self.valuer.planner.root
 
 
-def _d2(a: tuple[float, float], b: tuple[float, float]) -> float:
-    return (a[0] - b[0]) ** 2 + (a[1] - b[1]) ** 2
+def make_planner(mission: Mission, vehicle_id: str, seed: int,
+                 config: PlannerConfig | None = None,
+                 start: VehicleState | None = None) -> PlannerValuer:
+    rng = np.random.default_rng(seed)
+    planner = VehiclePlanner(mission, vehicle_id, rng, config or PlannerConfig(), start)
+    return PlannerValuer(planner)
+
+
+def heading_rad(deg: float) -> float:
+    return math.radians(deg) % (2 * math.pi) if math.isfinite(deg) else 0.0
+
+
+def fuel_left(t_s: float, endurance_s: float) -> float:
+    """Fuel fraction for the planner: burnt at the cruise rate since activation."""
+    return max(1.0 - max(t_s, 0.0) / endurance_s, 0.0)

@@ -320,6 +320,13 @@ class VehiclePlanner:
         self._ev = self._evaluate(self._pop, self._table)
         self._changed()
 
+    def retime(self, t_s: float) -> None:
+        """The root is where it was, but the vehicle gets there at `t_s` (it was held up, e.g.
+        by a link dropout): same paths, later (or earlier) times. Nothing is trimmed."""
+        self._root = replace(self._root, t_s=t_s)
+        self._ev = self._evaluate(self._pop, self._table)
+        self._changed()
+
     # ------------------------------------------------------------------ evolution
     def step(self, generations: int = 1) -> Plan:
         """Run `generations` generations of mu + lambda evolution; return the best plan."""

@@ -90,6 +90,10 @@ class Trajectory:
         times = np.concatenate([[t0], self.times_s[inner], [t1]])
         return Trajectory.of(times, self.position_at(times), self.marks_s)
 
+    def shifted(self, dt_s: float) -> Trajectory:
+        """The same path flown `dt_s` later."""
+        return Trajectory.of(self.times_s + dt_s, self.ne, tuple(m + dt_s for m in self.marks_s))
+
     def then(self, other: Trajectory) -> Trajectory:
         """This trajectory followed by the part of `other` after this one's end."""
         tail = other.times_s > self.end_s
@@ -255,6 +259,7 @@ class WaypointParams:
     commit_horizon_s: float = 30.0
     near_waypoint_m: float = 40.0
     acceptance_radius_m: float = 30.0
+    retime_min_s: float = 2.0  # re-time the plan when the vehicle is this late (or early)
     final_loiter: bool = True  # last item holds at home (NAV_LOITER_UNLIM)
 
     @property
@@ -300,6 +305,7 @@ class WaypointGenerator:
         self.waypoints: Trajectory | None = None
         self.current_index = 0
         self.last_upload: FourItemMission | None = None
+        self.time_shift_s = 0.0  # total re-timing applied so far (the planner must follow)
 
     @property
     def active(self) -> bool:
@@ -346,8 +352,35 @@ class WaypointGenerator:
         pos = np.asarray(position_ne, dtype=float).reshape(2)
         self.current_index = first_ahead(self.waypoints.ne, pos, from_index=self.current_index,
                                          near_m=self.params.near_waypoint_m, window=8)
+        self._retime(now_s, pos)
         self.last_upload = self._mission(now_s)
         return self.last_upload
+
+    def lag_s(self, now_s: float, position_ne: npt.ArrayLike) -> float:
+        """How late the vehicle is on the plan: its straight-line arrival at Current minus the
+        time the plan has it there (negative: early)."""
+        if self.waypoints is None:
+            return 0.0
+        pos = np.asarray(position_ne, dtype=float).reshape(2)
+        i = self.current_index
+        eta = now_s + float(np.hypot(*(self.waypoints.ne[i] - pos))) / self.params.cruise_speed_mps
+        return eta - float(self.waypoints.times_s[i])
+
+    def _retime(self, now_s: float, pos: FloatArray) -> float:
+        """Shift the plan in time to where the vehicle really is (SPEC 2.2 discretises evenly in
+        *time*: a vehicle held up by a dropout must not have the waypoints it has not flown yet
+        cut away as past). Returns the shift applied (0 below `retime_min_s`)."""
+        dt = self.lag_s(now_s, pos)
+        if abs(dt) < self.params.retime_min_s:
+            return 0.0
+        assert self.waypoints is not None and self.total is not None
+        assert self.committed is not None and self.epoch_s is not None
+        self.waypoints = self.waypoints.shifted(dt)
+        self.total = self.total.shifted(dt)
+        self.committed = self.committed.shifted(dt)
+        self.epoch_s += dt
+        self.time_shift_s += dt
+        return dt
 
     def _recommit(self, now_s: float, pos: FloatArray, evolving: Trajectory | None,
                   *, first: bool) -> WaypointOutput:
@@ -358,6 +391,9 @@ class WaypointGenerator:
             total = evolving
         else:
             assert self.committed is not None and self.total is not None
+            dt = self._retime(now_s, pos)
+            if evolving is not None and dt != 0.0:
+                evolving = evolving.shifted(dt)  # planned from the commit point before the shift
             total = self.total
             if evolving is not None:
                 start = evolving.position_at(self.committed.end_s)
