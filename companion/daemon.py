@@ -71,6 +71,8 @@ log = logging.getLogger("companion")
 LINK_STALE_SIM_S = 3.0  # no telemetry for this long (sim) = link down, like MAVSDK's 3 s
 LINK_STALE_MIN_WALL_S = 0.75  # ...but never react to less than this much wall-clock silence
 STATE_SAVE_WALL_S = 5.0  # state.json in the state directory at most this often
+FAILSAFE_GRACE_S = 60.0  # after a link_back, a failsafe RTL/LOITER is taken back (sim s)
+ALLOCATION_WAIT_S = 20.0  # after activation, hold this long (sim) for a first task
 MAX_INBOX = 5000  # market messages buffered between two coordination ticks
 
 
@@ -140,6 +142,9 @@ class Daemon:
         self._shift_seen = 0.0
         self._last_save = -math.inf
         self._loading = False
+        self._offline_rooted = False
+        self._rejoin_until = -math.inf
+        self._off_auto_ticks = 0
         self.uploads = 0
         self.upload_ms: list[float] = []
         self.peers: set[str] = set()
@@ -178,6 +183,7 @@ class Daemon:
         self.mission, self.spec = mission, spec
         self.view = MarketView()
         self._presence_dirty = True
+        self._offline_rooted = False
         t = self.cfg.timing
         alt = self.cfg.vehicle.altitude_m
         if alt is None:
@@ -407,6 +413,7 @@ class Daemon:
         if self.generator is not None and self.generator.active:
             self.event("link_back")
             self._rejoin = True
+            self._rejoin_until = self.clock.now() + FAILSAFE_GRACE_S
         self._command_wake.set()
 
     async def _autopilot_commands(self) -> None:
@@ -565,6 +572,8 @@ class Daemon:
             self.event("coordinator", coordinator=view.coordinator, epoch=view.epoch,
                        me=view.is_coordinator)
         for ev in view.events:
+            if ev.kind == "round" and not ev.data.get("trades"):
+                continue  # a quiet trading round every second or two: not worth a line
             self.event(f"market_{ev.kind}", **{k: _plain(v) for k, v in ev.data.items()})
         for ack in view.acks:
             log.info("operator command taken: %s (ok=%s)", ack.detail, ack.ok)
@@ -612,8 +621,15 @@ class Daemon:
         if self.active or self.planning is None:
             return
         start = self._vehicle_state(0.0)
-        if start is not None:
-            await self.planning.tick(1.0 / self.cfg.timing.offline_planning_hz, reroot=start)
+        if start is None:
+            return
+        # Plan from one point of the holding pattern: re-rooting at every tick would re-lay the
+        # whole population from a new heading 5 times a second and it would never converge.
+        root = self.planning.state_of_root()
+        far = math.hypot(start.north_m - root.north_m, start.east_m - root.east_m) > 250.0
+        reroot = start if far or not self._offline_rooted else None
+        self._offline_rooted = True
+        await self.planning.tick(1.0 / self.cfg.timing.offline_planning_hz, reroot=reroot)
 
     async def _waypoints(self, now: float) -> None:
         """1 Hz: the waypoint behaviour (SPEC 2.2), then on-line planning from the commit point."""
@@ -633,11 +649,14 @@ class Daemon:
         t0 = self.activated_at_s
         period = 1.0 / self.cfg.timing.waypoint_hz
         if not gen.active:
-            # Activation: the first plan starts where the vehicle is now.
-            start = self._vehicle_state(now - t0)
-            if start is None:
+            # Activation: the first plan starts where the vehicle is now, once the team has
+            # given this vehicle a task (or has had a while to: a vehicle may get none).
+            if not self.view.tasks and now - t0 < ALLOCATION_WAIT_S:
                 return
-            result = await planning.tick(period, reroot=start)
+            start = self._vehicle_state(now - t0)
+            if start is None or planning.busy:  # (a busy planner would hand back an old plan)
+                return
+            result = await planning.tick(period, depart=start)
             pos = self.position_ne()
             if result is None or pos is None or not self.link_up:
                 return
@@ -645,6 +664,7 @@ class Daemon:
             self._need_auto = True
             self._command_wake.set()
         elif self.link_up:
+            self._failsafe_check(now)
             pos = self.position_ne()
             best = planning.best
             if pos is not None:
@@ -665,6 +685,21 @@ class Daemon:
             reroot = VehicleState(cp.ne[0], cp.ne[1], cp.heading_rad, t_cp,
                                   fuel_left(t_cp, self.spec.endurance_s))
         await planning.tick(period, reroot=reroot, retime_s=retime)
+
+    def _failsafe_check(self, now: float) -> None:
+        """The autopilot's link-loss failsafe may fire late, after the link is back (it counts
+        our heartbeats, 1 Hz wall = 10 s sim at speed-up 10): within `FAILSAFE_GRACE_S` of a
+        link_back an RTL/LOITER the daemon did not ask for is taken back (rejoin again). Later
+        mode changes are someone else's (the pilot's) and are left alone."""
+        mode = self.autopilot.telemetry.mode
+        off = mode in (FlightMode.RTL, FlightMode.LOITER)
+        self._off_auto_ticks = self._off_auto_ticks + 1 if off else 0
+        if (now < self._rejoin_until and self._off_auto_ticks >= 2 and not self._rejoin
+                and not self._need_auto and self._pending is None):
+            self._off_auto_ticks = 0
+            self.event("failsafe_mode", mode=mode.value)
+            self._rejoin = True
+            self._command_wake.set()
 
     def _apply(self, out: Any, best: PlanResult | None) -> None:
         if out.rejected_evolving:

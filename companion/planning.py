@@ -18,6 +18,7 @@ relative to); the daemon converts to its own clock at the edge (`to_trajectory`)
 from __future__ import annotations
 
 import asyncio
+import copy
 import logging
 import math
 import time
@@ -99,6 +100,22 @@ class PlannerValuer:
     def retime(self, t_s: float) -> None:
         self.planner.retime(t_s)
 
+    def depart(self, state: VehicleState, generations: int) -> float:
+        """Activation: plan from where the holding vehicle really is. Re-laying the off-line
+        population from another point of the holding circle (another heading) can strand it
+        in a poor task order, so a re-seeded copy is evolved too and the better one kept."""
+        kept = copy.deepcopy(self.planner)
+        kept.reroot(state)
+        kept.step(generations)
+        fresh = copy.deepcopy(self.planner)
+        fresh.reroot(state)
+        tasks = fresh.tasks
+        fresh.set_tasks(())
+        fresh.set_tasks(tasks)  # a changed task set brings in heuristic seeds from `state`
+        fresh.step(generations)
+        self.planner = fresh if fresh.best().J > kept.best().J else kept
+        return self.planner.best().J
+
 
 @dataclass(frozen=True)
 class PlanResult:
@@ -113,17 +130,34 @@ class PlanResult:
     cpu_s: float
 
 
-def to_trajectory(plan: Plan, offset_s: float = 0.0) -> Trajectory:
-    """The plan's sampled path as a timed trajectory (+ `offset_s`); visits become marks."""
-    times = np.asarray(plan.times_s, dtype=float) + offset_s
+def to_trajectory(plan: Plan, targets: Callable[[str], Target],
+                  visit_radius_m: float) -> Trajectory:
+    """The plan's sampled path as a timed trajectory; each visit becomes a mark.
+
+    The mark is the moment of closest approach, not the plan's visit time (when the path first
+    comes within the visit radius): a waypoint at the edge of the radius would have the
+    aircraft turn for the next one before it is really there, and miss the target.
+    """
+    times = np.asarray(plan.times_s, dtype=float)
     ne = np.asarray(plan.path_ne, dtype=float).reshape(-1, 2)
     keep = np.concatenate([[True], np.diff(times) > 1e-9]) if times.size else np.zeros(0, bool)
     times, ne = times[keep], ne[keep]
     if times.size == 1:
         times = np.array([times[0], times[0] + 1.0])
         ne = np.vstack([ne, ne])
-    marks = tuple(float(t) + offset_s for t in plan.visit_times_s.values())
-    return Trajectory.of(times, ne, marks)
+    marks = []
+    span = 2.0 * visit_radius_m / plan.speed_mps
+    for tid, tv in plan.visit_times_s.items():
+        near = (times >= tv - 1e-6) & (times <= tv + span)
+        if not near.any():
+            marks.append(float(tv))
+            continue
+        target = targets(tid)
+        idx = np.flatnonzero(near)
+        where = np.array([target.position_at(float(t)) for t in times[idx]], dtype=float)
+        d = np.hypot(*(ne[idx] - where).T)
+        marks.append(float(times[idx[int(np.argmin(d))]]))
+    return Trajectory.of(times, ne, tuple(marks))
 
 
 class PlanningRunner:
@@ -152,12 +186,18 @@ class PlanningRunner:
         return self._busy
 
     async def tick(self, period_sim_s: float, *, reroot: VehicleState | None = None,
-                   retime_s: float | None = None) -> PlanResult | None:
+                   retime_s: float | None = None, depart: VehicleState | None = None,
+                   depart_generations: int = 20) -> PlanResult | None:
         """One planning tick; skipped (returns the last result) if the previous one still runs."""
         if self._busy:
             return self.best
         self._busy = True
         try:
+            if depart is not None:
+                t0 = time.thread_time()
+                j = await self.worker.run(self.valuer.depart, depart, depart_generations)
+                log.info("departure plan: J %.1f after %d generations from two starts (%.0f ms)",
+                         j, 2 * depart_generations, 1000 * (time.thread_time() - t0))
             if retime_s is not None:
                 await self.worker.run(self.valuer.retime, retime_s)
             if reroot is not None:
@@ -165,11 +205,13 @@ class PlanningRunner:
             budget = self.budget_s(period_sim_s)
             used = 0.0
             gens = 0
-            # At least one batch per tick, then batches while the budget lasts.
+            # At least one batch per tick, then batches while the budget lasts. The budget is
+            # wall time: on a busy CPU the planner gets less, never the timers' share.
+            t_end = time.monotonic() + budget
             while True:
                 used += await self.worker.run(self._evolve, self.batch_generations)
                 gens += self.batch_generations
-                if used >= budget:
+                if time.monotonic() >= t_end:
                     break
             result = await self.worker.run(self._result, gens, used)
         finally:
@@ -188,8 +230,9 @@ class PlanningRunner:
 
     def _result(self, generations: int, cpu_s: float) -> PlanResult:
         t0 = time.thread_time()
-        plan = self.valuer.planner.best()
-        traj = to_trajectory(plan)
+        planner = self.valuer.planner
+        plan = planner.best()
+        traj = to_trajectory(plan, planner.known_target, planner.mission.visit_radius_m)
         return PlanResult(traj, plan.task_order, tuple(self.valuer.committed), plan.J,
                           plan.feasible, generations, cpu_s + time.thread_time() - t0)
 

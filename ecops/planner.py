@@ -535,6 +535,11 @@ class VehiclePlanner:
         table = self._table_for(tasks)
         pts = table.pos0_ne
         heuristic = _heuristic_orders(pts, self._root.ne, self.mission.home_ne)
+        # Time windows: the shortest tour may reach a task after its window closed, and with a
+        # no-fly area in the way the other orders never get a detour to evolve from.
+        edf = _deadline_order(table.window_lo, table.window_hi, pts, self._root.ne)
+        if edf not in heuristic:
+            heuristic.insert(0, edf)
         orders = [list(o) for o in heuristic]
         while len(orders) < count:
             orders.append(list(self._rng.permutation(n)) if n > 1 else list(range(n)))
@@ -716,6 +721,12 @@ def _two_opt(order: list[int], pts: FloatArray, start: NE, home: NE) -> list[int
             best, best_len = cands[k], float(lens[k])
             improved = True
     return best
+
+
+def _deadline_order(lo: FloatArray, hi: FloatArray, pts: FloatArray, start: NE) -> list[int]:
+    """Earliest window end first (then earliest window start, then nearest the start)."""
+    d = np.linalg.norm(pts - np.asarray(start, dtype=float), axis=1) if len(pts) else pts
+    return sorted(range(len(pts)), key=lambda i: (float(hi[i]), float(lo[i]), float(d[i]), i))
 
 
 def _heuristic_orders(pts: FloatArray, start: NE, home: NE) -> list[list[int]]:

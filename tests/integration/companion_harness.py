@@ -25,18 +25,18 @@ import tempfile
 import threading
 import time
 from collections.abc import Callable, Iterator, Sequence
-from contextlib import contextmanager
+from contextlib import contextmanager, suppress
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 os.environ.setdefault("MAVLINK20", "1")
-from pymavlink import mavutil  # noqa: E402
+from pymavlink import mavutil
 
-from companion.config import ZenohConfig  # noqa: E402
-from companion.network import ask, open_client  # noqa: E402
-from ecops.mission import Mission  # noqa: E402
-from ecops.scenario import parse_scenario  # noqa: E402
+from companion.config import ZenohConfig
+from companion.network import ask, open_client
+from ecops.mission import Mission
+from ecops.scenario import parse_scenario
 
 ROOT = Path(__file__).resolve().parents[2]
 SCENARIOS = ROOT / "scenarios"
@@ -105,10 +105,8 @@ class Proc:
 
     def kill(self) -> None:
         if self.p.poll() is None:
-            try:
+            with suppress(ProcessLookupError):
                 os.kill(self.p.pid, signal.SIGCONT)
-            except ProcessLookupError:
-                pass
             self.p.kill()
             self.p.wait()
 
@@ -386,6 +384,9 @@ def main(argv: list[str] | None = None) -> int:
     t0 = time.monotonic()
     flight = fly(ns.scenario, work, autopilot=ns.autopilot, speedup=ns.speedup, dropouts=drops,
                  progress=lambda m: sys.stderr.write(f"[{time.monotonic() - t0:6.1f}] {m}\n"))
+    with (work / "events.jsonl").open("w") as f:
+        for e in flight.events:
+            f.write(json.dumps(e) + "\n")
     res = summary(flight)
     res["wall_s"] = round(time.monotonic() - t0, 1)
     res["workdir"] = str(work)
