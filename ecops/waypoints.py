@@ -145,11 +145,12 @@ def discretise(traj: Trajectory, spacing_s: float, *, epoch_s: float | None = No
         grid = np.sort(np.concatenate([grid[:1], grid[1:][~near], marks]))
     times = np.concatenate([grid, [traj.end_s]])
     times = times[np.concatenate([np.diff(times) > 1e-9, [True]])]
-    return Trajectory.of(times, traj.position_at(times))
+    kept = tuple(float(m) for m in marks if np.any(np.abs(times - m) <= 1e-9))
+    return Trajectory.of(times, traj.position_at(times), kept)
 
 
 def first_ahead(waypoints: FloatArray, position_ne: npt.ArrayLike, *, from_index: int = 0,
-                near_m: float = 0.0, window: int | None = 4) -> int:
+                near_m: float | npt.ArrayLike = 0.0, window: int | None = 4) -> int:
     """Index of the first waypoint ahead of the vehicle, never before `from_index`.
 
     The vehicle is projected onto the nearest of the next `window` legs (all remaining legs if
@@ -180,7 +181,8 @@ def first_ahead(waypoints: FloatArray, position_ne: npt.ArrayLike, *, from_index
     if u[leg] >= 1.0:  # abeam of or past the end of that leg: its end is not ahead any more
         ahead += 1
     ahead = max(min(ahead, last), floor)
-    while ahead < last and float(np.hypot(*(wp[ahead] - pos))) <= near_m:
+    near = np.broadcast_to(np.asarray(near_m, dtype=float), (n,))
+    while ahead < last and float(np.hypot(*(wp[ahead] - pos))) <= near[ahead]:
         ahead += 1
     return ahead
 
@@ -351,7 +353,7 @@ class WaypointGenerator:
             return None
         pos = np.asarray(position_ne, dtype=float).reshape(2)
         self.current_index = first_ahead(self.waypoints.ne, pos, from_index=self.current_index,
-                                         near_m=self.params.near_waypoint_m, window=8)
+                                         near_m=self._near(), window=8)
         self._retime(now_s, pos)
         self.last_upload = self._mission(now_s)
         return self.last_upload
@@ -412,7 +414,7 @@ class WaypointGenerator:
         self.waypoints = discretise(total, p.spacing_s, epoch_s=self.epoch_s,
                                     from_s=now_s - p.spacing_s)
         self.current_index = first_ahead(self.waypoints.ne, pos, from_index=0,
-                                         near_m=p.near_waypoint_m)
+                                         near_m=self._near())
         self.counter = 0
         mission = self._mission(now_s)
         # Bandwidth is scarce: an unchanged route is not sent again.
@@ -424,7 +426,7 @@ class WaypointGenerator:
     def _advance(self, now_s: float, pos: FloatArray, *, force: bool) -> FourItemMission | None:
         assert self.waypoints is not None
         idx = first_ahead(self.waypoints.ne, pos, from_index=self.current_index,
-                          near_m=self.params.near_waypoint_m)
+                          near_m=self._near())
         if idx == self.current_index and not force:
             return None
         self.current_index = idx
@@ -433,6 +435,17 @@ class WaypointGenerator:
             return None
         self.last_upload = mission
         return mission
+
+    def _near(self) -> FloatArray:
+        """Per waypoint: how near counts as reached. A target's waypoint (a mark) is left to
+        the autopilot's own acceptance radius: advancing at `near_waypoint_m` would have the
+        aircraft turn for the next one early and pass the target outside the visit radius."""
+        assert self.waypoints is not None
+        wp = self.waypoints
+        near = np.full(len(wp), self.params.near_waypoint_m)
+        for m in wp.marks_s:
+            near[np.abs(wp.times_s - m) <= 1e-9] = 0.5 * self.params.acceptance_radius_m
+        return near
 
     def _mission(self, now_s: float) -> FourItemMission:
         assert self.waypoints is not None

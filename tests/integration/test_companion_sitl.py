@@ -1,162 +1,121 @@
-"""One vehicle, one real `ecops-sitl run`, one real `ecops-companion`, real zenoh (SPEC 2.6).
+"""Real `ecops-sitl run` + real `ecops-companion` processes + real zenoh (SPEC 2.6, issue 6).
 
-The daemon finds the autopilot, holds until `activate` arrives over zenoh, then flies the
-paper's Fig. 13 mission. Checked from the SITL's tlog: every mission it received has exactly 4
-items with items 0 and 3 at home. ArduPilot personality with the Fig. 13 20 s command-link
-dropout (the vehicle turns for home during it and rejoins after it); PX4 personality without.
-Cost: about 40 s (ArduPilot, speed-up 10) + 25 s (PX4, speed-up 20) of wall time.
+Each daemon finds its autopilot, plans off-line while holding, starts on `activate` (sent over
+zenoh by the test, as `groundstation activate` does), and flies the evolutionary planner's
+plan with 4-item missions. Judged from the records: the SITL's tlog (every mission it received
+has exactly 4 items, items 0 and 3 at home; the flown track; sim-time stamps) and the daemons'
+zenoh events (mission time), never from the wall clock.
+
+- Fig. 13, ArduPilot personality, with a 20 s command-link dropout mid-mission: the vehicle
+  turns for home during it, rejoins within 10 s (sim) after it, visits t1, t2, t3 in their
+  windows and comes home.
+- Fig. 13, PX4 personality (it flies item 0, so the daemon sets current = 1): same mission.
+- Fig. 11, two vehicles, two daemons, two SITLs: the targets are split by trading (none twice,
+  none left out), both daemons agree on one coordinator, both come home.
+
+Cost on 2 shared cores: about 45-100 s of wall time each (speed-up 10).
 """
 
 from __future__ import annotations
 
-import json
 import math
-import shutil
-import sys
-import time
-from collections.abc import Callable
 from pathlib import Path
-from typing import Any
 
 import pytest
-from pymavlink import mavutil
 
-from ecops.scenario import parse_scenario
-from tests.integration.test_companion_daemon import (
-    SCENARIOS,
-    Proc,
-    ask_until,
-    client_factory,
-    companion_exe,
-    procs,
-    write_config,
-)
+from tests.integration.companion_harness import SCENARIOS, Flight, check_missions, fly
 
 pytestmark = pytest.mark.slow
 
-__all__ = ["client_factory", "procs"]  # fixtures used from the daemon tests
-
 FIG13 = SCENARIOS / "paper-fig13.toml"
+FIG11 = SCENARIOS / "paper-fig11.toml"
+ARDUPLANE_RTL = 11
 
 
-def sitl_exe() -> str:
-    found = shutil.which("ecops-sitl", path=str(Path(sys.executable).parent))
-    assert found, "ecops-sitl is not installed in the venv"
-    return found
+def _visits_in_windows(flight: Flight) -> None:
+    visits = flight.visits()
+    assert sorted(visits) == sorted(t.id for t in flight.mission.targets), visits
+    for target in flight.mission.targets:
+        assert len(visits[target.id]) == 1, f"{target.id} visited by {visits[target.id]}"
+        # confirmed from the SITL's own track, not only from the daemon's word
+        (who,) = visits[target.id]
+        d = flight.min_dist_m(who, *target.position_ne)
+        assert d <= flight.mission.visit_radius_m, f"{who} passed {target.id} at {d:.0f} m"
 
 
-def read_tlog(path: Path) -> dict[str, list[Any]]:
-    conn = mavutil.mavlink_connection(str(path))
-    out: dict[str, list[Any]] = {"count": [], "items": [], "pos": [], "text": []}
-    while True:
-        msg = conn.recv_match(type=["MISSION_COUNT", "MISSION_ITEM_INT", "GLOBAL_POSITION_INT",
-                                    "STATUSTEXT"])
-        if msg is None:
-            break
-        kind = msg.get_type()
-        if kind == "MISSION_COUNT" and msg.get_srcComponent() == 191:
-            out["count"].append(msg.count)
-        elif kind == "MISSION_ITEM_INT" and msg.get_srcComponent() == 191:
-            out["items"].append(msg)
-        elif kind == "GLOBAL_POSITION_INT":
-            out["pos"].append(msg)
-        elif kind == "STATUSTEXT":
-            out["text"].append(msg.text)
-    conn.close()
-    return out
+def _ends_home(flight: Flight, vehicle: str, radius_m: float = 300.0) -> None:
+    _, n, e = flight.tlogs[vehicle].track[-1]
+    assert math.hypot(n, e) < radius_m, f"{vehicle} ended {math.hypot(n, e):.0f} m from home"
 
 
-def fly(tmp_path: Path, free_port: Callable[[], int], procs: Callable[..., Proc],
-        client_factory: Callable[[list[int]], Any], *, autopilot: str, speedup: float,
-        dropout: str | None) -> tuple[list[dict[str, Any]], dict[str, list[Any]]]:
-    mission = parse_scenario(FIG13.read_text(), str(FIG13))
-    start = mission.vehicles[0].start
-    home = mission.home
-    mav, zport = free_port(), free_port()
-    tlog = tmp_path / "uav1.tlog"
-    sitl_args = [sitl_exe(), "run", "--home", f"{home.lat},{home.lon},{home.alt_m},0",
-                 "--start", f"{start.lat},{start.lon},{start.alt_m}", "--instance", "1",
-                 "--speedup", str(speedup), "--autopilot", autopilot,
-                 "--out", f"udpout:127.0.0.1:{mav}", "--tlog", str(tlog)]
-    if dropout:
-        sitl_args += ["--dropout", dropout]
-    cfg = write_config(tmp_path / "uav1.toml", mav_port=mav, listen=zport, scenario=FIG13,
-                       speedup=speedup)
-    sitl = procs(sitl_args)
-    daemon = procs([companion_exe(), "--config", str(cfg)])
-    session = client_factory([zport])
-    events: list[dict[str, Any]] = []
-    sub = session.declare_subscriber(  # keep the reference: a dropped subscriber is undeclared
-        "ecops/test/events/uav1", lambda s: events.append(json.loads(s.payload.to_bytes())))
-    daemon.wait_for(f"autopilot_connected autopilot={autopilot}")
-    # holding before activation: no mission sent yet
-    [r] = ask_until(session, "test", "uav1", {"cmd": "status"})
-    assert r["state"]["active"] is False and r["state"]["uploads"] == 0
-    [r] = ask_until(session, "test", "uav1", {"cmd": "activate"})
-    assert r["ok"] is True
-    # fly until every target is visited and the vehicle is back over home
-    end = time.monotonic() + mission.time_limit_s / speedup + 30
-    while time.monotonic() < end:
-        visited = {e["target"] for e in events if e["kind"] == "visited"}
-        [r] = ask_until(session, "test", "uav1", {"cmd": "status"})
-        st = r["state"]
-        if visited == {"t1", "t2", "t3"} and st["lat"] is not None:
-            p = mission.frame.to_local(st["lat"], st["lon"])
-            if math.hypot(*p) < 250.0:
-                break
-        assert daemon.p.poll() is None, daemon.output()
-        assert sitl.p.poll() is None, sitl.output()
-        time.sleep(0.5)
-    assert daemon.stop() == 0
-    sitl.stop()
-    sub.undeclare()
-    return events, read_tlog(tlog)
+def _clean_exit(flight: Flight) -> None:
+    for vid, code in flight.exit_codes.items():
+        assert code == 0, flight.daemon_out[vid][-3000:]
+        assert flight.stop_s[vid] < 2.0, f"{vid}: SIGTERM took {flight.stop_s[vid]:.2f} s"
+        out = flight.daemon_out[vid]
+        assert "zenoh session closed" in out and "Traceback" not in out, out[-3000:]
 
 
-def check_missions(tl: dict[str, list[Any]], home_lat: float, home_lon: float) -> None:
-    assert tl["count"], "no mission was uploaded"
-    assert set(tl["count"]) == {4}
-    items = tl["items"]
-    assert len(items) >= 4 * len(tl["count"]) - 4  # every transfer carried its 4 items
-    for it in items:
-        if it.seq in (0, 3):
-            assert (it.x, it.y) == (round(home_lat * 1e7), round(home_lon * 1e7)), it
-        assert it.seq < 4
+def test_fig13_ardupilot_with_dropout(tmp_path: Path) -> None:
+    # Dropout at 150 s of SITL time: activation comes 5-30 s (sim) after the SITL starts, so
+    # this is 120-145 s into the mission, between t1 and t2, as in the paper.
+    flight = fly(FIG13, tmp_path, autopilot="ardupilot", speedup=10.0,
+                 dropouts={"uav1": "150:20"})
+    check_missions(flight, "uav1")
+    _visits_in_windows(flight)
+    windows = {t.id: t.window_s for t in flight.mission.targets}
+    for e in flight.of("visited"):
+        w = windows[e["target"]]
+        assert w is None or w[0] <= e["t"] <= w[1], e
+    assert [e["target"] for e in flight.of("visited")] == ["t1", "t2", "t3"]
+    drop = flight.of("dropout")[0]["t"]
+    back = flight.of("link_back")[0]["t"]
+    rejoin = [e["t"] for e in flight.of("rejoin") if e["t"] >= back]
+    auto = [e["t"] for e in flight.of("mode") if e["mode"] == "auto" and e["t"] >= back]
+    assert rejoin and auto and auto[0] - back <= 10.0  # rejoined within 10 s (sim)
+    first, last = flight.of("visited")[0]["t"], flight.of("visited")[-1]["t"]
+    assert first - 40 < drop < last  # mid-mission
+    # during the dropout the vehicle turned for home: its failsafe RTL or Next -> Home
+    tl = flight.tlogs["uav1"]
+    rtl = any(mode == ARDUPLANE_RTL for _, mode in tl.modes)
+    assert rtl or _heads_home(flight), tl.modes
+    _ends_home(flight, "uav1")
+    _clean_exit(flight)
 
 
-def test_fig13_ardupilot_with_dropout(tmp_path: Path, free_port: Callable[[], int],
-                                      procs: Callable[..., Proc],
-                                      client_factory: Callable[[list[int]], Any]) -> None:
-    events, tl = fly(tmp_path, free_port, procs, client_factory, autopilot="ardupilot",
-                     speedup=10.0, dropout="100:20")
-    mission = parse_scenario(FIG13.read_text(), str(FIG13))
-    check_missions(tl, mission.home.lat, mission.home.lon)
-    kinds = [e["kind"] for e in events]
-    assert {e["target"] for e in events if e["kind"] == "visited"} == {"t1", "t2", "t3"}
-    assert "dropout" in kinds and "link_back" in kinds and "rejoin" in kinds
-    back = next(e["t"] for e in events if e["kind"] == "link_back")
-    rejoin = next(e["t"] for e in events if e["kind"] == "rejoin")
-    auto_after = [e["t"] for e in events if e["kind"] == "mode" and e["t"] >= rejoin]
-    assert auto_after and auto_after[0] - back <= 10.0  # rejoined within 10 s (sim)
-    # during the dropout the vehicle turned for home (its failsafe RTL or Next -> Home)
-    assert any("RTL" in t for t in tl["text"]) or _heads_home(tl["pos"], mission)
-
-
-def _heads_home(pos: list[Any], mission: Any) -> bool:
-    for m in pos:
-        p = mission.frame.to_local(m.lat / 1e7, m.lon / 1e7)
-        v = (m.vx / 100.0, m.vy / 100.0)
-        to_home = (-p[0], -p[1])
-        dot = v[0] * to_home[0] + v[1] * to_home[1]
-        if math.hypot(*p) > 500 and dot > 0.9 * math.hypot(*v) * math.hypot(*to_home):
+def _heads_home(flight: Flight) -> bool:
+    track = flight.tlogs["uav1"].track
+    for (t0, n0, e0), (_, n1, e1) in zip(track, track[5:], strict=False):
+        step = (n1 - n0, e1 - e0)
+        home = (-n0, -e0)
+        norm = math.hypot(*step) * math.hypot(*home)
+        if math.hypot(n0, e0) > 500 and norm > 0 and (step[0] * home[0] + step[1] * home[1]) \
+                > 0.9 * norm and t0 > 60:
             return True
     return False
 
 
-def test_fig13_px4(tmp_path: Path, free_port: Callable[[], int], procs: Callable[..., Proc],
-                   client_factory: Callable[[list[int]], Any]) -> None:
-    events, tl = fly(tmp_path, free_port, procs, client_factory, autopilot="px4",
-                     speedup=20.0, dropout=None)
-    mission = parse_scenario(FIG13.read_text(), str(FIG13))
-    check_missions(tl, mission.home.lat, mission.home.lon)
-    assert {e["target"] for e in events if e["kind"] == "visited"} == {"t1", "t2", "t3"}
+def test_fig13_px4(tmp_path: Path) -> None:
+    flight = fly(FIG13, tmp_path, autopilot="px4", speedup=10.0)
+    check_missions(flight, "uav1")
+    _visits_in_windows(flight)
+    assert [e["target"] for e in flight.of("visited")] == ["t1", "t2", "t3"]
+    _ends_home(flight, "uav1")
+    _clean_exit(flight)
+
+
+def test_fig11_two_vehicles_share_the_targets(tmp_path: Path) -> None:
+    flight = fly(FIG11, tmp_path, autopilot="ardupilot", speedup=10.0)
+    for vid in ("uav1", "uav2"):
+        check_missions(flight, vid)
+        _ends_home(flight, vid)
+    _visits_in_windows(flight)  # each target exactly once, none left out
+    # both did some of the work, as the market shared it out
+    assert {v for vs in flight.visits().values() for v in vs} == {"uav1", "uav2"}
+    # one active coordinator, and both daemons follow it
+    coords = {vid: [e["coordinator"] for e in flight.of("coordinator", vid)]
+              for vid in ("uav1", "uav2")}
+    assert coords["uav1"][-1] == coords["uav2"][-1] is not None, coords
+    assert {flight.states[v]["coordinator"] for v in ("uav1", "uav2")} == {coords["uav1"][-1]}
+    assert sum(flight.states[v]["is_coordinator"] for v in ("uav1", "uav2")) == 1
+    _clean_exit(flight)
