@@ -205,10 +205,27 @@ def test_notify_commands_and_sigterm(tmp_path: Path, free_port: Callable[[], int
         assert r["ok"] is False and "name" in r["error"]
         [r] = ask(session, "test", "uav1", {"cmd": "activate"})
         assert r["ok"] is True
-        [r] = ask(session, "test", "uav1", {"cmd": "status"})
-        state = r["state"]
+        # the market (this vehicle's coordinator agent, elected alone) allocates every target
+        end = time.monotonic() + 20
+        while True:
+            [r] = ask(session, "test", "uav1", {"cmd": "status"})
+            state = r["state"]
+            if state["tasks"] == ["t1", "t2", "t3"] or time.monotonic() > end:
+                break
+            time.sleep(0.2)
         assert state["active"] is True and state["mission"] == "paper-fig13"
         assert state["link"] == "down" and state["tasks"] == ["t1", "t2", "t3"]
+        assert state["coordinator"] == "uav1" and state["is_coordinator"] is True
+        # the state directory: incarnation bumped at start, the loaded mission kept (atomically:
+        # no temporary file left behind)
+        assert (tmp_path / "incarnation").read_text().strip() == "0"
+        assert (tmp_path / "mission.toml").read_text() == text
+        assert not list(tmp_path.glob(".*.tmp"))
+        [r] = ask(session, "test", "uav1", {"cmd": "target_add", "id": "t9", "lat": 37.75,
+                                            "lon": -92.14, "reward": 50})
+        assert r["ok"] is True
+        [r] = ask(session, "test", "uav1", {"cmd": "target_add", "id": "t9"})
+        assert r["ok"] is False and "bad target" in r["error"]
         [r] = ask(session, "test", "uav1", {"cmd": "warp"})
         assert r["ok"] is False and "unknown command" in r["error"]
         # state is also a queryable of its own
