@@ -346,14 +346,20 @@ class WaypointGenerator:
         """The autopilot link is back: Current from the vehicle's position now, wherever it is.
 
         Current is never before the waypoint it was heading for when the link dropped, so the
-        vehicle rejoins the commanded path instead of re-flying it; the search looks further
-        ahead than usual (8 legs), as the vehicle may have moved a long way during the dropout.
+        vehicle rejoins the commanded path instead of re-flying it; the search looks
+        two legs ahead at most and never past a target's waypoint (a vehicle off the path may be
+        nearer a later leg than the one it was flying).
         """
         if self.waypoints is None:
             return None
         pos = np.asarray(position_ne, dtype=float).reshape(2)
-        self.current_index = first_ahead(self.waypoints.ne, pos, from_index=self.current_index,
-                                         near_m=self._near(), window=8)
+        floor = self.current_index
+        idx = first_ahead(self.waypoints.ne, pos, from_index=floor, near_m=self._near(),
+                          window=2)
+        # Never rejoin past a target the vehicle was still on its way to: off the path, a
+        # later leg (the way back home, say) can be nearer than the one it was flying.
+        marks = [i for i in range(floor, idx) if self._is_mark(i)]
+        self.current_index = marks[0] if marks else idx
         self._retime(now_s, pos)
         self.last_upload = self._mission(now_s)
         return self.last_upload
@@ -435,6 +441,11 @@ class WaypointGenerator:
             return None
         self.last_upload = mission
         return mission
+
+    def _is_mark(self, i: int) -> bool:
+        assert self.waypoints is not None
+        t = float(self.waypoints.times_s[i])
+        return any(abs(t - m) <= 1e-9 for m in self.waypoints.marks_s)
 
     def _near(self) -> FloatArray:
         """Per waypoint: how near counts as reached. A target's waypoint (a mark) is left to

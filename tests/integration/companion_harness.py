@@ -57,6 +57,7 @@ class Proc:
         self.lines: list[str] = []
         self.args = args
         self._log = log.open("w") if log is not None else None
+        self.started = time.monotonic()
         self.p = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                                   text=True, env={**os.environ, **(env or {})})
         self._t = threading.Thread(target=self._read, daemon=True)
@@ -69,6 +70,14 @@ class Proc:
             if self._log is not None:
                 self._log.write(line)
                 self._log.flush()
+
+    def cpu_s(self) -> float:
+        """CPU seconds (user + system) the process has used so far (Linux /proc)."""
+        try:
+            fields = Path(f"/proc/{self.p.pid}/stat").read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            return math.nan
+        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
     def output(self, last: int | None = None) -> str:
         lines = self.lines if last is None else self.lines[-last:]
@@ -180,10 +189,10 @@ def read_tlog(path: Path, mission: Mission, sysid: int) -> Tlog:
             out.track.append((t, float(p[0]), float(p[1])))
         elif kind == "STATUSTEXT":
             out.texts.append((t, msg.text))
-        elif kind == "HEARTBEAT" and msg.get_srcSystem() == sysid and comp == 1:
-            if msg.custom_mode != last_mode:
-                last_mode = msg.custom_mode
-                out.modes.append((t, int(msg.custom_mode)))
+        elif (kind == "HEARTBEAT" and msg.get_srcSystem() == sysid and comp == 1
+              and msg.custom_mode != last_mode):
+            last_mode = msg.custom_mode
+            out.modes.append((t, int(msg.custom_mode)))
     conn.close()
     return out
 
@@ -197,6 +206,7 @@ class Flight:
     stop_s: dict[str, float]
     exit_codes: dict[str, int]
     states: dict[str, dict[str, Any]]
+    cpu: dict[str, tuple[float, float]] = field(default_factory=dict)  # (cpu s, wall s)
 
     def of(self, kind: str, vehicle: str | None = None) -> list[dict[str, Any]]:
         return [e for e in self.events if e["kind"] == kind
@@ -318,6 +328,8 @@ def fly(scenario: Path, workdir: Path, *, autopilot: str = "ardupilot", speedup:
         codes: dict[str, int] = {}
         took: dict[str, float] = {}
         outs: dict[str, str] = {}
+        cpu = {vid: (daemons[vid].cpu_s(), time.monotonic() - daemons[vid].started)
+               for vid in ids}
         for vid in ids:
             codes[vid], took[vid] = daemons[vid].stop()
             outs[vid] = daemons[vid].output()
@@ -325,7 +337,7 @@ def fly(scenario: Path, workdir: Path, *, autopilot: str = "ardupilot", speedup:
             sitls[vid].stop(15.0)
     tlogs = {vid: read_tlog(workdir / f"{vid}.tlog", mission, specs[vid].index + 1)
              for vid in ids}
-    return Flight(mission, events, tlogs, outs, took, codes, states)
+    return Flight(mission, events, tlogs, outs, took, codes, states, cpu)
 
 
 def _ask_until(session: Any, vehicle: str, body: dict[str, Any], expect: int = 1,
@@ -364,6 +376,8 @@ def summary(flight: Flight) -> dict[str, Any]:
         out["vehicles"][vid] = {
             "uploads": len(tl.counts), "sigterm_s": round(flight.stop_s[vid], 2),
             "exit": flight.exit_codes[vid], "summary": line.split("summary: ")[-1],
+            "daemon_cpu_s": round(flight.cpu[vid][0], 1),
+            "daemon_cores": round(flight.cpu[vid][0] / flight.cpu[vid][1], 2),
             "closest": {t.id: round(flight.min_dist_m(vid, *t.position_ne), 1)
                         for t in flight.mission.targets},
         }

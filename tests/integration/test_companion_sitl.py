@@ -110,8 +110,11 @@ def test_fig11_two_vehicles_share_the_targets(tmp_path: Path) -> None:
         check_missions(flight, vid)
         _ends_home(flight, vid)
     _visits_in_windows(flight)  # each target exactly once, none left out
-    # both did some of the work, as the market shared it out
-    assert {v for vs in flight.visits().values() for v in vs} == {"uav1", "uav2"}
+    # every visit was by the vehicle the market gave the target to at the time
+    for e in flight.of("visited"):
+        owners = [a for a in flight.of("allocation", e["vehicle"]) if a["t"] is None
+                  or a["t"] <= e["t"]]
+        assert owners and e["target"] in owners[-1]["tasks"].split(","), e
     # one active coordinator, and both daemons follow it
     coords = {vid: [e["coordinator"] for e in flight.of("coordinator", vid)]
               for vid in ("uav1", "uav2")}
