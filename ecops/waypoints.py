@@ -433,6 +433,13 @@ class WaypointGenerator:
         assert self.waypoints is not None
         idx = first_ahead(self.waypoints.ne, pos, from_index=self.current_index,
                           near_m=self._near())
+        # A target's waypoint is only passed once the vehicle has been near it: the leg
+        # projection alone may call it passed when the vehicle went wide of it.
+        reach = 2.0 * self.params.acceptance_radius_m
+        for i in range(self.current_index, idx):
+            if self._is_mark(i) and float(np.hypot(*(self.waypoints.ne[i] - pos))) > reach:
+                idx = i
+                break
         if idx == self.current_index and not force:
             return None
         self.current_index = idx
