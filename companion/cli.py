@@ -70,7 +70,12 @@ def main(argv: list[str] | None = None) -> int:
     from companion.daemon import Daemon
 
     route_mavsdk_logs()
-    return asyncio.run(Daemon(cfg, mission=mission, mission_text=text).run())
+    rc = asyncio.run(Daemon(cfg, mission=mission, mission_text=text).run())
+    # The zenoh session is closed by now; if MAVSDK's native threads still linger, do not
+    # let them hold the exit (systemd would wait for TimeoutStopSec and kill us).
+    logging.shutdown()
+    sys.stdout.flush()
+    os._exit(rc)
 
 
 if __name__ == "__main__":

@@ -33,6 +33,7 @@ import contextlib
 import logging
 import math
 import signal
+import threading
 import time
 from collections.abc import Awaitable, Callable
 from typing import Any
@@ -70,6 +71,7 @@ log = logging.getLogger("companion")
 
 LINK_STALE_SIM_S = 3.0  # no telemetry for this long (sim) = link down, like MAVSDK's 3 s
 LINK_STALE_MIN_WALL_S = 0.75  # ...but never react to less than this much wall-clock silence
+MAVSDK_CLOSE_WALL_S = 1.0  # SIGTERM must end the process within 2 s
 STATE_SAVE_WALL_S = 5.0  # state.json in the state directory at most this often
 FAILSAFE_GRACE_S = 60.0  # after a link_back, a failsafe RTL/LOITER is taken back (sim s)
 ALLOCATION_WAIT_S = 20.0  # after activation, hold this long (sim) for a first task
@@ -303,9 +305,15 @@ class Daemon:
             self.notifier.stopping()
             if self.worker is not None:
                 self.worker.close()
-            self.autopilot.close()
             if self.network is not None:
-                self.network.close()
+                self.network.close()  # first: an open session hangs the process at exit
+            # MAVSDK's C library may take its time to stop its threads: bounded wait.
+            closer = threading.Thread(target=self.autopilot.close, name="mavsdk-close",
+                                      daemon=True)
+            closer.start()
+            closer.join(MAVSDK_CLOSE_WALL_S)
+            if closer.is_alive():
+                log.warning("MAVSDK did not close within %.1f s; leaving it", MAVSDK_CLOSE_WALL_S)
             self.notifier.close()
             for sig in (signal.SIGTERM, signal.SIGINT):
                 loop.remove_signal_handler(sig)
