@@ -194,10 +194,11 @@ class PlanningRunner:
         self._busy = True
         try:
             if depart is not None:
-                t0 = time.thread_time()
+                t0 = time.monotonic()
                 j = await self.worker.run(self.valuer.depart, depart, depart_generations)
-                log.info("departure plan: J %.1f after %d generations from two starts (%.0f ms)",
-                         j, 2 * depart_generations, 1000 * (time.thread_time() - t0))
+                log.info("departure plan: J %.1f after %d generations from two starts "
+                         "(%.0f ms wall)", j, 2 * depart_generations,
+                         1000 * (time.monotonic() - t0))
             if retime_s is not None:
                 await self.worker.run(self.valuer.retime, retime_s)
             if reroot is not None:
