@@ -47,6 +47,7 @@ def main(argv: list[str] | None = None) -> int:
     except ConfigError as exc:
         return _fail(str(exc))
     mission = None
+    text = None
     if cfg.vehicle.scenario is not None:
         from ecops.scenario import parse_scenario
 
@@ -69,7 +70,12 @@ def main(argv: list[str] | None = None) -> int:
     from companion.daemon import Daemon
 
     route_mavsdk_logs()
-    return asyncio.run(Daemon(cfg, mission=mission).run())
+    rc = asyncio.run(Daemon(cfg, mission=mission, mission_text=text).run())
+    # The zenoh session is closed by now; if MAVSDK's native threads still linger, do not
+    # let them hold the exit (systemd would wait for TimeoutStopSec and kill us).
+    logging.shutdown()
+    sys.stdout.flush()
+    os._exit(rc)
 
 
 if __name__ == "__main__":

@@ -90,6 +90,10 @@ class Trajectory:
         times = np.concatenate([[t0], self.times_s[inner], [t1]])
         return Trajectory.of(times, self.position_at(times), self.marks_s)
 
+    def shifted(self, dt_s: float) -> Trajectory:
+        """The same path flown `dt_s` later."""
+        return Trajectory.of(self.times_s + dt_s, self.ne, tuple(m + dt_s for m in self.marks_s))
+
     def then(self, other: Trajectory) -> Trajectory:
         """This trajectory followed by the part of `other` after this one's end."""
         tail = other.times_s > self.end_s
@@ -141,11 +145,12 @@ def discretise(traj: Trajectory, spacing_s: float, *, epoch_s: float | None = No
         grid = np.sort(np.concatenate([grid[:1], grid[1:][~near], marks]))
     times = np.concatenate([grid, [traj.end_s]])
     times = times[np.concatenate([np.diff(times) > 1e-9, [True]])]
-    return Trajectory.of(times, traj.position_at(times))
+    kept = tuple(float(m) for m in marks if np.any(np.abs(times - m) <= 1e-9))
+    return Trajectory.of(times, traj.position_at(times), kept)
 
 
 def first_ahead(waypoints: FloatArray, position_ne: npt.ArrayLike, *, from_index: int = 0,
-                near_m: float = 0.0, window: int | None = 4) -> int:
+                near_m: float | npt.ArrayLike = 0.0, window: int | None = 4) -> int:
     """Index of the first waypoint ahead of the vehicle, never before `from_index`.
 
     The vehicle is projected onto the nearest of the next `window` legs (all remaining legs if
@@ -176,7 +181,8 @@ def first_ahead(waypoints: FloatArray, position_ne: npt.ArrayLike, *, from_index
     if u[leg] >= 1.0:  # abeam of or past the end of that leg: its end is not ahead any more
         ahead += 1
     ahead = max(min(ahead, last), floor)
-    while ahead < last and float(np.hypot(*(wp[ahead] - pos))) <= near_m:
+    near = np.broadcast_to(np.asarray(near_m, dtype=float), (n,))
+    while ahead < last and float(np.hypot(*(wp[ahead] - pos))) <= near[ahead]:
         ahead += 1
     return ahead
 
@@ -255,6 +261,7 @@ class WaypointParams:
     commit_horizon_s: float = 30.0
     near_waypoint_m: float = 40.0
     acceptance_radius_m: float = 30.0
+    retime_min_s: float = 2.0  # re-time the plan when the vehicle is this late (or early)
     final_loiter: bool = True  # last item holds at home (NAV_LOITER_UNLIM)
 
     @property
@@ -300,6 +307,7 @@ class WaypointGenerator:
         self.waypoints: Trajectory | None = None
         self.current_index = 0
         self.last_upload: FourItemMission | None = None
+        self.time_shift_s = 0.0  # total re-timing applied so far (the planner must follow)
 
     @property
     def active(self) -> bool:
@@ -338,16 +346,49 @@ class WaypointGenerator:
         """The autopilot link is back: Current from the vehicle's position now, wherever it is.
 
         Current is never before the waypoint it was heading for when the link dropped, so the
-        vehicle rejoins the commanded path instead of re-flying it; the search looks further
-        ahead than usual (8 legs), as the vehicle may have moved a long way during the dropout.
+        vehicle rejoins the commanded path instead of re-flying it; the search looks
+        two legs ahead at most and never past a target's waypoint (a vehicle off the path may be
+        nearer a later leg than the one it was flying).
         """
         if self.waypoints is None:
             return None
         pos = np.asarray(position_ne, dtype=float).reshape(2)
-        self.current_index = first_ahead(self.waypoints.ne, pos, from_index=self.current_index,
-                                         near_m=self.params.near_waypoint_m, window=8)
+        floor = self.current_index
+        idx = first_ahead(self.waypoints.ne, pos, from_index=floor, near_m=self._near(),
+                          window=2)
+        # Never rejoin past a target the vehicle was still on its way to: off the path, a
+        # later leg (the way back home, say) can be nearer than the one it was flying.
+        marks = [i for i in range(floor, idx) if self._is_mark(i)]
+        self.current_index = marks[0] if marks else idx
+        self._retime(now_s, pos)
         self.last_upload = self._mission(now_s)
         return self.last_upload
+
+    def lag_s(self, now_s: float, position_ne: npt.ArrayLike) -> float:
+        """How late the vehicle is on the plan: its straight-line arrival at Current minus the
+        time the plan has it there (negative: early)."""
+        if self.waypoints is None:
+            return 0.0
+        pos = np.asarray(position_ne, dtype=float).reshape(2)
+        i = self.current_index
+        eta = now_s + float(np.hypot(*(self.waypoints.ne[i] - pos))) / self.params.cruise_speed_mps
+        return eta - float(self.waypoints.times_s[i])
+
+    def _retime(self, now_s: float, pos: FloatArray) -> float:
+        """Shift the plan in time to where the vehicle really is (SPEC 2.2 discretises evenly in
+        *time*: a vehicle held up by a dropout must not have the waypoints it has not flown yet
+        cut away as past). Returns the shift applied (0 below `retime_min_s`)."""
+        dt = self.lag_s(now_s, pos)
+        if abs(dt) < self.params.retime_min_s:
+            return 0.0
+        assert self.waypoints is not None and self.total is not None
+        assert self.committed is not None and self.epoch_s is not None
+        self.waypoints = self.waypoints.shifted(dt)
+        self.total = self.total.shifted(dt)
+        self.committed = self.committed.shifted(dt)
+        self.epoch_s += dt
+        self.time_shift_s += dt
+        return dt
 
     def _recommit(self, now_s: float, pos: FloatArray, evolving: Trajectory | None,
                   *, first: bool) -> WaypointOutput:
@@ -358,6 +399,9 @@ class WaypointGenerator:
             total = evolving
         else:
             assert self.committed is not None and self.total is not None
+            dt = self._retime(now_s, pos)
+            if evolving is not None and dt != 0.0:
+                evolving = evolving.shifted(dt)  # planned from the commit point before the shift
             total = self.total
             if evolving is not None:
                 start = evolving.position_at(self.committed.end_s)
@@ -376,7 +420,7 @@ class WaypointGenerator:
         self.waypoints = discretise(total, p.spacing_s, epoch_s=self.epoch_s,
                                     from_s=now_s - p.spacing_s)
         self.current_index = first_ahead(self.waypoints.ne, pos, from_index=0,
-                                         near_m=p.near_waypoint_m)
+                                         near_m=self._near())
         self.counter = 0
         mission = self._mission(now_s)
         # Bandwidth is scarce: an unchanged route is not sent again.
@@ -388,7 +432,14 @@ class WaypointGenerator:
     def _advance(self, now_s: float, pos: FloatArray, *, force: bool) -> FourItemMission | None:
         assert self.waypoints is not None
         idx = first_ahead(self.waypoints.ne, pos, from_index=self.current_index,
-                          near_m=self.params.near_waypoint_m)
+                          near_m=self._near())
+        # A target's waypoint is only passed once the vehicle has been near it: the leg
+        # projection alone may call it passed when the vehicle went wide of it.
+        reach = 2.0 * self.params.acceptance_radius_m
+        for i in range(self.current_index, idx):
+            if self._is_mark(i) and float(np.hypot(*(self.waypoints.ne[i] - pos))) > reach:
+                idx = i
+                break
         if idx == self.current_index and not force:
             return None
         self.current_index = idx
@@ -397,6 +448,22 @@ class WaypointGenerator:
             return None
         self.last_upload = mission
         return mission
+
+    def _is_mark(self, i: int) -> bool:
+        assert self.waypoints is not None
+        t = float(self.waypoints.times_s[i])
+        return any(abs(t - m) <= 1e-9 for m in self.waypoints.marks_s)
+
+    def _near(self) -> FloatArray:
+        """Per waypoint: how near counts as reached. A target's waypoint (a mark) is left to
+        the autopilot's own acceptance radius: advancing at `near_waypoint_m` would have the
+        aircraft turn for the next one early and pass the target outside the visit radius."""
+        assert self.waypoints is not None
+        wp = self.waypoints
+        near = np.full(len(wp), self.params.near_waypoint_m)
+        for m in wp.marks_s:
+            near[np.abs(wp.times_s - m) <= 1e-9] = 0.5 * self.params.acceptance_radius_m
+        return near
 
     def _mission(self, now_s: float) -> FourItemMission:
         assert self.waypoints is not None
