@@ -144,7 +144,9 @@ def build_parser() -> argparse.ArgumentParser:
     run = sub.add_parser("run", help="one simulated aircraft + MAVLink autopilot")
     add_run_arguments(run)
     fly = sub.add_parser("fly", help="fly a scenario: SITL + companion per vehicle")
-    fly.add_argument("args", nargs=argparse.REMAINDER)
+    from sitl.fly import add_fly_arguments
+
+    add_fly_arguments(fly)
     return parser
 
 
@@ -234,8 +236,9 @@ def main(argv: list[str] | None = None) -> int:
     ns = build_parser().parse_args(argv)
     if ns.command == "run":
         return run_main(ns)
-    sys.stderr.write(f"ecops-sitl: '{ns.command}' is not built yet (issue 7)\n")
-    return EXIT_NOT_BUILT
+    from sitl.fly import fly_main
+
+    return fly_main(ns)
 
 
 if __name__ == "__main__":

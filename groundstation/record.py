@@ -1,0 +1,373 @@
+"""Run records (SPEC 5.4): read the tlogs, judge the flight, write summary.json and pictures.
+
+The judge looks only at what the aircraft did, as the SITL recorded it in its tlog
+(GLOBAL_POSITION_INT from the autopilot, the missions the companion uploaded), never at what
+the daemons claim: a target is visited when a UAV passed within `visit_radius_m` of where the
+target was at that moment (after it appeared), an incursion is a track point inside a no-fly
+polygon, separation is 3-D between tracks resampled on a common 1 s grid.
+
+Mission time: `t = 0` at activation. Each SITL counts its own simulation time from its start
+(`time_boot_ms`), so the record keeps, per vehicle, the SITL time at activation
+(`summary.json` `run.vehicles.<id>.activation_sim_s`); without it the first mission upload
+after the start marks activation (the daemon uploads its first plan on the first tick).
+
+Both `ecops-sitl fly` (at the end of a run) and `groundstation report RUN_DIR` use this module.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+os.environ.setdefault("MAVLINK20", "1")
+import numpy as np
+import numpy.typing as npt
+import shapely
+from pymavlink import mavutil
+from shapely.geometry import Polygon
+
+from ecops.mission import Mission
+
+ONBOARD_COMPONENTS = range(191, 195)
+HOME_RADIUS_M = 200.0  # "ends within 200 m of home" (issue 7 quality bar)
+SEPARATION_STEP_S = 1.0
+
+FloatArray = npt.NDArray[np.float64]
+
+
+@dataclass
+class Upload:
+    """One mission transfer from the companion, as the autopilot received it."""
+
+    t_sim_s: float
+    count: int
+    items: dict[int, tuple[float, float, float, int]] = field(default_factory=dict)
+    # seq -> (lat, lon, alt_m, command)
+
+
+@dataclass
+class Track:
+    """One vehicle's flight from its tlog (simulation time of its own SITL)."""
+
+    vehicle: str
+    t_sim_s: FloatArray  # (N,)
+    lat: FloatArray
+    lon: FloatArray
+    alt_m: FloatArray  # relative to home
+    uploads: list[Upload] = field(default_factory=list)
+    texts: list[tuple[float, str]] = field(default_factory=list)
+
+    def __len__(self) -> int:
+        return len(self.t_sim_s)
+
+
+def read_tlog(path: str | os.PathLike[str], vehicle: str) -> Track:
+    """Positions, uploads and status texts from one SITL tlog (SPEC 5.4 format)."""
+    conn = mavutil.mavlink_connection(str(path), dialect="common")
+    ts: list[float] = []
+    lat: list[float] = []
+    lon: list[float] = []
+    alt: list[float] = []
+    uploads: list[Upload] = []
+    texts: list[tuple[float, str]] = []
+    now_s = 0.0
+    try:
+        while True:
+            msg = conn.recv_match(type=["GLOBAL_POSITION_INT", "MISSION_COUNT",
+                                        "MISSION_ITEM_INT", "STATUSTEXT"])
+            if msg is None:
+                break
+            kind = msg.get_type()
+            from_companion = msg.get_srcComponent() in ONBOARD_COMPONENTS
+            if kind == "GLOBAL_POSITION_INT" and not from_companion:
+                now_s = msg.time_boot_ms / 1000.0
+                ts.append(now_s)
+                lat.append(msg.lat / 1e7)
+                lon.append(msg.lon / 1e7)
+                alt.append(msg.relative_alt / 1000.0)
+            elif kind == "MISSION_COUNT" and from_companion and msg.mission_type == 0:
+                uploads.append(Upload(now_s, int(msg.count)))
+            elif kind == "MISSION_ITEM_INT" and from_companion and uploads:
+                if msg.mission_type == 0:
+                    uploads[-1].items[int(msg.seq)] = (msg.x / 1e7, msg.y / 1e7, float(msg.z),
+                                                       int(msg.command))
+            elif kind == "STATUSTEXT" and not from_companion:
+                texts.append((now_s, str(msg.text)))
+    finally:
+        conn.close()
+    return Track(vehicle, np.asarray(ts, float), np.asarray(lat, float), np.asarray(lon, float),
+                 np.asarray(alt, float), uploads, texts)
+
+
+def activation_from_uploads(track: Track) -> float | None:
+    return track.uploads[0].t_sim_s if track.uploads else None
+
+
+def four_item_ok(upload: Upload, home_lat: float, home_lon: float) -> bool:
+    """Home, Current, Next, Home: 4 items, first and last at home."""
+    if upload.count != 4 or set(upload.items) != {0, 1, 2, 3}:
+        return False
+    for seq in (0, 3):
+        la, lo, _, _ = upload.items[seq]
+        if round(la * 1e7) != round(home_lat * 1e7) or round(lo * 1e7) != round(home_lon * 1e7):
+            return False
+    return True
+
+
+@dataclass
+class Flight:
+    """A track in mission time and in the mission's local frame."""
+
+    vehicle: str
+    t_s: FloatArray  # mission time (0 = activation)
+    ne: FloatArray  # (N, 2) north, east metres from home
+    alt_m: FloatArray
+    lat: FloatArray
+    lon: FloatArray
+
+
+def to_flight(mission: Mission, track: Track, activation_sim_s: float) -> Flight:
+    ne = (mission.frame.to_local(track.lat, track.lon) if len(track)
+          else np.empty((0, 2)))
+    return Flight(track.vehicle, track.t_sim_s - activation_sim_s, ne.reshape(-1, 2),
+                  track.alt_m, track.lat, track.lon)
+
+
+def _after(f: Flight, t0: float = 0.0) -> npt.NDArray[np.bool_]:
+    return np.asarray(f.t_s >= t0)
+
+
+def _polyline_length(ne: FloatArray) -> float:
+    if len(ne) < 2:
+        return 0.0
+    return float(np.linalg.norm(np.diff(ne, axis=0), axis=1).sum())
+
+
+def judge(mission: Mission, flights: Mapping[str, Flight], tracks: Mapping[str, Track],
+          end_s: float | None = None) -> dict[str, Any]:
+    """Targets visited, per-vehicle figures and team figures, from the tracks alone."""
+    r = mission.visit_radius_m
+    targets: dict[str, Any] = {}
+    for tgt in mission.targets:
+        best: tuple[float, str] | None = None
+        for vid, f in flights.items():
+            m = _after(f, max(0.0, tgt.appears_at_s))
+            if end_s is not None:
+                m &= f.t_s <= end_s
+            if not m.any():
+                continue
+            t = f.t_s[m]
+            pn = tgt.position_ne[0] + tgt.velocity_mps[0] * t
+            pe = tgt.position_ne[1] + tgt.velocity_mps[1] * t
+            d = np.hypot(f.ne[m, 0] - pn, f.ne[m, 1] - pe)
+            hit = np.nonzero(d <= r)[0]
+            if len(hit) and (best is None or t[hit[0]] < best[0]):
+                best = (float(t[hit[0]]), vid)
+        targets[tgt.id] = {"visited": best is not None, "by": best[1] if best else None,
+                           "t": round(best[0], 1) if best else None,
+                           "popup": tgt.is_popup, "appears_at_s": tgt.appears_at_s}
+
+    field_poly = Polygon([(e, n) for n, e in mission.field_ne])
+    zones = {z.id: Polygon([(e, n) for n, e in z.polygon_ne]) for z in mission.no_fly}
+    vehicles: dict[str, Any] = {}
+    for vid, f in flights.items():
+        m = _after(f)
+        ne = f.ne[m]
+        x, y = ne[:, 1], ne[:, 0]
+        min_d: dict[str, float | None] = {}
+        inside: dict[str, int] = {}
+        for zid, poly in zones.items():
+            if len(ne):
+                pts = shapely.points(x, y)
+                d = shapely.distance(poly, pts)
+                min_d[zid] = round(float(d.min()), 1)
+                inside[zid] = int(shapely.contains_xy(poly, x, y).sum())
+            else:
+                min_d[zid] = None
+                inside[zid] = 0
+        outside = int((~shapely.contains_xy(field_poly, x, y)).sum()) if len(ne) else 0
+        uploads = tracks[vid].uploads if vid in tracks else []
+        final = float(np.hypot(*ne[-1])) if len(ne) else None
+        vehicles[vid] = {
+            "distance_flown_m": round(_polyline_length(ne), 1),
+            "min_distance_to_no_fly_m": min_d,
+            "points_inside_no_fly": inside,
+            "left_field": outside > 0,
+            "points_outside_field": outside,
+            "final_distance_to_home_m": round(final, 1) if final is not None else None,
+            "ended_home": final is not None and final <= HOME_RADIUS_M,
+            "flight_time_s": round(float(f.t_s[m][-1]), 1) if len(ne) else 0.0,
+            "uploads": len(uploads),
+            "uploads_four_item": sum(four_item_ok(u, mission.home.lat, mission.home.lon)
+                                     for u in uploads),
+            "max_alt_m": round(float(f.alt_m[m].max()), 1) if len(ne) else None,
+            "min_alt_m": round(float(f.alt_m[m].min()), 1) if len(ne) else None,
+        }
+
+    sep = min_separation(flights)
+    visited = sum(1 for t in targets.values() if t["visited"])
+    incursions = sum(sum(v["points_inside_no_fly"].values()) for v in vehicles.values())
+    team = {
+        "targets_visited": visited,
+        "targets_total": len(targets),
+        "incursions": incursions,
+        "left_field": any(v["left_field"] for v in vehicles.values()),
+        "all_home": bool(vehicles) and all(v["ended_home"] for v in vehicles.values()),
+        "min_separation_m": None if sep is None else round(sep, 1),
+        "distance_flown_m": round(sum(v["distance_flown_m"] for v in vehicles.values()), 1),
+        "mission_time_s": round(max((v["flight_time_s"] for v in vehicles.values()),
+                                    default=0.0), 1),
+        "all_uploads_four_item": all(v["uploads"] == v["uploads_four_item"]
+                                     for v in vehicles.values()),
+    }
+    return {"scenario": mission.name, "targets": targets, "vehicles": vehicles, "team": team}
+
+
+def min_separation(flights: Mapping[str, Flight]) -> float | None:
+    """Smallest 3-D distance between any two UAVs after activation (1 s common grid)."""
+    fl = [f for f in flights.values() if len(f.t_s[_after(f)]) >= 2]
+    if len(fl) < 2:
+        return None
+    t_end = min(float(f.t_s[-1]) for f in fl)
+    if t_end <= 0:
+        return None
+    grid = np.arange(0.0, t_end, SEPARATION_STEP_S)
+    pos = []
+    for f in fl:
+        pos.append(np.stack([np.interp(grid, f.t_s, f.ne[:, 0]), np.interp(grid, f.t_s,
+                             f.ne[:, 1]), np.interp(grid, f.t_s, f.alt_m)], axis=1))
+    best = math.inf
+    for i in range(len(pos)):
+        for j in range(i + 1, len(pos)):
+            best = min(best, float(np.linalg.norm(pos[i] - pos[j], axis=1).min()))
+    return best
+
+
+# --- the run directory -----------------------------------------------------------------------
+
+SCENARIO_FILE = "scenario.toml"
+SUMMARY_FILE = "summary.json"
+EVENTS_FILE = "events.jsonl"
+PLANS_FILE = "plans.jsonl"
+
+
+class RecordError(Exception):
+    """A run directory that cannot be read; one line naming the file."""
+
+
+def read_jsonl(path: Path) -> list[dict[str, Any]]:
+    if not path.exists():
+        return []
+    out = []
+    for n, line in enumerate(path.read_text(encoding="utf-8").splitlines(), 1):
+        if not line.strip():
+            continue
+        try:
+            obj = json.loads(line)
+        except ValueError as exc:
+            raise RecordError(f"{path}:{n}: not JSON: {exc}") from None
+        if isinstance(obj, dict):
+            out.append(obj)
+    return out
+
+
+def load_tracks(run_dir: Path, mission: Mission) -> dict[str, Track]:
+    tracks = {}
+    for v in mission.vehicles:
+        p = run_dir / f"{v.id}.tlog"
+        if p.exists():
+            tracks[v.id] = read_tlog(p, v.id)
+    return tracks
+
+
+def flights_for(mission: Mission, tracks: Mapping[str, Track],
+                activation: Mapping[str, float | None]) -> dict[str, Flight]:
+    out = {}
+    for vid, tr in tracks.items():
+        act = activation.get(vid)
+        if act is None:
+            act = activation_from_uploads(tr)
+        if act is None:
+            act = float(tr.t_sim_s[0]) if len(tr) else 0.0
+        out[vid] = to_flight(mission, tr, act)
+    return out
+
+
+def snapshot_times(mission: Mission, events: Sequence[Mapping[str, Any]], end_s: float
+                   ) -> list[tuple[str, float]]:
+    """Four frames like the paper's (a)-(d): early, two moments that matter, the end."""
+    moments: list[float] = []
+    for tgt in mission.targets:
+        if tgt.is_popup and tgt.appears_at_s < end_s:
+            moments += [tgt.appears_at_s, tgt.appears_at_s + 60.0]
+    for ev in mission.events:
+        if ev.at_s < end_s:
+            moments += [ev.at_s + (ev.duration_s or 0.0) / 2, ev.at_s + (ev.duration_s or 0.0)
+                        + 40.0]
+    moments = sorted({round(min(m, end_s), 1) for m in moments if 0.0 < m < end_s})[:2]
+    if len(moments) < 2:
+        moments = [round(end_s / 3, 1), round(2 * end_s / 3, 1)]
+    first = round(min(30.0, end_s / 6), 1)
+    return list(zip("abcd", [first, *moments, round(end_s, 1)], strict=True))
+
+
+def _latest_plans(plans: Sequence[Mapping[str, Any]], t: float) -> dict[str, FloatArray]:
+    out: dict[str, FloatArray] = {}
+    for p in plans:
+        pt = p.get("t")
+        if isinstance(pt, int | float) and pt <= t and p.get("waypoints"):
+            out[str(p["vehicle"])] = np.asarray(p["waypoints"], float)
+    return out
+
+
+def _visited_by(summary: Mapping[str, Any], t: float) -> dict[str, str]:
+    return {tid: str(v["by"]) for tid, v in summary["targets"].items()
+            if v["visited"] and v["t"] is not None and v["t"] <= t}
+
+
+def write_pictures(run_dir: Path, mission: Mission, flights: Mapping[str, Flight],
+                   summary: Mapping[str, Any], plans: Sequence[Mapping[str, Any]],
+                   events: Sequence[Mapping[str, Any]], out_dir: Path | None = None
+                   ) -> list[Path]:
+    """`snapshots.png` (frames (a)-(d)) and `final.png` (whole flight) like Figs. 11-13."""
+    from groundstation.plot import Snapshot, plot_mission, plot_snapshots
+
+    out_dir = out_dir or run_dir
+    end_s = max([float(f.t_s[-1]) for f in flights.values() if len(f.t_s)] or [0.0])
+    end_s = max(end_s, 1.0)
+    snaps = []
+    for label, t in snapshot_times(mission, events, end_s):
+        tracks = {vid: np.stack([f.lat[(f.t_s >= 0) & (f.t_s <= t)],
+                                 f.lon[(f.t_s >= 0) & (f.t_s <= t)]], axis=1)
+                  for vid, f in flights.items()}
+        snaps.append(Snapshot(label=f"({label})", routes=_latest_plans(plans, t),
+                              tracks=tracks, visited=_visited_by(summary, t), t_s=t))
+    paths = [out_dir / "snapshots.png", out_dir / "final.png"]
+    plot_snapshots(mission, paths[0], snaps)
+    tracks_all = {vid: np.stack([f.lat[f.t_s >= 0], f.lon[f.t_s >= 0]], axis=1)
+                  for vid, f in flights.items()}
+    team = summary["team"]
+    plot_mission(mission, paths[1], tracks=tracks_all, visited=_visited_by(summary, end_s),
+                 routes=_latest_plans(plans, 0.0) or None, t_s=end_s,
+                 title=f"{mission.name}: flown, {team['targets_visited']}/"
+                       f"{team['targets_total']} targets, {team['incursions']} incursions, "
+                       f"{team['mission_time_s']:.0f} s")
+    return paths
+
+
+def analyse(run_dir: Path, mission: Mission, activation: Mapping[str, float | None]
+            ) -> tuple[dict[str, Any], dict[str, Flight]]:
+    tracks = load_tracks(run_dir, mission)
+    flights = flights_for(mission, tracks, activation)
+    return judge(mission, flights, tracks), flights
+
+
+def write_json(path: Path, obj: Any) -> None:
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(json.dumps(obj, indent=2, sort_keys=False) + "\n", encoding="utf-8")
+    os.replace(tmp, path)

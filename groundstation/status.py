@@ -1,0 +1,75 @@
+"""The team's status as one table (rich) or one JSON object, from the vehicles' states.
+
+A state is what a daemon answers to `status` (docs/companion.md). The coordinator column shows
+which vehicle the team names as its active coordinator (the most common answer; a vehicle that
+disagrees is flagged, as happens for a moment during an election).
+"""
+
+from __future__ import annotations
+
+from collections import Counter
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+from rich.table import Table
+
+COLUMNS = ("vehicle", "link", "mode", "lat", "lon", "alt_m", "speed_mps", "fuel_%", "tasks",
+           "waypoint", "coordinator")
+
+
+def team_coordinator(states: Mapping[str, Mapping[str, Any]]) -> str | None:
+    votes = Counter(str(s["coordinator"]) for s in states.values() if s.get("coordinator"))
+    if not votes:
+        return None
+    return sorted(votes.items(), key=lambda kv: (-kv[1], kv[0]))[0][0]
+
+
+def status_document(team: str, states: Mapping[str, Mapping[str, Any]],
+                    missing: Sequence[str]) -> dict[str, Any]:
+    """What `groundstation status --json` prints."""
+    return {
+        "team": team,
+        "coordinator": team_coordinator(states),
+        "vehicles": {vid: dict(states[vid]) for vid in sorted(states)},
+        "missing": sorted(missing),
+    }
+
+
+def _num(x: Any, fmt: str) -> str:
+    return format(float(x), fmt) if isinstance(x, int | float) else "-"
+
+
+def row(state: Mapping[str, Any], coordinator: str | None) -> list[str]:
+    vid = str(state.get("vehicle", "?"))
+    cur = state.get("current_waypoint")
+    wp = "-" if cur is None else f"{cur} -> {int(cur) + 1}"
+    own = state.get("coordinator")
+    coord = "yes" if vid == coordinator else ""
+    if own and own != coordinator:
+        coord = f"(sees {own})"
+    mode = str(state.get("mode") or "-")
+    if not state.get("active"):
+        mode += " (holding)" if state.get("mission") else " (no mission)"
+    tasks = state.get("tasks") or []
+    return [
+        vid, str(state.get("link") or "-"), mode,
+        _num(state.get("lat"), ".6f"), _num(state.get("lon"), ".6f"),
+        _num(state.get("alt_m"), ".0f"), _num(state.get("ground_speed_mps"), ".1f"),
+        _num(state.get("battery_percent"), ".0f"), ",".join(map(str, tasks)) or "-", wp, coord,
+    ]
+
+
+def status_table(team: str, states: Mapping[str, Mapping[str, Any]],
+                 missing: Sequence[str], *, title: str | None = None) -> Table:
+    coordinator = team_coordinator(states)
+    table = Table(title=title or f"team {team}", title_justify="left")
+    for name in COLUMNS:
+        table.add_column(name, justify="right" if name in ("lat", "lon", "alt_m", "speed_mps",
+                                                            "fuel_%") else "left")
+    for vid in sorted(states):
+        r = row(states[vid], coordinator)
+        style = "red" if states[vid].get("link") != "up" else None
+        table.add_row(*r, style=style)
+    for vid in sorted(missing):
+        table.add_row(vid, "no answer", *["-"] * (len(COLUMNS) - 2), style="bold red")
+    return table

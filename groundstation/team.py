@@ -1,0 +1,220 @@
+"""The ground station's side of the team's zenoh key space (docs/companion.md).
+
+`Team` is one zenoh client session (peer mode, explicit endpoints, same lease as the daemons)
+and the acknowledged operations the operator needs: find who is there, load a mission, activate,
+add a pop-up target, read each vehicle's state. Every operation that changes the team checks
+first that every expected vehicle answers and can take it, so a command is either applied to the
+whole team or to none of it (`TeamError` names who is missing and why).
+
+Answers are JSON objects from `ecops/<team>/cmd/<vehicle>`; states from `state/<vehicle>`.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+from companion.config import ZenohConfig
+from companion.network import ask, key, open_client
+
+EXIT_OK = 0
+EXIT_PARTIAL = 1  # some vehicles did not answer or refused
+EXIT_USAGE = 2  # bad input, unknown id, unreachable team
+
+
+class TeamError(Exception):
+    """A command the team could not take; one line for the operator and the exit status."""
+
+    def __init__(self, message: str, code: int = EXIT_USAGE) -> None:
+        super().__init__(message)
+        self.code = code
+
+
+@dataclass
+class Answers:
+    """Each vehicle's answer to one command, and who did not answer."""
+
+    replies: dict[str, dict[str, Any]] = field(default_factory=dict)
+    missing: list[str] = field(default_factory=list)
+
+    def refused(self) -> dict[str, str]:
+        return {v: str(r.get("error", "refused")) for v, r in self.replies.items()
+                if not r.get("ok")}
+
+
+def _names(ids: Iterable[str]) -> str:
+    return ", ".join(sorted(ids))
+
+
+class Team:
+    """A zenoh client of team `team`, dialling `connect` endpoints."""
+
+    def __init__(self, team: str, connect: Sequence[str], *, lease_s: float = 3.0,
+                 timeout_s: float = 5.0) -> None:
+        self.team = team
+        self.connect = tuple(connect)
+        self.timeout_s = timeout_s
+        self._cfg = ZenohConfig(connect=self.connect, lease_s=lease_s)
+        self.session: Any = None
+
+    def __enter__(self) -> Team:
+        self.open()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def open(self) -> None:
+        try:
+            self.session = open_client(self._cfg)
+        except Exception as exc:  # zenoh raises its own ZError for bad endpoints
+            raise TeamError(f"cannot open a zenoh session to {', '.join(self.connect)}: "
+                            f"{exc}") from None
+
+    def close(self) -> None:
+        if self.session is not None:
+            self.session.close()
+            self.session = None
+
+    # --- discovery ---------------------------------------------------------------------------
+
+    def alive(self) -> set[str]:
+        """Vehicles whose presence token is seen (their daemon is up and heard)."""
+        out = set()
+        for reply in self.session.liveliness().get(key(self.team, "presence", "*"),
+                                                   timeout=min(self.timeout_s, 2.0)):
+            if reply.ok is not None:
+                out.add(str(reply.ok.key_expr).rsplit("/", 1)[-1])
+        return out
+
+    def ask_all(self, body: dict[str, Any], *, timeout_s: float | None = None
+                ) -> dict[str, dict[str, Any]]:
+        """One `get` on cmd/*: vehicle id -> its answer."""
+        out: dict[str, dict[str, Any]] = {}
+        for r in ask(self.session, self.team, "*", body,
+                     timeout_s=self.timeout_s if timeout_s is None else timeout_s):
+            vid = r.get("vehicle")
+            if isinstance(vid, str):
+                out[vid] = r
+        return out
+
+    def ask_each(self, vehicles: Iterable[str], body: dict[str, Any]) -> Answers:
+        """Send `body` to each vehicle in turn; collect answers, note who is silent."""
+        result = Answers()
+        for vid in sorted(set(vehicles)):
+            replies = ask(self.session, self.team, vid, body, timeout_s=self.timeout_s)
+            if replies:
+                result.replies[vid] = replies[0]
+            else:
+                result.missing.append(vid)
+        return result
+
+    def discover(self, expected: Iterable[str] = ()) -> dict[str, dict[str, Any]]:
+        """Ask every vehicle for its state until the expected ones have answered or time is up.
+
+        Returns vehicle id -> state. Raises `TeamError` (exit 2) when nobody answers at all.
+        A freshly opened session needs a moment to meet its peers, hence the retries.
+        """
+        want = set(expected)
+        states: dict[str, dict[str, Any]] = {}
+        deadline = time.monotonic() + self.timeout_s
+        while True:
+            left = deadline - time.monotonic()
+            for vid, r in self.ask_all({"cmd": "status"}, timeout_s=max(0.5, min(1.5, left))
+                                       ).items():
+                if r.get("ok") and isinstance(r.get("state"), dict):
+                    states[vid] = r["state"]
+            if states and want <= set(states):
+                # A short second look catches vehicles whose answer raced the first one.
+                if not want:
+                    for vid, r in self.ask_all({"cmd": "status"}, timeout_s=0.5).items():
+                        if r.get("ok") and isinstance(r.get("state"), dict):
+                            states[vid] = r["state"]
+                return states
+            if time.monotonic() >= deadline:
+                break
+            time.sleep(0.2)
+        if not states:
+            raise TeamError(f"team {self.team!r} unreachable: no vehicle answered within "
+                            f"{self.timeout_s:g} s via {', '.join(self.connect)}")
+        return states
+
+    def expected(self, given: Iterable[str] = ()) -> set[str]:
+        """Who should answer: the given ids, else every vehicle seen or mentioned as a peer."""
+        want = set(given)
+        if want:
+            return want
+        states = self.discover()
+        want = set(states) | self.alive()
+        for st in states.values():
+            want |= {str(p) for p in st.get("peers", []) or []}
+        return want
+
+    # --- operations --------------------------------------------------------------------------
+
+    def _require(self, states: dict[str, dict[str, Any]], want: set[str]) -> None:
+        missing = want - set(states)
+        if missing:
+            raise TeamError(f"no answer from {_names(missing)} within {self.timeout_s:g} s; "
+                            "nothing was changed", EXIT_PARTIAL)
+
+    def load_mission(self, text: str, vehicles: Sequence[str]) -> Answers:
+        """Send the scenario to every vehicle of it; refuse before sending if one is
+        missing or already flying a mission."""
+        want = set(vehicles)
+        states = self.discover(want)
+        self._require(states, want)
+        active = sorted(v for v in want if states[v].get("active"))
+        if active:
+            raise TeamError(f"{_names(active)} already flying a mission (restart the daemon "
+                            "to load another); nothing was changed", EXIT_PARTIAL)
+        strangers = sorted(set(states) - want)
+        if strangers:
+            raise TeamError(f"{_names(strangers)} answered but are not vehicles of this "
+                            "scenario; nothing was changed")
+        answers = self.ask_each(want, {"cmd": "mission_load", "scenario": text})
+        return answers
+
+    def activate(self, vehicles: Iterable[str]) -> Answers:
+        want = set(vehicles)
+        states = self.discover(want)
+        self._require(states, want)
+        no_mission = sorted(v for v in want if not states[v].get("mission"))
+        if no_mission:
+            raise TeamError(f"{_names(no_mission)} have no mission loaded (run "
+                            "`groundstation mission load SCENARIO` first); nothing was changed",
+                            EXIT_PARTIAL)
+        names = {str(states[v]["mission"]) for v in want}
+        if len(names) > 1:
+            raise TeamError("vehicles have different missions loaded: " + ", ".join(
+                f"{v}={states[v]['mission']}" for v in sorted(want)) + "; nothing was changed",
+                EXIT_PARTIAL)
+        return self.ask_each(want, {"cmd": "activate"})
+
+    def add_target(self, target: dict[str, Any], vehicles: Iterable[str]) -> Answers:
+        want = set(vehicles)
+        states = self.discover(want)
+        self._require(states, want)
+        no_mission = sorted(v for v in want if not states[v].get("mission"))
+        if no_mission:
+            raise TeamError(f"{_names(no_mission)} have no mission loaded; nothing was changed",
+                            EXIT_PARTIAL)
+        return self.ask_each(want, {"cmd": "target_add", **target})
+
+    def states(self, vehicles: Iterable[str] = ()) -> tuple[dict[str, dict[str, Any]], list[str]]:
+        """Current state of each vehicle, and the expected ones that did not answer."""
+        want = set(vehicles)
+        states = self.discover(want)
+        if not want:
+            want = set(states) | self.alive()
+            for st in states.values():
+                want |= {str(p) for p in st.get("peers", []) or []}
+        missing = sorted(want - set(states))
+        return states, missing
+
+    def publish(self, what: str, name: str, payload: dict[str, Any]) -> None:
+        """Put JSON on `ecops/<team>/<what>/<name>` (e.g. sensor reports of moving targets)."""
+        self.session.put(key(self.team, what, name), json.dumps(payload).encode())

@@ -1,0 +1,782 @@
+"""`ecops-sitl fly SCENARIO --speedup S --out RUN_DIR`: the whole system on one machine.
+
+Per vehicle one `ecops-sitl run` process (the aircraft), one `ecops-companion` process (the
+daemon) and, between them, a UDP relay in this process that plays the command link
+(`sitl.relay`). Ports are free local ports, never the well-known MAVLink ones. This process is
+also the environment and the ground station:
+
+1. start every SITL, relay and companion, wait until every daemon has its autopilot;
+2. `mission load` (pop-up targets left out: the team learns of them when they appear), hold
+   a little for off-line planning, `activate` (every vehicle must acknowledge);
+3. mission time t = 0 at activation: reveal pop-up targets at `appears_at_s` (`target add`),
+   publish moving targets' positions (`ecops/<team>/sensor/<target>`), play the scenario's
+   `[[events]]` (link dropouts on the relay; kill / stop / restart of a daemon by signal);
+4. stop when every vehicle is back home with nothing left to do, or at `time_limit_s`;
+5. stop every child (SIGTERM to its process group, SIGKILL after a grace period) also on
+   Ctrl-C or SIGTERM, and write the run record (SPEC 5.4, docs/run-record.md): the SITLs' tlogs,
+   events.jsonl, plans.jsonl, summary.json (judged from the tlogs), snapshots.png, final.png.
+
+Exit codes: 0 the run finished and the judge is content (every target visited, no incursion,
+never outside the field, everyone home); 1 the run finished but one of those failed;
+2 bad command line or scenario; 70 the system could not be brought up (a child died, no
+autopilot, the team refused the mission); 130 interrupted (the record is still written).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import logging
+import math
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import IO, Any
+
+from ecops.mission import Mission, Target, VehicleSpec
+from sitl.relay import Fix, Relay
+
+log = logging.getLogger("sitl.fly")
+
+EXIT_OK = 0
+EXIT_INCOMPLETE = 1
+EXIT_USAGE = 2
+EXIT_SOFTWARE = 70
+EXIT_INTERRUPTED = 130
+
+RESERVED_PORTS = frozenset({14540, 14550, 14555, 14556, 14557, 14580, 7447})
+SUPPORTED_EVENTS = ("link_dropout", "kill_companion", "restart_companion", "stop_companion")
+HOME_RADIUS_M = 200.0
+DEPARTED_M = 400.0  # a vehicle must have been this far from home before it counts as back
+STOP_GRACE_S = 8.0
+
+
+class Interrupted(Exception):
+    """SIGINT or SIGTERM reached the orchestrator."""
+
+
+class FlyError(Exception):
+    """The system could not be brought up; one line, exit 70."""
+
+
+def free_ports(n: int) -> list[int]:
+    """`n` distinct local ports free for both UDP and TCP, none of the well-known ones."""
+    out: list[int] = []
+    while len(out) < n:
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+            s.bind(("127.0.0.1", 0))
+            port = int(s.getsockname()[1])
+        if port in RESERVED_PORTS or port in out:
+            continue
+        try:
+            with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+                s.bind(("127.0.0.1", port))
+        except OSError:
+            continue
+        out.append(port)
+    return out
+
+
+class Child:
+    """A child process in its own process group, output to a log file."""
+
+    def __init__(self, name: str, args: list[str], log_path: Path) -> None:
+        self.name = name
+        self.args = args
+        self.log_path = log_path
+        self.stopped = False  # SIGSTOPped by a scenario event
+        log_path.parent.mkdir(parents=True, exist_ok=True)
+        self._log: IO[bytes] = log_path.open("ab")
+        env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+        # Own session: a Ctrl-C at the terminal reaches only us, and we stop the children in
+        # order (daemons before their autopilots); killpg also reaches grandchildren.
+        self.p = subprocess.Popen(args, stdout=self._log, stderr=subprocess.STDOUT,
+                                  stdin=subprocess.DEVNULL, env=env, start_new_session=True)
+
+    def alive(self) -> bool:
+        return self.p.poll() is None
+
+    def signal(self, sig: int) -> None:
+        with contextlib.suppress(ProcessLookupError, PermissionError):
+            os.killpg(self.p.pid, sig)
+
+    def stop(self, grace_s: float = STOP_GRACE_S) -> int | None:
+        if self.alive():
+            if self.stopped:
+                self.signal(signal.SIGCONT)
+            self.signal(signal.SIGTERM)
+            try:
+                self.p.wait(grace_s)
+            except subprocess.TimeoutExpired:
+                log.warning("%s did not stop on SIGTERM; killing it", self.name)
+                self.signal(signal.SIGKILL)
+                self.p.wait()
+        self.signal(signal.SIGKILL)  # whatever is left of its group
+        self._log.close()
+        return self.p.returncode
+
+    def tail(self, n: int = 5) -> str:
+        try:
+            lines = self.log_path.read_text(errors="replace").splitlines()
+        except OSError:
+            return ""
+        return " | ".join(lines[-n:])
+
+
+class JsonLines:
+    """An append-only JSON-lines file written from several threads."""
+
+    def __init__(self, path: Path) -> None:
+        self._f = path.open("w", encoding="utf-8")
+        self._lock = threading.Lock()
+        self.items: list[dict[str, Any]] = []
+
+    def write(self, obj: dict[str, Any]) -> None:
+        line = json.dumps(obj, separators=(",", ":"))
+        with self._lock:
+            self.items.append(obj)
+            if not self._f.closed:
+                self._f.write(line + "\n")
+                self._f.flush()
+
+    def close(self) -> None:
+        with self._lock:
+            self._f.close()
+
+
+@dataclass
+class Vehicle:
+    spec: VehicleSpec
+    relay_port: int
+    mav_port: int
+    zenoh_port: int
+    config: Path
+    sitl: Child | None = None
+    companion: Child | None = None
+    relay: Relay | None = None
+    departed: bool = False
+    activation_sim_s: float | None = None
+    state: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def id(self) -> str:
+        return self.spec.id
+
+
+@dataclass(frozen=True)
+class FlyOptions:
+    speedup: float = 5.0
+    autopilot: str = "ardupilot"
+    team: str = "fly"
+    hold_s: float = 10.0  # sim seconds of off-line planning between mission load and activate
+    time_limit_s: float | None = None  # default: the scenario's
+    startup_timeout_s: float = 120.0  # wall seconds for every daemon to find its autopilot
+    progress: bool = True
+    pictures: bool = True
+
+
+class Fly:
+    def __init__(self, mission: Mission, scenario_text: str, run_dir: Path,
+                 opts: FlyOptions) -> None:
+        self.mission = mission
+        self.scenario_text = scenario_text
+        self.run_dir = run_dir
+        self.opts = opts
+        self.speedup = opts.speedup
+        self.time_limit_s = opts.time_limit_s or mission.time_limit_s
+        self.vehicles: dict[str, Vehicle] = {}
+        self.team: Any = None
+        self.events: JsonLines | None = None
+        self.plans: JsonLines | None = None
+        self.activated_wall: float | None = None
+        self.activated_utc: str | None = None
+        self.started_wall = time.monotonic()
+        self.started_utc = datetime.now(UTC).isoformat(timespec="seconds")
+        self.revealed: set[str] = set()
+        self.visited: dict[str, str] = {}
+        self.pending_events = sorted(mission.events, key=lambda e: e.at_s)
+        self.timers: list[tuple[float, str, str]] = []  # (mission t, action, vehicle)
+        self.ended = "not started"
+        self._subs: list[Any] = []
+        self._last_progress = 0.0
+        self._last_sensor_t = -math.inf
+        self._tty = sys.stdout.isatty()
+
+    # --- time --------------------------------------------------------------------------------
+
+    def t(self) -> float | None:
+        if self.activated_wall is None:
+            return None
+        return (time.monotonic() - self.activated_wall) * self.speedup
+
+    def event(self, kind: str, **fields: Any) -> None:
+        t = self.t()
+        ev = {"t": None if t is None else round(t, 2), "kind": kind, "source": "fly", **fields}
+        if self.events is not None:
+            self.events.write(ev)
+        log.info("%s %s", kind, " ".join(f"{k}={v}" for k, v in fields.items()))
+
+    # --- bring-up ----------------------------------------------------------------------------
+
+    def prepare(self) -> None:
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        for name in ("logs", "config", "state"):
+            (self.run_dir / name).mkdir(exist_ok=True)
+        (self.run_dir / "scenario.toml").write_text(self.scenario_text, encoding="utf-8")
+        self.events = JsonLines(self.run_dir / "events.jsonl")
+        self.plans = JsonLines(self.run_dir / "plans.jsonl")
+        n = len(self.mission.vehicles)
+        ports = free_ports(3 * n)
+        zenoh_ports = ports[2 * n:]
+        for i, spec in enumerate(self.mission.vehicles):
+            v = Vehicle(spec, ports[2 * i], ports[2 * i + 1], zenoh_ports[i],
+                        self.run_dir / "config" / f"{spec.id}.toml")
+            v.config.write_text(self._companion_config(v, zenoh_ports[:i]), encoding="utf-8")
+            (self.run_dir / "state" / spec.id).mkdir(exist_ok=True)
+            self.vehicles[spec.id] = v
+
+    def _companion_config(self, v: Vehicle, connect: list[int]) -> str:
+        peers = ", ".join(f'"tcp/127.0.0.1:{p}"' for p in connect)
+        return "\n".join([
+            "# written by ecops-sitl fly", "[vehicle]", f'id = "{v.id}"',
+            f'team = "{self.opts.team}"', "", "[mavlink]",
+            f'url = "udpin://127.0.0.1:{v.mav_port}"', f"system_id = {v.spec.system_id}",
+            "connect_timeout_s = 5.0", "", "[zenoh]",
+            f'listen = ["tcp/127.0.0.1:{v.zenoh_port}"]', f"connect = [{peers}]",
+            "lease_s = 1.0", "", "[runtime]", f"speedup = {self.speedup:g}",
+            'log_level = "info"', f'state_dir = "{self.run_dir / "state" / v.id}"', "",
+        ])
+
+    def _sitl_args(self, v: Vehicle) -> list[str]:
+        home = self.mission.home
+        start = v.spec.start
+        # Scenario altitudes are AMSL; the SITL takes the start as height above home.
+        height = max(10.0, start.alt_m - home.alt_m)
+        return [sys.executable, "-m", "sitl.cli", "run",
+                "--home", f"{home.lat!r},{home.lon!r},{home.alt_m!r},0",
+                "--start", f"{start.lat!r},{start.lon!r},{height!r}",
+                "--instance", str(v.spec.system_id), "--speedup", f"{self.speedup:g}",
+                "--autopilot", self.opts.autopilot,
+                "--out", f"udpout:127.0.0.1:{v.relay_port}",
+                "--tlog", str(self.run_dir / f"{v.id}.tlog"),
+                "--cruise-speed", f"{v.spec.cruise_speed_mps:g}",
+                "--endurance", f"{v.spec.endurance_s:g}"]
+
+    def _start_companion(self, v: Vehicle) -> None:
+        v.companion = Child(f"{v.id} companion",
+                            [sys.executable, "-m", "companion.cli", "--config", str(v.config)],
+                            self.run_dir / "logs" / f"{v.id}-companion.log")
+
+    def bring_up(self) -> None:
+        from groundstation.team import Team
+
+        for v in self.vehicles.values():
+            v.relay = Relay(v.relay_port, v.mav_port, v.id).start()
+            v.sitl = Child(f"{v.id} sitl", self._sitl_args(v),
+                           self.run_dir / "logs" / f"{v.id}-sitl.log")
+        for v in self.vehicles.values():
+            self._start_companion(v)
+        self.team = Team(self.opts.team, [f"tcp/127.0.0.1:{v.zenoh_port}"
+                                          for v in self.vehicles.values()],
+                         lease_s=1.0, timeout_s=5.0)
+        self.team.open()
+        self._subscribe()
+        self.event("started", vehicles=",".join(self.vehicles), speedup=self.speedup,
+                   autopilot=self.opts.autopilot)
+        self._wait_for_autopilots()
+
+    def _subscribe(self) -> None:
+        from companion.network import subscribe
+
+        def on_event(vehicle: str, payload: bytes) -> None:
+            try:
+                ev = json.loads(payload)
+            except ValueError:
+                return
+            if isinstance(ev, dict) and self.events is not None:
+                ev.setdefault("vehicle", vehicle)
+                ev.setdefault("source", "companion")
+                self.events.write(ev)
+
+        def on_plan(vehicle: str, payload: bytes) -> None:
+            try:
+                plan = json.loads(payload)
+            except ValueError:
+                return
+            if isinstance(plan, dict) and self.plans is not None:
+                self.plans.write(plan)
+
+        def on_state(vehicle: str, payload: bytes) -> None:
+            v = self.vehicles.get(vehicle)
+            if v is None:
+                return
+            with contextlib.suppress(ValueError):
+                st = json.loads(payload)
+                if isinstance(st, dict):
+                    v.state = st
+
+        self._subs = [subscribe(self.team.session, self.opts.team, "events", on_event),
+                      subscribe(self.team.session, self.opts.team, "plan", on_plan),
+                      subscribe(self.team.session, self.opts.team, "state", on_state)]
+
+    def _check_children(self) -> None:
+        for v in self.vehicles.values():
+            if v.sitl is not None and not v.sitl.alive():
+                raise FlyError(f"{v.id}: ecops-sitl exited with {v.sitl.p.returncode}: "
+                               f"{v.sitl.tail()}")
+
+    def _wait_for_autopilots(self) -> None:
+        deadline = time.monotonic() + self.opts.startup_timeout_s
+        want = set(self.vehicles)
+        while True:
+            self._check_children()
+            for v in self.vehicles.values():
+                if v.companion is not None and not v.companion.alive():
+                    raise FlyError(f"{v.id}: ecops-companion exited with "
+                                   f"{v.companion.p.returncode}: {v.companion.tail()}")
+            ready = {vid for vid, v in self.vehicles.items() if v.state.get("link") == "up"}
+            if ready >= want:
+                return
+            if time.monotonic() > deadline:
+                raise FlyError("no autopilot link after "
+                               f"{self.opts.startup_timeout_s:g} s on "
+                               + ", ".join(sorted(want - ready)))
+            self._progress(f"starting: autopilot link up on {len(ready)}/{len(want)}")
+            time.sleep(0.2)
+
+    def load_and_activate(self) -> None:
+        from groundstation.cli import without_popups
+        from groundstation.team import TeamError
+
+        popups = any(t.is_popup for t in self.mission.targets)
+        text = without_popups(self.mission) if popups else self.scenario_text
+        vids = sorted(self.vehicles)
+        try:
+            answers = self.team.load_mission(text, vids)
+        except TeamError as exc:
+            raise FlyError(f"mission load: {exc}") from None
+        if answers.missing or answers.refused():
+            raise FlyError(f"mission load: refused {answers.refused()} missing "
+                           f"{answers.missing}")
+        self.event("mission_load", mission=self.mission.name, popups_held_back=popups)
+        hold_end = time.monotonic() + self.opts.hold_s / self.speedup
+        while time.monotonic() < hold_end:
+            self._check_children()
+            self._progress(f"holding for off-line planning ({self.opts.hold_s:g} s)")
+            time.sleep(0.1)
+        try:
+            answers = self.team.activate(vids)
+        except TeamError as exc:
+            raise FlyError(f"activate: {exc}") from None
+        now = time.monotonic()
+        self.activated_wall = now
+        self.activated_utc = datetime.now(UTC).isoformat(timespec="milliseconds")
+        if answers.missing or answers.refused():
+            raise FlyError(f"activate: refused {answers.refused()} missing {answers.missing}")
+        for v in self.vehicles.values():
+            fix = v.relay.fix if v.relay else None
+            if fix is not None:
+                v.activation_sim_s = round(fix.boot_s + (now - fix.wall_s) * self.speedup, 3)
+        self.event("activated", vehicles=",".join(vids))
+
+    # --- the mission -------------------------------------------------------------------------
+
+    def fly(self) -> str:
+        while True:
+            t = self.t()
+            assert t is not None
+            self._check_children()
+            self._reveal(t)
+            self._sensors(t)
+            self._play_events(t)
+            self._judge_live(t)
+            if t >= self.time_limit_s:
+                return "time_limit"
+            if self._all_home(t):
+                return "all_home"
+            self._progress(self._progress_line(t))
+            time.sleep(0.1)
+
+    def _target_body(self, tgt: Target, t: float) -> dict[str, Any]:
+        lat, lon = self.mission.frame.to_geo(tgt.position_at(t))
+        body: dict[str, Any] = {"id": tgt.id, "lat": round(float(lat), 7),
+                                "lon": round(float(lon), 7), "reward": tgt.reward}
+        if tgt.window_s is not None:
+            body["window_s"] = list(tgt.window_s)
+        if tgt.velocity_mps != (0.0, 0.0):
+            body["velocity_mps"] = list(tgt.velocity_mps)
+        return body
+
+    def _reachable(self) -> list[str]:
+        return sorted(vid for vid, v in self.vehicles.items()
+                      if v.companion is not None and v.companion.alive()
+                      and not v.companion.stopped)
+
+    def _reveal(self, t: float) -> None:
+        from groundstation.team import TeamError
+
+        for tgt in self.mission.targets:
+            if tgt.is_popup and tgt.id not in self.revealed and t >= tgt.appears_at_s:
+                self.revealed.add(tgt.id)
+                body = self._target_body(tgt, t)
+                try:
+                    answers = self.team.ask_each(self._reachable(), {"cmd": "target_add",
+                                                                     **body})
+                    self.event("popup", target=tgt.id, lat=body["lat"], lon=body["lon"],
+                               acked=",".join(sorted(answers.replies)),
+                               missing=",".join(answers.missing))
+                except TeamError as exc:
+                    self.event("popup_failed", target=tgt.id, error=str(exc))
+
+    def _sensors(self, t: float) -> None:
+        if t - self._last_sensor_t < 1.0:
+            return
+        self._last_sensor_t = t
+        for tgt in self.mission.targets:
+            if tgt.velocity_mps == (0.0, 0.0) or t < tgt.appears_at_s:
+                continue
+            body = self._target_body(tgt, t)
+            self.team.publish("sensor", tgt.id, {"t": round(t, 2), "target": tgt.id,
+                                                 **body})
+
+    def _play_events(self, t: float) -> None:
+        while self.pending_events and self.pending_events[0].at_s <= t:
+            ev = self.pending_events.pop(0)
+            v = self.vehicles.get(ev.vehicle or "")
+            if v is None:
+                continue
+            dur = ev.duration_s
+            if ev.kind == "link_dropout" and v.relay is not None and dur:
+                v.relay.blackout(dur / self.speedup)
+                self.event("fault", fault=ev.kind, vehicle=v.id, duration_s=dur)
+                self.timers.append((t + dur, "link_back", v.id))
+            elif ev.kind == "kill_companion" and v.companion is not None:
+                v.companion.signal(signal.SIGKILL)
+                self.event("fault", fault=ev.kind, vehicle=v.id)
+            elif ev.kind == "stop_companion" and v.companion is not None:
+                v.companion.signal(signal.SIGSTOP)
+                v.companion.stopped = True
+                self.event("fault", fault=ev.kind, vehicle=v.id, duration_s=dur)
+                if dur:
+                    self.timers.append((t + dur, "continue", v.id))
+            elif ev.kind == "restart_companion" and v.companion is not None:
+                v.companion.stop()
+                self.event("fault", fault=ev.kind, vehicle=v.id, duration_s=dur or 0.0)
+                self.timers.append((t + (dur or 0.0), "restart", v.id))
+        due = [x for x in self.timers if x[0] <= t]
+        self.timers = [x for x in self.timers if x[0] > t]
+        for _, action, vid in due:
+            v = self.vehicles[vid]
+            if action == "link_back":
+                self.event("fault_end", fault="link_dropout", vehicle=vid)
+            elif action == "continue" and v.companion is not None:
+                v.companion.signal(signal.SIGCONT)
+                v.companion.stopped = False
+                self.event("fault_end", fault="stop_companion", vehicle=vid)
+            elif action == "restart":
+                self._start_companion(v)
+                self.event("fault_end", fault="restart_companion", vehicle=vid)
+                self.timers.append((t, "rejoin", vid))
+            elif action == "rejoin":
+                self._rejoin(v, t)
+
+    def _rejoin(self, v: Vehicle, t: float) -> None:
+        """A restarted daemon knows nothing: give it the mission, revealed pop-ups, activate."""
+        from groundstation.cli import without_popups
+
+        replies = self.team.ask_each([v.id], {"cmd": "ping"})
+        if v.id in replies.missing:
+            self.timers.append((t + self.speedup, "rejoin", v.id))  # again in a second
+            return
+        text = without_popups(self.mission) if any(
+            x.is_popup for x in self.mission.targets) else self.scenario_text
+        self.team.ask_each([v.id], {"cmd": "mission_load", "scenario": text})
+        for tid in sorted(self.revealed):
+            self.team.ask_each([v.id], {"cmd": "target_add",
+                                        **self._target_body(self.mission.target(tid), t)})
+        answers = self.team.ask_each([v.id], {"cmd": "activate"})
+        self.event("rejoined", vehicle=v.id, ok=not answers.refused() and not answers.missing)
+
+    def _position_ne(self, v: Vehicle) -> tuple[float, float] | None:
+        fix = v.relay.fix if v.relay else None
+        if fix is None:
+            return None
+        ne = self.mission.frame.to_local(fix.lat, fix.lon)
+        return float(ne[0]), float(ne[1])
+
+    def _judge_live(self, t: float) -> None:
+        for v in self.vehicles.values():
+            p = self._position_ne(v)
+            if p is None:
+                continue
+            if math.hypot(*p) > DEPARTED_M:
+                v.departed = True
+            for tgt in self.mission.targets:
+                if tgt.id in self.visited or t < tgt.appears_at_s:
+                    continue
+                q = tgt.position_at(t)
+                if math.hypot(p[0] - q[0], p[1] - q[1]) <= self.mission.visit_radius_m:
+                    self.visited[tgt.id] = v.id
+
+    def _all_home(self, t: float) -> bool:
+        if any(tgt.is_popup and tgt.id not in self.revealed for tgt in self.mission.targets):
+            return False
+        if self.pending_events or self.timers:
+            return False
+        everything = len(self.visited) == len(self.mission.targets)
+        for v in self.vehicles.values():
+            p = self._position_ne(v)
+            if p is None or not v.departed or math.hypot(*p) > HOME_RADIUS_M:
+                return False
+            if not everything and v.state.get("tasks"):
+                return False
+        return True
+
+    # --- output ------------------------------------------------------------------------------
+
+    def _progress_line(self, t: float) -> str:
+        parts = [f"{self.mission.name} t {t:5.0f}/{self.time_limit_s:.0f} s",
+                 f"visited {len(self.visited)}/{len(self.mission.targets)}"]
+        for v in self.vehicles.values():
+            p = self._position_ne(v)
+            fix: Fix | None = v.relay.fix if v.relay else None
+            where = "?" if p is None else f"{math.hypot(*p) / 1000:4.1f} km"
+            alt = "" if fix is None else f" {fix.rel_alt_m:3.0f} m"
+            link = " DROPOUT" if v.relay is not None and v.relay.blacked_out else ""
+            tasks = ",".join(v.state.get("tasks") or []) or "-"
+            parts.append(f"{v.id} {where}{alt} [{tasks}]{link}")
+        coords = {v.state.get("coordinator") for v in self.vehicles.values()} - {None}
+        if coords:
+            parts.append("coord " + "/".join(sorted(map(str, coords))))
+        return " | ".join(parts)
+
+    def _progress(self, line: str) -> None:
+        if not self.opts.progress:
+            return
+        now = time.monotonic()
+        if self._tty:
+            if now - self._last_progress >= 0.25:
+                self._last_progress = now
+                cols = shutil.get_terminal_size((120, 20)).columns
+                sys.stdout.write("\r" + line[: cols - 1].ljust(cols - 1))
+                sys.stdout.flush()
+        elif now - self._last_progress >= 10.0:
+            self._last_progress = now
+            sys.stdout.write(line + "\n")
+            sys.stdout.flush()
+
+    def _end_progress(self) -> None:
+        if self.opts.progress and self._tty:
+            sys.stdout.write("\n")
+            sys.stdout.flush()
+
+    # --- shutdown and the record -------------------------------------------------------------
+
+    def shut_down(self) -> None:
+        for v in self.vehicles.values():  # daemons first, so they do not see their autopilot go
+            if v.companion is not None:
+                v.companion.stop()
+        for sub in self._subs:
+            with contextlib.suppress(Exception):
+                sub.undeclare()
+        self._subs = []
+        if self.team is not None:
+            self.team.close()
+            self.team = None
+        for v in self.vehicles.values():
+            if v.sitl is not None:
+                v.sitl.stop()
+            if v.relay is not None:
+                v.relay.close()
+        if self.events is not None:
+            self.events.close()
+        if self.plans is not None:
+            self.plans.close()
+
+    def run_metadata(self) -> dict[str, Any]:
+        return {
+            "scenario": self.mission.name,
+            "scenario_source": self.mission.source,
+            "speedup": self.speedup,
+            "autopilot": self.opts.autopilot,
+            "team": self.opts.team,
+            "started_utc": self.started_utc,
+            "activated_utc": self.activated_utc,
+            "ended": self.ended,
+            "time_limit_s": self.time_limit_s,
+            "mission_time_s": None if self.activated_wall is None or self.t() is None
+            else round(float(self.t() or 0.0), 1),
+            "wall_s": round(time.monotonic() - self.started_wall, 1),
+            "vehicles": {
+                vid: {"system_id": v.spec.system_id, "activation_sim_s": v.activation_sim_s,
+                      "ports": {"relay": v.relay_port, "mavlink": v.mav_port,
+                                "zenoh": v.zenoh_port},
+                      "relay_dropped": v.relay.dropped if v.relay else 0}
+                for vid, v in self.vehicles.items()
+            },
+            "live_visited": dict(self.visited),
+        }
+
+    def write_record(self, run: dict[str, Any]) -> dict[str, Any]:
+        from groundstation.record import (
+            PLANS_FILE,
+            SUMMARY_FILE,
+            analyse,
+            read_jsonl,
+            write_json,
+            write_pictures,
+        )
+
+        activation = {vid: v.activation_sim_s for vid, v in self.vehicles.items()}
+        summary, flights = analyse(self.run_dir, self.mission, activation)
+        summary["run"] = run
+        write_json(self.run_dir / SUMMARY_FILE, summary)
+        if self.opts.pictures and flights:
+            summary["pictures"] = [str(p) for p in write_pictures(
+                self.run_dir, self.mission, flights, summary,
+                read_jsonl(self.run_dir / PLANS_FILE), self.events.items if self.events
+                else [])]
+        return summary
+
+
+@contextlib.contextmanager
+def _signals_raise() -> Iterator[None]:
+    def handler(signum: int, _frame: object) -> None:
+        raise Interrupted(signal.Signals(signum).name)
+
+    old = {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
+
+
+def fly(mission: Mission, scenario_text: str, run_dir: Path, opts: FlyOptions
+        ) -> tuple[int, dict[str, Any] | None]:
+    """Fly one scenario; returns (exit code, summary or None)."""
+    unsupported = sorted({e.kind for e in mission.events} - set(SUPPORTED_EVENTS))
+    if unsupported:
+        sys.stderr.write(f"ecops-sitl fly: {mission.source}: events kind "
+                         f"{', '.join(unsupported)} not supported by fly yet (supported: "
+                         f"{', '.join(SUPPORTED_EVENTS)})\n")
+        return EXIT_USAGE, None
+    f = Fly(mission, scenario_text, run_dir, opts)
+    code = EXIT_OK
+    error: str | None = None
+    with _signals_raise():
+        try:
+            f.prepare()
+            f.bring_up()
+            f.load_and_activate()
+            f.ended = f.fly()
+        except Interrupted as exc:
+            f.ended = f"interrupted ({exc})"
+            code = EXIT_INTERRUPTED
+        except FlyError as exc:
+            f.ended = "failed"
+            error = str(exc)
+            code = EXIT_SOFTWARE
+        finally:
+            f._end_progress()
+            # A second Ctrl-C must not leave children behind: ignore it while cleaning up.
+            signal.signal(signal.SIGINT, signal.SIG_IGN)
+            signal.signal(signal.SIGTERM, signal.SIG_IGN)
+            f.event("stopped", ended=f.ended)
+            f.shut_down()
+    if error:
+        sys.stderr.write(f"ecops-sitl fly: {error}\n")
+    run = f.run_metadata()
+    if error:
+        run["error"] = error
+    summary = None
+    if any((run_dir / f"{v.id}.tlog").exists() for v in mission.vehicles):
+        summary = f.write_record(run)
+        if code == EXIT_OK and not mission_ok(summary):
+            code = EXIT_INCOMPLETE
+    return code, summary
+
+
+def mission_ok(summary: dict[str, Any]) -> bool:
+    t = summary["team"]
+    return bool(t["targets_visited"] == t["targets_total"] and t["incursions"] == 0
+                and not t["left_field"] and t["all_home"])
+
+
+def add_fly_arguments(p: Any) -> None:
+    from sitl.cli import _positive
+
+    p.add_argument("scenario", type=Path, metavar="SCENARIO", help="scenario TOML (SPEC 5.2)")
+    p.add_argument("--speedup", type=_positive, default=5.0, metavar="S",
+                   help="simulation speed-up for every SITL and daemon (default 5)")
+    p.add_argument("--out", type=Path, required=True, metavar="RUN_DIR",
+                   help="run record directory (SPEC 5.4)")
+    p.add_argument("--overwrite", action="store_true",
+                   help="reuse RUN_DIR even if it holds a run record")
+    p.add_argument("--autopilot", choices=("ardupilot", "px4"), default="ardupilot")
+    p.add_argument("--team", default="fly", help="zenoh team name (default fly)")
+    p.add_argument("--hold", type=_positive, default=10.0, metavar="S",
+                   help="simulation seconds of off-line planning before activation (default 10)")
+    p.add_argument("--time-limit", type=_positive, default=None, metavar="S",
+                   help="stop at this mission time (default: the scenario's time_limit_s)")
+    p.add_argument("--no-pictures", action="store_true")
+    p.add_argument("--quiet", action="store_true", help="no progress line")
+
+
+def fly_main(ns: Any) -> int:
+    from ecops.scenario import ScenarioError, parse_scenario
+
+    def fail(message: str) -> int:
+        sys.stderr.write(f"ecops-sitl fly: {message}\n")
+        return EXIT_USAGE
+
+    try:
+        raw = ns.scenario.read_bytes()
+    except OSError as exc:
+        return fail(f"{ns.scenario}: cannot read: {exc.strerror or exc}")
+    try:
+        mission = parse_scenario(raw, str(ns.scenario))
+    except ScenarioError as exc:
+        return fail(str(exc))
+    run_dir: Path = ns.out
+    if run_dir.exists() and not run_dir.is_dir():
+        return fail(f"--out {run_dir}: exists and is not a directory")
+    if (run_dir / "summary.json").exists() and not ns.overwrite:
+        return fail(f"--out {run_dir}: holds a run record already (use --overwrite)")
+    if ns.speedup > 50:
+        return fail(f"--speedup {ns.speedup:g}: at most 50 (the daemons' timers would starve)")
+    logging.basicConfig(level=logging.WARNING, stream=sys.stderr,
+                        format="ecops-sitl fly: %(message)s")
+    opts = FlyOptions(speedup=ns.speedup, autopilot=ns.autopilot, team=ns.team,
+                      hold_s=ns.hold, time_limit_s=ns.time_limit, progress=not ns.quiet,
+                      pictures=not ns.no_pictures)
+    t0 = time.monotonic()
+    code, summary = fly(mission, raw.decode("utf-8-sig"), run_dir, opts)
+    if summary is not None:
+        print_summary(summary, run_dir, time.monotonic() - t0)
+    return code
+
+
+def print_summary(summary: dict[str, Any], run_dir: Path, wall_s: float) -> None:
+    from rich.console import Console
+
+    from groundstation.report import detail_table, summary_table, vehicle_table
+
+    con = Console(width=None if sys.stdout.isatty() else 160)
+    run = summary.get("run", {})
+    con.print(summary_table([summary], title=f"{summary['scenario']}: {run.get('ended')} "
+                            f"after {wall_s:.0f} s wall"))
+    con.print(detail_table(summary))
+    con.print(vehicle_table(summary))
+    sys.stdout.write(f"run record: {run_dir}\n")
+    for p in summary.get("pictures", []):
+        sys.stdout.write(f"picture: {p}\n")
