@@ -75,7 +75,9 @@ def read_tlog(path: str | os.PathLike[str], vehicle: str) -> Track:
     alt: list[float] = []
     uploads: list[Upload] = []
     texts: list[tuple[float, str]] = []
-    now_s = 0.0
+    # The SITL stamps tlog records with unix_base + simulation time, so one position report
+    # (time_boot_ms = simulation time) gives the offset for every other record.
+    base_s: float | None = None
     try:
         while True:
             msg = conn.recv_match(type=["GLOBAL_POSITION_INT", "MISSION_COUNT",
@@ -83,23 +85,30 @@ def read_tlog(path: str | os.PathLike[str], vehicle: str) -> Track:
             if msg is None:
                 break
             kind = msg.get_type()
+            stamp = float(getattr(msg, "_timestamp", 0.0) or 0.0)
             from_companion = msg.get_srcComponent() in ONBOARD_COMPONENTS
             if kind == "GLOBAL_POSITION_INT" and not from_companion:
-                now_s = msg.time_boot_ms / 1000.0
-                ts.append(now_s)
+                t_s = msg.time_boot_ms / 1000.0
+                if base_s is None:
+                    base_s = stamp - t_s
+                ts.append(t_s)
                 lat.append(msg.lat / 1e7)
                 lon.append(msg.lon / 1e7)
                 alt.append(msg.relative_alt / 1000.0)
             elif kind == "MISSION_COUNT" and from_companion and msg.mission_type == 0:
-                uploads.append(Upload(now_s, int(msg.count)))
+                uploads.append(Upload(stamp, int(msg.count)))
             elif kind == "MISSION_ITEM_INT" and from_companion and uploads:
                 if msg.mission_type == 0:
                     uploads[-1].items[int(msg.seq)] = (msg.x / 1e7, msg.y / 1e7, float(msg.z),
                                                        int(msg.command))
             elif kind == "STATUSTEXT" and not from_companion:
-                texts.append((now_s, str(msg.text)))
+                texts.append((stamp, str(msg.text)))
     finally:
         conn.close()
+    offset = base_s or 0.0
+    for u in uploads:
+        u.t_sim_s = round(u.t_sim_s - offset, 3)
+    texts = [(round(t - offset, 3), x) for t, x in texts]
     return Track(vehicle, np.asarray(ts, float), np.asarray(lat, float), np.asarray(lon, float),
                  np.asarray(alt, float), uploads, texts)
 

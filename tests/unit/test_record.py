@@ -1,0 +1,242 @@
+"""The run-record judge and `groundstation report`, on tlogs written in the real tlog format.
+
+The tlogs are made here with pymavlink's encoder (8-byte big-endian microseconds + packet, as
+the SITL writes them), from flight paths whose answers are known by construction: which target
+is passed and when, which no-fly polygon is crossed, how close two UAVs come.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import struct
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+os.environ.setdefault("MAVLINK20", "1")
+from pymavlink.dialects.v20 import common as mavlink
+
+from ecops.mission import Mission
+from ecops.scenario import parse_scenario
+from groundstation.record import (
+    HOME_RADIUS_M,
+    RecordError,
+    analyse,
+    four_item_ok,
+    read_tlog,
+    snapshot_times,
+)
+from groundstation.report import report, summary_rows
+
+ROOT = Path(__file__).resolve().parents[2]
+FIG11 = ROOT / "scenarios" / "paper-fig11.toml"
+FIG12 = ROOT / "scenarios" / "paper-fig12.toml"
+
+
+def mission_of(path: Path) -> Mission:
+    return parse_scenario(path.read_bytes(), str(path))
+
+
+class TlogMaker:
+    """Write one vehicle's tlog: positions from the autopilot, uploads from the companion."""
+
+    def __init__(self, path: Path, sysid: int) -> None:
+        self.f = path.open("wb")
+        self.ap = mavlink.MAVLink(None, srcSystem=sysid, srcComponent=1)
+        self.cc = mavlink.MAVLink(None, srcSystem=sysid, srcComponent=191)
+        self.sysid = sysid
+
+    def _put(self, t_s: float, msg: mavlink.MAVLink_message, enc: mavlink.MAVLink) -> None:
+        self.f.write(struct.pack(">Q", int(1.7e15 + t_s * 1e6)) + msg.pack(enc))
+
+    def fix(self, t_s: float, lat: float, lon: float, rel_alt_m: float) -> None:
+        self._put(t_s, mavlink.MAVLink_global_position_int_message(
+            int(t_s * 1000), round(lat * 1e7), round(lon * 1e7), int(rel_alt_m * 1000),
+            int(rel_alt_m * 1000), 0, 0, 0, 0), self.ap)
+
+    def upload(self, t_s: float, points: list[tuple[float, float]], alt_m: float = 100.0
+               ) -> None:
+        self._put(t_s, mavlink.MAVLink_mission_count_message(self.sysid, 1, len(points), 0),
+                  self.cc)
+        for seq, (lat, lon) in enumerate(points):
+            self._put(t_s, mavlink.MAVLink_mission_item_int_message(
+                self.sysid, 1, seq, 6, 16, int(seq == 1), 1, 0, 30, 0, 0, round(lat * 1e7),
+                round(lon * 1e7), alt_m, 0), self.cc)
+
+    def close(self) -> None:
+        self.f.close()
+
+
+def path_through(mission: Mission, waypoints_ne: list[tuple[float, float]], speed: float = 18.0,
+                 dt: float = 0.2) -> tuple[np.ndarray, np.ndarray]:
+    """Times and lat/lon of a constant-speed polyline through local waypoints."""
+    pts = np.asarray(waypoints_ne, float)
+    seg = np.linalg.norm(np.diff(pts, axis=0), axis=1)
+    s_total = float(seg.sum())
+    s = np.arange(0.0, s_total, speed * dt)
+    cum = np.concatenate([[0.0], np.cumsum(seg)])
+    ne = np.stack([np.interp(s, cum, pts[:, 0]), np.interp(s, cum, pts[:, 1])], axis=1)
+    return s / speed, mission.frame.to_geo(ne)
+
+
+def write_vehicle(mission: Mission, path: Path, sysid: int, waypoints_ne: list[tuple[float,
+                  float]], *, boot_at_activation_s: float, alt_m: float = 100.0,
+                  uploads: int = 2, bad_upload: bool = False) -> None:
+    t, ll = path_through(mission, waypoints_ne)
+    home = (mission.home.lat, mission.home.lon)
+    tm = TlogMaker(path, sysid)
+    for k in range(20):  # holding before activation, over the start
+        v = mission.vehicles[sysid - 1]
+        tm.fix(boot_at_activation_s - 10.0 + k * 0.5, v.start.lat, v.start.lon, alt_m)
+    for i, (ti, (la, lo)) in enumerate(zip(t, ll, strict=True)):
+        if i % max(1, len(t) // uploads) == 0:
+            cur, nxt = ll[min(i + 5, len(ll) - 1)], ll[min(i + 10, len(ll) - 1)]
+            pts = [home, tuple(cur), tuple(nxt), home]
+            if bad_upload and i == 0:
+                pts = [home, tuple(cur), tuple(nxt)]
+            tm.upload(boot_at_activation_s + ti, pts)
+        tm.fix(boot_at_activation_s + ti, la, lo, alt_m)
+    tm.close()
+
+
+def fig11_run(tmp_path: Path, *, through_nofly: bool = False, bad_upload: bool = False
+              ) -> tuple[Mission, Path]:
+    m = mission_of(FIG11)
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "scenario.toml").write_bytes(FIG11.read_bytes())
+    t = {x.id: x.position_ne for x in m.targets}
+    v1, v2 = m.vehicles
+    route1 = [v1.start_ne, (600.0, -300.0), (1400.0, -300.0), t["t1"], (1400.0, -300.0),
+              (600.0, -300.0), (0.0, 0.0)]
+    if through_nofly:
+        o1 = np.mean(np.asarray(m.no_fly[0].polygon_ne), axis=0)
+        route1 = [v1.start_ne, tuple(o1), t["t1"], (0.0, 0.0)]
+    route2 = [v2.start_ne, (600.0, 0.0), (1400.0, 0.0), t["t2"], t["t3"], (600.0, 1000.0),
+              (0.0, 0.0)]
+    write_vehicle(m, run / "uav1.tlog", 1, route1, boot_at_activation_s=30.0, alt_m=100.0,
+                  bad_upload=bad_upload)
+    write_vehicle(m, run / "uav2.tlog", 2, route2, boot_at_activation_s=50.0, alt_m=130.0)
+    meta = {"run": {"vehicles": {"uav1": {"activation_sim_s": 30.0},
+                                 "uav2": {"activation_sim_s": 50.0}}, "wall_s": 12.0}}
+    (run / "summary.json").write_text(json.dumps(meta))
+    return m, run
+
+
+def test_tlog_reader_separates_autopilot_and_companion(tmp_path: Path) -> None:
+    m, run = fig11_run(tmp_path)
+    tr = read_tlog(run / "uav1.tlog", "uav1")
+    assert len(tr) > 100 and tr.t_sim_s[0] == pytest.approx(20.0)
+    assert np.all(np.diff(tr.t_sim_s) >= 0)
+    assert len(tr.uploads) >= 2
+    assert all(four_item_ok(u, m.home.lat, m.home.lon) for u in tr.uploads)
+    assert tr.alt_m.max() == pytest.approx(100.0)
+
+
+def test_judge_clean_flight(tmp_path: Path) -> None:
+    m, run = fig11_run(tmp_path)
+    summary, flights = analyse(run, m, {"uav1": 30.0, "uav2": 50.0})
+    tg = summary["targets"]
+    assert {k: v["by"] for k, v in tg.items()} == {"t1": "uav1", "t2": "uav2", "t3": "uav2"}
+    assert tg["t2"]["t"] < tg["t3"]["t"]
+    team = summary["team"]
+    assert team["targets_visited"] == 3 and team["incursions"] == 0
+    assert team["left_field"] is False and team["all_home"] is True
+    assert team["all_uploads_four_item"] is True
+    for v in summary["vehicles"].values():
+        assert v["final_distance_to_home_m"] < HOME_RADIUS_M
+        assert all(d > 0 for d in v["min_distance_to_no_fly_m"].values())
+    # mission time starts at activation: uav1 flew 30 s of sim time before it (holding)
+    assert flights["uav1"].t_s[0] == pytest.approx(-10.0)
+    # the two start 30 m apart in altitude and ~500 m apart, diverge, then both come home
+    assert 25.0 <= team["min_separation_m"] < 500.0
+    d1 = summary["vehicles"]["uav1"]["distance_flown_m"]
+    assert 4000 < d1 < 6000
+
+
+def test_judge_counts_incursions_and_bad_uploads(tmp_path: Path) -> None:
+    m, run = fig11_run(tmp_path, through_nofly=True, bad_upload=True)
+    summary, _ = analyse(run, m, {"uav1": 30.0, "uav2": 50.0})
+    v1 = summary["vehicles"]["uav1"]
+    assert v1["points_inside_no_fly"]["o1"] > 0 and v1["min_distance_to_no_fly_m"]["o1"] == 0
+    assert summary["team"]["incursions"] == v1["points_inside_no_fly"]["o1"]
+    assert v1["uploads_four_item"] == v1["uploads"] - 1
+    assert summary["team"]["all_uploads_four_item"] is False
+
+
+def test_activation_falls_back_to_first_upload(tmp_path: Path) -> None:
+    m, run = fig11_run(tmp_path)
+    (run / "summary.json").unlink()
+    summary, flights = analyse(run, m, {})
+    assert flights["uav2"].t_s[0] == pytest.approx(-10.0)
+    assert summary["team"]["targets_visited"] == 3
+
+
+def test_popup_counts_only_after_it_appears(tmp_path: Path) -> None:
+    m = mission_of(FIG12)
+    run = tmp_path / "run"
+    run.mkdir()
+    t3 = m.target("t3")
+    assert t3.appears_at_s == 90.0
+    v1 = m.vehicles[0]
+    # passes t3 at about t = 2 km / 18 m/s ~ 110 s, back at ~ 170 s ... and once early
+    early = [v1.start_ne, t3.position_ne, (0.0, 0.0)]
+    write_vehicle(m, run / "uav1.tlog", 1, early, boot_at_activation_s=10.0)
+    summary, _ = analyse(run, m, {"uav1": 10.0})
+    t_pass = summary["targets"]["t3"]["t"]
+    assert summary["targets"]["t3"]["visited"] is True and t_pass >= 90.0
+    # the same path flown 60 s earlier passes t3 before it exists: not a visit
+    summary, _ = analyse(run, m, {"uav1": 70.0})
+    assert summary["targets"]["t3"]["visited"] is False
+
+
+def test_snapshot_times_follow_the_scenario() -> None:
+    m12 = mission_of(FIG12)
+    times = snapshot_times(m12, [], 400.0)
+    assert [x[0] for x in times] == ["a", "b", "c", "d"]
+    assert [x[1] for x in times][1:] == [90.0, 150.0, 400.0]
+    m13 = mission_of(ROOT / "scenarios" / "paper-fig13.toml")
+    assert [x[1] for x in snapshot_times(m13, [], 380.0)][1:3] == [160.0, 210.0]
+    m11 = mission_of(FIG11)
+    assert [x[1] for x in snapshot_times(m11, [], 300.0)] == [30.0, 100.0, 200.0, 300.0]
+
+
+def test_report_writes_pictures_and_summary_rows(tmp_path: Path) -> None:
+    _, run = fig11_run(tmp_path)
+    plan = {"vehicle": "uav1", "t": 0.0, "waypoints": [[37.742, -92.143], [37.75, -92.15]]}
+    (run / "plans.jsonl").write_text(json.dumps(plan) + "\n")
+    summary, paths = report(run, tmp_path / "pics")
+    assert [p.name for p in paths] == ["snapshots.png", "final.png"]
+    for p in paths:
+        assert p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and p.stat().st_size > 20_000
+    [row] = summary_rows([summary])
+    assert row[:5] == ["paper-fig11", "3/3", "0", "no", "yes"] and row[-1] == "12"
+
+
+def test_report_errors_name_the_file(tmp_path: Path) -> None:
+    with pytest.raises(RecordError, match="no such run directory"):
+        report(tmp_path / "nope")
+    (tmp_path / "r").mkdir()
+    with pytest.raises(RecordError, match="scenario.toml: missing"):
+        report(tmp_path / "r")
+    (tmp_path / "r" / "scenario.toml").write_bytes(FIG11.read_bytes())
+    with pytest.raises(RecordError, match="no tlog"):
+        report(tmp_path / "r")
+
+
+def test_report_cli_json_and_one_line_errors(tmp_path: Path) -> None:
+    _, run = fig11_run(tmp_path)
+    gs = [sys.executable, "-m", "groundstation.cli", "report"]
+    ok = subprocess.run([*gs, str(run), "--json", "--no-pictures"], capture_output=True,
+                        text=True, timeout=120)
+    assert ok.returncode == 0, ok.stderr
+    doc = json.loads(ok.stdout)
+    assert doc["team"]["targets_visited"] == 3 and doc["run"]["wall_s"] == 12.0
+    bad = subprocess.run([*gs, str(tmp_path / "missing")], capture_output=True, text=True,
+                         timeout=120)
+    assert bad.returncode == 2 and bad.stderr.count("\n") == 1 and "Traceback" not in bad.stderr
+    assert "missing" in bad.stderr
