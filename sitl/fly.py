@@ -290,6 +290,20 @@ class Fly:
                          lease_s=1.0, timeout_s=5.0)
         self.team.open()
         self._subscribe()
+        # How an operator (or a test) reaches this team while it flies.
+        from groundstation.record import write_json
+
+        connect = list(self.team.connect)
+        pids = {vid: {"sitl": v.sitl.p.pid if v.sitl else None,
+                      "companion": v.companion.p.pid if v.companion else None}
+                for vid, v in self.vehicles.items()}
+        write_json(self.run_dir / "network.json", {"team": self.opts.team, "connect": connect,
+                                                   "pids": pids})
+        if self.opts.progress:
+            sys.stdout.write("watch it: groundstation watch --team "
+                             f"{self.opts.team} --connect {' --connect '.join(connect)} "
+                             f"--scenario {self.run_dir / 'scenario.toml'}\n")
+            sys.stdout.flush()
         self.event("started", vehicles=",".join(self.vehicles), speedup=self.speedup,
                    autopilot=self.opts.autopilot)
         self._wait_for_autopilots()

@@ -221,7 +221,7 @@ def test_report_errors_name_the_file(tmp_path: Path) -> None:
     with pytest.raises(RecordError, match="no such run directory"):
         report(tmp_path / "nope")
     (tmp_path / "r").mkdir()
-    with pytest.raises(RecordError, match="scenario.toml: missing"):
+    with pytest.raises(RecordError, match=r"scenario\.toml: missing"):
         report(tmp_path / "r")
     (tmp_path / "r" / "scenario.toml").write_bytes(FIG11.read_bytes())
     with pytest.raises(RecordError, match="no tlog"):

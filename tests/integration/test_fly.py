@@ -1,0 +1,265 @@
+"""`ecops-sitl fly`: the whole system in real processes, judged from the tlogs (issue 7).
+
+Each test runs `python -m sitl.cli fly` as an operator would, on free ports, and checks the run
+record (SPEC 5.4): what the aircraft did according to its SITL's tlog, not what a daemon says.
+
+Two kinds of checks:
+- what the orchestrator and the record must always do (faults in mission time, pop-ups
+  revealed, status --json agreeing with the tlog, every upload Home-Current-Next-Home,
+  everyone home, clean-up on SIGTERM), always run;
+- the paper's quality bars that need the companion to plan around obstacles and to trade
+  targets (no no-fly incursion, separation, pop-up assigned within 5 s): run once the
+  companion no longer flies the straight-line stand-in planner (issue 6), or when
+  ECOPS_FLY_QUALITY=1.
+
+Cost: about 80 s (Fig. 13), 15 s (SIGTERM), and per quality test 60-90 s.
+"""
+
+from __future__ import annotations
+
+import inspect
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from ecops.scenario import parse_scenario
+from groundstation.record import read_jsonl, read_tlog
+
+pytestmark = pytest.mark.slow
+
+ROOT = Path(__file__).resolve().parents[2]
+SCENARIOS = ROOT / "scenarios"
+
+
+def _companion_plans() -> bool:
+    if os.environ.get("ECOPS_FLY_QUALITY") == "1":
+        return True
+    from companion.daemon import Daemon
+
+    src = inspect.getsource(Daemon.__init__)
+    return "or DirectRoutePlanner" not in src and "or SoloCoordination" not in src
+
+
+quality = pytest.mark.skipif(not _companion_plans(), reason="the companion still flies the "
+                             "straight-line stand-in planner without the market (issue 6)")
+
+
+def fly_cmd(scenario: Path, run_dir: Path, speedup: float, *extra: str) -> list[str]:
+    return [sys.executable, "-m", "sitl.cli", "fly", str(scenario), "--speedup", f"{speedup:g}",
+            "--out", str(run_dir), "--team", "flytest", *extra]
+
+
+def wait_file(path: Path, proc: subprocess.Popen[str], timeout_s: float = 120.0) -> None:
+    end = time.monotonic() + timeout_s
+    while not path.exists():
+        assert proc.poll() is None, f"fly exited early: {proc.returncode}"
+        assert time.monotonic() < end, f"{path} did not appear"
+        time.sleep(0.2)
+
+
+def activated(run_dir: Path) -> bool:
+    try:
+        return any(e.get("kind") == "activated" and e.get("source") == "fly"
+                   for e in read_jsonl(run_dir / "events.jsonl"))
+    except Exception:  # half a line while it is written
+        return False
+
+
+def gs_status(run_dir: Path) -> dict[str, Any]:
+    net = json.loads((run_dir / "network.json").read_text())
+    cmd = [sys.executable, "-m", "groundstation.cli", "status", "--json", "--team", net["team"],
+           "--lease-s", "1", "--timeout", "3"]
+    for ep in net["connect"]:
+        cmd += ["--connect", ep]
+    p = subprocess.run(cmd, capture_output=True, text=True, timeout=60)
+    assert p.returncode == 0, p.stderr
+    doc: dict[str, Any] = json.loads(p.stdout)
+    return doc
+
+
+def run_fly(scenario: Path, run_dir: Path, speedup: float, *, samples: int = 0,
+            extra: tuple[str, ...] = ()) -> tuple[int, str, list[dict[str, Any]]]:
+    """Fly; take `samples` `groundstation status --json` snapshots during the mission."""
+    proc = subprocess.Popen(fly_cmd(scenario, run_dir, speedup, "--quiet", *extra),
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    taken: list[dict[str, Any]] = []
+    try:
+        if samples:
+            wait_file(run_dir / "network.json", proc)
+            end = time.monotonic() + 180
+            while not activated(run_dir) and time.monotonic() < end and proc.poll() is None:
+                time.sleep(0.2)
+            for _ in range(samples):
+                time.sleep(3.0)
+                if proc.poll() is not None:
+                    break
+                taken.append(gs_status(run_dir))
+        out, _ = proc.communicate(timeout=600)
+    finally:
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGTERM)
+            proc.wait(60)
+    return proc.returncode, out, taken
+
+
+def summary_of(run_dir: Path) -> dict[str, Any]:
+    s: dict[str, Any] = json.loads((run_dir / "summary.json").read_text())
+    return s
+
+
+def check_record(run_dir: Path, mission: Any) -> dict[str, Any]:
+    for v in mission.vehicles:
+        assert (run_dir / f"{v.id}.tlog").stat().st_size > 10_000
+    for name in ("events.jsonl", "summary.json", "snapshots.png", "final.png",
+                 "scenario.toml"):
+        assert (run_dir / name).is_file(), name
+    assert (run_dir / "snapshots.png").read_bytes()[:4] == b"\x89PNG"
+    s = summary_of(run_dir)
+    assert s["run"]["ended"] == "all_home", s["run"]
+    team = s["team"]
+    assert team["targets_visited"] == team["targets_total"], s["targets"]
+    assert team["all_home"] and not team["left_field"]
+    for vid, v in s["vehicles"].items():
+        assert v["uploads"] > 0 and v["uploads"] == v["uploads_four_item"], vid
+        assert v["final_distance_to_home_m"] <= 200.0
+    return s
+
+
+def check_quality(s: dict[str, Any]) -> None:
+    team = s["team"]
+    assert team["incursions"] == 0, s["vehicles"]
+    sep = team["min_separation_m"]
+    assert sep is None or sep >= 30.0
+
+
+def test_fig13_dropout_heads_home_and_rejoins(tmp_path: Path) -> None:
+    scen = SCENARIOS / "paper-fig13.toml"
+    mission = parse_scenario(scen.read_bytes(), str(scen))
+    run_dir = tmp_path / "fig13"
+    rc, out, samples = run_fly(scen, run_dir, 5.0, samples=2)
+    assert rc in (0, 1), out
+    s = check_record(run_dir, mission)
+    assert rc == (0 if s["team"]["incursions"] == 0 else 1)
+    assert "Traceback" not in out
+
+    events = read_jsonl(run_dir / "events.jsonl")
+    [fault] = [e for e in events if e["kind"] == "fault"]
+    assert fault["fault"] == "link_dropout" and 150.0 <= fault["t"] < 153.0
+    [end] = [e for e in events if e["kind"] == "fault_end"]
+    assert 170.0 <= end["t"] < 174.0
+    comp = [e for e in events if e.get("source") == "companion"]
+    assert any(e["kind"] == "dropout" and fault["t"] <= e["t"] <= end["t"] for e in comp)
+    assert any(e["kind"] == "rejoin" and e["t"] >= end["t"] - 1.0 for e in comp)
+    assert s["run"]["vehicles"]["uav1"]["relay_dropped"] > 0
+
+    # during the dropout the aircraft turned for home (its link-loss failsafe), after it the
+    # companion put it back in AUTO on its plan: the SITL's own status texts say so
+    act = s["run"]["vehicles"]["uav1"]["activation_sim_s"]
+    tr = read_tlog(run_dir / "uav1.tlog", "uav1")
+    texts = [(t - act, x) for t, x in tr.texts]
+    rtl = [t for t, x in texts if "Mode RTL" in x]
+    assert rtl and fault["t"] < rtl[0] <= end["t"] + 2.0, texts
+    assert any("Mode AUTO" in x and t > rtl[0] for t, x in texts)
+    # ...and it finished the mission after the dropout: a visit after the link came back
+    assert max(v["t"] for v in s["targets"].values()) > end["t"]
+
+    # status --json during the run agreed with the tlog (position within 50 m, coordinator)
+    assert samples, out
+    ne = mission.frame.to_local(tr.lat, tr.lon)
+    t_m = tr.t_sim_s - act
+    for doc in samples:
+        st = doc["vehicles"]["uav1"]
+        assert doc["coordinator"] == "uav1" and st["active"] is True
+        p = mission.frame.to_local(st["lat"], st["lon"])
+        at = float(st["t"])
+        q = np.array([np.interp(at, t_m, ne[:, 0]), np.interp(at, t_m, ne[:, 1])])
+        assert float(np.hypot(*(p - q))) < 50.0, (at, p, q)
+
+
+def test_sigterm_stops_every_child_and_keeps_the_record(tmp_path: Path) -> None:
+    scen = SCENARIOS / "paper-fig11.toml"
+    run_dir = tmp_path / "fig11"
+    proc = subprocess.Popen(fly_cmd(scen, run_dir, 5.0, "--quiet", "--no-pictures"),
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        wait_file(run_dir / "network.json", proc)
+        end = time.monotonic() + 120
+        while not activated(run_dir):
+            assert proc.poll() is None and time.monotonic() < end
+            time.sleep(0.2)
+        time.sleep(2.0)
+        pids = json.loads((run_dir / "network.json").read_text())["pids"]
+        proc.send_signal(signal.SIGTERM)
+        out, _ = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 130, out
+    for vid, both in pids.items():
+        for what, pid in both.items():
+            with pytest.raises(ProcessLookupError):
+                os.kill(pid, 0)
+            assert pid, (vid, what)
+    s = summary_of(run_dir)
+    assert s["run"]["ended"].startswith("interrupted")
+    assert set(s["vehicles"]) == {"uav1", "uav2"}
+    log_text = (run_dir / "logs" / "uav1-companion.log").read_text()
+    assert "stopping on signal" in log_text and "Traceback" not in log_text
+
+
+@quality
+@pytest.mark.parametrize("name", ["paper-fig11", "paper-fig12"])
+def test_paper_scenario_quality_bars(tmp_path: Path, name: str) -> None:
+    scen = SCENARIOS / f"{name}.toml"
+    mission = parse_scenario(scen.read_bytes(), str(scen))
+    run_dir = tmp_path / name
+    rc, out, _ = run_fly(scen, run_dir, 5.0)
+    s = check_record(run_dir, mission)
+    check_quality(s)
+    assert rc == 0, out
+    if name == "paper-fig12":
+        popup = mission.target("t3")
+        events = read_jsonl(run_dir / "events.jsonl")
+        got = [e["t"] for e in events if e.get("source") == "companion"
+               and e["kind"] == "allocation" and "t3" in str(e.get("tasks", "")).split(",")]
+        assert got and min(got) <= popup.appears_at_s + 5.0, got
+        assert s["targets"]["t3"]["visited"]
+
+
+@quality
+def test_fig13_finishes_at_target_3(tmp_path: Path) -> None:
+    scen = SCENARIOS / "paper-fig13.toml"
+    mission = parse_scenario(scen.read_bytes(), str(scen))
+    run_dir = tmp_path / "fig13"
+    rc, out, _ = run_fly(scen, run_dir, 5.0)
+    s = check_record(run_dir, mission)
+    check_quality(s)
+    last = max(s["targets"].items(), key=lambda kv: kv[1]["t"])[0]
+    assert last == "t3" and rc == 0, (s["targets"], out)
+
+
+def test_random_scenario_three_uavs_six_targets(tmp_path: Path) -> None:
+    from ecops.scenario import dump_scenario
+    from ecops.scenario_gen import random_scenario
+
+    doc = random_scenario(np.random.default_rng(7), 3, 6, n_nofly=2, n_threats=1,
+                          name="random-3x6")
+    scen = tmp_path / "random.toml"
+    scen.write_text(dump_scenario(doc))
+    mission = parse_scenario(scen.read_bytes(), str(scen))
+    run_dir = tmp_path / "random"
+    rc, out, _ = run_fly(scen, run_dir, 8.0)
+    assert rc in (0, 1), out
+    s = check_record(run_dir, mission)
+    assert set(s["vehicles"]) == {"uav1", "uav2", "uav3"} or len(s["vehicles"]) == 3
+    if _companion_plans():
+        check_quality(s)
+        assert rc == 0, out
