@@ -95,7 +95,8 @@ def summarise(results: list[tuple[Path, Path, int, float]], wall_s: float) -> in
             continue
         t = s["team"]
         sep = t.get("min_separation_m")
-        pics = ", ".join(str(Path(p)) for p in s.get("pictures", [])) or "-"
+        names = [Path(p).name for p in s.get("pictures", [])]
+        pics = f"{run_dir}/{{{','.join(names)}}}" if names else "-"
         table.add_row(scen.stem, f"{t['targets_visited']}/{t['targets_total']}",
                       str(t["incursions"]), f"{t['mission_time_s']:.0f}",
                       f"{t['distance_flown_m']:.0f}",

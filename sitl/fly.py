@@ -659,6 +659,7 @@ class Fly:
                 self.run_dir, self.mission, flights, summary,
                 read_jsonl(self.run_dir / PLANS_FILE), self.events.items if self.events
                 else [])]
+            write_json(self.run_dir / SUMMARY_FILE, summary)  # now with the pictures' paths
         return summary
 
 
