@@ -58,6 +58,7 @@ SUPPORTED_EVENTS = ("link_dropout", "kill_companion", "restart_companion", "stop
 HOME_RADIUS_M = 200.0
 DEPARTED_M = 400.0  # a vehicle must have been this far from home before it counts as back
 STOP_GRACE_S = 8.0
+IDLE_AFTER_S = 60.0  # mission seconds before "nobody has a task" can mean "all done"
 
 
 class Interrupted(Exception):
@@ -547,13 +548,17 @@ class Fly:
         if self.pending_events or self.timers:
             return False
         everything = len(self.visited) == len(self.mission.targets)
+        idle = t >= IDLE_AFTER_S and not any(v.state.get("tasks") for v in self.vehicles.values())
+        if not (everything or idle):
+            return False
         for v in self.vehicles.values():
             p = self._position_ne(v)
-            if p is None or not v.departed or math.hypot(*p) > HOME_RADIUS_M:
+            if p is None or math.hypot(*p) > HOME_RADIUS_M:
                 return False
-            if not everything and v.state.get("tasks"):
+            # A vehicle that was given nothing to do may never have left its holding pattern.
+            if not v.departed and v.state.get("tasks"):
                 return False
-        return True
+        return any(v.departed for v in self.vehicles.values())
 
     # --- output ------------------------------------------------------------------------------
 
