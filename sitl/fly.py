@@ -207,6 +207,7 @@ class Fly:
         self.pending_events = sorted(mission.events, key=lambda e: e.at_s)
         self.timers: list[tuple[float, str, str]] = []  # (mission t, action, vehicle)
         self.ended = "not started"
+        self.end_t: float | None = None  # mission time when the run ended
         self._subs: list[Any] = []
         self._last_progress = 0.0
         self._last_sensor_t = -math.inf
@@ -632,8 +633,7 @@ class Fly:
             "activated_utc": self.activated_utc,
             "ended": self.ended,
             "time_limit_s": self.time_limit_s,
-            "mission_time_s": None if self.activated_wall is None or self.t() is None
-            else round(float(self.t() or 0.0), 1),
+            "mission_time_s": None if self.end_t is None else round(self.end_t, 1),
             "wall_s": round(time.monotonic() - self.started_wall, 1),
             "vehicles": {
                 vid: {"system_id": v.spec.system_id, "activation_sim_s": v.activation_sim_s,
@@ -699,7 +699,9 @@ def fly(mission: Mission, scenario_text: str, run_dir: Path, opts: FlyOptions
             f.bring_up()
             f.load_and_activate()
             f.ended = f.fly()
+            f.end_t = f.t()
         except Interrupted as exc:
+            f.end_t = f.t()
             f.ended = f"interrupted ({exc})"
             code = EXIT_INTERRUPTED
         except FlyError as exc:

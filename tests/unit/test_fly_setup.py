@@ -1,0 +1,61 @@
+"""What `ecops-sitl fly` hands its children: configs the daemon accepts, SITL arguments the SITL
+accepts (heights above home from the scenario's AMSL altitudes), distinct free ports."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from companion.config import load_config
+from ecops.scenario import dump_scenario, mission_to_document, parse_scenario
+from groundstation.cli import without_popups
+from sitl.cli import build_parser
+from sitl.fly import RESERVED_PORTS, Fly, FlyOptions, free_ports
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def test_free_ports_are_distinct_and_never_the_well_known_ones() -> None:
+    ports = free_ports(40)
+    assert len(set(ports)) == 40
+    assert not set(ports) & RESERVED_PORTS
+    assert 14540 in RESERVED_PORTS and 14550 in RESERVED_PORTS
+
+
+def test_children_get_valid_configs_and_heights_above_home(tmp_path: Path) -> None:
+    src = ROOT / "scenarios" / "paper-fig11.toml"
+    doc = mission_to_document(parse_scenario(src.read_bytes(), str(src)))
+    doc["home"]["alt_m"] = 250.0  # a field on high ground: AMSL altitudes move up with it
+    for v, height in zip(doc["vehicles"], (100.0, 130.0), strict=True):
+        v["start"]["alt_m"] = 250.0 + height
+    text = dump_scenario(doc)
+    mission = parse_scenario(text, "high.toml")
+    f = Fly(mission, text, tmp_path / "run", FlyOptions(speedup=7.0, team="t1"))
+    f.prepare()
+    ports = [p for v in f.vehicles.values() for p in (v.relay_port, v.mav_port, v.zenoh_port)]
+    assert len(set(ports)) == len(ports) == 6
+    for i, (vid, v) in enumerate(f.vehicles.items()):
+        cfg = load_config(v.config)
+        assert cfg.vehicle.id == vid and cfg.vehicle.team == "t1"
+        assert cfg.mavlink.system_id == i + 1
+        assert cfg.mavlink.url == f"udpin://127.0.0.1:{v.mav_port}"
+        assert cfg.runtime.speedup == 7.0
+        assert cfg.zenoh.listen == (f"tcp/127.0.0.1:{v.zenoh_port}",)
+        assert len(cfg.zenoh.connect) == i  # each dials the ones started before it
+        args = f._sitl_args(v)
+        ns = build_parser().parse_args(args[3:])
+        assert ns.command == "run" and ns.instance == i + 1 and ns.speedup == 7.0
+        assert ns.home[2] == 250.0
+        assert ns.start[2] == (100.0, 130.0)[i]  # height above home, not AMSL
+        assert ns.out == [f"udpout:127.0.0.1:{v.relay_port}"]
+        assert ns.tlog == tmp_path / "run" / f"{vid}.tlog"
+    assert (tmp_path / "run" / "scenario.toml").read_text() == text
+    f.events.close()  # type: ignore[union-attr]
+    f.plans.close()  # type: ignore[union-attr]
+
+
+def test_popups_are_held_back_from_the_mission() -> None:
+    src = ROOT / "scenarios" / "paper-fig12.toml"
+    mission = parse_scenario(src.read_bytes(), str(src))
+    held = parse_scenario(without_popups(mission), "held")
+    assert [t.id for t in held.targets] == ["t1", "t2"]
+    assert held.vehicles == mission.vehicles and held.no_fly == mission.no_fly
