@@ -17,7 +17,6 @@ Both `ecops-sitl fly` (at the end of a run) and `groundstation report RUN_DIR` u
 from __future__ import annotations
 
 import json
-import math
 import os
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
@@ -218,7 +217,8 @@ def judge(mission: Mission, flights: Mapping[str, Flight], tracks: Mapping[str, 
             "min_alt_m": round(float(f.alt_m[m].min()), 1) if len(ne) else None,
         }
 
-    sep = min_separation(flights)
+    closest = closest_approach(flights)
+    sep = None if closest is None else closest.distance_m
     visited = sum(1 for t in targets.values() if t["visited"])
     incursions = sum(sum(v["points_inside_no_fly"].values()) for v in vehicles.values())
     team = {
@@ -228,6 +228,8 @@ def judge(mission: Mission, flights: Mapping[str, Flight], tracks: Mapping[str, 
         "left_field": any(v["left_field"] for v in vehicles.values()),
         "all_home": bool(vehicles) and all(v["ended_home"] for v in vehicles.values()),
         "min_separation_m": None if sep is None else round(sep, 1),
+        "min_separation_at_s": None if closest is None else round(closest.t_s, 1),
+        "min_separation_pair": None if closest is None else list(closest.pair),
         "distance_flown_m": round(sum(v["distance_flown_m"] for v in vehicles.values()), 1),
         "mission_time_s": round(max((v["flight_time_s"] for v in vehicles.values()),
                                     default=0.0), 1),
@@ -237,7 +239,14 @@ def judge(mission: Mission, flights: Mapping[str, Flight], tracks: Mapping[str, 
     return {"scenario": mission.name, "targets": targets, "vehicles": vehicles, "team": team}
 
 
-def min_separation(flights: Mapping[str, Flight]) -> float | None:
+@dataclass(frozen=True)
+class Separation:
+    distance_m: float
+    t_s: float
+    pair: tuple[str, str]
+
+
+def closest_approach(flights: Mapping[str, Flight]) -> Separation | None:
     """Smallest 3-D distance between any two UAVs after activation (1 s common grid)."""
     fl = [f for f in flights.values() if len(f.t_s[_after(f)]) >= 2]
     if len(fl) < 2:
@@ -250,11 +259,19 @@ def min_separation(flights: Mapping[str, Flight]) -> float | None:
     for f in fl:
         pos.append(np.stack([np.interp(grid, f.t_s, f.ne[:, 0]), np.interp(grid, f.t_s,
                              f.ne[:, 1]), np.interp(grid, f.t_s, f.alt_m)], axis=1))
-    best = math.inf
+    best: Separation | None = None
     for i in range(len(pos)):
         for j in range(i + 1, len(pos)):
-            best = min(best, float(np.linalg.norm(pos[i] - pos[j], axis=1).min()))
+            d = np.linalg.norm(pos[i] - pos[j], axis=1)
+            k = int(np.argmin(d))
+            if best is None or float(d[k]) < best.distance_m:
+                best = Separation(float(d[k]), float(grid[k]), (fl[i].vehicle, fl[j].vehicle))
     return best
+
+
+def min_separation(flights: Mapping[str, Flight]) -> float | None:
+    sep = closest_approach(flights)
+    return None if sep is None else sep.distance_m
 
 
 # --- the run directory -----------------------------------------------------------------------

@@ -252,6 +252,9 @@ def test_random_scenario_three_uavs_six_targets(tmp_path: Path) -> None:
 
     doc = random_scenario(np.random.default_rng(7), 3, 6, n_nofly=2, n_threats=1,
                           name="random-3x6")
+    # Every vehicle ends holding over home at its own altitude: 40 m apart keeps the 30 m bar.
+    for i, v in enumerate(doc["vehicles"]):
+        v["start"]["alt_m"] = doc["home"]["alt_m"] + 100.0 + 40.0 * i
     scen = tmp_path / "random.toml"
     scen.write_text(dump_scenario(doc))
     mission = parse_scenario(scen.read_bytes(), str(scen))
@@ -259,7 +262,7 @@ def test_random_scenario_three_uavs_six_targets(tmp_path: Path) -> None:
     rc, out, _ = run_fly(scen, run_dir, 8.0)
     assert rc in (0, 1), out
     s = check_record(run_dir, mission)
-    assert set(s["vehicles"]) == {"uav1", "uav2", "uav3"} or len(s["vehicles"]) == 3
+    assert len(s["vehicles"]) == 3
     if _companion_plans():
         check_quality(s)
         assert rc == 0, out
