@@ -120,7 +120,7 @@ def random_instance(seed: int, n_vehicles: int, n_targets: int, windows: bool = 
                     size_m: float = 4000.0) -> RoutingInstance:
     """Uniform vehicles and targets in a square around home; rewards comparable to the fuel
     cost of reaching them, so choosing what not to visit matters. With `windows`, Solomon-style
-    windows: each target opens at a random time it can be reached by, for 150-450 s."""
+    windows: each opens within the first third of the endurance, for 200-500 s."""
     rng = np.random.default_rng(seed)
     half = size_m / 2
     starts = rng.uniform(-half, half, (n_vehicles, 2))
@@ -132,7 +132,8 @@ def random_instance(seed: int, n_vehicles: int, n_targets: int, windows: bool = 
     if windows:
         nearest_s = np.min(np.linalg.norm(targets[:, None] - starts[None], axis=-1), axis=1)
         nearest_s /= inst.speed_mps
-        opens = nearest_s + rng.uniform(0.0, 0.6 * inst.endurance_s, n_targets)
-        tw = np.stack([opens, opens + rng.uniform(150.0, 450.0, n_targets)], axis=1)
+        opens = np.maximum(0.0, rng.uniform(-0.1, 0.35, n_targets) * inst.endurance_s
+                           - nearest_s)
+        tw = np.stack([opens, opens + rng.uniform(200.0, 500.0, n_targets)], axis=1)
         inst = RoutingInstance(inst.name, starts, targets, rewards, tw)
     return inst
