@@ -110,8 +110,10 @@ def ompl_plan(mission: Mission, start: VehicleState, goal_heading: float, planne
         bounds.setHigh(d, float(field[:, d].max()))
     space.setBounds(bounds)
     ss = og.SimpleSetup(space)
-    zones = [prep(Polygon(z.polygon_ne)) for z in mission.no_fly]
-    inside = prep(Polygon(mission.field_ne))
+    # validity with a 1.5 m margin, like ours (which keeps half a sample step + 1 m): the
+    # check below counts touching a polygon's edge as entering it
+    zones = [prep(Polygon(z.polygon_ne).buffer(1.5)) for z in mission.no_fly]
+    inside = prep(Polygon(mission.field_ne).buffer(-1.5))
 
     def valid(s: object) -> bool:
         pt = Point(s.getX(), s.getY())  # type: ignore[attr-defined]

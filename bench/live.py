@@ -1,0 +1,211 @@
+"""Real time and real processes: planning-cycle CPU, daemon memory, SITL speed.
+
+* `planning_cycles`: CPU ms of one 1 Hz planning cycle per vehicle vs team size and task count.
+  A cycle is what the daemon's planner does each second: reroot at the commit point, 10
+  generations, `best()`; plus the market's share of a trading round for that vehicle (one
+  `value_without` per owned task for its sell bid and one `value_with` per market item, one
+  item per other vehicle). Tasks are split among the vehicles by the greedy auction.
+* `companion_memory`: RSS of a real `ecops-companion` (with a real `ecops-sitl run` to fly and
+  its zenoh session) after it has settled, read from /proc.
+* `sitl_speed`: 1-4 concurrent `ecops-sitl run --speedup S --duration D`: achieved real-time
+  factor (simulated seconds / wall seconds, start-up included) and CPU % per instance.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import resource
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from bench.auctions import greedy_auction
+from bench.ours import mission_of, start_state
+from bench.routing import random_instance
+from ecops.planner import VehiclePlanner
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _cycle_ms(p: VehiclePlanner, market_items: list[str], cycles: int) -> tuple[float, float]:
+    """(planning ms, market ms) per cycle, CPU."""
+    plan_s = market_s = 0.0
+    for _ in range(cycles):
+        c0 = time.process_time()
+        plan = p.best()
+        p.reroot(plan.state_at(plan.start.t_s + 1.0))
+        p.step(10)
+        p.best()
+        c1 = time.process_time()
+        for t in p.tasks:
+            p.value_without(t)
+        for t in market_items:
+            p.value_with(t)
+        c2 = time.process_time()
+        plan_s += c1 - c0
+        market_s += c2 - c1
+    return 1000 * plan_s / cycles, 1000 * market_s / cycles
+
+
+def planning_cycles(teams: tuple[int, ...], tasks: tuple[int, ...], seeds: int,
+                    cycles: int = 5) -> list[dict[str, float]]:
+    rows = []
+    for nv in teams:
+        for nt in tasks:
+            plan_ms: list[float] = []
+            market_ms: list[float] = []
+            for seed in range(seeds):
+                inst = random_instance(500 + seed, nv, nt)
+                mission = mission_of(inst)
+                alloc = greedy_auction(inst).routes
+                k = seed % nv  # one vehicle per seed measured (all run the same code)
+                p = VehiclePlanner(mission, f"uav{k + 1}", np.random.default_rng(seed),
+                                   start=start_state(inst, k))
+                p.set_tasks([f"t{i}" for i in alloc.get(k, [])])
+                p.step(10)
+                others = [f"t{i}" for v, r in alloc.items() if v != k for i in r[:1]]
+                a, b = _cycle_ms(p, others[: nv - 1], cycles)
+                plan_ms.append(a)
+                market_ms.append(b)
+            tot = np.add(plan_ms, market_ms)
+            rows.append({"vehicles": nv, "tasks": nt, "plan_ms": float(np.median(plan_ms)),
+                         "market_ms": float(np.median(market_ms)),
+                         "total_ms": float(np.median(tot)), "worst_ms": float(tot.max())})
+    return rows
+
+
+def paper_cycle(cycles: int = 20) -> dict[str, float]:
+    """The paper's case (scenarios/paper-fig11.toml): one vehicle owning its 3 targets."""
+    from ecops.planner import VehicleState
+    from ecops.scenario import parse_scenario
+
+    path = ROOT / "scenarios" / "paper-fig11.toml"
+    m = parse_scenario(path.read_text(), str(path))
+    v = m.vehicles[0]
+    out: dict[str, float] = {}
+    samples = []
+    for seed in range(10):
+        p = VehiclePlanner(m, v.id, np.random.default_rng(seed),
+                           start=VehicleState(v.start_ne[0], v.start_ne[1], 1.0))
+        p.set_tasks([t.id for t in m.known_targets(0.0)][:3])
+        p.step(10)
+        a, b = _cycle_ms(p, [], cycles)
+        samples.append(a + b)
+    out["median_ms"] = float(np.median(samples))
+    out["worst_ms"] = float(np.max(samples))
+    return out
+
+
+def _free_port(kind: int) -> int:
+    while True:
+        with socket.socket(socket.AF_INET, kind) as s:
+            s.bind(("127.0.0.1", 0))
+            port = int(s.getsockname()[1])
+        if port not in (14540, 14550):
+            return port
+
+
+def _exe(name: str) -> str | None:
+    return shutil.which(name, path=str(Path(sys.executable).parent)) or shutil.which(name)
+
+
+def _rss_mb(pid: int) -> float:
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1]) / 1024.0
+    return math.nan
+
+
+def _cpu_s(pid: int) -> float:
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def _stop(p: subprocess.Popen[bytes]) -> None:
+    if p.poll() is None:
+        p.send_signal(signal.SIGTERM)
+        try:
+            p.wait(10)
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.wait()
+
+
+def companion_memory(settle_s: float = 15.0) -> dict[str, object]:
+    """Run one real daemon against one real SITL; RSS and CPU after `settle_s`."""
+    comp, sitl = _exe("ecops-companion"), _exe("ecops-sitl")
+    if comp is None or sitl is None:
+        return {"ok": False, "why": "ecops-companion / ecops-sitl not installed"}
+    with tempfile.TemporaryDirectory() as tmp:
+        mav = _free_port(socket.SOCK_DGRAM)
+        zport = _free_port(socket.SOCK_STREAM)
+        cfg = Path(tmp) / "companion.toml"
+        cfg.write_text("\n".join([
+            "[vehicle]", 'id = "uav1"', 'team = "bench"',
+            f'scenario = "{ROOT / "scenarios" / "paper-fig13.toml"}"',
+            "[mavlink]", f'url = "udpin://127.0.0.1:{mav}"', "system_id = 1",
+            "connect_timeout_s = 5",
+            "[zenoh]", f'listen = ["tcp/127.0.0.1:{zport}"]', "connect = []", "lease_s = 1.0",
+            "[runtime]", "speedup = 1", f'state_dir = "{tmp}"', ""]))
+        s = subprocess.Popen([sitl, "run", "--out", f"udpout:127.0.0.1:{mav}",
+                              "--seed", "1"], stdout=subprocess.DEVNULL,
+                             stderr=subprocess.DEVNULL)
+        c = subprocess.Popen([comp, "--config", str(cfg)], stdout=subprocess.DEVNULL,
+                             stderr=subprocess.PIPE)
+        try:
+            time.sleep(settle_s)
+            if c.poll() is not None:
+                err = (c.stderr.read() if c.stderr else b"").decode(errors="replace")
+                return {"ok": False, "why": f"ecops-companion exited {c.returncode}: "
+                        + (err.strip().splitlines() or [""])[-1][:200]}
+            cpu0, t0 = _cpu_s(c.pid), time.perf_counter()
+            time.sleep(5.0)
+            cpu = (_cpu_s(c.pid) - cpu0) / (time.perf_counter() - t0)
+            return {"ok": True, "rss_mb": _rss_mb(c.pid), "sitl_rss_mb": _rss_mb(s.pid),
+                    "cpu_pct": 100 * cpu, "state": "holding, waiting for activate"}
+        finally:
+            _stop(c)
+            _stop(s)
+
+
+def sitl_speed(speedups: tuple[float, ...], counts: tuple[int, ...],
+               wall_s: float = 8.0) -> list[dict[str, float]]:
+    sitl = _exe("ecops-sitl")
+    rows: list[dict[str, float]] = []
+    if sitl is None:
+        return rows
+    for sp in speedups:
+        for n in counts:
+            duration = sp * wall_s
+            t0 = time.perf_counter()
+            procs = []
+            for i in range(n):
+                port = _free_port(socket.SOCK_DGRAM)
+                procs.append(subprocess.Popen(
+                    [sitl, "run", "--speedup", str(sp), "--duration", str(duration),
+                     "--instance", str(i + 1), "--out", f"udpout:127.0.0.1:{port}",
+                     "--seed", str(i)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
+            walls = []
+            for p in procs:
+                p.wait(timeout=20 * wall_s + 60)
+                walls.append(time.perf_counter() - t0)
+            ru = resource.getrusage(resource.RUSAGE_CHILDREN)
+            rows.append({"speedup": sp, "instances": n, "sim_s": duration,
+                         "wall_s": max(walls), "rtf": duration / max(walls),
+                         "rc": float(max(abs(p.returncode) for p in procs)),
+                         "children_cpu_s": ru.ru_utime + ru.ru_stime})
+    # per-row CPU from the cumulative children counter
+    prev = 0.0
+    for r in rows:
+        cum = r["children_cpu_s"]
+        r["cpu_pct_each"] = 100 * (cum - prev) / r["wall_s"] / r["instances"]
+        prev = cum
+    return rows
