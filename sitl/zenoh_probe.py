@@ -1,0 +1,298 @@
+"""Zenoh probe peers inside `sitl.netpart` namespaces: what a partition does to zenoh.
+
+`python -m sitl.zenoh_probe peer ...` is one probe process: a zenoh peer with the companion's
+own transport settings (`companion.network.zenoh_config`: peer mode, explicit endpoints,
+multicast scouting off, the tuned lease), a liveliness token, and a 20 Hz publisher of
+sequence-numbered messages. It writes one JSON line per event on stdout (`ready`, `rx`,
+`alive`, `gone`), stamped with CLOCK_MONOTONIC, which is one clock for every namespace.
+
+`measure_recovery()` runs N probes in N namespaces, cuts member p0 off (blackout or
+partition), heals, and reads from the lines when the others saw it gone, when traffic
+stopped, and how long after the heal liveliness and fresh messages came back.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import signal
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from sitl.netpart import Topology
+
+log = logging.getLogger(__name__)
+
+PORT = 7447  # every namespace has its own port space: the same port in each is fine
+PERIOD_S = 0.05
+
+
+# --- the probe process -------------------------------------------------------------------------
+
+
+def run_peer(name: str, prefix: str, listen: Sequence[str], connect: Sequence[str],
+             lease_s: float, period_s: float = PERIOD_S) -> int:
+    import zenoh
+
+    from companion.config import ZenohConfig
+    from companion.network import zenoh_config
+
+    out_lock = threading.Lock()
+
+    def emit(**fields: Any) -> None:
+        line = json.dumps({"t": time.monotonic(), **fields})
+        with out_lock:
+            sys.stdout.write(line + "\n")
+            sys.stdout.flush()
+
+    stop = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    signal.signal(signal.SIGINT, lambda *_: stop.set())
+
+    def on_msg(sample: Any) -> None:
+        sender = str(sample.key_expr).rsplit("/", 1)[-1]
+        if sender == name:
+            return
+        body = json.loads(bytes(sample.payload.to_bytes()))
+        emit(ev="rx", peer=sender, seq=body["seq"], sent=body["sent"])
+
+    def on_presence(sample: Any) -> None:
+        peer = str(sample.key_expr).rsplit("/", 1)[-1]
+        if peer != name:
+            alive = sample.kind == zenoh.SampleKind.PUT
+            emit(ev="alive" if alive else "gone", peer=peer)
+
+    conf = zenoh_config(ZenohConfig(listen=tuple(listen), connect=tuple(connect),
+                                    lease_s=lease_s))
+    with zenoh.open(conf) as session:
+        declared = [
+            session.liveliness().declare_token(f"{prefix}/presence/{name}"),
+            session.liveliness().declare_subscriber(f"{prefix}/presence/*", on_presence,
+                                                    history=True),
+            session.declare_subscriber(f"{prefix}/msg/*", on_msg),
+        ]
+        pub = session.declare_publisher(f"{prefix}/msg/{name}")
+        emit(ev="ready", zid=str(session.info.zid()))
+        seq = 0
+        while not stop.wait(period_s):
+            pub.put(json.dumps({"seq": seq, "sent": time.monotonic()}).encode())
+            seq += 1
+        pub.undeclare()
+        for obj in reversed(declared):
+            obj.undeclare()
+    emit(ev="closed")
+    return 0
+
+
+# --- the driver --------------------------------------------------------------------------------
+
+
+class Probe:
+    """A running probe process and the events it printed."""
+
+    def __init__(self, proc: subprocess.Popen[bytes], name: str) -> None:
+        self.proc = proc
+        self.name = name
+        self.events: list[dict[str, Any]] = []
+        self._lock = threading.Lock()
+        self._thread = threading.Thread(target=self._read, daemon=True)
+        self._thread.start()
+
+    def _read(self) -> None:
+        assert self.proc.stdout is not None
+        for raw in iter(self.proc.stdout.readline, b""):
+            try:
+                ev = json.loads(raw)
+            except ValueError:
+                continue
+            with self._lock:
+                self.events.append(ev)
+
+    def snapshot(self) -> list[dict[str, Any]]:
+        with self._lock:
+            return list(self.events)
+
+    def stop(self) -> int | None:
+        self.proc.terminate()
+        try:
+            rc = self.proc.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            self.proc.wait()
+            rc = None
+        self._thread.join(timeout=5)
+        return rc
+
+
+def start_probes(topo: Topology, tmp: Path, lease_s: float) -> dict[str, Probe]:
+    """One probe per member: listens on its bridge address, connects to every other member."""
+    prefix = f"ecops/probe/{topo.run_id}"
+    probes = {}
+    names = list(topo.members)
+    for name in names:
+        argv = [sys.executable, "-m", "sitl.zenoh_probe", "peer", "--name", name,
+                "--prefix", prefix, "--lease-s", str(lease_s),
+                "--listen", f"tcp/{topo.address(name)}:{PORT}"]
+        for other in names:
+            if other != name:
+                argv += ["--connect", f"tcp/{topo.address(other)}:{PORT}"]
+        err = (tmp / f"probe-{topo.run_id}-{name}.err").open("wb")
+        proc = topo.popen(name, argv, stdout=subprocess.PIPE, stderr=err)
+        err.close()
+        probes[name] = Probe(proc, name)
+    return probes
+
+
+def rx_from(events: Sequence[dict[str, Any]], peer: str) -> list[dict[str, Any]]:
+    return [e for e in events if e["ev"] == "rx" and e["peer"] == peer]
+
+
+def wait_until(cond: Any, timeout_s: float, what: str) -> float:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if cond():
+            return time.monotonic()
+        time.sleep(0.02)
+    raise TimeoutError(f"{what} not within {timeout_s:g} s")
+
+
+def meshed(probes: dict[str, Probe], since: float = 0.0) -> bool:
+    """Every probe has heard fresh (sent after `since`) messages from every other one."""
+    for name, p in probes.items():
+        evs = p.snapshot()
+        for other in probes:
+            if other != name and not any(e["sent"] >= since for e in rx_from(evs, other)):
+                return False
+    return True
+
+
+@dataclass
+class Direction:
+    """What receiver `dst` saw of sender `src` around the cut."""
+
+    src: str
+    dst: str
+    rx_during: int  # messages received while cut (after an in-flight grace)
+    backlog_after_heal: int  # messages sent while cut but delivered after the heal
+    gone_after_s: float | None  # liveliness `gone` after the cut
+    alive_after_heal_s: float | None  # liveliness `alive` again after the heal
+    fresh_after_heal_s: float | None  # first message sent after the heal, received
+
+
+@dataclass
+class Recovery:
+    mode: str
+    blackout_s: float
+    lease_s: float
+    run_id: str
+    directions: list[Direction] = field(default_factory=list)
+    same_side_rx_during: int = 0  # messages between members on the same side while cut
+
+    def summary(self) -> dict[str, Any]:
+        def worst(attr: str) -> float | None:
+            vals = [getattr(d, attr) for d in self.directions]
+            if any(v is None for v in vals):
+                return None
+            return round(max(vals), 3)
+
+        return {
+            "mode": self.mode, "blackout_s": self.blackout_s, "lease_s": self.lease_s,
+            "rx_during_cut": sum(d.rx_during for d in self.directions),
+            "backlog_after_heal": sum(d.backlog_after_heal for d in self.directions),
+            "same_side_rx_during_cut": self.same_side_rx_during,
+            "gone_after_cut_s_max": worst("gone_after_s"),
+            "alive_after_heal_s_max": worst("alive_after_heal_s"),
+            "fresh_msg_after_heal_s_max": worst("fresh_after_heal_s"),
+            "fresh_msg_after_heal_s_min": round(min(
+                d.fresh_after_heal_s for d in self.directions
+                if d.fresh_after_heal_s is not None), 3) if self.directions else None,
+        }
+
+
+GRACE_S = 0.1  # in-flight messages may land just after the cut
+
+
+def analyse(probes: dict[str, Probe], cut: set[str], t_cut: float, t_heal: float,
+            result: Recovery) -> None:
+    for dst, p in probes.items():
+        evs = p.snapshot()
+        for src in probes:
+            if src == dst:
+                continue
+            rx = rx_from(evs, src)
+            during = [e for e in rx if t_cut + GRACE_S < e["t"] < t_heal]
+            if (src in cut) == (dst in cut):
+                result.same_side_rx_during += len(during)
+                continue
+            gone = [e["t"] for e in evs if e["ev"] == "gone" and e["peer"] == src
+                    and t_cut <= e["t"]]
+            alive = [e["t"] for e in evs if e["ev"] == "alive" and e["peer"] == src
+                     and e["t"] >= t_heal]
+            fresh = [e["t"] for e in rx if e["sent"] >= t_heal]
+            result.directions.append(Direction(
+                src=src, dst=dst, rx_during=len(during),
+                backlog_after_heal=sum(1 for e in rx if t_cut + GRACE_S < e["sent"] < t_heal
+                                       and e["t"] >= t_heal),
+                gone_after_s=round(gone[0] - t_cut, 3) if gone else None,
+                alive_after_heal_s=round(alive[0] - t_heal, 3) if alive else None,
+                fresh_after_heal_s=round(fresh[0] - t_heal, 3) if fresh else None,
+            ))
+
+
+def measure_recovery(tmp: Path, *, blackout_s: float, lease_s: float = 3.0,
+                     mode: str = "blackout", peers: int = 2,
+                     recover_timeout_s: float | None = None) -> Recovery:
+    """Cut p0 off from the other probes for `blackout_s`, heal, and measure (see module doc)."""
+    names = [f"p{i}" for i in range(peers)]
+    with Topology(names, host_address=False) as topo:
+        result = Recovery(mode=mode, blackout_s=blackout_s, lease_s=lease_s, run_id=topo.run_id)
+        probes = start_probes(topo, tmp, lease_s)
+        try:
+            wait_until(lambda: meshed(probes), 30.0, "first messages between all probes")
+            time.sleep(1.0)
+            t_cut = time.monotonic()
+            if mode == "blackout":
+                topo.blackout(["p0"])
+            else:
+                topo.partition([["p0"], names[1:]])
+            time.sleep(blackout_s)
+            t_heal = time.monotonic()
+            topo.heal()
+            timeout = recover_timeout_s or max(30.0, 4 * lease_s + 20.0)
+            try:
+                wait_until(lambda: meshed(probes, since=t_heal), timeout,
+                           "fresh messages in every direction after the heal")
+                time.sleep(0.5)  # let liveliness lines that trail the messages land
+            except TimeoutError as exc:
+                log.warning("%s", exc)
+            analyse(probes, {"p0"}, t_cut, t_heal, result)
+        finally:
+            for p in probes.values():
+                p.stop()
+    return result
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m sitl.zenoh_probe")
+    sub = parser.add_subparsers(dest="cmd", required=True)
+    peer = sub.add_parser("peer", help="one probe peer (run inside a namespace)")
+    peer.add_argument("--name", required=True)
+    peer.add_argument("--prefix", required=True)
+    peer.add_argument("--listen", action="append", default=[])
+    peer.add_argument("--connect", action="append", default=[])
+    peer.add_argument("--lease-s", type=float, default=3.0)
+    peer.add_argument("--period-s", type=float, default=PERIOD_S)
+    ns = parser.parse_args(argv)
+    logging.basicConfig(level="WARNING", stream=sys.stderr)
+    return run_peer(ns.name, ns.prefix, ns.listen, ns.connect, ns.lease_s, ns.period_s)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
