@@ -39,6 +39,7 @@ CLI: `python -m sitl.netpart sweep` (remove stale runs), `python -m sitl.netpart
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import logging
 import os
@@ -311,10 +312,8 @@ def _teardown(run_id: str, netns: Iterable[str]) -> None:
     for ns in netns:
         for pid in _ip("netns", "pids", ns, check=False).stdout.split():
             # Only processes started inside this run's namespaces are here.
-            try:
+            with contextlib.suppress(ProcessLookupError, ValueError):
                 os.kill(int(pid), signal.SIGKILL)
-            except (ProcessLookupError, ValueError):
-                pass
         _ip("netns", "del", ns, check=False)
     # A namespace held open by a process that outlives it keeps its veth end: delete the host
     # ends (which takes the pair) and the bridges explicitly.
