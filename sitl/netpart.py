@@ -39,6 +39,7 @@ CLI: `python -m sitl.netpart sweep` (remove stale runs), `python -m sitl.netpart
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import contextlib
 import json
 import logging
@@ -405,6 +406,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     measure.add_argument("--mode", choices=("blackout", "partition"), default="blackout")
     measure.add_argument("--peers", type=int, default=2)
     measure.add_argument("--repeat", type=int, default=1)
+    measure.add_argument("--detail", action="store_true", help="also print every direction")
     ns = parser.parse_args(argv)
     logging.basicConfig(level="INFO", stream=sys.stderr, format="%(levelname)s %(message)s")
     if ns.cmd == "check":
@@ -425,7 +427,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         for _ in range(ns.repeat):
             result = measure_recovery(Path(tmp), blackout_s=ns.blackout_s, lease_s=ns.lease_s,
                                       mode=ns.mode, peers=ns.peers)
-            sys.stdout.write(json.dumps(result.summary()) + "\n")
+            out = result.summary()
+            if ns.detail:
+                out["directions"] = [dataclasses.asdict(d) for d in result.directions]
+            sys.stdout.write(json.dumps(out) + "\n")
             sys.stdout.flush()
     return 0
 
