@@ -39,8 +39,8 @@ CLI: `python -m sitl.netpart sweep` (remove stale runs), `python -m sitl.netpart
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import contextlib
+import dataclasses
 import json
 import logging
 import os
