@@ -407,6 +407,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     measure.add_argument("--peers", type=int, default=2)
     measure.add_argument("--repeat", type=int, default=1)
     measure.add_argument("--detail", action="store_true", help="also print every direction")
+    measure.add_argument("--zenoh", action="append", default=[], metavar="KEY=JSON5",
+                         help="zenoh config override on top of the companion's settings, "
+                              "e.g. transport/link/tx/queue/congestion_control/block/"
+                              "wait_before_close=1000000")
     ns = parser.parse_args(argv)
     logging.basicConfig(level="INFO", stream=sys.stderr, format="%(levelname)s %(message)s")
     if ns.cmd == "check":
@@ -426,7 +430,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     with tempfile.TemporaryDirectory() as tmp:
         for _ in range(ns.repeat):
             result = measure_recovery(Path(tmp), blackout_s=ns.blackout_s, lease_s=ns.lease_s,
-                                      mode=ns.mode, peers=ns.peers)
+                                      mode=ns.mode, peers=ns.peers,
+                                      overrides=dict(o.split("=", 1) for o in ns.zenoh))
             out = result.summary()
             if ns.detail:
                 out["directions"] = [dataclasses.asdict(d) for d in result.directions]

@@ -21,7 +21,7 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -38,7 +38,8 @@ PERIOD_S = 0.05
 
 
 def run_peer(name: str, prefix: str, listen: Sequence[str], connect: Sequence[str],
-             lease_s: float, period_s: float = PERIOD_S) -> int:
+             lease_s: float, period_s: float = PERIOD_S,
+             overrides: Sequence[tuple[str, str]] = ()) -> int:
     import zenoh
 
     from companion.config import ZenohConfig
@@ -71,6 +72,8 @@ def run_peer(name: str, prefix: str, listen: Sequence[str], connect: Sequence[st
 
     conf = zenoh_config(ZenohConfig(listen=tuple(listen), connect=tuple(connect),
                                     lease_s=lease_s))
+    for key, value in overrides:  # experiments on top of the companion's settings
+        conf.insert_json5(key, value)
     with zenoh.open(conf) as session:
         declared = [
             session.liveliness().declare_token(f"{prefix}/presence/{name}"),
@@ -81,9 +84,14 @@ def run_peer(name: str, prefix: str, listen: Sequence[str], connect: Sequence[st
         pub = session.declare_publisher(f"{prefix}/msg/{name}")
         emit(ev="ready", zid=str(session.info.zid()))
         seq = 0
+        transports: list[str] = []
         while not stop.wait(period_s):
             pub.put(json.dumps({"seq": seq, "sent": time.monotonic()}).encode())
             seq += 1
+            now_peers = sorted(str(z) for z in session.info.peers_zid())
+            if now_peers != transports:  # when zenoh opens/closes a transport to a peer
+                transports = now_peers
+                emit(ev="transports", zids=transports)
         pub.undeclare()
         for obj in reversed(declared):
             obj.undeclare()
@@ -131,7 +139,8 @@ class Probe:
         return rc
 
 
-def start_probes(topo: Topology, tmp: Path, lease_s: float) -> dict[str, Probe]:
+def start_probes(topo: Topology, tmp: Path, lease_s: float,
+                 overrides: Mapping[str, str] | None = None) -> dict[str, Probe]:
     """One probe per member: listens on its bridge address, connects to every other member."""
     prefix = f"ecops/probe/{topo.run_id}"
     probes = {}
@@ -143,6 +152,8 @@ def start_probes(topo: Topology, tmp: Path, lease_s: float) -> dict[str, Probe]:
         for other in names:
             if other != name:
                 argv += ["--connect", f"tcp/{topo.address(other)}:{PORT}"]
+        for key, value in (overrides or {}).items():
+            argv += ["--zenoh", f"{key}={value}"]
         err = (tmp / f"probe-{topo.run_id}-{name}.err").open("wb")
         proc = topo.popen(name, argv, stdout=subprocess.PIPE, stderr=err)
         err.close()
@@ -192,6 +203,8 @@ class Recovery:
     blackout_s: float
     lease_s: float
     run_id: str
+    peers: int = 2
+    overrides: dict[str, str] = field(default_factory=dict)
     directions: list[Direction] = field(default_factory=list)
     same_side_rx_during: int = 0  # messages between members on the same side while cut
 
@@ -204,6 +217,7 @@ class Recovery:
 
         return {
             "mode": self.mode, "blackout_s": self.blackout_s, "lease_s": self.lease_s,
+            "peers": self.peers, "overrides": self.overrides,
             "rx_during_cut": sum(d.rx_during for d in self.directions),
             "backlog_after_heal": sum(d.backlog_after_heal for d in self.directions),
             "same_side_rx_during_cut": self.same_side_rx_during,
@@ -248,12 +262,14 @@ def analyse(probes: dict[str, Probe], cut: set[str], t_cut: float, t_heal: float
 
 def measure_recovery(tmp: Path, *, blackout_s: float, lease_s: float = 3.0,
                      mode: str = "blackout", peers: int = 2,
-                     recover_timeout_s: float | None = None) -> Recovery:
+                     recover_timeout_s: float | None = None,
+                     overrides: Mapping[str, str] | None = None) -> Recovery:
     """Cut p0 off from the other probes for `blackout_s`, heal, and measure (see module doc)."""
     names = [f"p{i}" for i in range(peers)]
     with Topology(names, host_address=False) as topo:
-        result = Recovery(mode=mode, blackout_s=blackout_s, lease_s=lease_s, run_id=topo.run_id)
-        probes = start_probes(topo, tmp, lease_s)
+        result = Recovery(mode=mode, blackout_s=blackout_s, lease_s=lease_s, run_id=topo.run_id,
+                          peers=peers, overrides=dict(overrides or {}))
+        probes = start_probes(topo, tmp, lease_s, overrides)
         try:
             wait_until(lambda: meshed(probes), 30.0, "first messages between all probes")
             time.sleep(1.0)
@@ -289,9 +305,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     peer.add_argument("--connect", action="append", default=[])
     peer.add_argument("--lease-s", type=float, default=3.0)
     peer.add_argument("--period-s", type=float, default=PERIOD_S)
+    peer.add_argument("--zenoh", action="append", default=[], metavar="KEY=JSON5",
+                      help="zenoh config override on top of the companion's settings")
     ns = parser.parse_args(argv)
     logging.basicConfig(level="WARNING", stream=sys.stderr)
-    return run_peer(ns.name, ns.prefix, ns.listen, ns.connect, ns.lease_s, ns.period_s)
+    overrides = [tuple(o.split("=", 1)) for o in ns.zenoh]
+    return run_peer(ns.name, ns.prefix, ns.listen, ns.connect, ns.lease_s, ns.period_s,
+                    overrides)  # type: ignore[arg-type]
 
 
 if __name__ == "__main__":
