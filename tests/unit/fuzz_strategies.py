@@ -36,7 +36,8 @@ def _meta(extras: tuple[Any, ...]) -> Meta | None:
     return next((m for m in extras if isinstance(m, Meta)), None)
 
 
-def for_type(tp: Any, name: str = "") -> st.SearchStrategy[Any]:
+def for_type(tp: Any, name: str = "",
+             floats: st.SearchStrategy[float] = finite) -> st.SearchStrategy[Any]:
     """A strategy of valid values of annotation `tp` (the subset the messages use)."""
     if name in _FIELD_OVERRIDES:
         return _FIELD_OVERRIDES[name]
@@ -52,37 +53,38 @@ def for_type(tp: Any, name: str = "") -> st.SearchStrategy[Any]:
             lo = meta.ge if meta and meta.ge is not None else -(2**63)
             hi = meta.le if meta and meta.le is not None else 2**63 - 1
             return st.integers(int(lo), int(hi))  # type: ignore[arg-type]
-        return for_type(base, name)
+        return for_type(base, name, floats)
     if origin is typing.Literal:
         return st.sampled_from(typing.get_args(tp))
     if origin in (typing.Union, types.UnionType):
-        return st.one_of([for_type(a, name) for a in typing.get_args(tp)])
+        return st.one_of([for_type(a, name, floats) for a in typing.get_args(tp)])
     if origin is tuple:
         args = typing.get_args(tp)
         if len(args) == 2 and args[1] is Ellipsis:
             # Distinct elements: id lists must be, and nothing is lost for the others.
-            return st.lists(for_type(args[0], name), max_size=4,
+            return st.lists(for_type(args[0], name, floats), max_size=4,
                             unique_by=repr).map(tuple)
-        return st.tuples(*[for_type(a, name) for a in args])
+        return st.tuples(*[for_type(a, name, floats) for a in args])
     if tp is type(None):
         return st.none()
     if tp is bool:
         return st.booleans()
     if tp is float:
-        return finite
+        return floats
     if tp is int:
         return st.integers(-(2**63), 2**63 - 1)
     if tp is str:
         return st.text(max_size=80)
     if dataclasses.is_dataclass(tp):
-        return instances(tp)
+        return instances(tp, floats)
     raise TypeError(f"no fuzz strategy for {tp!r} ({name})")
 
 
 @st.composite
-def _instance(draw: st.DrawFn, cls: Any) -> Any:
+def _instance(draw: st.DrawFn, cls: Any, floats: st.SearchStrategy[float]) -> Any:
     hints = typing.get_type_hints(cls, include_extras=True)
-    kwargs = {f.name: draw(for_type(hints[f.name], f.name)) for f in dataclasses.fields(cls)}
+    kwargs = {f.name: draw(for_type(hints[f.name], f.name, floats))
+              for f in dataclasses.fields(cls)}
     if "version" in kwargs:
         kwargs["version"] = PROTOCOL_VERSION  # fixed by the protocol, not a free field
     try:
@@ -92,12 +94,13 @@ def _instance(draw: st.DrawFn, cls: Any) -> Any:
         reject()
 
 
-def instances(cls: Any) -> st.SearchStrategy[Any]:
-    return _instance(cls)
+def instances(cls: Any, floats: st.SearchStrategy[float] = finite) -> st.SearchStrategy[Any]:
+    return _instance(cls, floats)
 
 
-def valid_messages() -> st.SearchStrategy[Message]:
-    return st.one_of([instances(cls) for cls in MESSAGE_TYPES.values()])
+def valid_messages(floats: st.SearchStrategy[float] = finite) -> st.SearchStrategy[Message]:
+    """Any message the codec accepts; `floats` narrows every float field (not lat/lon)."""
+    return st.one_of([instances(cls, floats) for cls in MESSAGE_TYPES.values()])
 
 
 # Any msgpack-encodable value: what a hostile peer can put on the wire in a few bytes.
