@@ -146,6 +146,8 @@ class Topology:
         self._blacked: set[str] = set()
         self._lock = threading.Lock()
         self._old_sigterm: Any = None
+        self._closing = False
+        self._term_pending = False
         self._open = False
 
     # --- lifecycle -------------------------------------------------------------------------
@@ -165,6 +167,8 @@ class Topology:
             self.close()
         finally:
             self._restore_sigterm()
+        if self._term_pending:  # SIGTERM came while tearing down: honour it now
+            raise SystemExit(128 + signal.SIGTERM)
 
     def open(self) -> None:
         self._write_record()
@@ -194,9 +198,13 @@ class Topology:
         with self._lock:
             if not self._open:
                 return
-            _teardown(self.run_id, [m.netns for m in self.members.values()])
-            self.record.unlink(missing_ok=True)
-            self._open = False
+            self._closing = True  # a SIGTERM now must not cut the teardown short
+            try:
+                _teardown(self.run_id, [m.netns for m in self.members.values()])
+                self.record.unlink(missing_ok=True)
+                self._open = False
+            finally:
+                self._closing = False
             log.info("netpart %s: removed", self.run_id)
 
     def _write_record(self) -> None:
@@ -215,6 +223,9 @@ class Topology:
             return
 
         def on_term(signum: int, frame: types.FrameType | None) -> None:
+            if self._closing:
+                self._term_pending = True
+                return
             raise SystemExit(128 + signum)
 
         self._old_sigterm = signal.signal(signal.SIGTERM, on_term)
@@ -246,7 +257,8 @@ class Topology:
     # --- faults ----------------------------------------------------------------------------
 
     def partition(self, groups: Sequence[Iterable[str]], *, host_group: int | None = None) -> None:
-        """Split the members into `groups` that share no L2 segment (see module docstring)."""
+        """Split the members into `groups` that share no L2 segment (see module docstring).
+        Replaces any earlier partition or blackout."""
         sets = [list(g) for g in groups]
         seen: set[str] = set()
         for g in sets:
@@ -340,7 +352,7 @@ def _run_id_of(name: str) -> str | None:
             return rest[:6]
     if name.startswith(NS_PREFIX):
         rest = name.removeprefix(NS_PREFIX).split("-")[0]
-        if len(rest) == 6:
+        if len(rest) == 6 and all(c in "0123456789abcdef" for c in rest):
             return rest
     return None
 

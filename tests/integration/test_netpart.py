@@ -22,6 +22,11 @@ from sitl.zenoh_probe import Probe, measure_recovery, meshed, rx_from, wait_unti
 REASON = netpart.unavailable_reason()
 pytestmark = pytest.mark.skipif(REASON is not None, reason=f"netpart: {REASON}")
 
+@pytest.fixture(scope="module", autouse=True)
+def _sweep_leftovers_of_crashed_runs() -> None:
+    netpart.sweep_stale()  # a killed earlier run must not make this one fail
+
+
 UDP_PORT = 5600  # the same port in every namespace: each has its own port space
 
 # Sends to every peer at 50 Hz, prints what it hears (the Probe event format) and any error.
