@@ -75,13 +75,13 @@ def run_peer(name: str, prefix: str, listen: Sequence[str], connect: Sequence[st
     for key, value in overrides:  # experiments on top of the companion's settings
         conf.insert_json5(key, value)
     with zenoh.open(conf) as session:
-        declared = [
+        declared: list[Any] = [
             session.liveliness().declare_token(f"{prefix}/presence/{name}"),
             session.liveliness().declare_subscriber(f"{prefix}/presence/*", on_presence,
                                                     history=True),
             session.declare_subscriber(f"{prefix}/msg/*", on_msg),
         ]
-        pub = session.declare_publisher(f"{prefix}/msg/{name}")
+        pub: Any = session.declare_publisher(f"{prefix}/msg/{name}")
         emit(ev="ready", zid=str(session.info.zid()))
         seq = 0
         transports: list[str] = []
@@ -210,11 +210,14 @@ class Recovery:
 
     def summary(self) -> dict[str, Any]:
         def worst(attr: str) -> float | None:
-            vals = [getattr(d, attr) for d in self.directions]
-            if any(v is None for v in vals):
+            vals: list[float | None] = [getattr(d, attr) for d in self.directions]
+            found = [v for v in vals if v is not None]
+            if not found or len(found) < len(vals):
                 return None
-            return round(max(vals), 3)
+            return round(max(found), 3)
 
+        gone = [d.gone_after_s for d in self.directions if d.gone_after_s is not None]
+        fresh = [d.fresh_after_heal_s for d in self.directions if d.fresh_after_heal_s is not None]
         return {
             "mode": self.mode, "blackout_s": self.blackout_s, "lease_s": self.lease_s,
             "peers": self.peers, "overrides": self.overrides,
@@ -222,11 +225,10 @@ class Recovery:
             "backlog_after_heal": sum(d.backlog_after_heal for d in self.directions),
             "same_side_rx_during_cut": self.same_side_rx_during,
             "gone_after_cut_s_max": worst("gone_after_s"),
+            "gone_after_cut_s_min": min(gone) if gone else None,
             "alive_after_heal_s_max": worst("alive_after_heal_s"),
             "fresh_msg_after_heal_s_max": worst("fresh_after_heal_s"),
-            "fresh_msg_after_heal_s_min": round(min(
-                d.fresh_after_heal_s for d in self.directions
-                if d.fresh_after_heal_s is not None), 3) if self.directions else None,
+            "fresh_msg_after_heal_s_min": min(fresh) if fresh else None,
         }
 
 
@@ -309,9 +311,9 @@ def main(argv: Sequence[str] | None = None) -> int:
                       help="zenoh config override on top of the companion's settings")
     ns = parser.parse_args(argv)
     logging.basicConfig(level="WARNING", stream=sys.stderr)
-    overrides = [tuple(o.split("=", 1)) for o in ns.zenoh]
+    overrides = [(k, v) for k, _, v in (o.partition("=") for o in ns.zenoh)]
     return run_peer(ns.name, ns.prefix, ns.listen, ns.connect, ns.lease_s, ns.period_s,
-                    overrides)  # type: ignore[arg-type]
+                    overrides)
 
 
 if __name__ == "__main__":
