@@ -239,26 +239,45 @@ def test_zenoh_partition_keeps_each_side_talking(tmp_path: Path) -> None:
     assert all(d.fresh_after_heal_s is not None for d in result.directions), summary
 
 
-MAV_COUNTER = textwrap.dedent("""
-    import json, os, sys, time
-    os.environ["MAVLINK20"] = "1"
-    from pymavlink import mavutil
-    conn = mavutil.mavlink_connection(f"udpin:127.0.0.1:{sys.argv[1]}", source_system=191)
-    while True:
-        msg = conn.recv_match(type="HEARTBEAT", blocking=True, timeout=0.5)
-        if msg is not None and msg.get_srcSystem() == int(sys.argv[2]):
-            print(json.dumps({"t": time.monotonic(), "ev": "hb"}), flush=True)
+# The companion's side of the link: MAVSDK on the namespace's loopback; it prints a line per
+# position report and per mission upload (Home, Current, Next, Home), one upload a second.
+MAV_CLIENT = textwrap.dedent("""
+    import asyncio, json, sys, time
+    from mavsdk.asyncio import Configuration, Mavsdk
+    from mavsdk.asyncio.plugins.mission_raw import MissionRawAsync
+    from mavsdk.asyncio.plugins.telemetry import TelemetryAsync
+    from mavsdk.plugins.mission_raw import MissionItem
+
+    def out(**kw):
+        print(json.dumps({"t": time.monotonic(), **kw}), flush=True)
+
+    async def main(port, sysid):
+        async with Mavsdk(Configuration.create_manual(sysid, 191, True)) as mavsdk:
+            await mavsdk.add_any_connection(f"udpin://0.0.0.0:{port}")
+            system = await asyncio.wait_for(mavsdk.first_autopilot(timeout_s=30.0), 35.0)
+            mission, telemetry = MissionRawAsync(system), TelemetryAsync(system)
+            lat, lon = 377405000, -921402000
+            items = [MissionItem(s, 6, 16, int(s == 1), 1, 0.0, 25.0, 0.0, float("nan"),
+                                 lat + 3000 * s * (s < 3), lon, 100.0, 0) for s in range(4)]
+            while True:
+                pos = await telemetry.position()
+                out(ev="hb", lat=pos.latitude_deg)
+                await asyncio.wait_for(mission.upload_mission(items), 10.0)
+                out(ev="upload")
+                await asyncio.sleep(1.0)
+
+    asyncio.run(main(int(sys.argv[1]), int(sys.argv[2])))
 """)
 
 
 @pytest.mark.slow
 def test_mavlink_loopback_lives_inside_the_namespace_through_a_blackout(
         tmp_path: Path) -> None:
-    """Each vehicle's SITL and its MAVLink client talk over 127.0.0.1 inside the vehicle's
-    namespace (the same UDP port in both namespaces), while zenoh-like UDP crosses the bridge.
-    Blacking vehicle a out stops the bridge traffic and not its MAVLink link."""
-    counter = tmp_path / "mav_counter.py"
-    counter.write_text(MAV_COUNTER)
+    """Each vehicle's SITL and its MAVSDK client talk over 127.0.0.1 inside the vehicle's
+    namespace (the same UDP port in both namespaces), while team traffic crosses the bridge.
+    Blacking vehicle a out stops the bridge traffic, not its telemetry or mission uploads."""
+    client = tmp_path / "mav_client.py"
+    client.write_text(MAV_CLIENT)
     mav_port = 5760
     procs: list[subprocess.Popen[bytes]] = []
     hb: dict[str, Probe] = {}
@@ -272,10 +291,11 @@ def test_mavlink_loopback_lives_inside_the_namespace_through_a_blackout(
                     "--out", f"udpout:127.0.0.1:{mav_port}", "--speedup", "1"],
                     stdout=log, stderr=subprocess.STDOUT, env={**os.environ, "MAVLINK20": "1"}))
                 log.close()
-                hb[name] = Probe(topo.popen(name, [sys.executable, str(counter), str(mav_port),
+                hb[name] = Probe(topo.popen(name, [sys.executable, str(client), str(mav_port),
                                                    str(i)], stdout=subprocess.PIPE), name)
-            wait_until(lambda: all(len(p.snapshot()) >= 2 for p in hb.values()), 60,
-                       "SITL heartbeats inside both namespaces")
+            wait_until(lambda: all(sum(e["ev"] == "upload" for e in p.snapshot()) >= 1
+                                   for p in hb.values()), 60,
+                       "MAVSDK uploads inside both namespaces")
             wait_until(lambda: meshed(chat), 15, "UDP across the bridge")
             topo.blackout(["a"])
             t_cut = time.monotonic()
@@ -283,8 +303,8 @@ def test_mavlink_loopback_lives_inside_the_namespace_through_a_blackout(
             t_heal = time.monotonic()
             topo.heal()
             wait_until(lambda: meshed(chat, since=t_heal), 15, "bridge traffic after the heal")
-            in_cut = [e for e in hb["a"].snapshot() if t_cut < e["t"] < t_heal]
-            assert len(in_cut) >= 2  # 1 Hz heartbeats kept coming on a's loopback
+            in_cut = [e["ev"] for e in hb["a"].snapshot() if t_cut < e["t"] < t_heal]
+            assert in_cut.count("upload") >= 2 and in_cut.count("hb") >= 2, in_cut
             assert count_between(chat, "a", "b", t_cut + 0.1, t_heal) == 0
             assert count_between(chat, "b", "a", t_cut + 0.1, t_heal) == 0
         finally:
