@@ -275,11 +275,13 @@ def measure_recovery(tmp: Path, *, blackout_s: float, lease_s: float = 3.0,
         try:
             wait_until(lambda: meshed(probes), 30.0, "first messages between all probes")
             time.sleep(1.0)
-            t_cut = time.monotonic()
             if mode == "blackout":
                 topo.blackout(["p0"])
             else:
                 topo.partition([["p0"], names[1:]])
+            # From here the cut is complete (the `ip`/`tc` calls take tens of ms); the heal is
+            # timed from before its calls, so recovery figures err on the long side.
+            t_cut = time.monotonic()
             time.sleep(blackout_s)
             t_heal = time.monotonic()
             topo.heal()
