@@ -418,6 +418,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     measure.add_argument("--mode", choices=("blackout", "partition"), default="blackout")
     measure.add_argument("--peers", type=int, default=2)
     measure.add_argument("--repeat", type=int, default=1)
+    measure.add_argument("--connect", choices=("all", "lower"), default="all",
+                         help="each peer connects to all others, or only to those before it")
     measure.add_argument("--detail", action="store_true", help="also print every direction")
     measure.add_argument("--zenoh", action="append", default=[], metavar="KEY=JSON5",
                          help="zenoh config override on top of the companion's settings, "
@@ -443,7 +445,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         for _ in range(ns.repeat):
             result = measure_recovery(Path(tmp), blackout_s=ns.blackout_s, lease_s=ns.lease_s,
                                       mode=ns.mode, peers=ns.peers,
-                                      overrides=dict(o.split("=", 1) for o in ns.zenoh))
+                                      overrides=dict(o.split("=", 1) for o in ns.zenoh),
+                                      connect=ns.connect)
             out = result.summary()
             if ns.detail:
                 out["directions"] = [dataclasses.asdict(d) for d in result.directions]

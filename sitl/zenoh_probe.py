@@ -42,6 +42,8 @@ def run_peer(name: str, prefix: str, listen: Sequence[str], connect: Sequence[st
              overrides: Sequence[tuple[str, str]] = ()) -> int:
     import zenoh
 
+    zenoh.try_init_log_from_env()  # type: ignore[no-untyped-call]  # RUST_LOG=zenoh=debug to see why a transport closes
+
     from companion.config import ZenohConfig
     from companion.network import zenoh_config
 
@@ -109,6 +111,7 @@ class Probe:
         self.proc = proc
         self.name = name
         self.events: list[dict[str, Any]] = []
+        self.other: list[str] = []  # non-JSON output, e.g. zenoh's own log with RUST_LOG
         self._lock = threading.Lock()
         self._thread = threading.Thread(target=self._read, daemon=True)
         self._thread.start()
@@ -119,6 +122,7 @@ class Probe:
             try:
                 ev = json.loads(raw)
             except ValueError:
+                self.other.append(raw.decode(errors="replace").rstrip())
                 continue
             with self._lock:
                 self.events.append(ev)
@@ -140,8 +144,11 @@ class Probe:
 
 
 def start_probes(topo: Topology, tmp: Path, lease_s: float,
-                 overrides: Mapping[str, str] | None = None) -> dict[str, Probe]:
-    """One probe per member: listens on its bridge address, connects to every other member."""
+                 overrides: Mapping[str, str] | None = None,
+                 connect: str = "all") -> dict[str, Probe]:
+    """One probe per member, listening on its bridge address and connecting to every other
+    member (`connect="all"`) or only to those listed before it (`"lower"`: one TCP link per
+    pair instead of two)."""
     prefix = f"ecops/probe/{topo.run_id}"
     probes = {}
     names = list(topo.members)
@@ -149,7 +156,8 @@ def start_probes(topo: Topology, tmp: Path, lease_s: float,
         argv = [sys.executable, "-m", "sitl.zenoh_probe", "peer", "--name", name,
                 "--prefix", prefix, "--lease-s", str(lease_s),
                 "--listen", f"tcp/{topo.address(name)}:{PORT}"]
-        for other in names:
+        others = names[: names.index(name)] if connect == "lower" else names
+        for other in others:
             if other != name:
                 argv += ["--connect", f"tcp/{topo.address(other)}:{PORT}"]
         for key, value in (overrides or {}).items():
@@ -204,6 +212,7 @@ class Recovery:
     lease_s: float
     run_id: str
     peers: int = 2
+    connect: str = "all"
     overrides: dict[str, str] = field(default_factory=dict)
     directions: list[Direction] = field(default_factory=list)
     same_side_rx_during: int = 0  # messages between members on the same side while cut
@@ -220,7 +229,7 @@ class Recovery:
         fresh = [d.fresh_after_heal_s for d in self.directions if d.fresh_after_heal_s is not None]
         return {
             "mode": self.mode, "blackout_s": self.blackout_s, "lease_s": self.lease_s,
-            "peers": self.peers, "overrides": self.overrides,
+            "peers": self.peers, "connect": self.connect, "overrides": self.overrides,
             "rx_during_cut": sum(d.rx_during for d in self.directions),
             "backlog_after_heal": sum(d.backlog_after_heal for d in self.directions),
             "same_side_rx_during_cut": self.same_side_rx_during,
@@ -265,13 +274,14 @@ def analyse(probes: dict[str, Probe], cut: set[str], t_cut: float, t_heal: float
 def measure_recovery(tmp: Path, *, blackout_s: float, lease_s: float = 3.0,
                      mode: str = "blackout", peers: int = 2,
                      recover_timeout_s: float | None = None,
-                     overrides: Mapping[str, str] | None = None) -> Recovery:
+                     overrides: Mapping[str, str] | None = None,
+                     connect: str = "all") -> Recovery:
     """Cut p0 off from the other probes for `blackout_s`, heal, and measure (see module doc)."""
     names = [f"p{i}" for i in range(peers)]
     with Topology(names, host_address=False) as topo:
         result = Recovery(mode=mode, blackout_s=blackout_s, lease_s=lease_s, run_id=topo.run_id,
-                          peers=peers, overrides=dict(overrides or {}))
-        probes = start_probes(topo, tmp, lease_s, overrides)
+                          peers=peers, overrides=dict(overrides or {}), connect=connect)
+        probes = start_probes(topo, tmp, lease_s, overrides, connect)
         try:
             wait_until(lambda: meshed(probes), 30.0, "first messages between all probes")
             time.sleep(1.0)
