@@ -231,11 +231,17 @@ def test_zenoh_blackout_stops_both_ways_and_recovers(tmp_path: Path) -> None:
 
 @pytest.mark.slow
 def test_zenoh_partition_keeps_each_side_talking(tmp_path: Path) -> None:
-    result = measure_recovery(tmp_path, blackout_s=3.0, lease_s=1.0, mode="partition", peers=3)
+    """Three peers wired one link per pair (connect only to earlier peers, gossip off: the
+    wiring docs/reliability.md recommends): p0 alone against p1+p2. The two keep talking, no
+    message crosses, *both* sides see liveliness go during the cut, all recover after."""
+    result = measure_recovery(tmp_path, blackout_s=5.0, lease_s=1.0, mode="partition", peers=3,
+                              connect="lower",
+                              overrides={"scouting/gossip/enabled": "false"})
     summary = result.summary()
     assert len(result.directions) == 4, summary  # p0 <-> p1, p0 <-> p2
     assert summary["rx_during_cut"] == 0, summary
     assert summary["same_side_rx_during_cut"] > 20, summary  # p1 <-> p2 across their bridge
+    assert all(d.gone_after_s is not None for d in result.directions), summary
     assert all(d.fresh_after_heal_s is not None for d in result.directions), summary
 
 
