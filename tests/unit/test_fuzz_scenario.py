@@ -7,8 +7,6 @@ lines of the real scenario files and mutated documents either load or raise `Sce
 
 from __future__ import annotations
 
-import copy
-import math
 import tomllib
 from pathlib import Path
 from typing import Any
@@ -20,7 +18,7 @@ from hypothesis import strategies as st
 
 from ecops.mission import Mission
 from ecops.scenario import ScenarioError, mission_from_document, parse_scenario
-from tests.unit.fuzz_strategies import FUZZ_EXAMPLES
+from tests.unit.fuzz_strategies import FUZZ_EXAMPLES, mutated_document, mutated_toml
 
 ROOT = Path(__file__).resolve().parents[2]
 FILES = sorted([*ROOT.glob("scenarios/*.toml"), ROOT / "tests/unit/data/spec-5.2-example.toml"])
@@ -50,41 +48,8 @@ def test_the_seed_files_load() -> None:
         assert loads_or_scenario_error(parse_scenario, text, str(path)) == "ok"
 
 
-# TOML fragments a hand edit or a hostile file might put in place of a value.
-TOKENS = ["0", "-1", "1e400", "-1e400", "nan", "inf", "-inf", "1e-320", "9" * 40, "true",
-          '""', '"x"', "[]", "[[]]", "{}", "[1, 2]", '["a", "a"]', "{ lat = 1 }", "1979-05-27",
-          "07:32:00", "0x10", '"\\u0000"', '"' + "y" * 300 + '"', "[[0, 0], [0, 0], [0, 0]]",
-          "-0.0", "+90.0000001", "180.0000001", "[37.74, -92.14]"]
-
-
-@st.composite
-def mutated_text(draw: st.DrawFn) -> str:
-    lines = draw(st.sampled_from(TEXTS)).splitlines()
-    for _ in range(draw(st.integers(1, 3))):
-        i = draw(st.integers(0, len(lines) - 1))
-        op = draw(st.sampled_from(["value", "delete", "duplicate", "truncate", "junk", "swap"]))
-        line = lines[i]
-        if op == "value" and "=" in line:
-            key = line.split("=", 1)[0]
-            lines[i] = f"{key}= {draw(st.sampled_from(TOKENS) | st.text(max_size=12))}"
-        elif op == "delete":
-            del lines[i]
-        elif op == "duplicate":
-            lines.insert(i, line)
-        elif op == "truncate":
-            lines[i] = line[: draw(st.integers(0, len(line)))]
-        elif op == "junk":
-            lines.insert(i, draw(st.text(max_size=30)))
-        elif op == "swap" and len(lines) > 1:
-            j = draw(st.integers(0, len(lines) - 1))
-            lines[i], lines[j] = lines[j], lines[i]
-        if not lines:
-            break
-    return "\n".join(lines)
-
-
 @FUZZ
-@given(mutated_text())
+@given(mutated_toml(TEXTS))
 def test_mutated_scenario_files(text: str) -> None:
     loads_or_scenario_error(parse_scenario, text, "fuzz.toml")
 
@@ -105,57 +70,8 @@ def test_random_bytes_and_encodings(junk: bytes, text: str) -> None:
     loads_or_scenario_error(parse_scenario, text.encode("utf-16"), "fuzz.toml")
 
 
-# Keys without control characters: those are test_control_characters_in_keys' business.
-keys = st.text(alphabet=st.characters(blacklist_categories=("Cc", "Cs")), min_size=1, max_size=8)
-
-toml_values: st.SearchStrategy[Any] = st.recursive(
-    st.booleans() | st.integers(-(2**63), 2**63 - 1) | st.floats() | st.text(max_size=20)
-    | st.sampled_from([0, -1, 1.0, -90.0, 200.0, math.nan, math.inf, "", "uav1", "t1"]),
-    lambda inner: st.lists(inner, max_size=5)
-    | st.dictionaries(st.sampled_from(["lat", "lon", "alt_m", "id", "x", "polygon",
-                                       "radius_m", "at_s", "kind"]) | keys,
-                      inner, max_size=5),
-    max_leaves=20,
-)
-
-
-def _paths(node: Any, prefix: tuple[Any, ...] = ()) -> list[tuple[Any, ...]]:
-    out = [prefix] if prefix else []
-    if isinstance(node, dict):
-        for k, v in node.items():
-            out += _paths(v, (*prefix, k))
-    elif isinstance(node, list):
-        for i, v in enumerate(node):
-            out += _paths(v, (*prefix, i))
-    return out
-
-
-@st.composite
-def mutated_document(draw: st.DrawFn) -> dict[str, Any]:
-    doc = copy.deepcopy(draw(st.sampled_from(DOCS)))
-    for _ in range(draw(st.integers(1, 3))):
-        paths = _paths(doc)
-        if not paths:
-            break
-        path = draw(st.sampled_from(paths))
-        parent: Any = doc
-        for step in path[:-1]:
-            parent = parent[step]
-        op = draw(st.sampled_from(["replace", "delete", "add"]))
-        last = path[-1]
-        if op == "replace":
-            parent[last] = draw(toml_values)
-        elif op == "delete":
-            del parent[last]
-        elif isinstance(parent, dict):
-            parent[draw(keys)] = draw(toml_values)
-        else:
-            parent.append(draw(toml_values))
-    return doc
-
-
 @FUZZ
-@given(mutated_document())
+@given(mutated_document(DOCS))
 def test_mutated_documents(doc: dict[str, Any]) -> None:
     loads_or_scenario_error(mission_from_document, doc, "fuzz.toml")
     try:

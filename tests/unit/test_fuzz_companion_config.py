@@ -1,0 +1,106 @@
+"""Fuzzing the companion's config loader (issue 8, malformed config): mutated lines and
+documents of a full config either load or raise `ConfigError` with one line naming the
+source — never another exception (the daemon turns ConfigError into exit 78)."""
+
+from __future__ import annotations
+
+import tomllib
+from typing import Any
+
+import tomli_w
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from companion.config import CompanionConfig, ConfigError, parse_config
+from tests.unit.fuzz_strategies import FUZZ_EXAMPLES, mutated_document, mutated_toml
+
+FULL = """\
+[vehicle]
+id = "uav1"
+team = "alpha"
+altitude_m = 120.0
+
+[mavlink]
+url = "udpin://127.0.0.1:14601"
+system_id = 1
+component_id = 191
+connect_timeout_s = 30.0
+command_timeout_s = 5.0
+upload_timeout_s = 10.0
+acceptance_radius_m = 30.0
+
+[zenoh]
+listen = ["tcp/0.0.0.0:7447"]
+connect = ["tcp/10.0.0.2:7447", "tcp/10.0.0.3:7447"]
+lease_s = 3.0
+
+[runtime]
+speedup = 1.0
+log_level = "info"
+state_dir = "/var/lib/ecops-companion/uav1"
+watchdog_s = 10.0
+
+[timing]
+coordination_hz = 10.0
+offline_planning_hz = 5.0
+waypoint_hz = 1.0
+recommit_ticks = 40
+standard_waypoints = 24
+commit_horizon_s = 30.0
+near_waypoint_m = 40.0
+planning_cpu_fraction = 0.35
+"""
+MINIMAL = """\
+[vehicle]
+id = "uav2"
+team = "alpha"
+
+[mavlink]
+url = "serial:///dev/ttyAMA0:921600"
+system_id = 2
+"""
+TEXTS = [FULL, MINIMAL]
+DOCS = [tomllib.loads(t) for t in TEXTS]
+
+FUZZ = settings(max_examples=max(30, FUZZ_EXAMPLES), deadline=None,
+                suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
+
+
+def loads_or_config_error(text: str) -> str:
+    try:
+        cfg = parse_config(text, "fuzz.toml", env={})
+    except ConfigError as exc:
+        message = str(exc)
+        assert message.startswith("fuzz.toml"), message
+        assert "\n" not in message, message
+        return "rejected"
+    except Exception as exc:  # the finding this harness exists for
+        raise AssertionError(f"parse_config raised {type(exc).__name__}: {exc!r}") from exc
+    assert isinstance(cfg, CompanionConfig)
+    return "ok"
+
+
+def test_the_seed_configs_load() -> None:
+    assert [loads_or_config_error(t) for t in TEXTS] == ["ok", "ok"]
+
+
+@FUZZ
+@given(mutated_toml(TEXTS))
+def test_mutated_config_files(text: str) -> None:
+    loads_or_config_error(text)
+
+
+@FUZZ
+@given(mutated_document(DOCS))
+def test_mutated_config_documents(doc: dict[str, Any]) -> None:
+    try:
+        text = tomli_w.dumps(doc)
+    except (TypeError, ValueError):
+        return  # not expressible in TOML: no file can hold it
+    loads_or_config_error(text)
+
+
+@FUZZ
+@given(st.text(max_size=300))
+def test_random_text(text: str) -> None:
+    assert loads_or_config_error(text) == "rejected"
