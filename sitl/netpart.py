@@ -88,18 +88,22 @@ def unavailable_reason() -> str | None:
         return "network namespaces need Linux"
     if os.geteuid() != 0:
         return "network namespaces need root (ip netns add)"
-    for tool in ("ip", "tc"):
+    for tool, package in (("ip", "iproute2"), ("tc", "iproute2"), ("sysctl", "procps")):
         if shutil.which(tool) is None:
-            return f"`{tool}` (iproute2) is not installed"
+            return f"`{tool}` ({package}) is not installed"
     probe = f"{NS_PREFIX}probe-{secrets.token_hex(3)}"
     made = _ip("netns", "add", probe, check=False)
     if made.returncode != 0:
         return f"ip netns add is not permitted: {made.stderr.strip()}"
     try:
-        link = _ip("link", "add", f"{BRIDGE_PREFIX}probe", "type", "bridge", check=False)
+        inside = _ip("netns", "exec", probe, "ip", "link", "set", "lo", "up", check=False)
+        if inside.returncode != 0:
+            return f"ip netns exec is not permitted: {inside.stderr.strip()}"
+        bridge = f"{BRIDGE_PREFIX}p{secrets.token_hex(3)}"  # not hex after the prefix: no run id
+        link = _ip("link", "add", bridge, "type", "bridge", check=False)
         if link.returncode != 0:
             return f"cannot create a bridge: {link.stderr.strip()}"
-        _ip("link", "del", f"{BRIDGE_PREFIX}probe", check=False)
+        _ip("link", "del", bridge, check=False)
     finally:
         _ip("netns", "del", probe, check=False)
     return None
