@@ -1,0 +1,94 @@
+"""Fuzzing the scenario loader (issue 8, malformed input): random text, random bytes, mutated
+lines of the real scenario files and mutated documents either load or raise `ScenarioError`
+(one line naming source and key) — never another exception.
+
+`ECOPS_FUZZ_EXAMPLES` raises the budget (see tests/unit/fuzz_strategies.py).
+"""
+
+from __future__ import annotations
+
+import tomllib
+from pathlib import Path
+from typing import Any
+
+import pytest
+import tomli_w
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from ecops.mission import Mission
+from ecops.scenario import ScenarioError, mission_from_document, parse_scenario
+from tests.unit.fuzz_strategies import FUZZ_EXAMPLES, mutated_document, mutated_toml
+
+ROOT = Path(__file__).resolve().parents[2]
+FILES = sorted([*ROOT.glob("scenarios/*.toml"), ROOT / "tests/unit/data/spec-5.2-example.toml"])
+TEXTS = [p.read_text() for p in FILES]
+DOCS = [tomllib.loads(t) for t in TEXTS]
+
+FUZZ = settings(max_examples=max(30, FUZZ_EXAMPLES // 2), deadline=None,
+                suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
+
+
+def loads_or_scenario_error(call: Any, *args: Any) -> str:
+    try:
+        mission = call(*args)
+    except ScenarioError as exc:
+        text = str(exc)
+        assert "\n" not in text and text, repr(text)  # one line, never empty
+        assert "Traceback" not in text
+        return "rejected"
+    except Exception as exc:  # the finding this harness exists for
+        raise AssertionError(f"{call.__name__} raised {type(exc).__name__}: {exc!r}") from exc
+    assert isinstance(mission, Mission)
+    return "ok"
+
+
+def test_the_seed_files_load() -> None:
+    for text, path in zip(TEXTS, FILES, strict=True):
+        assert loads_or_scenario_error(parse_scenario, text, str(path)) == "ok"
+
+
+@FUZZ
+@given(mutated_toml(TEXTS))
+def test_mutated_scenario_files(text: str) -> None:
+    loads_or_scenario_error(parse_scenario, text, "fuzz.toml")
+
+
+@FUZZ
+@given(st.text(max_size=400))
+def test_random_text(text: str) -> None:
+    assert loads_or_scenario_error(parse_scenario, text, "fuzz.toml") == "rejected"
+
+
+@FUZZ
+@given(st.binary(max_size=400), st.sampled_from(TEXTS))
+def test_random_bytes_and_encodings(junk: bytes, text: str) -> None:
+    loads_or_scenario_error(parse_scenario, junk, "fuzz.toml")
+    raw = text.encode()
+    cut = len(junk) % (len(raw) + 1)
+    loads_or_scenario_error(parse_scenario, raw[:cut] + junk + raw[cut:], "fuzz.toml")
+    loads_or_scenario_error(parse_scenario, text.encode("utf-16"), "fuzz.toml")
+
+
+@FUZZ
+@given(mutated_document(DOCS))
+def test_mutated_documents(doc: dict[str, Any]) -> None:
+    loads_or_scenario_error(mission_from_document, doc, "fuzz.toml")
+    try:
+        text = tomli_w.dumps(doc)
+    except (TypeError, ValueError):
+        return  # not expressible in TOML (e.g. a null): the loader never sees it from a file
+    loads_or_scenario_error(parse_scenario, text, "fuzz.toml")
+
+
+@pytest.mark.xfail(strict=True, reason="found by fuzzing, not fixed yet (ecops/scenario.py is "
+                   "the scenario issue's): an unknown key with a newline gives a two-line error")
+def test_control_characters_in_keys_still_give_a_one_line_error() -> None:
+    text = TEXTS[0].replace("[home]", '[home]\n"\\n" = false', 1)
+    assert tomllib.loads(text)["home"]["\n"] is False
+    try:
+        parse_scenario(text, "evil.toml")
+    except ScenarioError as exc:
+        assert "\n" not in str(exc), str(exc)
+    else:
+        raise AssertionError("an unknown key was accepted")
