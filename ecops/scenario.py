@@ -87,15 +87,23 @@ class ScenarioError(ValueError):
         super().__init__(self._line())
 
     def _line(self) -> str:
-        if not self.key:
-            return f"{self.source}: {self.problem}"
-        return f"{self.source}: {self.key} = {_short_repr(self.value)}: {self.problem}"
+        source, key, problem = (_printable(s) for s in (self.source, self.key, self.problem))
+        if not key:
+            return f"{source}: {problem}"
+        return f"{source}: {key} = {_short_repr(self.value)}: {problem}"
 
     def __str__(self) -> str:
         return self._line()
 
     def __reduce__(self) -> tuple[type[ScenarioError], tuple[str, str, object, str]]:
         return (type(self), (self.source, self.key, self.value, self.problem))
+
+
+def _printable(text: str) -> str:
+    """`text` with control characters escaped, so a hostile key cannot split the error line."""
+    if text.isprintable():
+        return text
+    return "".join(c if c.isprintable() else repr(c)[1:-1] for c in text)
 
 
 def _short_repr(value: object, limit: int = 80) -> str:

@@ -11,7 +11,6 @@ import tomllib
 from pathlib import Path
 from typing import Any
 
-import pytest
 import tomli_w
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
@@ -81,8 +80,6 @@ def test_mutated_documents(doc: dict[str, Any]) -> None:
     loads_or_scenario_error(parse_scenario, text, "fuzz.toml")
 
 
-@pytest.mark.xfail(strict=True, reason="found by fuzzing, not fixed yet (ecops/scenario.py is "
-                   "the scenario issue's): an unknown key with a newline gives a two-line error")
 def test_control_characters_in_keys_still_give_a_one_line_error() -> None:
     text = TEXTS[0].replace("[home]", '[home]\n"\\n" = false', 1)
     assert tomllib.loads(text)["home"]["\n"] is False
