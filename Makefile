@@ -10,7 +10,7 @@ STAMP := $(VENV)/.installed
 
 # Reinstall when the dependency list changes.
 $(STAMP): pyproject.toml
-	@./.ci/debian-deps systemd iproute2 procps
+	@./.ci/debian-deps systemd iproute2 procps openssl
 	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
 	$(BIN)/python -m pip install --quiet -e '.[test]'
