@@ -254,6 +254,15 @@ class Topology:
     def popen(self, name: str, argv: Sequence[str], **kwargs: Any) -> subprocess.Popen[Any]:
         return subprocess.Popen(self.command(name, argv), **kwargs)
 
+    def zenoh_endpoints(self, name: str, port: int = 7447) -> tuple[list[str], list[str]]:
+        """(listen, connect) for member `name`: listen on its bridge address, connect only to
+        the members listed before it. One TCP link per pair: with both sides dialling (and
+        gossip on), a cut-off peer sees the others gone only when TCP gives up, 8-13 s later
+        instead of one lease (docs/reliability.md). Pair with scouting/gossip/enabled=false."""
+        me = self.members[name]
+        earlier = [m for m in self.members.values() if m.index < me.index]
+        return ([f"tcp/{me.address}:{port}"], [f"tcp/{m.address}:{port}" for m in earlier])
+
     def pids(self, name: str) -> list[int]:
         out = _ip("netns", "pids", self.members[name].netns, check=False).stdout
         return [int(p) for p in out.split()]

@@ -154,12 +154,12 @@ def start_probes(topo: Topology, tmp: Path, lease_s: float,
     names = list(topo.members)
     for name in names:
         argv = [sys.executable, "-m", "sitl.zenoh_probe", "peer", "--name", name,
-                "--prefix", prefix, "--lease-s", str(lease_s),
-                "--listen", f"tcp/{topo.address(name)}:{PORT}"]
-        others = names[: names.index(name)] if connect == "lower" else names
-        for other in others:
-            if other != name:
-                argv += ["--connect", f"tcp/{topo.address(other)}:{PORT}"]
+                "--prefix", prefix, "--lease-s", str(lease_s)]
+        listen, connect_to = topo.zenoh_endpoints(name, PORT)
+        if connect == "all":
+            connect_to = [f"tcp/{topo.address(o)}:{PORT}" for o in names if o != name]
+        argv += [a for e in listen for a in ("--listen", e)]
+        argv += [a for e in connect_to for a in ("--connect", e)]
         for key, value in (overrides or {}).items():
             argv += ["--zenoh", f"{key}={value}"]
         err = (tmp / f"probe-{topo.run_id}-{name}.err").open("wb")

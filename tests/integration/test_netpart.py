@@ -95,6 +95,10 @@ def test_wiring_addresses_loopback_and_no_ipv6(topo3: Topology) -> None:
         assert f"inet {topo3.address(name)}/24" in out and "inet 127.0.0.1/8" in out
         assert "inet6" not in out  # nothing can route around a partition over IPv6
     assert len(our_leftovers(topo3.run_id)) >= 3 + 3 + 1  # namespaces, veths, bridge
+    a, b, c = (topo3.address(n) for n in "abc")
+    assert topo3.zenoh_endpoints("a") == ([f"tcp/{a}:7447"], [])
+    assert topo3.zenoh_endpoints("c", 9000) == ([f"tcp/{c}:9000"],
+                                                [f"tcp/{a}:9000", f"tcp/{b}:9000"])
 
 
 def test_blackout_cuts_udp_both_ways_and_heal_restores_it(topo3: Topology,
