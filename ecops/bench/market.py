@@ -10,8 +10,9 @@ MarketConfig: 1 s phase limit, 0.5 s round gap; 2-20 ms one-way delay, no loss):
   convergence.
 * `paper`: the paper's Fig. 11 / Fig. 12 scenarios with each vehicle's real evolutionary planner
   (`ecops.preview.plan_mission`): rounds, messages, bytes and time to converge.
-* `faults`: a non-coordinator vehicle crashes (trading rounds until its tasks have owners) and
-  the coordinator goes silent (seconds until exactly one new coordinator).
+* `faults`: a non-coordinator vehicle crashes or falls silent (trading rounds and seconds until
+  its tasks have owners again), then the coordinator falls silent (seconds until exactly one
+  new coordinator).
 """
 
 from __future__ import annotations
@@ -23,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ecops.fleet import Fleet
+from ecops.fleet import Fleet, NetConfig
 from ecops.market.config import MarketConfig
 from ecops.market.instances import (
     Instance,
@@ -102,8 +103,13 @@ def bench_paper() -> None:
 
 def bench_faults(instances: int) -> None:
     cfg = MarketConfig()
-    _out("faults: 8 vehicles, 30 targets (timeouts: presence 3 s, phase 1 s)")
-    reown, elect = [], []
+    net = NetConfig()
+    _out(f"faults: 8 vehicles, 30 targets (presence timeout {net.presence_timeout_s} s, crash "
+         f"detection {net.crash_detect_s} s, phase limit {cfg.phase_limit_s} s)")
+    rounds: list[int] = []
+    crashed_s: list[float] = []
+    silent_s: list[float] = []
+    elect: list[float] = []
     for k in range(instances):
         inst = random_instance(np.random.default_rng(500 + k), 8, 30)
         fleet = _fleet(inst, k, cfg)
@@ -112,30 +118,40 @@ def bench_faults(instances: int) -> None:
         victim = max(inst.roster[1:], key=lambda v: len(alloc[v]))
         lost = alloc[victim]
         t0 = fleet.now
-        fleet.crash(t0, victim)
+        silent = k % 2 == 1  # odd instances: the vehicle falls silent instead of crashing
+        rest = [v for v in inst.roster if v != victim]
+        if silent:
+            fleet.partition(t0, [[victim], rest])
+        else:
+            fleet.crash(t0, victim)
         seen = len(fleet.events)
 
-        def reowned(f: Fleet, lost: frozenset[str] = lost) -> bool:
-            owners = f.owners()
+        def reowned(f: Fleet, lost: frozenset[str] = lost, victim: str = victim) -> bool:
+            owners = {t: [v for v in vs if v != victim] for t, vs in f.owners().items()}
             return all(len(owners.get(t, [])) == 1 for t in lost)
 
         fleet.run_until(t0 + 60.0, reowned)
-        reown.append(sum(1 for _, e in fleet.events[seen:] if e.kind == "round"))
-        c = fleet.coordinator()
-        assert c is not None
+        rounds.append(sum(1 for _, e in fleet.events[seen:] if e.kind == "round"))
+        (silent_s if silent else crashed_s).append(fleet.now - t0)
+        (c,) = [n for n in fleet.coordinators() if n.id != victim]  # (alone, it coordinates)
         t1 = fleet.now
-        fleet.partition(t1, [[c.id], [v for v in inst.roster if v not in (c.id, victim)]])
+        others = [v for v in rest if v != c.id]
+        fleet.partition(t1, [[c.id], [victim], others] if silent else [[c.id], others])
 
-        def replaced(f: Fleet, old: str = c.id) -> bool:
-            return len([n for n in f.coordinators() if n.id != old]) == 1
+        def replaced(f: Fleet, old: str = c.id, victim: str = victim) -> bool:
+            return len([n for n in f.coordinators() if n.id not in (old, victim)]) == 1
 
         fleet.run_until(t1 + 60.0, replaced)
         elect.append(fleet.now - t1)
-    _out(f"  crashed vehicle's tasks re-owned after {np.mean(reown):.1f} trading rounds "
-         f"(worst {max(reown)}), over {instances} instances")
-    _out(f"  silent coordinator replaced after {np.mean(elect):.2f} s (worst {max(elect):.2f} s; "
-         f"bound: presence timeout + phase limit = "
-         f"{cfg.presence_timeout_s + cfg.phase_limit_s:.1f} s)")
+
+    def stat(xs: list[float]) -> str:
+        return f"{np.mean(xs):.2f} s (worst {max(xs):.2f} s)" if xs else "-"
+
+    _out(f"  lost vehicle's tasks re-owned after {np.mean(rounds):.1f} trading rounds "
+         f"(worst {max(rounds)}) over {instances} instances")
+    _out(f"    crashed: {stat(crashed_s)}; silent: {stat(silent_s)}")
+    _out(f"  silent coordinator replaced by exactly one after {stat(elect)}; bound: presence "
+         f"timeout + phase limit = {net.presence_timeout_s + cfg.phase_limit_s:.1f} s")
 
 
 def main(argv: list[str] | None = None) -> int:
