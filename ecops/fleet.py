@@ -135,6 +135,23 @@ class Fleet:
     def heal(self, t: float) -> None:
         self.at(t, lambda: self._set_groups(None))
 
+    def visit(self, t: float, vehicle: str, task_id: str | None = None) -> None:
+        """At `t`, `vehicle` (if alive) reports it visited `task_id` (default: the first task
+        it owns, if any), as its daemon does when it flies over a target."""
+
+        def go() -> None:
+            if vehicle in self.crashed:
+                return
+            mine = sorted(self.nodes[vehicle].owned(self.now))
+            tid = task_id if task_id is not None else (mine[0] if mine else None)
+            if tid is None:
+                return
+            self.completed.setdefault(tid, vehicle)
+            self.nodes[vehicle].task_completed(tid, self.now)
+            self._after(vehicle)
+
+        self.at(t, go)
+
     def set_loss(self, t: float, loss: float) -> None:
         def go() -> None:
             self.net = NetConfig(

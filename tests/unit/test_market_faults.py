@@ -101,7 +101,7 @@ def test_a_partition_heals_into_one_term_and_one_owner_per_task() -> None:
 @dataclass(frozen=True)
 class Fault:
     at_s: float
-    kind: str  # crash, restart, partition, heal, popup, loss
+    kind: str  # crash, restart, partition, heal, popup, loss, visit
     vehicle: int = 0
     split: int = 1
 
@@ -109,8 +109,8 @@ class Fault:
 faults = st.builds(
     Fault,
     at_s=st.floats(0.0, 25.0, allow_nan=False),
-    kind=st.sampled_from(["crash", "restart", "partition", "heal", "popup", "loss"]),
-    vehicle=st.integers(0, 3),
+    kind=st.sampled_from(["crash", "restart", "partition", "heal", "popup", "loss", "visit"]),
+    vehicle=st.integers(0, 4),
     split=st.integers(1, 3),
 )
 
@@ -130,6 +130,8 @@ def _run(seed: int, n: int, tasks: int, net: NetConfig, schedule: list[Fault]) -
             fleet.heal(f.at_s)
         elif f.kind == "loss":
             fleet.set_loss(f.at_s, 0.3 * f.split / 3)
+        elif f.kind == "visit":
+            fleet.visit(f.at_s, v)
         else:
             pop = TaskSpec(id=f"pop{i}", lat=0.0, lon=0.0, north_m=300.0 * f.split,
                            east_m=-200.0 * f.vehicle, reward=60.0)
@@ -143,12 +145,12 @@ EXAMPLES = int(os.environ.get("MARKET_EXAMPLES", "40"))  # more for a soak run
 @settings(max_examples=EXAMPLES, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(
     seed=st.integers(0, 10_000),
-    n=st.integers(2, 4),
-    tasks=st.integers(1, 6),
+    n=st.integers(2, 5),
+    tasks=st.integers(1, 8),
     delay_hi=st.floats(0.002, 0.4),
     loss=st.floats(0.0, 0.2),
     fifo=st.booleans(),
-    schedule=st.lists(faults, max_size=6),
+    schedule=st.lists(faults, max_size=8),
 )
 def test_invariants_hold_under_random_faults(
     seed: int, n: int, tasks: int, delay_hi: float, loss: float, fifo: bool,
@@ -173,8 +175,8 @@ def test_invariants_hold_under_random_faults(
 no_partition = st.builds(
     Fault,
     at_s=st.floats(0.0, 25.0, allow_nan=False),
-    kind=st.sampled_from(["crash", "restart", "popup", "loss"]),
-    vehicle=st.integers(0, 3),
+    kind=st.sampled_from(["crash", "restart", "popup", "loss", "visit"]),
+    vehicle=st.integers(0, 4),
     split=st.integers(1, 3),
 )
 

@@ -139,7 +139,7 @@ def test_completed_task_leaves_the_market() -> None:
     fleet.run_until_quiet(60.0)
     owner, tasks = next((v, s) for v, s in fleet.allocation().items() if s)
     t = sorted(tasks)[0]
-    fleet.at(fleet.now, lambda: fleet.nodes[owner].task_completed(t, fleet.now))
+    fleet.visit(fleet.now, owner, t)
     fleet.run_until(fleet.now + 5.0)
     assert t not in fleet.owners()
     for v in fleet.live():
