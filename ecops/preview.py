@@ -125,7 +125,16 @@ def plan_mission(
         while done < cfg.polish_generations and not (done and over_budget()):
             val.step(10)
             done += 10
-        plans[v] = val.plan()
+        best = val.plan()
+        if best.skipped and not over_budget():
+            # The market gave it these tasks because visiting them pays; a population stuck
+            # on skipping one gets it re-inserted (visited) everywhere and evolves once more.
+            val.set_tasks(allocation[v] - frozenset(best.skipped))
+            val.set_tasks(allocation[v])
+            val.step(max(cfg.polish_generations, 10))
+            if val.plan().J < best.J:
+                val.step(max(cfg.polish_generations, 10))
+        plans[v] = max((best, val.plan()), key=lambda p: (p.feasible, p.J))
     routes = {v: _latlon(mission, p) for v, p in plans.items()}
     elapsed = (clock() - t0) if clock is not None else 0.0
     return PlanPreview(

@@ -535,6 +535,7 @@ class CoordinatorAgent:
                 self._set_owner(t, msg.sender)
         self.members[msg.sender] = msg.incarnation
         self._event(now, "vehicle_joined", vehicle=msg.sender, incarnation=msg.incarnation)
+        self._broadcast(now, Heartbeat, **self._table())  # the table changed between rounds
         if self.phase == "idle" and self.unassigned():
             self.deadline = now
 
@@ -545,6 +546,7 @@ class CoordinatorAgent:
         self.rows.pop(t, None)
         self.seq += 1
         self._event(now, "task_done", task=t, vehicle=by)
+        self._broadcast(now, Heartbeat, **self._table())  # the table changed between rounds
 
     # --- operator ---------------------------------------------------------------------------
     def _operator(self, msg: OperatorMessage, now: float) -> None:
@@ -610,6 +612,7 @@ class CoordinatorAgent:
             round=self.round,
             phase=self.phase,
             members=members,
+            current_seq=self.seq,
             **body,
         )
         self._last_sent = now

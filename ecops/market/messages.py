@@ -124,6 +124,9 @@ class CoordinatorBroadcast(Header):
     A vehicle renews its ownership lease only from broadcasts that list it."""
 
     members: tuple[Member, ...]
+    # The coordinator's table version when it sent this: a vehicle whose newest table is
+    # older holds no active claims until it has a table at least this new.
+    current_seq: Count = 0
 
 
 @dataclass(frozen=True, kw_only=True)

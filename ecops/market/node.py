@@ -71,6 +71,7 @@ class MarketNode:
             v.coordinator,
             tuple(sorted(v.rows.items())),
             v.table_seq,
+            v.seen_seq,
             v.listed,
             v.lease_until,
             tuple(sorted(v.pending_release.items())),
@@ -137,6 +138,9 @@ class MarketNode:
             and self.vehicle.coordinator is None
         ):
             ds.append(self._listen_until)
+        c = self.vehicle.coordinator
+        if c is not None and c != self.id and not self.coordinator.active:
+            ds.append(self.vehicle.last_heard + self.config.presence_timeout_s)
         return min(ds) if ds else None
 
     def drain_events(self) -> list[MarketEvent]:
@@ -149,6 +153,16 @@ class MarketNode:
             self.vehicle.receive(msg, now)
         else:
             self.coordinator.receive(msg, now)
+
+    def _followed(self, now: float) -> str | None:
+        """The coordinator this node follows, unless its term has been silent for a presence
+        timeout (it restarted faster than the presence feed noticed, or hangs): then none."""
+        c = self.vehicle.coordinator
+        if c is None or c == self.id:
+            return c
+        if now >= self.vehicle.last_heard + self.config.presence_timeout_s:
+            return None
+        return c
 
     def _listening(self, now: float) -> bool:
         """Still in the listen-first window (only while following no term)."""
@@ -165,7 +179,7 @@ class MarketNode:
                 not self.coordinator.active
                 and self._listen_until is not None
                 and not self._listening(now)
-                and should_claim(self.id, self.roster, self.alive, self.vehicle.coordinator)
+                and should_claim(self.id, self.roster, self.alive, self._followed(now))
             ):
                 self.coordinator.learn_specs(list(self.vehicle.tasks.values()))
                 self.coordinator.claim(now)

@@ -67,6 +67,8 @@ class VehicleAgent:
         self.done: set[str] = set()
         self.rows: dict[str, Ownership] = {}  # newest applied table of this term
         self.table_seq = -1  # seq of that table (-1: none in this term)
+        self.seen_seq = -1  # newest table version the coordinator of this term announced
+        self.last_heard = float("-inf")  # last broadcast of this term
         self.listed = False  # the newest broadcast of this term listed (id, incarnation)
         self.lease_until = float("-inf")
         self.pending_release: dict[str, tuple[int, int]] = {}  # task -> (epoch, round) sold in
@@ -76,7 +78,7 @@ class VehicleAgent:
         self._market: dict[int, tuple[str, frozenset[str], float]] = {}  # item -> seller, tasks
         self._my_item: frozenset[str] = frozenset()
         self._my_bid: int | None = None
-        self._unsent_done: set[str] = set()
+        self._unsent_done: set[str] = set()  # visited, not yet in a table's done list
         self._offered: set[tuple[str, ...]] = set()  # items offered since the last change
         self._offered_for: frozenset[str] = frozenset()  # ... of this holding
         self._noticed: dict[str, float] = {}  # coordinator of an older term -> last notice
@@ -86,8 +88,8 @@ class VehicleAgent:
     # --- what the rest of the system reads --------------------------------------------------
     def claims(self) -> frozenset[str]:
         """Tasks the newest table gives this vehicle (ignoring the lease)."""
-        if self.table_seq < 0 or not self.listed:
-            return frozenset()
+        if self.table_seq < 0 or not self.listed or self.table_seq < self.seen_seq:
+            return frozenset()  # no table of this term, not a member, or a stale table
         mine = {t for t, r in self.rows.items() if r.owner == self.id}
         return frozenset(mine - self.pending_release.keys() - self.done)
 
@@ -118,10 +120,10 @@ class VehicleAgent:
         self.done.add(task_id)
         self.valuer.remove_target(task_id)
         self._replan()
+        # Repeated with every table that does not list it done yet (a TaskDone may be lost).
+        self._unsent_done.add(task_id)
         if self.coordinator is not None:
             self._send(self.coordinator, TaskDone, "idle", 0, task_id=task_id)
-        else:
-            self._unsent_done.add(task_id)
 
     def learn(self, specs: Sequence[TaskSpec]) -> None:
         for s in specs:
@@ -135,6 +137,8 @@ class VehicleAgent:
             self._notice_stale(msg, now)
             return False
         me = Member(id=self.id, incarnation=self.incarnation)
+        self.last_heard = now
+        self.seen_seq = max(self.seen_seq, msg.current_seq)
         self.listed = me in msg.members
         if self.listed:
             self.lease_until = now + self.config.claim_lease_s
@@ -183,6 +187,7 @@ class VehicleAgent:
             self.epoch = msg.epoch
             self.coordinator = msg.sender
             self.table_seq = -1
+            self.seen_seq = -1
             self.listed = False
             self.pending_release.clear()
             self.rows = {}
@@ -195,15 +200,18 @@ class VehicleAgent:
                 self.done.add(t)
                 self.tasks.pop(t, None)
                 self.valuer.remove_target(t)
-        # A sale we confirmed is settled by that round's final results (or anything later),
-        # even when the trade fell through and the table did not change.
-        final = isinstance(msg, FinalResults)
+        self._unsent_done -= set(msg.done)
+        for t in sorted(self._unsent_done):
+            self._send(msg.sender, TaskDone, "idle", msg.round, task_id=t)
+        # A sale we confirmed is settled by that round's final results or any table sent after
+        # them (even when the trade fell through and the table did not change).
+        settled = msg.phase in ("transfer", "idle")
         if isinstance(msg, FinalResults) and msg.transferred:
             self._offered.clear()  # the market changed: every item is worth offering again
         self.pending_release = {
             t: (e, r)
             for t, (e, r) in self.pending_release.items()
-            if (msg.round, final) < (r, True)
+            if (msg.round, settled) < (r, True)
         }
         if msg.table_seq > self.table_seq:  # else: reordered, an older table of this term
             self.table_seq = msg.table_seq
@@ -244,7 +252,6 @@ class VehicleAgent:
         )
         for t in sorted(self._unsent_done):
             self._send(msg.sender, TaskDone, "idle", msg.round, task_id=t)
-        self._unsent_done.clear()
 
     # --- bidding ----------------------------------------------------------------------------
     def _bid_auction(self, msg: AuctionCall, now: float) -> None:

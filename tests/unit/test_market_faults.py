@@ -168,6 +168,8 @@ def test_invariants_hold_under_random_faults(
         fleet.restart(30.0, v)
     fleet.run_until(40.0)
     assert fleet.run_until_quiet(200.0), "never converged"
+    # Let the last round's results land (lossless now; the next round starts after the gap).
+    fleet.run_until(fleet.now + delay_hi + 0.005)
     assert not inv.violations, inv.violations[:5]
     assert single_owner_everywhere(fleet) == []
 
@@ -204,6 +206,8 @@ def test_without_partitions_no_task_ever_has_two_owners(
         fleet.restart(30.0, v)
     fleet.run_until(40.0)
     assert fleet.run_until_quiet(200.0), "never converged"
+    # Let the last round's results land (lossless now; the next round starts after the gap).
+    fleet.run_until(fleet.now + delay_hi + 0.005)
     assert not inv.violations, inv.violations[:5]
     assert single_owner_everywhere(fleet) == []
 
