@@ -106,11 +106,10 @@ async def _fly(port: int, mavproxy_port: int | None, autopilot: str, tmp_path: P
         if autopilot == "px4":
             await mission.set_current_mission_item(1)
 
-        async def restarted_at_current() -> bool:
-            p = await mission.mission_progress()
-            return (p.current, p.total) == (1, 4)
-
-        await _until(restarted_at_current, 15.0, "progress 1/4 on the new mission")
+        # Read it back. (That it restarted at item 1 is checked in the tlog below: polling
+        # the progress for 1/4 could miss it on a CPU-starved machine at speed-up 20.)
+        got = await asyncio.wait_for(mission.download_mission(), 15.0)
+        assert [(i.x, i.y, i.z) for i in got] == [(i.x, i.y, i.z) for i in _items(MISSION_B)]
         if mavproxy_port is not None:
             rows = await asyncio.to_thread(_mavproxy_wp_list, mavproxy_port, tmp_path)
             want = [(lat / 1e7, lon / 1e7, alt) for (lat, lon), (_, _, alt)
@@ -169,3 +168,9 @@ def test_mavsdk_flies_four_item_missions(
     for seq in (1, 2, 3):
         assert closest(MISSION_B[seq], t_replaced) <= ACCEPT_M, seq
     assert [r.msg.seq for r in reached] == [1, 1, 2, 3]
+    # After the replacement the current item is 1 (PX4: 0 first, set to 1 by the client).
+    t_accepted = next(r.t_s for r in sent if r.msg.get_type() == "MISSION_ACK"
+                      and r.t_s >= t_replaced)
+    current = [r.msg.seq for r in sent if r.msg.get_type() == "MISSION_CURRENT"
+               and t_accepted <= r.t_s < reached[1].t_s]
+    assert current and current[-1] == 1 and set(current) <= {0, 1}, current
