@@ -91,7 +91,8 @@ def test_mission_protocol_edges(tmp_path: Path, free_port: Callable[[], int]) ->
             hb = expect(conn, "HEARTBEAT")
             assert hb.custom_mode == 10  # still flying mission A
             cur = expect(conn, "MISSION_CURRENT")
-            assert cur.seq == 1 and cur.mission_state == ML.MISSION_STATE_ACTIVE
+            # Item 1 is 2.5 km out, but a starved test process may see it passed already.
+            assert cur.seq in (1, 2) and cur.mission_state == ML.MISSION_STATE_ACTIVE
 
             # A count above capacity is refused with NO_SPACE; the mission stays.
             conn.mav.mission_count_send(1, 1, 17, 0)
@@ -125,8 +126,12 @@ def test_mission_protocol_edges(tmp_path: Path, free_port: Callable[[], int]) ->
             assert "BATTERY_STATUS" not in seen and "SYS_STATUS" in seen
 
             # The mission the abandoned upload did not replace is still flown.
-            reached = expect(conn, "MISSION_ITEM_REACHED", sim_s=300.0)
-            assert reached.seq == 1
+            reached = expect(conn, "MISSION_ITEM_REACHED", sim_s=400.0)
+            assert reached.seq in (1, 2)
+            pos = expect(conn, "GLOBAL_POSITION_INT")
+            n, e = ne(*MISSION_A[reached.seq][:2])
+            assert math.hypot(*(a - b for a, b in zip(ne(pos.lat, pos.lon), (n, e),
+                                                      strict=True))) < 100.0
 
             # Clear: the mission is gone, ArduPlane falls back to RTL.
             conn.mav.mission_clear_all_send(1, 1, 0)
