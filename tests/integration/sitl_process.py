@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import os
 import queue
+import socket
 import subprocess
 import sys
 import threading
@@ -80,6 +81,9 @@ def run_sitl(tmp_path: Path, *args: str, name: str = "sitl") -> Iterator[Sitl]:
 def connect(port: int, sysid: int = 1, compid: int = 191) -> Any:
     conn = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=sysid,
                                       source_component=compid)
+    # A default socket buffer holds ~1 s of a speed-up-20 stream: a test process starved of
+    # CPU for longer would lose messages, so ask for 4 MB (the kernel may cap it).
+    conn.port.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4 << 20)
     hb = conn.wait_heartbeat(timeout=20)
     assert hb is not None, "no heartbeat from the SITL"
     return conn
