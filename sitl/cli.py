@@ -13,6 +13,10 @@ from typing import NoReturn
 
 EXIT_NOT_BUILT = 2
 EXIT_USAGE = 2
+# Shortest failsafe timeout, in heartbeat periods of a 1 Hz-wall controller (MAVSDK). Not a
+# whole number: a timeout equal to N periods races the N-th heartbeat's arrival (a dropout
+# that eats exactly N-1 of them would trip it or not by a few milliseconds).
+FAILSAFE_MIN_PERIODS = 3.5
 
 log = logging.getLogger("sitl")
 
@@ -195,11 +199,13 @@ def run_main(ns: argparse.Namespace) -> int:
     if ns.max_speed:
         failsafe_s = math.inf
         log.warning("max-speed mode: the link-loss failsafe is off")
-    elif failsafe_s < 3.0 * speed:
+    elif failsafe_s < FAILSAFE_MIN_PERIODS * speed:
         # A MAVSDK controller heartbeats at 1 Hz of wall time, i.e. every `speed` sim seconds.
-        log.warning("--failsafe-timeout %.1f s is shorter than 3 controller heartbeats at "
-                    "speed-up %g; using %.1f s", failsafe_s, speed, 3.0 * speed)
-        failsafe_s = 3.0 * speed
+        floor_s = FAILSAFE_MIN_PERIODS * speed
+        log.warning("--failsafe-timeout %.1f s is shorter than %g controller heartbeat periods "
+                    "at speed-up %g; using %.1f s", failsafe_s, FAILSAFE_MIN_PERIODS, speed,
+                    floor_s)
+        failsafe_s = floor_s
     vcfg = VehicleConfig(
         home=Home(lat, lon, alt, hdg),
         start_lat_deg=None if start is None else start[0],

@@ -29,7 +29,7 @@ pytestmark = pytest.mark.slow
 ML = mavutil.mavlink
 AUTO, RTL = 10, 11
 SPEEDUP = "20"
-TIMEOUT_S = 60.0  # sim seconds = 3 s wall: >= 3 periods of a 1 Hz-wall sender at speed-up 20
+TIMEOUT_S = 70.0  # sim seconds = 3.5 s wall: the floor for a 1 Hz-wall sender at speed-up 20
 MISSION = [(*ll(0, 0), 0.0), (*ll(800, 0), 100.0), (*ll(800, 2500), 100.0), (*ll(0, 0), 100.0)]
 
 
