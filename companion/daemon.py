@@ -75,6 +75,7 @@ MAVSDK_CLOSE_WALL_S = 1.0  # SIGTERM must end the process within 2 s
 STATE_SAVE_WALL_S = 5.0  # state.json in the state directory at most this often
 FAILSAFE_GRACE_S = 60.0  # after a link_back, a failsafe RTL/LOITER is taken back (sim s)
 ALLOCATION_WAIT_S = 20.0  # after activation, hold this long (sim) for a first task
+MISSED_VISIT_S = 30.0  # a committed target not visited this long after its plan time: replan
 MAX_INBOX = 5000  # market messages buffered between two coordination ticks
 
 
@@ -192,7 +193,7 @@ class Daemon:
             alt = max(30.0, spec.start.alt_m - mission.home.alt_m)
         params = WaypointParams(
             field_size_m=field_size_m(mission.field_ne), cruise_speed_mps=spec.cruise_speed_mps,
-            altitude_m=alt, recommit_ticks=t.recommit_ticks,
+            altitude_m=alt, recommit_ticks=t.recommit_ticks, tick_period_s=1.0 / t.waypoint_hz,
             standard_waypoints=t.standard_waypoints, commit_horizon_s=t.commit_horizon_s,
             near_waypoint_m=t.near_waypoint_m,
             acceptance_radius_m=self.cfg.mavlink.acceptance_radius_m)
@@ -692,6 +693,11 @@ class Daemon:
             t_cp = cp.t_s - t0
             reroot = VehicleState(cp.ne[0], cp.ne[1], cp.heading_rad, t_cp,
                                   fuel_left(t_cp, self.spec.endurance_s))
+        if self.worker is not None:
+            missed = await self.worker.run(planning.valuer.take_back_overdue, now - t0,
+                                           MISSED_VISIT_S, frozenset(self.visited))
+            for tid in missed:
+                self.event("visit_missed", target=tid)
         await planning.tick(period, reroot=reroot, retime_s=retime)
 
     def _failsafe_check(self, now: float) -> None:
@@ -731,6 +737,7 @@ class Daemon:
             "vehicle": self.vid, "t": self.mission_time(), "phase": phase,
             "waypoints": np.round(geo, 7).tolist(), "times_s": np.round(times, 2).tolist(),
             "current": gen.current_index if gen is not None and gen.active else None,
+            "marks_s": [round(m - (t0 if phase == "online" else 0.0), 2) for m in traj.marks_s],
             "order": list(best.task_order), "J": round(best.J, 2), "feasible": best.feasible})
 
     async def _watchdog(self) -> None:

@@ -62,12 +62,16 @@ class PlannerValuer:
     part already flies through leave the planner (`committed_tasks`): the vehicle will visit
     them whatever the evolving path does. For the market they are still this vehicle's, worth
     their full reward, so they are never sold cheaply to a vehicle that would fly there too.
+    A committed task the vehicle has not visited well after the plan had it there (the flight
+    went otherwise: a gust, a dropout, a skipped waypoint) goes back to the planner
+    (`take_back_overdue`), so it is planned again rather than forgotten.
     Runs on the worker thread only.
     """
 
     def __init__(self, planner: VehiclePlanner) -> None:
         self.planner = planner
         self.committed: dict[str, float] = {}  # task -> reward, flown by the committed part
+        self.committed_at: dict[str, float] = {}  # task -> planned visit (mission time)
         self.owned: frozenset[str] = frozenset()
 
     # --- TaskValuer ----------------------------------------------------------------------
@@ -81,6 +85,7 @@ class PlannerValuer:
 
     def remove_target(self, target_id: str) -> None:
         self.committed.pop(target_id, None)
+        self.committed_at.pop(target_id, None)
         self.owned = self.owned - {target_id}
         self.planner.remove_target(target_id)
 
@@ -89,16 +94,34 @@ class PlannerValuer:
         # a committed task sold anyway is no longer ours to count
         for t in [t for t in self.committed if t not in self.owned]:
             del self.committed[t]
+            self.committed_at.pop(t, None)
         self.planner.set_tasks(sorted(self.owned - self.committed.keys()))
 
     # --- planning ------------------------------------------------------------------------
     def reroot(self, state: VehicleState) -> None:
+        visits = self.planner.best().visit_times_s
         self.planner.reroot(state)
         for t in self.planner.committed_tasks:
             self.committed[t] = self.planner.known_target(t).reward
+            self.committed_at[t] = visits.get(t, state.t_s)
 
     def retime(self, t_s: float) -> None:
+        shift = t_s - self.planner.root.t_s
         self.planner.retime(t_s)
+        self.committed_at = {t: v + shift for t, v in self.committed_at.items()}
+
+    def take_back_overdue(self, now_s: float, grace_s: float,
+                          visited: frozenset[str]) -> list[str]:
+        """Committed tasks still not visited `grace_s` after their planned visit: plan them
+        again. Returns their ids."""
+        late = [t for t, v in self.committed_at.items()
+                if now_s > v + grace_s and t not in visited and t in self.owned]
+        if late:
+            for t in late:
+                self.committed.pop(t, None)
+                self.committed_at.pop(t, None)
+            self.planner.set_tasks(sorted(self.owned - self.committed.keys()))
+        return late
 
     def depart(self, state: VehicleState, generations: int) -> float:
         """Activation: plan from where the holding vehicle really is. Re-laying the off-line
@@ -135,8 +158,9 @@ def to_trajectory(plan: Plan, targets: Callable[[str], Target],
     """The plan's sampled path as a timed trajectory; each visit becomes a mark.
 
     The mark is the moment of closest approach, not the plan's visit time (when the path first
-    comes within the visit radius): a waypoint at the edge of the radius would have the
-    aircraft turn for the next one before it is really there, and miss the target.
+    comes within the visit radius), and its waypoint is the target itself (`mark_ne`): the
+    planner is content with a path that grazes the visit circle, the aircraft is not, as it
+    turns in early and would pass outside it.
     """
     times = np.asarray(plan.times_s, dtype=float)
     ne = np.asarray(plan.path_ne, dtype=float).reshape(-1, 2)
@@ -145,19 +169,22 @@ def to_trajectory(plan: Plan, targets: Callable[[str], Target],
     if times.size == 1:
         times = np.array([times[0], times[0] + 1.0])
         ne = np.vstack([ne, ne])
-    marks = []
+    marks: list[float] = []
+    spots: list[tuple[float, float] | None] = []
     span = 2.0 * visit_radius_m / plan.speed_mps
     for tid, tv in plan.visit_times_s.items():
-        near = (times >= tv - 1e-6) & (times <= tv + span)
-        if not near.any():
-            marks.append(float(tv))
-            continue
         target = targets(tid)
-        idx = np.flatnonzero(near)
-        where = np.array([target.position_at(float(t)) for t in times[idx]], dtype=float)
-        d = np.hypot(*(ne[idx] - where).T)
-        marks.append(float(times[idx[int(np.argmin(d))]]))
-    return Trajectory.of(times, ne, tuple(marks))
+        near = (times >= tv - 1e-6) & (times <= tv + span)
+        t_mark = float(tv)
+        if near.any():
+            idx = np.flatnonzero(near)
+            where = np.array([target.position_at(float(t)) for t in times[idx]], dtype=float)
+            d = np.hypot(*(ne[idx] - where).T)
+            t_mark = float(times[idx[int(np.argmin(d))]])
+        p = target.position_at(t_mark)
+        marks.append(t_mark)
+        spots.append((float(p[0]), float(p[1])))
+    return Trajectory.of(times, ne, tuple(marks), tuple(spots))
 
 
 class PlanningRunner:

@@ -33,12 +33,17 @@ class Trajectory:
 
     `marks_s` are times that must become waypoints when the path is discretised: the moments
     the plan visits a target. Evenly spaced samples alone would cut the corner at a target and
-    could miss it by more than the visit radius.
+    could miss it by more than the visit radius. `mark_ne` (optional, one per mark, in the
+    order given) is where that waypoint goes: the target itself. A plan counts a target as
+    visited when its path comes within the visit radius, and evolution pushes paths to the edge
+    of it (shorter is cheaper); an aircraft sent to a point 49 m from the target passes it
+    outside 50 m as soon as it turns in a little early. The path itself is left as planned.
     """
 
     times_s: FloatArray
     ne: FloatArray
     marks_s: tuple[float, ...] = ()
+    mark_ne: tuple[tuple[float, float] | None, ...] = ()
 
     def __post_init__(self) -> None:
         t = np.asarray(self.times_s, dtype=float).reshape(-1)
@@ -53,14 +58,27 @@ class Trajectory:
         p.setflags(write=False)
         object.__setattr__(self, "times_s", t)
         object.__setattr__(self, "ne", p)
-        marks = sorted({float(m) for m in self.marks_s if t[0] <= float(m) <= t[-1]})
+        if self.mark_ne and len(self.mark_ne) != len(self.marks_s):
+            raise ValueError("mark_ne needs one entry (or None) per mark")
+        where = self.mark_ne or (None,) * len(self.marks_s)
+        at: dict[float, tuple[float, float] | None] = {}
+        for m, q in zip(self.marks_s, where, strict=True):
+            if t[0] <= float(m) <= t[-1] and at.get(float(m)) is None:
+                at[float(m)] = None if q is None else (float(q[0]), float(q[1]))
+        marks = sorted(at)
         object.__setattr__(self, "marks_s", tuple(marks))
+        object.__setattr__(self, "mark_ne", tuple(at[m] for m in marks))
 
     @classmethod
-    def of(cls, times_s: npt.ArrayLike, ne: npt.ArrayLike,
-           marks_s: tuple[float, ...] = ()) -> Trajectory:
+    def of(cls, times_s: npt.ArrayLike, ne: npt.ArrayLike, marks_s: tuple[float, ...] = (),
+           mark_ne: tuple[tuple[float, float] | None, ...] = ()) -> Trajectory:
         return cls(np.asarray(times_s, dtype=float), np.asarray(ne, dtype=float),
-                   tuple(marks_s))
+                   tuple(marks_s), tuple(mark_ne))
+
+    def mark_position(self, i: int) -> FloatArray:
+        """Where mark i's waypoint goes: its given position, else the path there."""
+        q = self.mark_ne[i]
+        return self.position_at(self.marks_s[i]) if q is None else np.asarray(q, dtype=float)
 
     def __len__(self) -> int:
         return int(self.times_s.size)
@@ -88,19 +106,22 @@ class Trajectory:
             return Trajectory.of([t0], self.position_at(t0)[None, :])
         inner = (self.times_s > t0) & (self.times_s < t1)
         times = np.concatenate([[t0], self.times_s[inner], [t1]])
-        return Trajectory.of(times, self.position_at(times), self.marks_s)
+        return Trajectory.of(times, self.position_at(times), self.marks_s, self.mark_ne)
 
     def shifted(self, dt_s: float) -> Trajectory:
         """The same path flown `dt_s` later."""
-        return Trajectory.of(self.times_s + dt_s, self.ne, tuple(m + dt_s for m in self.marks_s))
+        return Trajectory.of(self.times_s + dt_s, self.ne, tuple(m + dt_s for m in self.marks_s),
+                             self.mark_ne)
 
     def then(self, other: Trajectory) -> Trajectory:
         """This trajectory followed by the part of `other` after this one's end."""
         tail = other.times_s > self.end_s
+        later = [i for i, m in enumerate(other.marks_s) if m > self.end_s]
         return Trajectory.of(
             np.concatenate([self.times_s, other.times_s[tail]]),
             np.concatenate([self.ne, other.ne[tail]]),
-            (*self.marks_s, *(m for m in other.marks_s if m > self.end_s)),
+            (*self.marks_s, *(other.marks_s[i] for i in later)),
+            (*self.mark_ne, *(other.mark_ne[i] for i in later)),
         )
 
 
@@ -126,8 +147,9 @@ def discretise(traj: Trajectory, spacing_s: float, *, epoch_s: float | None = No
     Anchoring the grid (e.g. at activation) keeps waypoints where they were from one re-commit
     to the next when the path there did not change. Samples start at the last grid time at or
     before `from_s` (default: the trajectory's start); the trajectory's end (home) is always the
-    last waypoint, and so is every mark (target visit) after the first sample; grid samples
-    closer than a quarter spacing to a mark give way to it.
+    last waypoint, and so is every mark (target visit) after the first sample, placed at the
+    mark's position (the target) when it has one; grid samples closer than a quarter spacing to
+    a mark give way to it.
     """
     if spacing_s <= 0:
         raise ValueError("spacing must be positive")
@@ -139,14 +161,21 @@ def discretise(traj: Trajectory, spacing_s: float, *, epoch_s: float | None = No
     grid = grid[(grid >= traj.start_s - 1e-9) & (grid < traj.end_s - 1e-6 * spacing_s)]
     if grid.size == 0 or grid[0] > start + 1e-9:
         grid = np.concatenate([[max(start, traj.start_s)], grid])
-    marks = np.asarray([m for m in traj.marks_s if grid[0] < m < traj.end_s], dtype=float)
+    inside = [i for i, m in enumerate(traj.marks_s) if grid[0] < m < traj.end_s]
+    marks = np.asarray([traj.marks_s[i] for i in inside], dtype=float)
     if marks.size:
         near = np.min(np.abs(grid[1:, None] - marks[None, :]), axis=1) < 0.25 * spacing_s
         grid = np.sort(np.concatenate([grid[:1], grid[1:][~near], marks]))
     times = np.concatenate([grid, [traj.end_s]])
     times = times[np.concatenate([np.diff(times) > 1e-9, [True]])]
-    kept = tuple(float(m) for m in marks if np.any(np.abs(times - m) <= 1e-9))
-    return Trajectory.of(times, traj.position_at(times), kept)
+    ne = traj.position_at(times)
+    kept: list[float] = []
+    for i in inside:
+        hit = np.flatnonzero(np.abs(times - traj.marks_s[i]) <= 1e-9)
+        if hit.size:
+            ne[hit[0]] = traj.mark_position(i)
+            kept.append(float(traj.marks_s[i]))
+    return Trajectory.of(times, ne, tuple(kept))
 
 
 def first_ahead(waypoints: FloatArray, position_ne: npt.ArrayLike, *, from_index: int = 0,
@@ -257,6 +286,7 @@ class WaypointParams:
     cruise_speed_mps: float
     altitude_m: float  # above home
     recommit_ticks: int = 40
+    tick_period_s: float = 1.0  # the 1 Hz behaviour's period (sim s): the counter's unit
     standard_waypoints: int = 24
     commit_horizon_s: float = 30.0
     near_waypoint_m: float = 40.0
@@ -301,6 +331,7 @@ class WaypointGenerator:
         self.home = home
         self.home_ne = frame.point(home).reshape(2)
         self.counter = 0
+        self._last_tick_s: float | None = None
         self.epoch_s: float | None = None
         self.total: Trajectory | None = None
         self.committed: Trajectory | None = None
@@ -331,15 +362,23 @@ class WaypointGenerator:
              evolving: Trajectory | None = None, *, force_upload: bool = False) -> WaypointOutput:
         """One 1 Hz tick. `evolving` is the planner's latest path beyond the commit point."""
         pos = np.asarray(position_ne, dtype=float).reshape(2)
+        p = self.params
         if self.waypoints is None:
             # The first time: set the initial flight plan and the Home waypoint.
             if evolving is None:
                 return WaypointOutput()
             self.epoch_s = now_s
+            self._last_tick_s = now_s
             return self._recommit(now_s, pos, evolving, first=True)
-        if self.counter >= self.params.recommit_ticks:
+        # The counter counts 1 Hz periods of (sim) time, not calls: on a busy CPU ticks are
+        # skipped, and counting calls would stretch "40 ticks" to minutes, long after the
+        # committed part has been flown.
+        last = self._last_tick_s if self._last_tick_s is not None else now_s - p.tick_period_s
+        self._last_tick_s = now_s
+        steps = max(1, round((now_s - last) / p.tick_period_s))
+        if self.counter >= p.recommit_ticks:
             return self._recommit(now_s, pos, evolving, first=False)
-        self.counter += 1
+        self.counter = min(self.counter + steps, p.recommit_ticks)
         return WaypointOutput(upload=self._advance(now_s, pos, force=force_upload))
 
     def rejoin(self, now_s: float, position_ne: npt.ArrayLike) -> FourItemMission | None:
@@ -353,6 +392,7 @@ class WaypointGenerator:
         if self.waypoints is None:
             return None
         pos = np.asarray(position_ne, dtype=float).reshape(2)
+        self._last_tick_s = now_s  # the counter stood still while the link was down
         floor = self.current_index
         idx = first_ahead(self.waypoints.ne, pos, from_index=floor, near_m=self._near(),
                           window=2)

@@ -207,6 +207,7 @@ class Flight:
     exit_codes: dict[str, int]
     states: dict[str, dict[str, Any]]
     cpu: dict[str, tuple[float, float]] = field(default_factory=dict)  # (cpu s, wall s)
+    plans: list[dict[str, Any]] = field(default_factory=list)  # as published on zenoh
 
     def of(self, kind: str, vehicle: str | None = None) -> list[dict[str, Any]]:
         return [e for e in self.events if e["kind"] == kind
@@ -256,6 +257,7 @@ def fly(scenario: Path, workdir: Path, *, autopilot: str = "ardupilot", speedup:
     home = mission.home
     limit = max_sim_s if max_sim_s is not None else mission.time_limit_s
     events: list[dict[str, Any]] = []
+    plans: list[dict[str, Any]] = []
     lock = threading.Lock()
     say = progress or (lambda _m: None)
 
@@ -289,7 +291,14 @@ def fly(scenario: Path, workdir: Path, *, autopilot: str = "ardupilot", speedup:
                 with lock:
                     events.append(e)
 
+            def on_plan(sample: Any) -> None:
+                p = json.loads(bytes(sample.payload.to_bytes()))
+                if p.get("phase") == "online":
+                    with lock:
+                        plans.append(p)
+
             sub = session.declare_subscriber(f"ecops/{TEAM}/events/*", on_event)
+            plan_sub = session.declare_subscriber(f"ecops/{TEAM}/plan/*", on_plan)
             for vid in ids:
                 daemons[vid].wait_for(f"autopilot_connected autopilot={autopilot}", 90.0)
             say("autopilots connected")
@@ -323,6 +332,7 @@ def fly(scenario: Path, workdir: Path, *, autopilot: str = "ardupilot", speedup:
                 say(f"t={min(ts) if ts else None} visited={sorted(visited)}")
                 time.sleep(1.0)
             sub.undeclare()
+            plan_sub.undeclare()
         finally:
             session.close()
         codes: dict[str, int] = {}
@@ -337,7 +347,7 @@ def fly(scenario: Path, workdir: Path, *, autopilot: str = "ardupilot", speedup:
             sitls[vid].stop(15.0)
     tlogs = {vid: read_tlog(workdir / f"{vid}.tlog", mission, specs[vid].index + 1)
              for vid in ids}
-    return Flight(mission, events, tlogs, outs, took, codes, states, cpu)
+    return Flight(mission, events, tlogs, outs, took, codes, states, cpu, plans)
 
 
 def _ask_until(session: Any, vehicle: str, body: dict[str, Any], expect: int = 1,
@@ -401,6 +411,9 @@ def main(argv: list[str] | None = None) -> int:
     with (work / "events.jsonl").open("w") as f:
         for e in flight.events:
             f.write(json.dumps(e) + "\n")
+    with (work / "plans.jsonl").open("w") as f:
+        for p in flight.plans:
+            f.write(json.dumps(p) + "\n")
     res = summary(flight)
     res["wall_s"] = round(time.monotonic() - t0, 1)
     res["workdir"] = str(work)

@@ -270,8 +270,9 @@ def test_every_upload_is_home_current_next_home(seed: int, n_points: int, replan
             assert items[3].kind is ItemKind.LOITER
         cp = gen.commit_point()
         if cp is not None:
-            assert cp.t_s >= last_commit  # the committed part only grows forward
-            last_commit = cp.t_s
+            # the committed part only grows forward (in plan time: re-timing moves it all)
+            assert cp.t_s - gen.time_shift_s >= last_commit - 1e-6
+            last_commit = cp.t_s - gen.time_shift_s
 
 
 def test_target_visits_become_waypoints() -> None:
@@ -288,3 +289,96 @@ def test_target_visits_become_waypoints() -> None:
     clipped = marked.clipped(10.0, 80.0)
     assert clipped.marks_s == (visit,)
     assert marked.clipped(0.0, 20.0).then(marked).marks_s == (visit,)
+
+
+class Aircraft:
+    """A fixed wing flying the uploaded 4-item missions the way the autopilots do: constant
+    speed, turn rate limited by the minimum turn radius, on to the next item once within the
+    acceptance radius (so it turns in early and cuts every corner)."""
+
+    def __init__(self, ne: tuple[float, float], heading_rad: float, radius_m: float = 60.0,
+                 accept_m: float = 30.0) -> None:
+        self.ne = np.asarray(ne, float)
+        self.heading = heading_rad
+        self.radius = radius_m
+        self.accept = accept_m
+        self.items: list[np.ndarray] = []
+        self.seq = 1
+        self.track = [self.ne.copy()]
+
+    def upload(self, m: object) -> None:
+        self.items = [FRAME.to_local(i.lat, i.lon) for i in m.items]  # type: ignore[attr-defined]
+        self.seq = 1
+
+    def fly(self, seconds: float, dt: float = 0.1) -> None:
+        for _ in range(round(seconds / dt)):
+            if self.items:
+                goal = self.items[self.seq]
+                if np.hypot(*(goal - self.ne)) < self.accept and self.seq < 3:
+                    self.seq += 1
+                    goal = self.items[self.seq]
+                want = np.arctan2(goal[1] - self.ne[1], goal[0] - self.ne[0])
+                err = (want - self.heading + np.pi) % (2 * np.pi) - np.pi
+                self.heading += float(np.clip(err, -SPEED / self.radius * dt,
+                                              SPEED / self.radius * dt))
+            self.ne = self.ne + SPEED * dt * np.array([np.cos(self.heading),
+                                                       np.sin(self.heading)])
+            self.track.append(self.ne.copy())
+
+    def closest_m(self, p: tuple[float, float]) -> float:
+        return float(np.min(np.hypot(*(np.asarray(self.track) - p).T)))
+
+
+def _fly_plan(plan: Trajectory, seconds: int, tick_every_s: int = 1) -> Aircraft:
+    gen = WaypointGenerator(params(), FRAME, HOME)
+    ac = Aircraft(tuple(plan.ne[0]), 0.0)  # type: ignore[arg-type]
+    for t in range(0, seconds, tick_every_s):
+        o = gen.tick(float(t), ac.ne, plan if t == 0 else None)
+        if o.upload is not None:
+            ac.upload(o.upload)
+        ac.fly(tick_every_s)
+    return ac
+
+
+def test_a_target_at_the_edge_of_the_visit_radius_is_flown_over() -> None:
+    """The Fig. 13 t3 miss, deterministically. The planner counts a target visited when its
+    path comes within the visit radius (50 m), and evolution drives paths to graze it; the mark
+    waypoint on such a path is 48 m from the target, and an aircraft that turns in 30 m early
+    at a corner passes outside 50 m. The mark's waypoint must be the target."""
+    corner = (1000.0, 0.0)
+    target = (1000.0 + 34.0, -34.0)  # 48 m outside the corner
+    plan = route([(0, 0), corner, (1000, 1000), (0, 0)])
+    visit = 1000.0 / SPEED
+    grazing = Trajectory.of(plan.times_s, plan.ne, (visit,))  # mark at the path (old)
+    assert float(np.min(np.hypot(*(plan.ne - target).T))) < 50.0  # the plan "visits" it
+    assert _fly_plan(grazing, 120).closest_m(target) > 50.0  # ...and the aircraft misses it
+    over = Trajectory.of(plan.times_s, plan.ne, (visit,), (target,))
+    assert _fly_plan(over, 120).closest_m(target) < 25.0
+    # the position survives clipping, joining and shifting
+    moved = over.clipped(10.0, 150.0).shifted(5.0)
+    assert moved.mark_ne == (target,)
+    assert over.clipped(0.0, 20.0).then(over).mark_ne == (target,)
+    wp = discretise(moved, 10.0, epoch_s=0.0)
+    assert np.hypot(*(wp.position_at(visit + 5.0) - target)) < 1e-6
+
+
+def test_recommit_counts_time_not_ticks() -> None:
+    """On a busy CPU the 1 Hz behaviour runs late and skips ticks. The counter counts seconds
+    (sim), so the committed part is renewed every 40 s all the same; counting calls, a tick
+    every 5 s re-committed after 200 s, long after the 30 s committed part had been flown."""
+    plan = route([(0, 0), (3000, 0), (3000, 1500), (0, 0)])
+    gen = WaypointGenerator(params(), FRAME, HOME)
+    recommits = []
+    for t in range(0, 300, 5):
+        o = gen.tick(float(t), plan.position_at(float(t)), plan)
+        if o.recommitted:
+            recommits.append(t)
+    assert recommits[:4] == [0, 45, 90, 135]
+    # and a dropout does not count: the counter stands still while the link is down
+    gen = WaypointGenerator(params(), FRAME, HOME)
+    gen.tick(0.0, plan.position_at(0.0), plan)
+    for t in range(1, 20):
+        gen.tick(float(t), plan.position_at(float(t)), None)
+    gen.rejoin(60.0, plan.position_at(40.0))
+    o = gen.tick(61.0, plan.position_at(41.0), None)
+    assert not o.recommitted and gen.counter == 20
