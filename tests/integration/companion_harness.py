@@ -305,6 +305,10 @@ def fly(scenario: Path, workdir: Path, *, autopilot: str = "ardupilot", speedup:
             for vid in ids:  # holding before activation: nothing uploaded yet
                 [r] = _ask_until(session, vid, {"cmd": "status"})
                 assert r["state"]["active"] is False and r["state"]["uploads"] == 0, r
+            # The operator activates a formed team: every daemon sees the others and follows
+            # the same coordinator (one activated earlier would hold its initial auction alone).
+            _wait_team(session, ids)
+            say("team formed")
             replies = _ask_until(session, "*", {"cmd": "activate"}, expect=len(ids))
             assert sorted(r["vehicle"] for r in replies) == sorted(ids), replies
             assert all(r["ok"] for r in replies), replies
@@ -350,6 +354,23 @@ def fly(scenario: Path, workdir: Path, *, autopilot: str = "ardupilot", speedup:
     return Flight(mission, events, tlogs, outs, took, codes, states, cpu, plans)
 
 
+def _wait_team(session: Any, ids: Sequence[str], timeout_s: float = 60.0) -> None:
+    end = time.monotonic() + timeout_s
+    states: dict[str, Any] = {}
+    while time.monotonic() < end:
+        for vid in ids:
+            rs = ask(session, TEAM, vid, {"cmd": "status"}, timeout_s=5.0)
+            if rs:
+                states[vid] = rs[0]["state"]
+        if len(states) == len(ids) and all(
+                set(s["peers"]) == set(ids) - {v} for v, s in states.items()) and len(
+                {s["coordinator"] for s in states.values()}) == 1 and states[ids[0]][
+                "coordinator"] is not None:
+            return
+        time.sleep(0.3)
+    raise AssertionError(f"the team did not form: {states}")
+
+
 def _ask_until(session: Any, vehicle: str, body: dict[str, Any], expect: int = 1,
                timeout_s: float = 60.0) -> list[dict[str, Any]]:
     end = time.monotonic() + timeout_s
@@ -358,6 +379,31 @@ def _ask_until(session: Any, vehicle: str, body: dict[str, Any], expect: int = 1
         if len(replies) >= expect or time.monotonic() > end:
             return replies
         time.sleep(0.3)
+
+
+def with_windows(scenario: Path, workdir: Path, window_s: tuple[float, float]) -> Path:
+    """A copy of `scenario` in `workdir` where every target without a time window gets
+    `window_s`: time-dependent task weights (SPEC 2.4), which make visiting the targets in
+    parallel worth more than one vehicle's cheaper tour of them all."""
+    lines = scenario.read_text().splitlines()
+    out: list[str] = []
+    block: list[str] = []
+
+    def flush() -> None:
+        if block and block[0].strip().startswith("[[targets]]") and not any(
+                x.split("=")[0].strip() == "window_s" for x in block):
+            block.insert(1, f"window_s = [{window_s[0]}, {window_s[1]}]")
+        out.extend(block)
+        block.clear()
+
+    for line in lines:
+        if line.startswith("["):
+            flush()
+        block.append(line)
+    flush()
+    path = workdir / f"{scenario.stem}-windows.toml"
+    path.write_text("\n".join(out) + "\n")
+    return path
 
 
 def check_missions(flight: Flight, vehicle: str) -> int:
@@ -401,12 +447,18 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--speedup", type=float, default=10.0)
     ap.add_argument("--dropout", action="append", default=[], metavar="VEHICLE=START:DUR")
     ap.add_argument("--out", type=Path, default=None, help="keep logs and tlogs here")
+    ap.add_argument("--target-window", default=None, metavar="START:END",
+                    help="give every target without a window this one (mission seconds)")
     ns = ap.parse_args(argv)
     drops = dict(d.split("=", 1) for d in ns.dropout)
     work = ns.out or Path(tempfile.mkdtemp(prefix="companion-run-"))
     work.mkdir(parents=True, exist_ok=True)
+    scenario = ns.scenario
+    if ns.target_window:
+        lo, hi = (float(x) for x in ns.target_window.split(":"))
+        scenario = with_windows(scenario, work, (lo, hi))
     t0 = time.monotonic()
-    flight = fly(ns.scenario, work, autopilot=ns.autopilot, speedup=ns.speedup, dropouts=drops,
+    flight = fly(scenario, work, autopilot=ns.autopilot, speedup=ns.speedup, dropouts=drops,
                  progress=lambda m: sys.stderr.write(f"[{time.monotonic() - t0:6.1f}] {m}\n"))
     with (work / "events.jsonl").open("w") as f:
         for e in flight.events:

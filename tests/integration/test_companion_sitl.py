@@ -11,9 +11,14 @@ zenoh events (mission time), never from the wall clock.
   windows and comes home.
 - Fig. 13, PX4 personality (it flies item 0, so the daemon sets current = 1): same mission.
 - Fig. 11, two vehicles, two daemons, two SITLs: the targets are split by trading (none twice,
-  none left out), both daemons agree on one coordinator, both come home.
+  none left out), both vehicles work, both daemons agree on one coordinator, both come home.
+  The targets get a time window closing at 200 s: with constant rewards one vehicle's tour of
+  all three (about 6.4 km) beats two tours (about 9 km) on team J (10), and trading rightly
+  gives one vehicle everything; the paper's time-dependent weights are what make sharing pay.
 
-Cost on 2 shared cores: about 45-100 s of wall time each (speed-up 10).
+Judged by sim time only (mission time from the daemons, tlog stamps from the SITL), so a
+loaded CPU makes them slower, not flaky. Cost on 2 shared cores: about 35-100 s of wall time
+each (speed-up 10).
 """
 
 from __future__ import annotations
@@ -23,7 +28,13 @@ from pathlib import Path
 
 import pytest
 
-from tests.integration.companion_harness import SCENARIOS, Flight, check_missions, fly
+from tests.integration.companion_harness import (
+    SCENARIOS,
+    Flight,
+    check_missions,
+    fly,
+    with_windows,
+)
 
 pytestmark = pytest.mark.slow
 
@@ -105,11 +116,16 @@ def test_fig13_px4(tmp_path: Path) -> None:
 
 
 def test_fig11_two_vehicles_share_the_targets(tmp_path: Path) -> None:
-    flight = fly(FIG11, tmp_path, autopilot="ardupilot", speedup=10.0)
+    scenario = with_windows(FIG11, tmp_path, (0.0, 200.0))
+    flight = fly(scenario, tmp_path, autopilot="ardupilot", speedup=10.0)
     for vid in ("uav1", "uav2"):
         check_missions(flight, vid)
         _ends_home(flight, vid)
     _visits_in_windows(flight)  # each target exactly once, none left out
+    workers = {e["vehicle"] for e in flight.of("visited")}
+    assert workers == {"uav1", "uav2"}, flight.visits()  # shared out: both vehicles work
+    for e in flight.of("visited"):
+        assert e["t"] <= 200.0, e
     # every visit was by the vehicle the market gave the target to at the time
     for e in flight.of("visited"):
         owners = [a for a in flight.of("allocation", e["vehicle"]) if a["t"] is None
