@@ -208,6 +208,7 @@ class Flight:
     states: dict[str, dict[str, Any]]
     cpu: dict[str, tuple[float, float]] = field(default_factory=dict)  # (cpu s, wall s)
     plans: list[dict[str, Any]] = field(default_factory=list)  # as published on zenoh
+    before: dict[str, dict[str, Any]] = field(default_factory=dict)  # states before activation
 
     def of(self, kind: str, vehicle: str | None = None) -> list[dict[str, Any]]:
         return [e for e in self.events if e["kind"] == kind
@@ -307,8 +308,8 @@ def fly(scenario: Path, workdir: Path, *, autopilot: str = "ardupilot", speedup:
                 assert r["state"]["active"] is False and r["state"]["uploads"] == 0, r
             # The operator activates a formed team: every daemon sees the others and follows
             # the same coordinator (one activated earlier would hold its initial auction alone).
-            _wait_team(session, ids)
-            say("team formed")
+            before = _wait_team(session, ids)
+            say(f"team formed: { {v: s['tasks'] for v, s in before.items()} }")
             replies = _ask_until(session, "*", {"cmd": "activate"}, expect=len(ids))
             assert sorted(r["vehicle"] for r in replies) == sorted(ids), replies
             assert all(r["ok"] for r in replies), replies
@@ -351,10 +352,11 @@ def fly(scenario: Path, workdir: Path, *, autopilot: str = "ardupilot", speedup:
             sitls[vid].stop(15.0)
     tlogs = {vid: read_tlog(workdir / f"{vid}.tlog", mission, specs[vid].index + 1)
              for vid in ids}
-    return Flight(mission, events, tlogs, outs, took, codes, states, cpu, plans)
+    return Flight(mission, events, tlogs, outs, took, codes, states, cpu, plans, before)
 
 
-def _wait_team(session: Any, ids: Sequence[str], timeout_s: float = 60.0) -> None:
+def _wait_team(session: Any, ids: Sequence[str],
+               timeout_s: float = 60.0) -> dict[str, dict[str, Any]]:
     end = time.monotonic() + timeout_s
     states: dict[str, Any] = {}
     while time.monotonic() < end:
@@ -366,7 +368,7 @@ def _wait_team(session: Any, ids: Sequence[str], timeout_s: float = 60.0) -> Non
                 set(s["peers"]) == set(ids) - {v} for v, s in states.items()) and len(
                 {s["coordinator"] for s in states.values()}) == 1 and states[ids[0]][
                 "coordinator"] is not None:
-            return
+            return states
         time.sleep(0.3)
     raise AssertionError(f"the team did not form: {states}")
 

@@ -128,12 +128,14 @@ def test_fig11_two_vehicles_share_the_targets(tmp_path: Path) -> None:
         assert e["t"] <= 200.0, e
     # every visit was by the vehicle the market gave the target to at the time
     for e in flight.of("visited"):
-        owners = [a for a in flight.of("allocation", e["vehicle"]) if a["t"] is None
-                  or a["t"] <= e["t"]]
-        assert owners and e["target"] in owners[-1]["tasks"].split(","), e
-    # one active coordinator, and both daemons follow it
-    coords = {vid: [e["coordinator"] for e in flight.of("coordinator", vid)]
-              for vid in ("uav1", "uav2")}
+        owned = list(flight.before[e["vehicle"]]["tasks"])
+        for a in flight.of("allocation", e["vehicle"]):
+            if a["t"] is not None and a["t"] <= e["t"]:
+                owned = a["tasks"].split(",")
+        assert e["target"] in owned, (e, flight.before, flight.of("allocation"))
+    # one active coordinator, and both daemons follow it (from activation on)
+    coords = {vid: [flight.before[vid]["coordinator"]] + [
+        e["coordinator"] for e in flight.of("coordinator", vid)] for vid in ("uav1", "uav2")}
     assert coords["uav1"][-1] == coords["uav2"][-1] is not None, coords
     assert {flight.states[v]["coordinator"] for v in ("uav1", "uav2")} == {coords["uav1"][-1]}
     assert sum(flight.states[v]["is_coordinator"] for v in ("uav1", "uav2")) == 1
