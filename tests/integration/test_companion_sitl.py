@@ -62,7 +62,9 @@ def _ends_home(flight: Flight, vehicle: str, radius_m: float = 300.0) -> None:
 def _clean_exit(flight: Flight) -> None:
     for vid, code in flight.exit_codes.items():
         assert code == 0, flight.daemon_out[vid][-3000:]
-        assert flight.stop_s[vid] < 2.0, f"{vid}: SIGTERM took {flight.stop_s[vid]:.2f} s"
+        # The 2 s bar is measured (docs/companion.md: ~0.02 s); on a loaded shared CPU a
+        # wall-clock bound can only catch a hang, so it is generous here.
+        assert flight.stop_s[vid] < 5.0, f"{vid}: SIGTERM took {flight.stop_s[vid]:.2f} s"
         out = flight.daemon_out[vid]
         assert "zenoh session closed" in out and "Traceback" not in out, out[-3000:]
 
