@@ -12,7 +12,9 @@ Two kinds of checks:
   companion no longer flies the straight-line stand-in planner (issue 6), or when
   ECOPS_FLY_QUALITY=1.
 
-Cost: about 80 s (Fig. 13), 15 s (SIGTERM), and per quality test 60-90 s.
+Cost: about 80 s (Fig. 13 at speed-up 5: the SITL's failsafe needs 3 controller heartbeats,
+3 x 5 = 15 s sim, inside the 20 s dropout), 10 s (SIGTERM), 90-120 s (random, 3 UAVs), and
+per paper quality test about 60 s.
 """
 
 from __future__ import annotations
@@ -171,6 +173,11 @@ def test_fig13_dropout_heads_home_and_rejoins(tmp_path: Path) -> None:
     # ...and it finished the mission after the dropout: a visit after the link came back
     assert max(v["t"] for v in s["targets"].values()) > end["t"]
 
+    if _companion_plans():  # the paper's Fig. 13: it finishes at target 3, around the areas
+        check_quality(s)
+        last = max(s["targets"].items(), key=lambda kv: kv[1]["t"])[0]
+        assert last == "t3" and rc == 0, (s["targets"], out)
+
     # status --json during the run agreed with the tlog (position within 50 m, coordinator)
     assert samples, out
     ne = mission.frame.to_local(tr.lat, tr.lon)
@@ -221,7 +228,7 @@ def test_paper_scenario_quality_bars(tmp_path: Path, name: str) -> None:
     scen = SCENARIOS / f"{name}.toml"
     mission = parse_scenario(scen.read_bytes(), str(scen))
     run_dir = tmp_path / name
-    rc, out, _ = run_fly(scen, run_dir, 5.0)
+    rc, out, _ = run_fly(scen, run_dir, 8.0)
     s = check_record(run_dir, mission)
     check_quality(s)
     assert rc == 0, out
@@ -234,18 +241,6 @@ def test_paper_scenario_quality_bars(tmp_path: Path, name: str) -> None:
         assert s["targets"]["t3"]["visited"]
 
 
-@quality
-def test_fig13_finishes_at_target_3(tmp_path: Path) -> None:
-    scen = SCENARIOS / "paper-fig13.toml"
-    mission = parse_scenario(scen.read_bytes(), str(scen))
-    run_dir = tmp_path / "fig13"
-    rc, out, _ = run_fly(scen, run_dir, 5.0)
-    s = check_record(run_dir, mission)
-    check_quality(s)
-    last = max(s["targets"].items(), key=lambda kv: kv[1]["t"])[0]
-    assert last == "t3" and rc == 0, (s["targets"], out)
-
-
 def test_random_scenario_three_uavs_six_targets(tmp_path: Path) -> None:
     from ecops.scenario import dump_scenario
     from ecops.scenario_gen import random_scenario
@@ -255,6 +250,11 @@ def test_random_scenario_three_uavs_six_targets(tmp_path: Path) -> None:
     # Every vehicle ends holding over home at its own altitude: 40 m apart keeps the 30 m bar.
     for i, v in enumerate(doc["vehicles"]):
         v["start"]["alt_m"] = doc["home"]["alt_m"] + 100.0 + 40.0 * i
+    # Daemon faults the orchestrator plays: uav2 hangs for 15 s, uav3's daemon restarts.
+    doc["events"] = [
+        {"at_s": 40.0, "kind": "stop_companion", "vehicle": "uav2", "duration_s": 15.0},
+        {"at_s": 50.0, "kind": "restart_companion", "vehicle": "uav3", "duration_s": 5.0},
+    ]
     scen = tmp_path / "random.toml"
     scen.write_text(dump_scenario(doc))
     mission = parse_scenario(scen.read_bytes(), str(scen))
@@ -263,6 +263,21 @@ def test_random_scenario_three_uavs_six_targets(tmp_path: Path) -> None:
     assert rc in (0, 1), out
     s = check_record(run_dir, mission)
     assert len(s["vehicles"]) == 3
+    events = read_jsonl(run_dir / "events.jsonl")
+    faults = {(e["fault"], e["vehicle"], e["kind"]) for e in events
+              if e["kind"] in ("fault", "fault_end")}
+    assert faults == {("stop_companion", "uav2", "fault"), ("stop_companion", "uav2", "fault_end"),
+                      ("restart_companion", "uav3", "fault"),
+                      ("restart_companion", "uav3", "fault_end")}
+    [back] = [e for e in events if e["kind"] == "rejoined"]
+    assert back["vehicle"] == "uav3" and back["ok"] is True
+    log3 = (run_dir / "logs" / "uav3-companion.log").read_text()
+    assert log3.count("ecops-companion uav3 (team") == 2 and "Traceback" not in log3
+    # while uav2 hung, the others saw it gone (its lease ran out) and back
+    peers = [e for e in events if e["kind"] == "peer" and e.get("peer") == "uav2"
+             and e["vehicle"] == "uav1"]
+    assert [p["alive"] for p in peers if p["t"] is not None and p["t"] > 40.0][:2] == [False,
+                                                                                     True]
     if _companion_plans():
         check_quality(s)
         assert rc == 0, out
