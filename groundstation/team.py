@@ -59,6 +59,7 @@ class Team:
         self.timeout_s = timeout_s
         self._cfg = ZenohConfig(connect=self.connect, lease_s=lease_s)
         self.session: Any = None
+        self.activate_sent_at: float | None = None  # time.monotonic() of the last activation
 
     def __enter__(self) -> Team:
         self.open()
@@ -192,6 +193,7 @@ class Team:
             raise TeamError("vehicles have different missions loaded: " + ", ".join(
                 f"{v}={states[v]['mission']}" for v in sorted(want)) + "; nothing was changed",
                 EXIT_PARTIAL)
+        self.activate_sent_at = time.monotonic()
         return self.ask_each(want, {"cmd": "activate"})
 
     def add_target(self, target: dict[str, Any], vehicles: Iterable[str]) -> Answers:

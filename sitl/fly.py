@@ -393,7 +393,9 @@ class Fly:
             answers = self.team.activate(vids)
         except TeamError as exc:
             raise FlyError(f"activate: {exc}") from None
-        now = time.monotonic()
+        # Mission time starts when the command went out (the daemons start their clocks on
+        # receipt, a few ms later), not when the last acknowledgement came back.
+        now = self.team.activate_sent_at or time.monotonic()
         self.activated_wall = now
         self.activated_utc = datetime.now(UTC).isoformat(timespec="milliseconds")
         if answers.missing or answers.refused():

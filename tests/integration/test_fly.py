@@ -14,7 +14,8 @@ Two kinds of checks:
 
 Cost: about 80 s (Fig. 13 at speed-up 5: the SITL's failsafe needs 3 controller heartbeats,
 3 x 5 = 15 s sim, inside the 20 s dropout), 10 s (SIGTERM), 90-120 s (random, 3 UAVs), and
-per paper quality test about 60 s.
+per paper quality test about 90 s (speed-up 5, as `make demo`: the daemons' planners get
+the CPU time the paper's scenarios need).
 """
 
 from __future__ import annotations
@@ -228,7 +229,7 @@ def test_paper_scenario_quality_bars(tmp_path: Path, name: str) -> None:
     scen = SCENARIOS / f"{name}.toml"
     mission = parse_scenario(scen.read_bytes(), str(scen))
     run_dir = tmp_path / name
-    rc, out, _ = run_fly(scen, run_dir, 8.0)
+    rc, out, _ = run_fly(scen, run_dir, 5.0)
     s = check_record(run_dir, mission)
     check_quality(s)
     assert rc == 0, out
