@@ -146,8 +146,11 @@ def to_flight(mission: Mission, track: Track, activation_sim_s: float) -> Flight
                   track.alt_m, track.lat, track.lon)
 
 
-def _after(f: Flight, t0: float = 0.0) -> npt.NDArray[np.bool_]:
-    return np.asarray(f.t_s >= t0)
+def _after(f: Flight, t0: float = 0.0, end_s: float | None = None) -> npt.NDArray[np.bool_]:
+    m = f.t_s >= t0
+    if end_s is not None:
+        m &= f.t_s <= end_s
+    return np.asarray(m)
 
 
 def _polyline_length(ne: FloatArray) -> float:
@@ -164,9 +167,7 @@ def judge(mission: Mission, flights: Mapping[str, Flight], tracks: Mapping[str, 
     for tgt in mission.targets:
         best: tuple[float, str] | None = None
         for vid, f in flights.items():
-            m = _after(f, max(0.0, tgt.appears_at_s))
-            if end_s is not None:
-                m &= f.t_s <= end_s
+            m = _after(f, max(0.0, tgt.appears_at_s), end_s)
             if not m.any():
                 continue
             t = f.t_s[m]
@@ -184,7 +185,7 @@ def judge(mission: Mission, flights: Mapping[str, Flight], tracks: Mapping[str, 
     zones = {z.id: Polygon([(e, n) for n, e in z.polygon_ne]) for z in mission.no_fly}
     vehicles: dict[str, Any] = {}
     for vid, f in flights.items():
-        m = _after(f)
+        m = _after(f, 0.0, end_s)
         ne = f.ne[m]
         x, y = ne[:, 1], ne[:, 0]
         min_d: dict[str, float | None] = {}
@@ -217,7 +218,7 @@ def judge(mission: Mission, flights: Mapping[str, Flight], tracks: Mapping[str, 
             "min_alt_m": round(float(f.alt_m[m].min()), 1) if len(ne) else None,
         }
 
-    closest = closest_approach(flights)
+    closest = closest_approach(flights, end_s)
     sep = None if closest is None else closest.distance_m
     visited = sum(1 for t in targets.values() if t["visited"])
     incursions = sum(sum(v["points_inside_no_fly"].values()) for v in vehicles.values())
@@ -246,12 +247,15 @@ class Separation:
     pair: tuple[str, str]
 
 
-def closest_approach(flights: Mapping[str, Flight]) -> Separation | None:
+def closest_approach(flights: Mapping[str, Flight], end_s: float | None = None
+                     ) -> Separation | None:
     """Smallest 3-D distance between any two UAVs after activation (1 s common grid)."""
     fl = [f for f in flights.values() if len(f.t_s[_after(f)]) >= 2]
     if len(fl) < 2:
         return None
     t_end = min(float(f.t_s[-1]) for f in fl)
+    if end_s is not None:
+        t_end = min(t_end, end_s)
     if t_end <= 0:
         return None
     grid = np.arange(0.0, t_end, SEPARATION_STEP_S)
@@ -364,7 +368,9 @@ def write_pictures(run_dir: Path, mission: Mission, flights: Mapping[str, Flight
     from groundstation.plot import Snapshot, plot_mission, plot_snapshots
 
     out_dir = out_dir or run_dir
-    end_s = max([float(f.t_s[-1]) for f in flights.values() if len(f.t_s)] or [0.0])
+    end_s = float(summary["team"]["mission_time_s"] or 0.0)
+    if end_s <= 0.0:
+        end_s = max([float(f.t_s[-1]) for f in flights.values() if len(f.t_s)] or [0.0])
     end_s = max(end_s, 1.0)
     snaps = []
     for label, t in snapshot_times(mission, events, end_s):
@@ -375,7 +381,8 @@ def write_pictures(run_dir: Path, mission: Mission, flights: Mapping[str, Flight
                               tracks=tracks, visited=_visited_by(summary, t), t_s=t))
     paths = [out_dir / "snapshots.png", out_dir / "final.png"]
     plot_snapshots(mission, paths[0], snaps)
-    tracks_all = {vid: np.stack([f.lat[f.t_s >= 0], f.lon[f.t_s >= 0]], axis=1)
+    tracks_all = {vid: np.stack([f.lat[(f.t_s >= 0) & (f.t_s <= end_s)],
+                                 f.lon[(f.t_s >= 0) & (f.t_s <= end_s)]], axis=1)
                   for vid, f in flights.items()}
     team = summary["team"]
     plot_mission(mission, paths[1], tracks=tracks_all, visited=_visited_by(summary, end_s),
@@ -386,11 +393,13 @@ def write_pictures(run_dir: Path, mission: Mission, flights: Mapping[str, Flight
     return paths
 
 
-def analyse(run_dir: Path, mission: Mission, activation: Mapping[str, float | None]
-            ) -> tuple[dict[str, Any], dict[str, Flight]]:
+def analyse(run_dir: Path, mission: Mission, activation: Mapping[str, float | None],
+            end_s: float | None = None) -> tuple[dict[str, Any], dict[str, Flight]]:
+    """Judge a run directory; `end_s` (mission time the run ended) cuts off what the SITLs
+    recorded while the orchestrator was shutting them down."""
     tracks = load_tracks(run_dir, mission)
     flights = flights_for(mission, tracks, activation)
-    return judge(mission, flights, tracks), flights
+    return judge(mission, flights, tracks, end_s), flights
 
 
 def write_json(path: Path, obj: Any) -> None:

@@ -65,7 +65,9 @@ def activation_offsets(run: Mapping[str, Any]) -> dict[str, float | None]:
 def report(run_dir: Path, out_dir: Path | None = None, *, pictures: bool = True
            ) -> tuple[dict[str, Any], list[Path]]:
     mission, run = load_run(run_dir)
-    summary, flights = analyse(run_dir, mission, activation_offsets(run))
+    end = run.get("mission_time_s")
+    summary, flights = analyse(run_dir, mission, activation_offsets(run),
+                               float(end) if isinstance(end, int | float) else None)
     if run:
         summary["run"] = run
     paths: list[Path] = []

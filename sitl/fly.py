@@ -658,7 +658,7 @@ class Fly:
         )
 
         activation = {vid: v.activation_sim_s for vid, v in self.vehicles.items()}
-        summary, flights = analyse(self.run_dir, self.mission, activation)
+        summary, flights = analyse(self.run_dir, self.mission, activation, self.end_t)
         summary["run"] = run
         write_json(self.run_dir / SUMMARY_FILE, summary)
         if self.opts.pictures and flights:

@@ -158,6 +158,18 @@ def test_judge_clean_flight(tmp_path: Path) -> None:
     assert 4000 < d1 < 6000
 
 
+def test_judge_stops_at_the_end_of_the_run(tmp_path: Path) -> None:
+    m, run = fig11_run(tmp_path)
+    full, _ = analyse(run, m, {"uav1": 30.0, "uav2": 50.0})
+    cut, _ = analyse(run, m, {"uav1": 30.0, "uav2": 50.0}, end_s=150.0)
+    assert full["team"]["mission_time_s"] > 250.0 and cut["team"]["mission_time_s"] <= 150.0
+    late = [k for k, v in full["targets"].items() if v["t"] > 150.0]
+    assert late and all(not cut["targets"][k]["visited"] for k in late)
+    assert cut["vehicles"]["uav1"]["distance_flown_m"] < full["vehicles"]["uav1"][
+        "distance_flown_m"]
+    assert cut["team"]["all_home"] is False
+
+
 def test_judge_counts_incursions_and_bad_uploads(tmp_path: Path) -> None:
     m, run = fig11_run(tmp_path, through_nofly=True, bad_upload=True)
     summary, _ = analyse(run, m, {"uav1": 30.0, "uav2": 50.0})
