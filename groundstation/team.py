@@ -23,6 +23,7 @@ from companion.network import ask, key, open_client
 EXIT_OK = 0
 EXIT_PARTIAL = 1  # some vehicles did not answer or refused
 EXIT_USAGE = 2  # bad input, unknown id, unreachable team
+SETTLE_S = 1.0  # wall seconds a fresh session waits for peers when nobody is named
 
 
 class TeamError(Exception):
@@ -60,6 +61,7 @@ class Team:
         self._cfg = ZenohConfig(connect=self.connect, lease_s=lease_s)
         self.session: Any = None
         self.activate_sent_at: float | None = None  # time.monotonic() of the last activation
+        self._opened_at = 0.0
 
     def __enter__(self) -> Team:
         self.open()
@@ -69,6 +71,7 @@ class Team:
         self.close()
 
     def open(self) -> None:
+        self._opened_at = time.monotonic()
         try:
             self.session = open_client(self._cfg)
         except Exception as exc:  # zenoh raises its own ZError for bad endpoints
@@ -120,20 +123,24 @@ class Team:
         A freshly opened session needs a moment to meet its peers, hence the retries.
         """
         want = set(expected)
+        guess = not want  # nobody named: wait for whoever shows a presence token
         states: dict[str, dict[str, Any]] = {}
-        deadline = time.monotonic() + self.timeout_s
+        start = time.monotonic()
+        deadline = start + self.timeout_s
         while True:
             left = deadline - time.monotonic()
             for vid, r in self.ask_all({"cmd": "status"}, timeout_s=max(0.5, min(1.5, left))
                                        ).items():
                 if r.get("ok") and isinstance(r.get("state"), dict):
                     states[vid] = r["state"]
-            if states and want <= set(states):
-                # A short second look catches vehicles whose answer raced the first one.
-                if not want:
-                    for vid, r in self.ask_all({"cmd": "status"}, timeout_s=0.5).items():
-                        if r.get("ok") and isinstance(r.get("state"), dict):
-                            states[vid] = r["state"]
+            if guess:
+                # Peers are dialled one by one after the session opens (gossip); give them a
+                # moment to show up before deciding who the team is.
+                want |= self.alive()
+                settled = time.monotonic() - start >= min(SETTLE_S, self.timeout_s / 2)
+            else:
+                settled = True
+            if states and want <= set(states) and settled:
                 return states
             if time.monotonic() >= deadline:
                 break
@@ -172,7 +179,11 @@ class Team:
         if active:
             raise TeamError(f"{_names(active)} already flying a mission (restart the daemon "
                             "to load another); nothing was changed", EXIT_PARTIAL)
-        strangers = sorted(set(states) - want)
+        # discover() stops once the scenario's vehicles answered; presence tokens show the rest
+        # (once the session has had a moment to meet every peer).
+        time.sleep(max(0.0, self._opened_at + min(SETTLE_S, self.timeout_s / 2)
+                       - time.monotonic()))
+        strangers = sorted((set(states) | self.alive()) - want)
         if strangers:
             raise TeamError(f"{_names(strangers)} answered but are not vehicles of this "
                             "scenario; nothing was changed")
