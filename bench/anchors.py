@@ -246,3 +246,93 @@ def ortools_solve(inst: RoutingInstance, budget_s: float) -> Result:
     res = Result(f"OR-Tools {budget_s:g} s", routes)
     res.feasible = sol is not None
     return _timed(res, t0, c0)
+
+
+# ------------------------------------------------------------------------ exhaustive search
+def exact_dp(inst: RoutingInstance) -> Result:
+    """Exact optimum by exhaustive dynamic programming (small instances: n <= ~12).
+
+    Per vehicle, a Held-Karp pass over (visited set, last target) keeps the earliest time
+    every target of the set is served inside its window (loitering allowed; earlier is never
+    worse, since cost grows with the time home and waiting is free to add). That gives the
+    best value of every target subset for every vehicle; a subset-convolution over vehicles
+    then picks the best disjoint assignment (3^n per vehicle). A target reached late earns
+    nothing but costs time, so optimal routes only hold on-time targets: the optimum of the
+    benchmark's objective.
+    """
+    t0, c0 = time.perf_counter(), time.process_time()
+    n, nv = inst.n_targets, inst.n_vehicles
+    tau = inst.distances() / inst.speed_mps
+    e = inst.endurance_s
+    full = 1 << n
+    opens = inst.windows[:, 0] if inst.windows is not None else np.zeros(n)
+    closes = inst.windows[:, 1] if inst.windows is not None else np.full(n, np.inf)
+    reward_of = np.zeros(full)
+    for j in range(n):
+        reward_of[np.arange(full) & (1 << j) != 0] += inst.rewards[j]
+    values = np.full((nv, full), -np.inf)
+    parents: list[np.ndarray] = []
+    ends: list[np.ndarray] = []
+    for k in range(nv):
+        s = n + 1 + k
+        t = np.full((full, n), np.inf)
+        par = np.full((full, n), -1, dtype=np.int64)
+        for j in range(n):
+            a = max(tau[s, j], opens[j])
+            if a <= closes[j] + 1e-6:
+                t[1 << j, j] = a
+        for mask in range(1, full):
+            row = t[mask]
+            ok = np.isfinite(row)
+            if not ok.any():
+                continue
+            # extend every end j to every k outside the mask
+            cand = row[ok][:, None] + tau[:n, :n][ok]  # (ends, n)
+            js = np.flatnonzero(ok)
+            best_i = np.argmin(cand, axis=0)
+            arr = np.maximum(cand[best_i, np.arange(n)], opens)
+            for kk in np.flatnonzero(((mask >> np.arange(n)) & 1) == 0):
+                if arr[kk] <= closes[kk] + 1e-6 and arr[kk] < t[mask | 1 << kk, kk]:
+                    t[mask | 1 << kk, kk] = arr[kk]
+                    par[mask | 1 << kk, kk] = js[best_i[kk]]
+        home_t = t + tau[:n, n][None, :]
+        end = np.argmin(home_t, axis=1)
+        th = home_t[np.arange(full), end]
+        th[0] = tau[s, n]
+        val = reward_of - inst.fuel_value * th / e
+        val[th > e * (1 + 1e-9)] = -np.inf
+        values[k] = val
+        parents.append(par)
+        ends.append(end)
+    # best disjoint union over vehicles: f_k(mask) = max_sub f_{k-1}(mask - sub) + v_k(sub)
+    f = values[0].copy()
+    choice: list[np.ndarray] = [np.arange(full)]
+    for k in range(1, nv):
+        g = np.full(full, -np.inf)
+        pick = np.zeros(full, dtype=np.int64)
+        for mask in range(full):
+            sub = mask
+            while True:
+                v = f[mask ^ sub] + values[k, sub]
+                if v > g[mask]:
+                    g[mask], pick[mask] = v, sub
+                if sub == 0:
+                    break
+                sub = (sub - 1) & mask
+        f = g
+        choice.append(pick)
+    mask = int(np.argmax(f))
+    routes: dict[int, list[int]] = {}
+    for k in range(nv - 1, -1, -1):
+        sub = int(choice[k][mask]) if k > 0 else mask
+        route: list[int] = []
+        m, j = sub, int(ends[k][sub]) if sub else -1
+        while m and j >= 0:
+            route.append(j)
+            pj = int(parents[k][m, j])
+            m &= ~(1 << j)
+            j = pj
+        routes[k] = route[::-1]
+        mask ^= sub
+    res = Result("exhaustive DP", routes)
+    return _timed(res, t0, c0)

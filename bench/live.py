@@ -82,7 +82,7 @@ def planning_cycles(teams: tuple[int, ...], tasks: tuple[int, ...], seeds: int,
     return rows
 
 
-def paper_cycle(cycles: int = 20) -> dict[str, float]:
+def paper_cycle(seeds: int = 10, cycles: int = 10) -> dict[str, float]:
     """The paper's case (scenarios/paper-fig11.toml): one vehicle owning its 3 targets."""
     from ecops.planner import VehicleState
     from ecops.scenario import parse_scenario
@@ -92,14 +92,19 @@ def paper_cycle(cycles: int = 20) -> dict[str, float]:
     v = m.vehicles[0]
     out: dict[str, float] = {}
     samples = []
-    for seed in range(10):
+    gen_ms = []
+    for seed in range(seeds):
         p = VehiclePlanner(m, v.id, np.random.default_rng(seed),
                            start=VehicleState(v.start_ne[0], v.start_ne[1], 1.0))
         p.set_tasks([t.id for t in m.known_targets(0.0)][:3])
         p.step(10)
         a, b = _cycle_ms(p, [], cycles)
         samples.append(a + b)
+        c0 = time.process_time()
+        p.step(20)
+        gen_ms.append(1000 * (time.process_time() - c0) / 20)
     out["median_ms"] = float(np.median(samples))
+    out["ms_per_generation"] = float(np.median(gen_ms))
     out["worst_ms"] = float(np.max(samples))
     return out
 
@@ -185,6 +190,7 @@ def sitl_speed(speedups: tuple[float, ...], counts: tuple[int, ...],
     for sp in speedups:
         for n in counts:
             duration = sp * wall_s
+            ru0 = resource.getrusage(resource.RUSAGE_CHILDREN)
             t0 = time.perf_counter()
             procs = []
             for i in range(n):
@@ -198,14 +204,69 @@ def sitl_speed(speedups: tuple[float, ...], counts: tuple[int, ...],
                 p.wait(timeout=20 * wall_s + 60)
                 walls.append(time.perf_counter() - t0)
             ru = resource.getrusage(resource.RUSAGE_CHILDREN)
+            cpu = ru.ru_utime + ru.ru_stime - ru0.ru_utime - ru0.ru_stime
             rows.append({"speedup": sp, "instances": n, "sim_s": duration,
                          "wall_s": max(walls), "rtf": duration / max(walls),
                          "rc": float(max(abs(p.returncode) for p in procs)),
-                         "children_cpu_s": ru.ru_utime + ru.ru_stime})
-    # per-row CPU from the cumulative children counter
-    prev = 0.0
+                         "cpu_pct_each": 100 * cpu / max(walls) / n})
+    return rows
+
+
+def sitl_startup_s() -> float:
+    """Wall time of a run that simulates almost nothing: the start-up cost of one instance."""
+    sitl = _exe("ecops-sitl")
+    if sitl is None:
+        return math.nan
+    port = _free_port(socket.SOCK_DGRAM)
+    t0 = time.perf_counter()
+    subprocess.run([sitl, "run", "--max-speed", "--duration", "0.1", "--out",
+                    f"udpout:127.0.0.1:{port}"], stdout=subprocess.DEVNULL,
+                   stderr=subprocess.DEVNULL, timeout=120, check=False)
+    return time.perf_counter() - t0
+
+
+def sitl_speed_all(quick: bool) -> dict[str, object]:
+    """The SITL rows; `python -m sitl.bench` is used instead if the sitl package ships one."""
+    import importlib.util
+
+    if importlib.util.find_spec("sitl.bench") is not None:
+        out = subprocess.run([sys.executable, "-m", "sitl.bench", *(["--quick"] if quick else [])],
+                             capture_output=True, text=True, timeout=1800, check=False)
+        return {"external": "python -m sitl.bench", "stdout": out.stdout, "rc": out.returncode}
+    speedups = (10.0, 50.0) if quick else (1.0, 10.0, 50.0)
+    counts = (1,) if quick else (1, 2, 3, 4)
+    wall = 3.0 if quick else 8.0
+    startup = min(sitl_startup_s() for _ in range(1 if quick else 3))
+    rows = sitl_speed(speedups, counts, wall)
+    rows += sitl_max_speed(counts, 200.0 if quick else 1000.0)
     for r in rows:
-        cum = r["children_cpu_s"]
-        r["cpu_pct_each"] = 100 * (cum - prev) / r["wall_s"] / r["instances"]
-        prev = cum
+        # only meaningful when the run is much longer than the start-up
+        steady = r["wall_s"] - startup
+        r["rtf_steady"] = r["sim_s"] / steady if steady > startup else math.nan
+    return {"startup_s": startup, "rows": rows, "wall_target_s": wall}
+
+
+def sitl_max_speed(counts: tuple[int, ...], sim_s: float) -> list[dict[str, float]]:
+    """`--max-speed` (no pacing): the real-time factor ceiling on this machine."""
+    sitl = _exe("ecops-sitl")
+    rows: list[dict[str, float]] = []
+    if sitl is None:
+        return rows
+    for n in counts:
+        ru0 = resource.getrusage(resource.RUSAGE_CHILDREN)
+        t0 = time.perf_counter()
+        procs = [subprocess.Popen([sitl, "run", "--max-speed", "--duration", str(sim_s),
+                                   "--instance", str(i + 1), "--out",
+                                   f"udpout:127.0.0.1:{_free_port(socket.SOCK_DGRAM)}",
+                                   "--seed", str(i)],
+                                  stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+                 for i in range(n)]
+        for p in procs:
+            p.wait(timeout=1200)
+        wall = time.perf_counter() - t0
+        ru = resource.getrusage(resource.RUSAGE_CHILDREN)
+        cpu = ru.ru_utime + ru.ru_stime - ru0.ru_utime - ru0.ru_stime
+        rows.append({"speedup": math.inf, "instances": n, "sim_s": sim_s, "wall_s": wall,
+                     "rtf": sim_s / wall, "rc": float(max(abs(p.returncode) for p in procs)),
+                     "cpu_pct_each": 100 * cpu / wall / n})
     return rows

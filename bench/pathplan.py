@@ -151,7 +151,14 @@ def ompl_plan(mission: Mission, start: VehicleState, goal_heading: float, planne
     return length, polyline_ok(pts, mission, start), cpu
 
 
-def run(n_instances: int, budgets_s: tuple[float, ...], log: object = None) -> dict[str, object]:
+def have_ompl() -> bool:
+    import importlib.util
+
+    return importlib.util.find_spec("ompl") is not None
+
+
+def run(n_instances: int, budgets_s: tuple[float, ...], log: object = None,
+        with_ompl: bool = True) -> dict[str, object]:
     """Per instance: bound, and per planner per budget (length ratio, feasible, cpu)."""
     rows: list[dict[str, object]] = []
     for inst in range(n_instances):
@@ -163,7 +170,7 @@ def run(n_instances: int, budgets_s: tuple[float, ...], log: object = None) -> d
         row: dict[str, object] = {"instance": inst, "bound_m": lb, "zones": len(mission.no_fly)}
         row["ours"] = [(length / lb, ok, cpu) for length, ok, cpu in
                        ours(mission, st, budgets_s, inst)]
-        for planner in ("RRTstar", "BITstar"):
+        for planner in ("RRTstar", "BITstar") if with_ompl else ():
             res = []
             for budget in budgets_s:
                 length, ok, cpu = ompl_plan(mission, st, goal_heading, planner, budget, inst)
@@ -173,6 +180,7 @@ def run(n_instances: int, budgets_s: tuple[float, ...], log: object = None) -> d
         if callable(log):
             log(f"  paths instance {inst}: bound {lb:.0f} m, ours "
                 + " ".join(f"{r:.3f}{'' if ok else '!'}" for r, ok, _ in row["ours"])  # type: ignore[attr-defined]
-                + ", BIT* " + " ".join(f"{r:.3f}{'' if ok else '!'}" for r, ok, _ in row["BITstar"])  # type: ignore[attr-defined]
-                + ", RRT* " + " ".join(f"{r:.3f}{'' if ok else '!'}" for r, ok, _ in row["RRTstar"]))  # type: ignore[attr-defined]
-    return {"rows": rows, "budgets_s": budgets_s, "radius_m": RADIUS_M}
+                + "".join(f", {p} " + " ".join(f"{r:.3f}{'' if ok else '!'}"
+                                               for r, ok, _ in row[p])  # type: ignore[attr-defined]
+                          for p in ("BITstar", "RRTstar") if p in row))
+    return {"rows": rows, "budgets_s": budgets_s, "radius_m": RADIUS_M, "ompl": with_ompl}

@@ -1,0 +1,492 @@
+"""Tables (markdown, also printed) and matplotlib plots from one benchmark run's results."""
+
+from __future__ import annotations
+
+import math
+import os
+import platform
+import subprocess
+import time
+from collections.abc import Sequence
+from importlib.metadata import PackageNotFoundError, version
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+ANCHORS = ("highspy", "pyvrp", "ortools", "ompl")
+
+
+def machine() -> dict[str, Any]:
+    cpu = "unknown"
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    vers = {}
+    for p in (*ANCHORS, "numpy", "shapely", "ecops-companion"):
+        try:
+            vers[p] = version(p)
+        except PackageNotFoundError:
+            vers[p] = "not installed"
+    try:
+        commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
+                                text=True, check=False,
+                                cwd=Path(__file__).resolve().parents[1]).stdout.strip()
+    except OSError:
+        commit = ""
+    return {"cpu": cpu, "cores": os.cpu_count(), "python": platform.python_version(),
+            "platform": platform.platform(), "load": os.getloadavg(), "versions": vers,
+            "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()), "commit": commit,
+            "nice": os.nice(0)}
+
+
+def _md(header: Sequence[str], rows: Sequence[Sequence[object]]) -> str:
+    def cell(x: object) -> str:
+        if isinstance(x, float):
+            if math.isnan(x):
+                return "-"
+            if math.isinf(x):
+                return "inf"
+            return f"{x:.3f}" if abs(x) < 10 else f"{x:.1f}"
+        return str(x)
+
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    lines += ["| " + " | ".join(cell(c) for c in r) + " |" for r in rows]
+    return "\n".join(lines)
+
+
+# ------------------------------------------------------------------------------ allocation
+def _solvers(row: dict[str, Any]) -> list[str]:
+    return list(row["instances"][0]["results"]) if row["instances"] else []
+
+
+def _vals(row: dict[str, Any], solver: str, key: str) -> np.ndarray:
+    out = []
+    for inst in row["instances"]:
+        v = inst["results"][solver].get(key)
+        out.append(np.nan if v is None else float(v))
+    return np.array(out, float)
+
+
+def alloc_table(row: dict[str, Any]) -> str:
+    r = row["row"]
+    head = f"**{r['name']}** — {r['vehicles']} vehicles, {r['targets']} targets" + (
+        ", time windows" if r["windows"] else "") + f", {len(row['instances'])} instances"
+    if row["missing"]:
+        head += f" (not installed, skipped: {', '.join(row['missing'])})"
+    rows = []
+    for s in _solvers(row):
+        ratio = _vals(row, s, "ratio")
+        cpu = _vals(row, s, "cpu_s")
+        feas = _vals(row, s, "feasible")
+        rounds = _vals(row, s, "rounds")
+        msgs = _vals(row, s, "messages")
+        gain = _vals(row, s, "gain_ratio")
+        rows.append([s, float(_med(ratio)) if np.isfinite(ratio).any() else math.nan,
+                     float(_min(ratio)) if np.isfinite(ratio).any() else math.nan,
+                     float(np.median(gain)), f"{feas.mean():.0%}",
+                     float(np.median(cpu)), float(cpu.max()),
+                     float(np.median(rounds)) if np.isfinite(rounds).any() else math.nan,
+                     float(np.median(msgs)) if np.isfinite(msgs).any() else math.nan])
+    return head + "\n\n" + _md(["solver", "J/best median", "J/best worst",
+                                "gain ratio median", "feasible",
+                                "CPU s median", "CPU s worst", "rounds median",
+                                "messages median"], rows)
+
+
+def _paired(row: dict[str, Any], a: str, b: str) -> np.ndarray:
+    return np.array([i["results"][a]["J"] / i["results"][b]["J"]
+                     if i["results"][b]["J"] > 0 else np.nan for i in row["instances"]])
+
+
+def _med(x: np.ndarray) -> float:
+    return float(np.nanmedian(x)) if np.isfinite(x).any() else math.nan
+
+
+def _min(x: np.ndarray) -> float:
+    return float(np.nanmin(x)) if np.isfinite(x).any() else math.nan
+
+
+# ------------------------------------------------------------------------------ paths
+def _path_stats(data: dict[str, Any], planner: str) -> list[tuple[float, float, float, float]]:
+    """Per budget: (median ratio, worst ratio, feasible share, median cpu) over instances
+    (an infeasible or missing path counts as ratio inf)."""
+    out = []
+    budgets = data["budgets_s"]
+    for j in range(len(budgets)):
+        r = np.array([row[planner][j][0] if row[planner][j][1] else np.inf
+                      for row in data["rows"]])
+        cpu = np.array([row[planner][j][2] for row in data["rows"]])
+        out.append((float(np.median(r)), float(r.max()), float(np.isfinite(r).mean()),
+                    float(np.median(cpu))))
+    return out
+
+
+PLANNERS = {"ours": "ours (evolutionary)", "BITstar": "OMPL BIT*", "RRTstar": "OMPL RRT*"}
+
+
+def paths_table(data: dict[str, Any]) -> str:
+    rows = []
+    for p, label in PLANNERS.items():
+        if p not in data["rows"][0]:
+            continue
+        for b, (med, worst, feas, cpu) in zip(data["budgets_s"], _path_stats(data, p),
+                                              strict=True):
+            rows.append([label, f"{b:g} s", med, worst, f"{feas:.0%}", cpu])
+    return (f"{len(data['rows'])} crossings, turn radius {data['radius_m']:.0f} m; length / "
+            "visibility-graph bound (infeasible counts as inf)\n\n"
+            + _md(["planner", "budget (CPU)", "ratio median", "ratio worst", "feasible",
+                   "CPU s used median"], rows))
+
+
+# ------------------------------------------------------------------------------ real time
+def live_table(data: dict[str, Any]) -> str:
+    rows = [[c["vehicles"], c["tasks"], c["plan_ms"], c["market_ms"], c["total_ms"],
+             c["worst_ms"]] for c in data["cycles"]]
+    pc = data["paper_cycle"]
+    mem = data["memory"]
+    mem_line = (f"`ecops-companion` RSS {mem['rss_mb']:.0f} MB, {mem['cpu_pct']:.1f} % CPU "
+                f"({mem['state']}); its `ecops-sitl run` {mem['sitl_rss_mb']:.0f} MB"
+                if mem.get("ok") else f"daemon memory not measured: {mem.get('why')}")
+    return ("CPU ms per vehicle per 1 Hz cycle (reroot + 10 generations + best(), plus its "
+            "share of a trading round)\n\n"
+            + _md(["vehicles", "targets", "plan ms", "market ms", "total ms median",
+                   "total ms worst"], rows)
+            + f"\n\nPaper's case (paper-fig11, one vehicle, 3 targets, 2 no-fly + 1 threat): "
+            f"median {pc['median_ms']:.1f} ms, worst {pc['worst_ms']:.1f} ms per cycle "
+            f"(of which {pc.get('ms_per_generation', math.nan):.1f} ms per generation).\n\n"
+            + mem_line)
+
+
+def sitl_table(s: dict[str, Any]) -> str:
+    if "external" in s:
+        return f"from `{s['external']}` (exit {s['rc']}):\n\n```\n{s['stdout']}\n```"
+    rows = [["max" if math.isinf(r["speedup"]) else f"{r['speedup']:g}", r["instances"],
+             r["sim_s"], r["wall_s"], r["rtf"],
+             r.get("rtf_steady", math.nan), r["cpu_pct_each"], int(r["rc"])]
+            for r in s["rows"]]
+    return (f"start-up of one instance: {s['startup_s']:.2f} s wall\n\n"
+            + _md(["speed-up", "instances", "sim s", "wall s", "real-time factor",
+                   "RTF without start-up", "CPU % each", "exit"], rows))
+
+
+# ------------------------------------------------------------------------------ plots
+def _plots(data: dict[str, Any], img: Path) -> dict[str, str]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out: dict[str, str] = {}
+    if data.get("alloc"):
+        rows = data["alloc"]
+        fig, axes = plt.subplots(len(rows), 1, figsize=(9, 2.6 * len(rows)), squeeze=False)
+        for ax, row in zip(axes[:, 0], rows, strict=True):
+            solvers = _solvers(row)
+            vals = [_vals(row, s, "gain_ratio") for s in solvers]
+            ax.boxplot(vals, orientation="horizontal", tick_labels=solvers, whis=(0, 100))
+            r = row["row"]
+            ax.set_title(f"{r['name']}: {r['vehicles']} vehicles, {r['targets']} targets",
+                         fontsize=9)
+            ax.tick_params(labelsize=7)
+            ax.set_xlabel("gain ratio: (J - J_home) / (J_best - J_home)", fontsize=8)
+        fig.tight_layout()
+        fig.savefig(img / "alloc_ratio.png", dpi=110)
+        plt.close(fig)
+        out["alloc_ratio"] = "alloc_ratio.png"
+        fig, ax = plt.subplots(figsize=(8, 4.5))
+        for row in rows:
+            for s in _solvers(row):
+                cpu = float(np.median(_vals(row, s, "cpu_s")))
+                ratio = float(np.median(_vals(row, s, "ratio")))
+                ax.scatter(cpu, ratio, s=18)
+                ax.annotate(f"{s.split(' (')[0]} [{row['row']['vehicles']}v{row['row']['targets']}t"
+                            f"{' tw' if row['row']['windows'] else ''}]", (cpu, ratio),
+                            fontsize=6)
+        ax.set_xscale("log")
+        ax.set_xlabel("median CPU s per instance")
+        ax.set_ylabel("median J / best")
+        ax.grid(alpha=0.3)
+        fig.tight_layout()
+        fig.savefig(img / "alloc_time_quality.png", dpi=110)
+        plt.close(fig)
+        out["alloc_time_quality"] = "alloc_time_quality.png"
+    if data.get("paths"):
+        p = data["paths"]
+        fig, (a1, a2) = plt.subplots(1, 2, figsize=(9, 3.6))
+        for key, label in PLANNERS.items():
+            if key not in p["rows"][0]:
+                continue
+            st = _path_stats(p, key)
+            b = p["budgets_s"]
+            med = [x[0] if math.isfinite(x[0]) else np.nan for x in st]
+            a1.plot(b, med, "o-", label=label)
+            a2.plot(b, [100 * x[2] for x in st], "o-", label=label)
+        a1.set_xscale("log")
+        a2.set_xscale("log")
+        a1.set_xlabel("CPU budget s")
+        a2.set_xlabel("CPU budget s")
+        a1.set_ylabel("median length / visibility bound")
+        a2.set_ylabel("feasible %")
+        a1.legend(fontsize=7)
+        a1.grid(alpha=0.3)
+        a2.grid(alpha=0.3)
+        fig.tight_layout()
+        fig.savefig(img / "paths.png", dpi=110)
+        plt.close(fig)
+        out["paths"] = "paths.png"
+    if data.get("cycles"):
+        fig, ax = plt.subplots(figsize=(6, 3.6))
+        for nv in sorted({c["vehicles"] for c in data["cycles"]}):
+            cs = [c for c in data["cycles"] if c["vehicles"] == nv]
+            ax.plot([c["tasks"] for c in cs], [c["total_ms"] for c in cs], "o-",
+                    label=f"{nv} vehicles")
+        ax.axhline(50, color="grey", ls="--", lw=0.8)
+        ax.set_yscale("log")
+        ax.set_xlabel("targets in the mission")
+        ax.set_ylabel("CPU ms per vehicle per cycle (median)")
+        ax.legend(fontsize=7)
+        ax.grid(alpha=0.3)
+        fig.tight_layout()
+        fig.savefig(img / "cycle_ms.png", dpi=110)
+        plt.close(fig)
+        out["cycle_ms"] = "cycle_ms.png"
+    s = data.get("sitl")
+    if s and "rows" in s and s["rows"]:
+        fig, ax = plt.subplots(figsize=(6, 3.6))
+        for n in sorted({r["instances"] for r in s["rows"]}):
+            rs = [r for r in s["rows"] if r["instances"] == n and math.isfinite(r["speedup"])]
+            ax.plot([r["speedup"] for r in rs], [r["rtf"] for r in rs], "o-",
+                    label=f"{n} instance(s)")
+        lim = max(r["speedup"] for r in s["rows"] if math.isfinite(r["speedup"]))
+        ax.plot([1, lim], [1, lim], color="grey", ls="--", lw=0.8, label="keeps pace")
+        ax.set_xscale("log")
+        ax.set_yscale("log")
+        ax.set_xlabel("requested speed-up")
+        ax.set_ylabel("achieved real-time factor")
+        ax.legend(fontsize=7)
+        ax.grid(alpha=0.3)
+        fig.tight_layout()
+        fig.savefig(img / "sitl_rtf.png", dpi=110)
+        plt.close(fig)
+        out["sitl_rtf"] = "sitl_rtf.png"
+    return out
+
+
+# ------------------------------------------------------------------------------ document
+def _row(data: dict[str, Any], name: str) -> dict[str, Any] | None:
+    return next((r for r in data.get("alloc", []) if r["row"]["name"] == name), None)
+
+
+def headlines(data: dict[str, Any]) -> list[str]:
+    """The closing note: each bar of issue 9 against what this run measured."""
+    out: list[str] = []
+    ours = "market + planner"
+    for name in ("small, exact", "small, windows, exact"):
+        row = _row(data, name)
+        if row and ours in _solvers(row) and "exhaustive DP" in _solvers(row):
+            r = _paired(row, ours, "exhaustive DP")
+            hit = np.mean(r >= 0.98 - 1e-9)
+            out.append(f"- Bar ≥ 98 % of the optimum ({name}; exhaustive DP, equal to the "
+                       f"HiGHS MILP where both ran): ours median "
+                       f"{_med(r):.1%}, worst {_min(r):.1%}; {hit:.0%} of "
+                       f"instances at or above 98 % — "
+                       f"{'met' if _min(r) >= 0.98 else 'not met on every instance'}.")
+    for name in ("medium", "large", "medium, windows"):
+        row = _row(data, name)
+        if not row:
+            continue
+        sols = _solvers(row)
+        mine = ours if ours in sols else "market + tour valuer"
+        if mine not in sols:
+            continue
+        bits = []
+        for anchor in [s for s in sols if s.startswith("PyVRP")]:
+            r = _paired(row, mine, anchor)
+            bits.append(f"{_med(r):.1%} of {anchor} (worst {_min(r):.1%})")
+        verdict = []
+        for other in [s for s in sols if s.startswith("OR-Tools")] + ["greedy auction", "CBBA"]:
+            if other in sols:
+                r = _paired(row, mine, other)
+                verdict.append(f"{other} {_med(r):.1%} (ahead on "
+                               f"{np.mean(r > 1 + 1e-9):.0%}, tied {np.mean(abs(r - 1) <= 1e-9):.0%})")
+        out.append(f"- {name} ({row['row']['vehicles']} vehicles, {row['row']['targets']} "
+                   f"targets), {mine}: " + "; ".join(bits)
+                   + ". Against " + "; ".join(verdict) + ". Bar ≥ 97 % of PyVRP: "
+                   + ("met" if all(_med(_paired(row, mine, a)) >= 0.97
+                                   for a in sols if a.startswith("PyVRP")) else "not met")
+                   + " (median).")
+    p = data.get("paths")
+    if p and "BITstar" in p["rows"][0]:
+        ours_st, bit_st = _path_stats(p, "ours"), _path_stats(p, "BITstar")
+        cmp = []
+        for b, o, t in zip(p["budgets_s"], ours_st, bit_st, strict=True):
+            cmp.append(f"{b:g} s: ours {o[0]:.3f} ({o[2]:.0%} feasible) vs BIT* {t[0]:.3f} "
+                       f"({t[2]:.0%})")
+        met = all(o[0] <= t[0] for o, t in zip(ours_st, bit_st, strict=True))
+        out.append("- Bar path length ≤ OMPL BIT*'s at equal budget (median length / bound): "
+                   + "; ".join(cmp) + f" — {'met' if met else 'not met at every budget'}.")
+    if data.get("paper_cycle"):
+        pc = data["paper_cycle"]
+        out.append(f"- Bar planning cycle for the paper's case ≤ 50 ms CPU: median "
+                   f"{pc['median_ms']:.1f} ms, worst {pc['worst_ms']:.1f} ms — "
+                   f"{'met' if pc['median_ms'] <= 50 else 'not met'}.")
+    return out
+
+
+def write(data: dict[str, Any], out_dir: Path) -> Path:
+    img = out_dir / "benchmarks"
+    img.mkdir(parents=True, exist_ok=True)
+    plots = _plots(data, img)
+    m = data["machine"]
+    vers = ", ".join(f"{k} {v}" for k, v in m["versions"].items())
+    missing = [k for k in ANCHORS if m["versions"].get(k) == "not installed"]
+    parts = [
+        "# Benchmarks against the best",
+        "",
+        "Generated by `python -m bench" + (" --quick" if data["quick"] else "") + "` "
+        "(see [How to run](#how-to-run)); every figure below comes from that one run. "
+        "Do not edit by hand: the prose is in `bench/report.py`.",
+        "",
+        f"**Machine**: {m['cpu']}, {m['cores']} cores (shared), Python {m['python']}, "
+        f"{m['platform']}; load average at start {m['load'][0]:.2f}; niceness {m['nice']}; "
+        f"{m['date']}; commit {m['commit']}. Run took {data['elapsed_s'] / 60:.1f} min.",
+        "",
+        f"**Versions**: {vers}."
+        + (f" **Not installed** (their rows are skipped): {', '.join(missing)}."
+           if missing else ""),
+        "",
+        "## Where we stand",
+        "",
+        *headlines(data),
+        "",
+        INTRO_FAIRNESS,
+    ]
+    if data.get("alloc"):
+        parts += ["## Allocation + sequencing", "", ALLOC_TEXT, ""]
+        for row in data["alloc"]:
+            parts += [alloc_table(row), ""]
+        if "alloc_ratio" in plots:
+            parts += ["![J / best per solver](benchmarks/alloc_ratio.png)", "",
+                      "![time vs quality](benchmarks/alloc_time_quality.png)", ""]
+        parts += [ALLOC_DISCUSSION, ""]
+    if data.get("paths"):
+        parts += ["## Paths", "", PATHS_TEXT, "", paths_table(data["paths"]), ""]
+        if "paths" in plots:
+            parts += ["![paths](benchmarks/paths.png)", ""]
+        parts += [PATHS_DISCUSSION, ""]
+    if data.get("cycles"):
+        parts += ["## Real time", "", live_table(data), ""]
+        if "cycle_ms" in plots:
+            parts += ["![cycle](benchmarks/cycle_ms.png)", ""]
+        parts += [LIVE_DISCUSSION, ""]
+    if data.get("sitl"):
+        parts += ["## SITL", "", SITL_TEXT, "", sitl_table(data["sitl"]), ""]
+        if "sitl_rtf" in plots:
+            parts += ["![sitl](benchmarks/sitl_rtf.png)", ""]
+    parts += [HOW_TO_RUN, ""]
+    md = out_dir / "benchmarks.md"
+    md.write_text("\n".join(parts))
+    return md
+
+
+INTRO_FAIRNESS = """\
+**Fair by construction.** Same instances for every solver (fixed seeds); one objective
+function, `bench.routing.evaluate`, scores every solver from its routes alone (no solver's own
+objective value is used); the time-budgeted anchors (PyVRP, OR-Tools, OMPL) get the stated
+budget, and CPU actually used is measured with `time.process_time` for everyone. Medians and
+worst cases over ≥ 10 instances per row in full mode. J / best divides by the best J any
+solver reached on that instance (the exact optimum where there is one). The gain ratio
+(J − J_home) / (J_best − J_home), with J_home the value of every vehicle flying straight
+home, is the share of the achievable improvement, defined even where the best J is not
+positive; the bars use J / best (the stricter of the two here, as J_home < 0), the box
+plots show the gain ratio."""
+
+ALLOC_TEXT = """\
+Prize-collecting multi-vehicle routing: vehicles airborne at random starts in a 4 km square
+at t = 0, all end at home (the centre); 18 m/s, 900 s endurance (16.2 km), fuel value 300;
+rewards 10-60, so far targets are not worth their fuel and choosing what to skip matters.
+J = Σ rewards visited − fuel value × Σ flight time / endurance. Time-window variants:
+Solomon-style windows opening in the first third of the endurance, 200-500 s wide; a vehicle
+early at a target loiters (and burns fuel) until it opens; a late visit earns nothing.
+
+Solvers: **market + planner** is ours: the market protocol (`ecops.fleet.Fleet`, the real
+agents and codec over a simulated network) with each vehicle's evolutionary planner as its
+valuer, then 30 generations of polishing; its routes are each plan's visiting order.
+**market + tour valuer** is the same protocol with the exact straight-line tour valuer
+(`TourValuer`, no windows, visits everything it owns). **Exhaustive DP** is the exact
+optimum (Held-Karp per vehicle over every target subset, earliest on-time arrival with
+loiters, then the best disjoint union over vehicles). **MILP (HiGHS)** is the exact arc
+formulation with arrival-time precedence constraints; it agrees with the DP to the cent on
+the no-window row; with windows its big-M relaxation is weak (30-60 s per 2-vehicle,
+8-target instance on this machine, and once stopped short of the optimum), so the windows
+row uses the DP alone.
+**PyVRP** (prize-collecting, `required=False`) and **OR-Tools** (drop penalties, guided local
+search) get the stated time budget; both see integer-scaled costs equal to ours. **Greedy
+auction** (sequential single-item, Koenig et al. 2006) and **CBBA** (Choi, Brunet, How 2009,
+with Johnson et al. 2012 bid warping for our non-submodular insertion scores) are ours, from
+the papers, in `bench/auctions.py`. Rounds and messages: for the market, coordinator rounds
+and every message delivered by the fleet harness; for the auction and CBBA, rounds and
+point-to-point messages of a fully connected team."""
+
+ALLOC_DISCUSSION = """\
+**Why ours falls short where it does.** (1) The market allocates every task (the protocol
+has no "nobody" owner); the planner may then skip an owned task, but nobody else picks it up,
+so a task worth doing for another vehicle can end up skipped. (2) Trades move at most
+`max_bundle` = 2 tasks at once between two vehicles; the centralised solvers relocate and
+exchange freely. (3) The planner prices a bundle with a short evolutionary run
+(`value_query_generations` = 3) rather than an exact tour, so some bids are off. (4) With
+windows the planner must find loiter loops by mutation; the VRP solvers wait for free in
+their model. The market's cost is its CPU: every bid is a planner query, so at 8 vehicles /
+50 targets market + planner does not finish in the time this benchmark allows (one instance
+ran over 15 min without converging) and the large row uses the tour valuer."""
+
+PATHS_TEXT = """\
+Crossings from `ecops.bench.instances.crossing` (3-6 convex no-fly polygons of 200-700 m
+between a start with a heading and home in a 4 km field; turn radius 60 m), the same ones
+`python -m ecops.bench paths` uses. Lower bound: the visibility graph (turns on the spot, so
+no flyable path is shorter). OMPL: Dubins state space, path-length objective, start with the
+vehicle's heading, goal at home with the heading of the bound's last leg (ours may end with
+any heading: a small advantage to ours), validity checked every 2 m with a 1.5 m margin;
+given CPU budgets 0.1 / 1 / 5 s from a fresh start each. Ours is anytime: one run read at
+each budget. Feasibility is decided for all by one check in `bench/pathplan.py` (densified
+every 2 m from the path's own geometry; inside the field, no polygon touched, ends at home)."""
+
+PATHS_DISCUSSION = """\
+Ours seeds its population with visibility-graph detours (Dubins-completed), so it starts near
+the bound and refines; RRT* and BIT* sample the whole 3-D state space and need time to find
+the narrow passages. Where BIT* is shorter at the longest budget it is because it keeps
+converging toward the Dubins optimum, while our genome (a few free segments per leg + a
+turn-then-straight completion) cannot represent every Dubins shortest path exactly."""
+
+LIVE_DISCUSSION = """\
+A cycle's planning part is almost flat in team size (each vehicle plans only its own tasks)
+and grows with the tasks a vehicle owns; the market part (value queries for sell and buy
+bids) is what grows with the number of tasks per vehicle, and it dominates when a few vehicles
+share many targets. The daemon bounds each tick by a CPU budget rather than a generation
+count (`companion/planning.py`), so a slower cycle means fewer generations per second, not
+a missed deadline."""
+
+SITL_TEXT = """\
+`ecops-sitl run --speedup S --duration D` (JSBSim fixed-wing, MAVLink out to a free local UDP
+port, nothing listening), 1-4 instances at once, each asked to simulate D = S × the target
+wall time; real-time factor = D / wall time of the slowest (start-up included; the next
+column removes the one-instance start-up time). `--max-speed` rows: no pacing, the ceiling on
+this machine. CPU % is per instance (children's rusage over the wall time)."""
+
+HOW_TO_RUN = """\
+## How to run
+
+```
+pip install -e '.[bench]'        # highspy, pyvrp, ortools, ompl (all have wheels for CPython 3.11 x86-64)
+nice python -m bench             # full run: tables on stdout, docs/benchmarks.md + docs/benchmarks/
+nice python -m bench --quick     # smoke run, a few minutes, into build/bench-quick/
+python -m bench --only paths     # one section (alloc, paths, live, sitl)
+python -m ecops.bench all        # the planner-only benchmark (speed, paths, tour)
+```
+
+Anchors missing from the environment are skipped and named at the top of this file."""
