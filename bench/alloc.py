@@ -12,9 +12,9 @@ import importlib.util
 from collections.abc import Callable
 from dataclasses import dataclass
 
-from bench import anchors, auctions, ours
 import numpy as np
 
+from bench import anchors, auctions, ours
 from bench.routing import Result, RoutingInstance, evaluate, random_instance, score
 
 Solver = Callable[[RoutingInstance, int], Result]

@@ -176,17 +176,16 @@ def _consensus(a: _Agent, k: int, yk: np.ndarray, zk: np.ndarray, sk: np.ndarray
         def newer(m: int) -> bool:
             return bool(sk[m] > si[m])
 
-        def higher() -> bool:
-            return ykj > yij + 1e-9 or (abs(ykj - yij) <= 1e-9 and zkj < zij)
+        higher = ykj > yij + 1e-9 or (abs(ykj - yij) <= 1e-9 and zkj < zij)
 
         act = "leave"
         if zkj == k:
             if zij == i:
-                act = "update" if higher() else "leave"
-            elif zij == k or zij == NONE:
+                act = "update" if higher else "leave"
+            elif zij in (k, NONE):
                 act = "update"
             else:
-                act = "update" if newer(zij) or higher() else "leave"
+                act = "update" if newer(zij) or higher else "leave"
         elif zkj == i:
             if zij == k:
                 act = "reset"
@@ -195,18 +194,14 @@ def _consensus(a: _Agent, k: int, yk: np.ndarray, zk: np.ndarray, sk: np.ndarray
         elif zkj != NONE:  # sender believes a third agent m wins
             m = zkj
             if zij == i:
-                act = "update" if newer(m) and higher() else "leave"
+                act = "update" if newer(m) and higher else "leave"
             elif zij == k:
                 act = "update" if newer(m) else "reset"
-            elif zij == m:
-                act = "update" if newer(m) else "leave"
-            elif zij == NONE:
+            elif zij in (m, NONE):
                 act = "update" if newer(m) else "leave"
             else:  # receiver believes a fourth agent nn
                 nn = zij
-                if newer(m) and newer(nn):
-                    act = "update"
-                elif newer(m) and higher():
+                if (newer(m) and newer(nn)) or (newer(m) and higher):
                     act = "update"
                 elif newer(nn) and si[m] > sk[m]:
                     act = "reset"

@@ -312,8 +312,8 @@ def headlines(data: dict[str, Any]) -> list[str]:
         for other in [s for s in sols if s.startswith("OR-Tools")] + ["greedy auction", "CBBA"]:
             if other in sols:
                 r = _paired(row, mine, other)
-                verdict.append(f"{other} {_med(r):.1%} (ahead on "
-                               f"{np.mean(r > 1 + 1e-9):.0%}, tied {np.mean(abs(r - 1) <= 1e-9):.0%})")
+                ahead, tied = np.mean(r > 1 + 1e-9), np.mean(abs(r - 1) <= 1e-9)
+                verdict.append(f"{other} {_med(r):.1%} (ahead on {ahead:.0%}, tied {tied:.0%})")
         out.append(f"- {name} ({row['row']['vehicles']} vehicles, {row['row']['targets']} "
                    f"targets), {mine}: " + "; ".join(bits)
                    + ". Against " + "; ".join(verdict) + ". Bar ≥ 97 % of PyVRP: "
@@ -482,7 +482,7 @@ HOW_TO_RUN = """\
 ## How to run
 
 ```
-pip install -e '.[bench]'        # highspy, pyvrp, ortools, ompl (all have wheels for CPython 3.11 x86-64)
+pip install -e '.[bench]'        # highspy, pyvrp, ortools, ompl (wheels, CPython 3.11 x86-64)
 nice python -m bench             # full run: tables on stdout, docs/benchmarks.md + docs/benchmarks/
 nice python -m bench --quick     # smoke run, a few minutes, into build/bench-quick/
 python -m bench --only paths     # one section (alloc, paths, live, sitl)
