@@ -397,8 +397,11 @@ def write(data: dict[str, Any], out_dir: Path) -> Path:
 INTRO_FAIRNESS = """\
 **Fair by construction.** Same instances for every solver (fixed seeds); one objective
 function, `bench.routing.evaluate`, scores every solver from its routes alone (no solver's own
-objective value is used); the time-budgeted anchors (PyVRP, OR-Tools, OMPL) get the stated
-budget, and CPU actually used is measured with `time.process_time` for everyone. Medians and
+objective value is used); CPU actually used is measured with `time.process_time` for
+everyone. Budgets: ours and OMPL are stopped on CPU time; PyVRP's `MaxRuntime` and
+OR-Tools' `time_limit` are wall-clock limits, so on this shared, loaded 2-core machine they
+received less CPU than their nominal budget (the "CPU s" columns say how much): the
+comparison is, if anything, tilted against them. Medians and
 worst cases over ≥ 10 instances per row in full mode. J / best divides by the best J any
 solver reached on that instance (the exact optimum where there is one). The gain ratio
 (J − J_home) / (J_best − J_home), with J_home the value of every vehicle flying straight
@@ -436,7 +439,9 @@ point-to-point messages of a fully connected team."""
 ALLOC_DISCUSSION = """\
 **Why ours falls short where it does.** (1) The market allocates every task (the protocol
 has no "nobody" owner); the planner may then skip an owned task, but nobody else picks it up,
-so a task worth doing for another vehicle can end up skipped. (2) Trades move at most
+so a task worth doing for another vehicle can end up skipped. The tour valuer cannot skip at
+all, which is why market + tour valuer trails market + planner in prize-collecting rows and
+collapses with windows (it does not know them). (2) Trades move at most
 `max_bundle` = 2 tasks at once between two vehicles; the centralised solvers relocate and
 exchange freely. (3) The planner prices a bundle with a short evolutionary run
 (`value_query_generations` = 3) rather than an exact tour, so some bids are off. (4) With
