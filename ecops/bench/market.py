@@ -6,8 +6,8 @@ MarketConfig: 1 s phase limit, 0.5 s round gap; 2-20 ms one-way delay, no loss):
 * `quality`: random obstacle-free instances (`ecops.market.instances`, TourValuer) for 2, 4,
   8 and 16 vehicles: final team J over the exhaustive optimum (2 vehicles, 8 targets) or over
   a sequential single-item greedy auction (larger teams); initial-allocation and trading
-  rounds, messages, bytes on the wire per round (of either kind), simulated seconds to
-  convergence.
+  rounds, messages (deliveries: a broadcast to k peers counts k), bytes on the wire per round
+  (of either kind), simulated seconds to convergence.
 * `paper`: the paper's Fig. 11 / Fig. 12 scenarios with each vehicle's real evolutionary planner
   (`ecops.preview.plan_mission`): rounds, messages, bytes and time to converge.
 * `faults`: a non-coordinator vehicle crashes or falls silent (trading rounds and seconds until
