@@ -223,3 +223,30 @@ def test_same_seed_same_run(seed: int, schedule: list[Fault]) -> None:
         events = [(v, e.t_s, e.kind) for v, e in fleet.events]
         runs.append((fleet.stats, fleet.allocation(), events))
     assert runs[0] == runs[1]
+
+
+def test_a_coordinator_cut_off_from_a_newer_term_reclaims_above_it() -> None:
+    fleet, _ = make_fleet(13, 3, 6, CFG)
+    inv = Invariants()
+    fleet.observe(inv)
+    assert fleet.run_until_quiet(120.0)
+    assert fleet.coordinator() is not None and fleet.coordinator().id == "uav1"  # type: ignore[union-attr]
+    t0 = fleet.now
+    fleet.partition(t0, [["uav1"], ["uav2", "uav3"]])  # uav2 starts a newer term for uav3
+    fleet.run_until(t0 + 8.0)
+    newer = fleet.nodes["uav3"].epoch
+    assert fleet.nodes["uav2"].is_coordinator and newer > fleet.nodes["uav1"].epoch
+    # Now uav3 can reach only uav1, which never heard of the newer term.
+    fleet.partition(fleet.now, [["uav1", "uav3"], ["uav2"]])
+    fleet.run_until(fleet.now + 8.0)
+    assert any(
+        v == "uav1" and ev.kind == "coordinator_elected" and int(ev.data["epoch"]) > newer  # type: ignore[call-overload]
+        for v, ev in fleet.events
+    )
+    assert fleet.nodes["uav3"].vehicle.coordinator == "uav1"
+    assert fleet.nodes["uav3"].epoch == fleet.nodes["uav1"].coordinator.epoch > newer
+    fleet.heal(fleet.now)
+    fleet.run_until(fleet.now + 10.0)
+    assert fleet.run_until_quiet(fleet.now + 60.0)
+    assert not inv.violations
+    assert single_owner_everywhere(fleet) == []
