@@ -212,9 +212,11 @@ def test_bundles_reach_the_market_and_trade() -> None:
     for seed in range(3000, 3004):
         fleet, _ = make_fleet(seed, 3, 8, MarketConfig())
         fleet.tap(
-            lambda to, m, now: sizes.extend(len(i.task_ids) for i in m.items)
-            if isinstance(m, MarketItems)
-            else None
+            lambda to, m, now: (
+                sizes.extend(len(i.task_ids) for i in m.items)
+                if isinstance(m, MarketItems)
+                else None
+            )
         )
         assert fleet.run_until_quiet(300.0)
         traded += [
@@ -248,3 +250,62 @@ def test_phases_close_early_once_everyone_answered() -> None:
     assert {p for p, _ in spans} >= {"alloc", "sell", "buy"}
     # One-way delays are at most 20 ms: every phase closed long before its 1 s limit.
     assert max(d for _, d in spans) < 0.1 * CFG.phase_limit_s, [s for s in spans if s[1] > 0.05]
+
+
+def test_a_vehicle_that_missed_a_table_claims_nothing_until_it_has_the_newest() -> None:
+    from ecops.market.instances import random_instance
+    from ecops.market.messages import PROTOCOL_VERSION, FinalResults, Ownership
+
+    inst = random_instance(np.random.default_rng(1), 2, 2)
+    agent = VehicleAgent("uav1", inst.roster, inst.valuer("uav1"), CFG)
+    hdr = {"version": PROTOCOL_VERSION, "sender": "uav2", "epoch": 1}
+    members = (Member(id="uav1", incarnation=0), Member(id="uav2", incarnation=0))
+    mine = (Ownership(task_id="t1", owner="uav1", epoch=1, seq=5),)
+    agent.receive(
+        SellRequest(
+            **hdr,
+            round=3,
+            phase="sell",
+            members=members,
+            current_seq=5,
+            table_seq=5,
+            table=mine,
+            done=(),
+            activated=False,
+            deadline_s=1.0,
+        ),
+        0.0,
+    )
+    assert agent.owned(0.1) == {"t1"}
+    # Tables 6 and 7 were lost (t1 went elsewhere); a broadcast without a table says so.
+    agent.receive(
+        MarketItems(
+            **hdr,
+            round=4,
+            phase="buy",
+            members=members,
+            current_seq=7,
+            items=(),
+            tasks=(),
+            deadline_s=2.0,
+        ),
+        0.2,
+    )
+    assert agent.owned(0.3) == frozenset()
+    theirs = (Ownership(task_id="t1", owner="uav2", epoch=1, seq=7),)
+    agent.receive(
+        FinalResults(
+            **hdr,
+            round=4,
+            phase="transfer",
+            members=members,
+            current_seq=7,
+            table_seq=7,
+            table=theirs,
+            done=(),
+            activated=False,
+            transferred=(),
+        ),
+        0.4,
+    )
+    assert agent.owned(0.5) == frozenset() and agent.claims() == frozenset()
