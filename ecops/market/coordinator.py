@@ -63,8 +63,15 @@ OperatorMessage = LoadMission | Activate | AddTarget
 
 
 class CoordinatorAgent:
-    def __init__(self, vehicle_id: str, roster: Sequence[str], config: MarketConfig) -> None:
+    def __init__(
+        self,
+        vehicle_id: str,
+        roster: Sequence[str],
+        config: MarketConfig,
+        incarnation: int = 0,
+    ) -> None:
         self.id = vehicle_id
+        self.incarnation = incarnation
         self.roster = tuple(roster)
         self.index = self.roster.index(vehicle_id)
         self.config = config
@@ -186,7 +193,8 @@ class CoordinatorAgent:
             self._operator(msg, now)
             return
         if isinstance(msg, EpochNotice):
-            if msg.epoch > self.epoch and msg.sender in self.view:
+            # (equal: we claimed an epoch a follower saw our former incarnation hold)
+            if msg.epoch >= self.epoch and msg.sender in self.view:
                 # Part of the team follows a newer term we never heard: start one above it
                 # (whoever holds that term steps down when it hears ours).
                 log.info("%s re-claims above epoch %d (from %s)", self.id, msg.epoch, msg.sender)
@@ -613,6 +621,7 @@ class CoordinatorAgent:
             phase=self.phase,
             members=members,
             current_seq=self.seq,
+            incarnation=self.incarnation,
             **body,
         )
         self._last_sent = now

@@ -127,6 +127,9 @@ class CoordinatorBroadcast(Header):
     # The coordinator's table version when it sent this: a vehicle whose newest table is
     # older holds no active claims until it has a table at least this new.
     current_seq: Count = 0
+    # The coordinator's incarnation: a daemon restarted faster than anyone noticed, and so
+    # claiming an epoch it already held in its former life, is told to claim a newer one.
+    incarnation: Count = 0
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -40,7 +40,7 @@ class MarketNode:
         self.roster = tuple(roster)
         self.config = cfg
         self.vehicle = VehicleAgent(vehicle_id, roster, valuer, cfg, incarnation)
-        self.coordinator = CoordinatorAgent(vehicle_id, roster, cfg)
+        self.coordinator = CoordinatorAgent(vehicle_id, roster, cfg, incarnation)
         self.alive: frozenset[str] = frozenset({vehicle_id})
         self._listen_until: float | None = None  # set by the first presence report
         self._listen_over = False
@@ -69,6 +69,7 @@ class MarketNode:
         return (
             v.epoch,
             v.coordinator,
+            v.coordinator_incarnation,
             tuple(sorted(v.rows.items())),
             v.table_seq,
             v.seen_seq,

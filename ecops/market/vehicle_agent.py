@@ -63,6 +63,7 @@ class VehicleAgent:
         self.incarnation = incarnation
         self.epoch = 0  # term followed (0: none yet)
         self.coordinator: str | None = None
+        self.coordinator_incarnation = 0  # of the coordinator of the term followed
         self.tasks: dict[str, TaskSpec] = {}
         self.done: set[str] = set()
         self.rows: dict[str, Ownership] = {}  # newest applied table of this term
@@ -161,7 +162,8 @@ class VehicleAgent:
     # --- terms and tables -------------------------------------------------------------------
     def _notice_stale(self, msg: CoordinatorBroadcast, now: float) -> None:
         """Tell a coordinator of an older term about ours (at most once a heartbeat)."""
-        if msg.epoch == 0 or msg.epoch >= self.epoch:
+        reused = msg.epoch == self.epoch and msg.incarnation != self.coordinator_incarnation
+        if msg.epoch == 0 or (msg.epoch >= self.epoch and not reused):
             return
         if epoch_owner(msg.epoch, self.roster) != msg.sender:
             return
@@ -175,6 +177,8 @@ class VehicleAgent:
             return False  # nobody else may speak for this epoch
         if msg.epoch < self.epoch:
             return False
+        if msg.epoch == self.epoch and msg.incarnation != self.coordinator_incarnation:
+            return False  # our term's epoch, claimed again by a restarted coordinator
         if msg.epoch > self.epoch:
             # New term: claims are suspended until its first table lists us.
             log.debug("%s follows %s in epoch %d", self.id, msg.sender, msg.epoch)
@@ -186,6 +190,7 @@ class VehicleAgent:
                 self._carried.update(keep)
             self.epoch = msg.epoch
             self.coordinator = msg.sender
+            self.coordinator_incarnation = msg.incarnation
             self.table_seq = -1
             self.seen_seq = -1
             self.listed = False

@@ -48,6 +48,7 @@ class Invariants:
     strict: bool = False
     epoch_holders: dict[int, str] = field(default_factory=dict)
     trades: int = 0
+    raced: int = 0
     transfers: int = 0
     _seen_events: int = 0
 
@@ -94,6 +95,12 @@ class Invariants:
             gain = float(ev.data["gain"])  # type: ignore[arg-type]
             before: dict[str, list[str]] = ev.data["before"]  # type: ignore[assignment]
             after: dict[str, list[str]] = ev.data["after"]  # type: ignore[assignment]
+            done = set(fleet.completed).union(*(n.vehicle.done for n in fleet.nodes.values()))
+            if done & {t for ts in [*before.values(), *after.values()] for t in ts}:
+                # A vehicle visited one of these tasks after confirming, its TaskDone still in
+                # flight: the trade was valued (soundly) in a world that has changed since.
+                self.raced += 1
+                continue
             real = sum(
                 fleet.valuers[u].value_of(frozenset(after[u]))
                 - fleet.valuers[u].value_of(frozenset(before[u]))

@@ -133,8 +133,14 @@ def _run(seed: int, n: int, tasks: int, net: NetConfig, schedule: list[Fault]) -
         elif f.kind == "visit":
             fleet.visit(f.at_s, v)
         else:
-            pop = TaskSpec(id=f"pop{i}", lat=0.0, lon=0.0, north_m=300.0 * f.split,
-                           east_m=-200.0 * f.vehicle, reward=60.0)
+            pop = TaskSpec(
+                id=f"pop{i}",
+                lat=0.0,
+                lon=0.0,
+                north_m=300.0 * f.split,
+                east_m=-200.0 * f.vehicle,
+                reward=60.0,
+            )
             fleet.operator(f.at_s, op(AddTarget, task=pop))
     return fleet
 
@@ -153,7 +159,12 @@ EXAMPLES = int(os.environ.get("MARKET_EXAMPLES", "40"))  # more for a soak run
     schedule=st.lists(faults, max_size=8),
 )
 def test_invariants_hold_under_random_faults(
-    seed: int, n: int, tasks: int, delay_hi: float, loss: float, fifo: bool,
+    seed: int,
+    n: int,
+    tasks: int,
+    delay_hi: float,
+    loss: float,
+    fifo: bool,
     schedule: list[Fault],
 ) -> None:
     net = NetConfig(delay_s=(0.001, delay_hi), loss=loss, fifo=fifo)
@@ -249,4 +260,40 @@ def test_a_coordinator_cut_off_from_a_newer_term_reclaims_above_it() -> None:
     fleet.run_until(fleet.now + 10.0)
     assert fleet.run_until_quiet(fleet.now + 60.0)
     assert not inv.violations
+    assert single_owner_everywhere(fleet) == []
+
+
+def test_a_coordinator_restarted_faster_than_presence_noticed_is_replaced() -> None:
+    fleet, _ = make_fleet(17, 3, 6, CFG)
+    assert fleet.run_until_quiet(120.0)
+    old = fleet.coordinator()
+    assert old is not None and old.id == "uav1"
+    epoch = old.coordinator.epoch
+    t0 = fleet.now
+    fleet.crash(t0, "uav1")
+    fleet.restart(t0, "uav1")  # same instant: the others' presence never shows it gone
+    fleet.run_until(t0 + 0.01)
+    assert fleet.run_until_quiet(t0 + 60.0)
+    new = fleet.coordinator()
+    assert new is not None and new.coordinator.epoch > epoch  # not its former epoch again
+    assert len(fleet.coordinators()) == 1
+    assert single_owner_everywhere(fleet) == []
+    # Now uav2 coordinates and uav1 only follows; uav2 restarts unnoticed and, not being the
+    # lowest index, never claims: the others count its silent term as lost.
+    fleet.crash(fleet.now, "uav1")
+    fleet.run_until(fleet.now + 10.0)
+    assert fleet.nodes["uav2"].is_coordinator
+    fleet.restart(fleet.now, "uav1")
+    fleet.run_until(fleet.now + 5.0)
+    assert fleet.run_until_quiet(fleet.now + 60.0)
+    assert fleet.coordinator() is fleet.nodes["uav2"]
+    assert fleet.nodes["uav1"].vehicle.coordinator == "uav2"
+    epoch = fleet.nodes["uav2"].coordinator.epoch
+    t1 = fleet.now
+    fleet.crash(t1, "uav2")
+    fleet.restart(t1, "uav2")
+    fleet.run_until(t1 + 0.01)
+    assert fleet.run_until_quiet(t1 + 60.0)
+    assert [n.id for n in fleet.coordinators()] == ["uav1"]
+    assert fleet.nodes["uav1"].coordinator.epoch > epoch
     assert single_owner_everywhere(fleet) == []

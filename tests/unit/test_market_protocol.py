@@ -309,3 +309,37 @@ def test_a_vehicle_that_missed_a_table_claims_nothing_until_it_has_the_newest() 
         0.4,
     )
     assert agent.owned(0.5) == frozenset() and agent.claims() == frozenset()
+
+
+def test_task_done_is_repeated_until_a_table_lists_it() -> None:
+    from ecops.market.instances import random_instance
+    from ecops.market.messages import PROTOCOL_VERSION, Heartbeat, Ownership, TaskDone
+
+    inst = random_instance(np.random.default_rng(2), 2, 2)
+    agent = VehicleAgent("uav1", inst.roster, inst.valuer("uav1"), CFG)
+    hdr = {"version": PROTOCOL_VERSION, "sender": "uav2", "epoch": 1, "round": 2, "phase": "idle"}
+    members = (Member(id="uav1", incarnation=0), Member(id="uav2", incarnation=0))
+    rows = (Ownership(task_id="t1", owner="uav1", epoch=1, seq=3),)
+
+    def beat(seq: int, done: tuple[str, ...]) -> Heartbeat:
+        return Heartbeat(
+            **hdr,
+            members=members,
+            current_seq=seq,
+            table_seq=seq,
+            table=() if done else rows,
+            done=done,
+            activated=True,
+        )
+
+    agent.receive(beat(3, ()), 0.0)
+    agent.messages_to_send()
+    agent.task_completed("t1", 1.0)
+    sent = [o.msg for o in agent.messages_to_send()]
+    assert [type(m) for m in sent] == [TaskDone]
+    agent.receive(beat(3, ()), 2.0)  # the coordinator has not heard: say it again
+    assert [type(o.msg) for o in agent.messages_to_send()] == [TaskDone]
+    agent.receive(beat(4, ("t1",)), 3.0)
+    assert agent.messages_to_send() == []
+    agent.receive(beat(4, ("t1",)), 4.0)
+    assert agent.messages_to_send() == []
