@@ -28,6 +28,12 @@ OPERATOR = "groundstation"
 """Sender id of ground-station messages."""
 
 
+MAX_OFFSET_M = 1.0e6
+"""Largest local-frame coordinate a task may have: a mission field is kilometres, not megametres."""
+MAX_REWARD = 1.0e9
+MAX_TARGET_SPEED_MPS = 1.0e3
+
+
 def _finite(*values: float) -> None:
     for v in values:
         if not math.isfinite(v):
@@ -53,6 +59,14 @@ class TaskSpec:
             _finite(*self.window_s)
         if not (-90.0 <= self.lat <= 90.0 and -180.0 <= self.lon <= 180.0):
             raise ValueError("lat/lon out of range")
+        # Bounded so that no valuation downstream can overflow to inf (found by fuzzing: a task
+        # 1e308 m away made the coordinator's own bid non-finite inside handle_timer).
+        if max(abs(self.north_m), abs(self.east_m)) > MAX_OFFSET_M:
+            raise ValueError(f"task more than {MAX_OFFSET_M:.0f} m from the origin")
+        if not 0.0 <= self.reward <= MAX_REWARD:
+            raise ValueError(f"reward outside [0, {MAX_REWARD:g}]")
+        if math.hypot(*self.velocity_mps) > MAX_TARGET_SPEED_MPS:
+            raise ValueError(f"target speed over {MAX_TARGET_SPEED_MPS:g} m/s")
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -9,6 +9,7 @@ import copy
 import dataclasses
 import warnings
 
+import msgspec
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
@@ -48,17 +49,31 @@ def test_any_wellformed_message_at_any_node(msg: Message, sender: str, target: s
         drive(node, dataclasses.replace(msg, sender=sender), FLEET.now + dt_s)
 
 
-@pytest.mark.xfail(strict=True, raises=ValueError,
-                   reason="found by fuzzing, not fixed yet (ecops/market is wt/market's): a "
-                   "pop-up target 1e308 m away makes the coordinator's own AuctionBid price "
-                   "non-finite and its constructor raises out of handle_timer")
-def test_a_target_absurdly_far_away_does_not_crash_the_coordinator() -> None:
+def _replace_key(obj: object, key: str, value: object) -> object:
+    if isinstance(obj, dict):
+        return {k: (value if k == key else _replace_key(v, key, value)) for k, v in obj.items()}
+    if isinstance(obj, list):
+        return [_replace_key(v, key, value) for v in obj]
+    return obj
+
+
+def test_a_target_absurdly_far_away_is_rejected_before_any_node_sees_it() -> None:
+    # Found by fuzzing: a pop-up 1e308 m away made the coordinator's own bid non-finite, and
+    # the ValueError escaped handle_timer. Such a task now cannot exist, on the wire or off it.
+    with pytest.raises(ValueError):
+        TaskSpec(id="tx", lat=0.0, lon=0.0, north_m=1e308, east_m=1e308, reward=1.0)
+    spec = TaskSpec(id="tx", lat=0.0, lon=0.0, north_m=100.0, east_m=100.0, reward=1.0)
+    wire = msgspec.msgpack.decode(encode(AddTarget(version=PROTOCOL_VERSION, sender=OPERATOR,
+                                                   epoch=0, round=0, phase="operator",
+                                                   task=spec)))
+    for key, bad in (("north_m", 1e308), ("east_m", -1e308), ("reward", 1e308)):
+        forged = msgspec.msgpack.encode(_replace_key(wire, key, bad))
+        with pytest.raises(CodecError):
+            decode(forged)
     coordinator = FLEET.coordinator()
     assert coordinator is not None
     node = copy.deepcopy(coordinator)
-    spec = TaskSpec(id="tx", lat=0.0, lon=0.0, north_m=1e308, east_m=1e308, reward=1.0)
-    msg = decode(encode(AddTarget(version=PROTOCOL_VERSION, sender=OPERATOR, epoch=0, round=0,
-                                  phase="operator", task=spec)))  # the codec accepts it
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)
-        drive(node, msg, FLEET.now)
+        drive(node, decode(encode(AddTarget(version=PROTOCOL_VERSION, sender=OPERATOR, epoch=0,
+                                            round=0, phase="operator", task=spec))), FLEET.now)
