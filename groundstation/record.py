@@ -47,6 +47,7 @@ class Upload:
     count: int
     items: dict[int, tuple[float, float, float, int]] = field(default_factory=dict)
     # seq -> (lat, lon, alt_m, command)
+    accepted: bool = False  # the autopilot's MISSION_ACK (ACCEPTED) closed the transfer
 
 
 @dataclass
@@ -80,7 +81,7 @@ def read_tlog(path: str | os.PathLike[str], vehicle: str) -> Track:
     try:
         while True:
             msg = conn.recv_match(type=["GLOBAL_POSITION_INT", "MISSION_COUNT",
-                                        "MISSION_ITEM_INT", "STATUSTEXT"])
+                                        "MISSION_ITEM_INT", "MISSION_ACK", "STATUSTEXT"])
             if msg is None:
                 break
             kind = msg.get_type()
@@ -100,6 +101,9 @@ def read_tlog(path: str | os.PathLike[str], vehicle: str) -> Track:
                 if msg.mission_type == 0:
                     uploads[-1].items[int(msg.seq)] = (msg.x / 1e7, msg.y / 1e7, float(msg.z),
                                                        int(msg.command))
+            elif kind == "MISSION_ACK" and not from_companion and uploads:
+                if msg.mission_type == 0 and msg.type == 0:  # MAV_MISSION_ACCEPTED
+                    uploads[-1].accepted = True
             elif kind == "STATUSTEXT" and not from_companion:
                 texts.append((stamp, str(msg.text)))
     finally:
@@ -200,7 +204,9 @@ def judge(mission: Mission, flights: Mapping[str, Flight], tracks: Mapping[str, 
                 min_d[zid] = None
                 inside[zid] = 0
         outside = int((~shapely.contains_xy(field_poly, x, y)).sum()) if len(ne) else 0
-        uploads = tracks[vid].uploads if vid in tracks else []
+        # A transfer cut short (by a dropout, or by the end of the run) never became a mission.
+        transfers = tracks[vid].uploads if vid in tracks else []
+        uploads = [u for u in transfers if u.accepted]
         final = float(np.hypot(*ne[-1])) if len(ne) else None
         vehicles[vid] = {
             "distance_flown_m": round(_polyline_length(ne), 1),
@@ -212,6 +218,7 @@ def judge(mission: Mission, flights: Mapping[str, Flight], tracks: Mapping[str, 
             "ended_home": final is not None and final <= HOME_RADIUS_M,
             "flight_time_s": round(float(f.t_s[m][-1]), 1) if len(ne) else 0.0,
             "uploads": len(uploads),
+            "transfers_unfinished": len(transfers) - len(uploads),
             "uploads_four_item": sum(four_item_ok(u, mission.home.lat, mission.home.lon)
                                      for u in uploads),
             "max_alt_m": round(float(f.alt_m[m].max()), 1) if len(ne) else None,

@@ -105,11 +105,13 @@ class Team:
                 out[vid] = r
         return out
 
-    def ask_each(self, vehicles: Iterable[str], body: dict[str, Any]) -> Answers:
+    def ask_each(self, vehicles: Iterable[str], body: dict[str, Any], *,
+                 timeout_s: float | None = None) -> Answers:
         """Send `body` to each vehicle in turn; collect answers, note who is silent."""
         result = Answers()
+        wait = self.timeout_s if timeout_s is None else timeout_s
         for vid in sorted(set(vehicles)):
-            replies = ask(self.session, self.team, vid, body, timeout_s=self.timeout_s)
+            replies = ask(self.session, self.team, vid, body, timeout_s=wait)
             if replies:
                 result.replies[vid] = replies[0]
             else:

@@ -58,6 +58,7 @@ SUPPORTED_EVENTS = ("link_dropout", "kill_companion", "restart_companion", "stop
 HOME_RADIUS_M = 200.0
 DEPARTED_M = 400.0  # a vehicle must have been this far from home before it counts as back
 STOP_GRACE_S = 8.0
+LOOP_ASK_S = 1.0  # wall seconds an in-flight command may hold up the orchestrator's loop
 IDLE_AFTER_S = 60.0  # mission seconds before "nobody has a task" can mean "all done"
 
 
@@ -95,6 +96,8 @@ class Child:
         self.args = args
         self.log_path = log_path
         self.stopped = False  # SIGSTOPped by a scenario event
+        self._term_at = 0.0
+        self.terminating = False
         log_path.parent.mkdir(parents=True, exist_ok=True)
         self._log: IO[bytes] = log_path.open("ab")
         env = {**os.environ, "PYTHONUNBUFFERED": "1"}
@@ -124,6 +127,22 @@ class Child:
         self.signal(signal.SIGKILL)  # whatever is left of its group
         self._log.close()
         return self.p.returncode
+
+    def terminate(self) -> None:
+        """SIGTERM without waiting (the orchestrator's loop must not stall); see `reap`."""
+        if self.stopped:
+            self.signal(signal.SIGCONT)
+            self.stopped = False
+        self.signal(signal.SIGTERM)
+        self._term_at = time.monotonic()
+        self.terminating = True
+
+    def reap(self, grace_s: float = STOP_GRACE_S) -> bool:
+        """After `terminate`: True once it is gone (SIGKILL after `grace_s`)."""
+        if self.alive() and time.monotonic() - self._term_at < grace_s:
+            return False
+        self.stop(0.5)
+        return True
 
     def tail(self, n: int = 5) -> str:
         try:
@@ -437,7 +456,7 @@ class Fly:
     def _reachable(self) -> list[str]:
         return sorted(vid for vid, v in self.vehicles.items()
                       if v.companion is not None and v.companion.alive()
-                      and not v.companion.stopped)
+                      and not v.companion.stopped and not v.companion.terminating)
 
     def _reveal(self, t: float) -> None:
         from groundstation.team import TeamError
@@ -448,7 +467,8 @@ class Fly:
                 body = self._target_body(tgt, t)
                 try:
                     answers = self.team.ask_each(self._reachable(), {"cmd": "target_add",
-                                                                     **body})
+                                                                     **body},
+                                                 timeout_s=LOOP_ASK_S)
                     self.event("popup", target=tgt.id, lat=body["lat"], lon=body["lon"],
                                acked=",".join(sorted(answers.replies)),
                                missing=",".join(answers.missing))
@@ -487,7 +507,7 @@ class Fly:
                 if dur:
                     self.timers.append((t + dur, "continue", v.id))
             elif ev.kind == "restart_companion" and v.companion is not None:
-                v.companion.stop()
+                v.companion.terminate()
                 self.event("fault", fault=ev.kind, vehicle=v.id, duration_s=dur or 0.0)
                 self.timers.append((t + (dur or 0.0), "restart", v.id))
         due = [x for x in self.timers if x[0] <= t]
@@ -501,6 +521,9 @@ class Fly:
                 v.companion.stopped = False
                 self.event("fault_end", fault="stop_companion", vehicle=vid)
             elif action == "restart":
+                if v.companion is not None and not v.companion.reap():
+                    self.timers.append((t + 0.2 * self.speedup, "restart", vid))  # not gone yet
+                    continue
                 self._start_companion(v)
                 self.event("fault_end", fault="restart_companion", vehicle=vid)
                 self.timers.append((t, "rejoin", vid))
@@ -511,7 +534,7 @@ class Fly:
         """A restarted daemon knows nothing: give it the mission, revealed pop-ups, activate."""
         from groundstation.cli import without_popups
 
-        replies = self.team.ask_each([v.id], {"cmd": "ping"})
+        replies = self.team.ask_each([v.id], {"cmd": "ping"}, timeout_s=LOOP_ASK_S)
         if v.id in replies.missing:
             self.timers.append((t + self.speedup, "rejoin", v.id))  # again in a second
             return

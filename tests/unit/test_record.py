@@ -58,14 +58,16 @@ class TlogMaker:
             int(t_s * 1000), round(lat * 1e7), round(lon * 1e7), int(rel_alt_m * 1000),
             int(rel_alt_m * 1000), 0, 0, 0, 0), self.ap)
 
-    def upload(self, t_s: float, points: list[tuple[float, float]], alt_m: float = 100.0
-               ) -> None:
+    def upload(self, t_s: float, points: list[tuple[float, float]], alt_m: float = 100.0,
+               *, ack: bool = True) -> None:
         self._put(t_s, mavlink.MAVLink_mission_count_message(self.sysid, 1, len(points), 0),
                   self.cc)
         for seq, (lat, lon) in enumerate(points):
             self._put(t_s, mavlink.MAVLink_mission_item_int_message(
                 self.sysid, 1, seq, 6, 16, int(seq == 1), 1, 0, 30, 0, 0, round(lat * 1e7),
                 round(lon * 1e7), alt_m, 0), self.cc)
+        if ack:
+            self._put(t_s, mavlink.MAVLink_mission_ack_message(self.sysid, 191, 0, 0), self.ap)
 
     def close(self) -> None:
         self.f.close()
@@ -100,6 +102,8 @@ def write_vehicle(mission: Mission, path: Path, sysid: int, waypoints_ne: list[t
                 pts = [home, tuple(cur), tuple(nxt)]
             tm.upload(boot_at_activation_s + ti, pts)
         tm.fix(boot_at_activation_s + ti, la, lo, alt_m)
+    if uploads:  # a transfer cut short at the end of the run: no ACK, not a mission
+        tm.upload(boot_at_activation_s + float(t[-1]), [home, home], ack=False)
     tm.close()
 
 
@@ -132,8 +136,11 @@ def test_tlog_reader_separates_autopilot_and_companion(tmp_path: Path) -> None:
     tr = read_tlog(run / "uav1.tlog", "uav1")
     assert len(tr) > 100 and tr.t_sim_s[0] == pytest.approx(20.0)
     assert np.all(np.diff(tr.t_sim_s) >= 0)
-    assert len(tr.uploads) >= 2
-    assert all(four_item_ok(u, m.home.lat, m.home.lon) for u in tr.uploads)
+    assert len(tr.uploads) >= 3
+    done = [u for u in tr.uploads if u.accepted]
+    assert all(four_item_ok(u, m.home.lat, m.home.lon) for u in done)
+    assert [u.accepted for u in tr.uploads] == [True] * len(done) + [False]
+    assert not four_item_ok(tr.uploads[-1], m.home.lat, m.home.lon)
     assert tr.alt_m.max() == pytest.approx(100.0)
 
 
@@ -148,6 +155,7 @@ def test_judge_clean_flight(tmp_path: Path) -> None:
     assert team["left_field"] is False and team["all_home"] is True
     assert team["all_uploads_four_item"] is True
     for v in summary["vehicles"].values():
+        assert v["transfers_unfinished"] == 1
         assert v["final_distance_to_home_m"] < HOME_RADIUS_M
         assert all(d > 0 for d in v["min_distance_to_no_fly_m"].values())
     # mission time starts at activation: uav1 flew 30 s of sim time before it (holding)
