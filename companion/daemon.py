@@ -32,6 +32,7 @@ import asyncio
 import contextlib
 import logging
 import math
+import os
 import signal
 import threading
 import time
@@ -72,6 +73,7 @@ log = logging.getLogger("companion")
 LINK_STALE_SIM_S = 3.0  # no telemetry for this long (sim) = link down, like MAVSDK's 3 s
 LINK_STALE_MIN_WALL_S = 0.75  # ...but never react to less than this much wall-clock silence
 MAVSDK_CLOSE_WALL_S = 1.0  # SIGTERM must end the process within 2 s
+HARD_STOP_WALL_S = 1.6  # ...whatever happens: then zenoh is closed and the process exits
 STATE_SAVE_WALL_S = 5.0  # state.json in the state directory at most this often
 FAILSAFE_GRACE_S = 60.0  # after a link_back, a failsafe RTL/LOITER is taken back (sim s)
 ALLOCATION_WAIT_S = 20.0  # after activation, hold this long (sim) for a first task
@@ -354,7 +356,19 @@ class Daemon:
     async def _shutdown(self) -> None:
         await self._stop.wait()
         log.info("stopping on signal")
+        # Cancelling MAVSDK's telemetry streams calls into its C library from the loop, and on
+        # a loaded CPU that has been seen to block for good. SIGTERM must still end us within
+        # 2 s with the zenoh session closed, so a thread holds the deadline.
+        threading.Thread(target=self._hard_stop, name="hard-stop", daemon=True).start()
         raise Shutdown
+
+    def _hard_stop(self) -> None:
+        time.sleep(HARD_STOP_WALL_S)
+        log.warning("shutdown stuck after %.1f s; closing zenoh and exiting", HARD_STOP_WALL_S)
+        if self.network is not None:
+            self.network.close()
+        logging.shutdown()
+        os._exit(0)
 
     async def _every(self, name: str, hz: float, body: Callable[[float], Awaitable[None]]) -> None:
         """Fixed-rate timer in sim time; a late tick is run once, missed ones are skipped."""

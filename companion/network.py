@@ -23,6 +23,7 @@ from __future__ import annotations
 import asyncio
 import json
 import logging
+import threading
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
@@ -112,6 +113,7 @@ class Network:
         self._declared: list[Any] = []
         self._state_bytes = b"{}"
         self._pubs: dict[str, Any] = {}
+        self._close_lock = threading.Lock()
         self.dropped = 0
 
     # --- lifecycle ---------------------------------------------------------------------------
@@ -136,6 +138,11 @@ class Network:
                  self.cfg.lease_s)
 
     def close(self) -> None:
+        # May be called from the daemon's hard-stop thread while the loop is stuck: once only.
+        with self._close_lock:
+            self._close()
+
+    def _close(self) -> None:
         if self._session is None:
             return
         for obj in reversed(list(self._pubs.values()) + self._declared):
