@@ -132,9 +132,7 @@ class PlannerValuer:
         kept.step(generations)
         fresh = copy.deepcopy(self.planner)
         fresh.reroot(state)
-        tasks = fresh.tasks
-        fresh.set_tasks(())
-        fresh.set_tasks(tasks)  # a changed task set brings in heuristic seeds from `state`
+        fresh.reseed(fresh.config.mu)  # every heuristic seed, detours included, from `state`
         fresh.step(generations)
         self.planner = fresh if fresh.best().J > kept.best().J else kept
         return self.planner.best().J

@@ -13,6 +13,7 @@ Budgets are in generations (no wall clock here); `ecops.bench` measures how many
 
 from __future__ import annotations
 
+import itertools
 import math
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, replace
@@ -320,6 +321,15 @@ class VehiclePlanner:
         self._ev = self._evaluate(self._pop, self._table)
         self._changed()
 
+    def reseed(self, count: int) -> None:
+        """Replace the worst members by up to `count` fresh heuristic candidates from the root:
+        the deadline order, the shortest tours, their visibility-graph detours, random orders.
+        For a start from a new state (departure from the holding pattern), where the evolved
+        population may have been laid from another heading and a handful of direct seeds can
+        all be blocked by a no-fly area."""
+        self._inject(self._seed(self._tasks, max(1, min(count, self.config.mu))))
+        self._changed()
+
     def retime(self, t_s: float) -> None:
         """The root is where it was, but the vehicle gets there at `t_s` (it was held up, e.g.
         by a link dropout): same paths, later (or earlier) times. Nothing is trimmed."""
@@ -540,6 +550,13 @@ class VehiclePlanner:
         edf = _deadline_order(table.window_lo, table.window_hi, pts, self._root.ne)
         if edf not in heuristic:
             heuristic.insert(0, edf)
+        if n <= 3 and count >= 4 * math.factorial(n):  # room for each order and its detour
+            # Few tasks: every order is a seed. A deadline order alone can get a window's
+            # opening wrong (Fig. 13: t1, t3, t2 reaches t3 before it opens), and t1, t2, t3
+            # would then only come from evolution, which a no-fly area in the way can block.
+            # (Only for a full reseed: a few seeds after a task change stay as they were.)
+            heuristic.extend(list(o) for o in itertools.permutations(range(n))
+                             if list(o) not in heuristic)
         orders = [list(o) for o in heuristic]
         while len(orders) < count:
             orders.append(list(self._rng.permutation(n)) if n > 1 else list(range(n)))

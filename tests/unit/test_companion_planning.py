@@ -1,0 +1,63 @@
+"""The daemon's planning glue (companion.planning): departure, marks at the targets, take-back."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from companion.planning import make_planner, to_trajectory
+from ecops.planner import VehicleState
+from ecops.scenario import parse_scenario
+from tests.integration.companion_harness import SCENARIOS
+
+_PATH = SCENARIOS / "paper-fig13.toml"
+FIG13 = parse_scenario(_PATH.read_text(), str(_PATH))
+
+
+@pytest.mark.parametrize(("heading_deg", "seed"), [(90.0, 1001), (90.0, 1003), (270.0, 1000),
+                                                   (0.0, 1000)])
+def test_departure_keeps_t1_in_its_window_from_any_point_of_the_hold(heading_deg: float,
+                                                                     seed: int) -> None:
+    """Fig. 13 from the holding pattern: heading east, every seed the planner had from that
+    state crossed a no-fly area or reached t3 before its window opened (the deadline order is
+    t1, t3, t2), and the departure plan settled on t3, t2, t1 with t1 too late. A full reseed
+    with every order of the three targets, from the departure state, fixes that."""
+    v = make_planner(FIG13, "uav1", seed)
+    v.reroot(VehicleState(150.0, 0.0, 0.0, 0.0, 1.0))
+    v.planner.step(2)  # a short off-line phase
+    v.set_tasks(frozenset({"t1", "t2", "t3"}))
+    j = v.depart(VehicleState(150.0, 30.0, math.radians(heading_deg), 3.0, 1.0), 20)
+    plan = v.planner.best()
+    assert plan.task_order == ("t1", "t2", "t3") and plan.feasible, plan.task_order
+    assert j > 290.0
+
+
+def test_marks_are_at_the_targets() -> None:
+    v = make_planner(FIG13, "uav1", 3)
+    v.reroot(VehicleState(150.0, 0.0, 0.0, 0.0, 1.0))
+    v.set_tasks(frozenset({"t1", "t2", "t3"}))
+    v.planner.step(10)
+    traj = to_trajectory(v.planner.best(), v.planner.known_target, FIG13.visit_radius_m)
+    assert len(traj.marks_s) == len(v.planner.best().task_order) > 0
+    targets = {tuple(np.round(FIG13.target(t).position_ne, 6)) for t in ("t1", "t2", "t3")}
+    for q in traj.mark_ne:
+        assert q is not None and tuple(np.round(q, 6)) in targets
+
+
+def test_a_committed_target_not_visited_is_planned_again() -> None:
+    v = make_planner(FIG13, "uav1", 4)
+    v.reroot(VehicleState(150.0, 0.0, 0.0, 0.0, 1.0))
+    v.set_tasks(frozenset({"t1", "t2", "t3"}))
+    v.planner.step(20)
+    visit = v.planner.best().visit_times_s["t1"]
+    state = v.planner.best().state_at(visit + 20.0)  # the commit point is past t1
+    v.reroot(state)
+    assert "t1" in v.committed and "t1" not in v.planner.tasks
+    v.retime(state.t_s + 15.0)  # the vehicle was held up: the planned visit moves too
+    assert v.committed_at["t1"] == pytest.approx(visit + 15.0)
+    assert v.take_back_overdue(visit + 15.0 + 29.0, 30.0, frozenset()) == []
+    assert v.take_back_overdue(visit + 15.0 + 31.0, 30.0, frozenset({"t1"})) == []  # visited
+    assert v.take_back_overdue(visit + 15.0 + 31.0, 30.0, frozenset()) == ["t1"]
+    assert "t1" in v.planner.tasks and "t1" not in v.committed
