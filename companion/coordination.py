@@ -50,7 +50,10 @@ def market_config(speedup: float, lease_s: float) -> MarketConfig:
     presence = max(3.0, lease_s * speedup)  # a silent peer is seen gone after its lease
     heartbeat = max(1.0, 0.1 * speedup)
     return MarketConfig(
-        phase_limit_s=max(1.0, 0.3 * speedup),
+        # A phase ends as soon as every vehicle has answered, so a generous limit costs
+        # nothing; a short one (0.3 s wall at speed-up 10) lost a loaded peer's bids and the
+        # initial auction gave one vehicle everything.
+        phase_limit_s=max(1.0, 1.0 * speedup),
         round_gap_s=max(0.5, 0.1 * speedup),
         heartbeat_s=heartbeat,
         presence_timeout_s=presence,

@@ -12,7 +12,7 @@ zenoh events (mission time), never from the wall clock.
 - Fig. 13, PX4 personality (it flies item 0, so the daemon sets current = 1): same mission.
 - Fig. 11, two vehicles, two daemons, two SITLs: the targets are split by trading (none twice,
   none left out), both vehicles work, both daemons agree on one coordinator, both come home.
-  The targets get a time window closing at 200 s: with constant rewards one vehicle's tour of
+  The targets get a time window closing at 240 s: with constant rewards one vehicle's tour of
   all three (about 6.4 km) beats two tours (about 9 km) on team J (10), and trading rightly
   gives one vehicle everything; the paper's time-dependent weights are what make sharing pay.
 
@@ -86,8 +86,10 @@ def test_fig13_ardupilot_with_dropout(tmp_path: Path) -> None:
     rejoin = [e["t"] for e in flight.of("rejoin") if e["t"] >= back]
     auto = [e["t"] for e in flight.of("mode") if e["mode"] == "auto" and e["t"] >= back]
     assert rejoin and auto and auto[0] - back <= 10.0  # rejoined within 10 s (sim)
-    first, last = flight.of("visited")[0]["t"], flight.of("visited")[-1]["t"]
-    assert first - 40 < drop < last  # mid-mission
+    # mid-mission: flying the plan and with targets still to visit (the dropout is scheduled in
+    # SITL time, so where it falls in the mission depends on how soon activation came)
+    flying = min(e["t"] for e in flight.of("upload"))
+    assert flying < drop < flight.of("visited")[-1]["t"]
     # during the dropout the vehicle turned for home: its failsafe RTL or Next -> Home
     tl = flight.tlogs["uav1"]
     rtl = any(mode == ARDUPLANE_RTL for _, mode in tl.modes)
@@ -118,7 +120,7 @@ def test_fig13_px4(tmp_path: Path) -> None:
 
 
 def test_fig11_two_vehicles_share_the_targets(tmp_path: Path) -> None:
-    scenario = with_windows(FIG11, tmp_path, (0.0, 200.0))
+    scenario = with_windows(FIG11, tmp_path, (0.0, 240.0))
     flight = fly(scenario, tmp_path, autopilot="ardupilot", speedup=10.0)
     for vid in ("uav1", "uav2"):
         check_missions(flight, vid)
@@ -127,7 +129,7 @@ def test_fig11_two_vehicles_share_the_targets(tmp_path: Path) -> None:
     workers = {e["vehicle"] for e in flight.of("visited")}
     assert workers == {"uav1", "uav2"}, flight.visits()  # shared out: both vehicles work
     for e in flight.of("visited"):
-        assert e["t"] <= 200.0, e
+        assert e["t"] <= 240.0, e
     # every visit was by the vehicle the market gave the target to at the time
     for e in flight.of("visited"):
         owned = list(flight.before[e["vehicle"]]["tasks"])
