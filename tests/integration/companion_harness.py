@@ -383,18 +383,25 @@ def _ask_until(session: Any, vehicle: str, body: dict[str, Any], expect: int = 1
         time.sleep(0.3)
 
 
-def with_windows(scenario: Path, workdir: Path, window_s: tuple[float, float]) -> Path:
-    """A copy of `scenario` in `workdir` where every target without a time window gets
-    `window_s`: time-dependent task weights (SPEC 2.4), which make visiting the targets in
-    parallel worth more than one vehicle's cheaper tour of them all."""
+def with_windows(scenario: Path, workdir: Path,
+                 windows: dict[str, tuple[float, float]]) -> Path:
+    """A copy of `scenario` in `workdir` where targets get time windows (`windows`: target id,
+    or "*" for every target without one, -> (start, end) s): time-dependent task weights
+    (SPEC 2.4), which make visiting the targets in parallel worth more than one vehicle's
+    cheaper tour of them all."""
     lines = scenario.read_text().splitlines()
     out: list[str] = []
     block: list[str] = []
 
     def flush() -> None:
-        if block and block[0].strip().startswith("[[targets]]") and not any(
-                x.split("=")[0].strip() == "window_s" for x in block):
-            block.insert(1, f"window_s = [{window_s[0]}, {window_s[1]}]")
+        if block and block[0].strip().startswith("[[targets]]"):
+            keys = {x.split("=")[0].strip(): x.split("=", 1)[1].strip().strip('"')
+                    for x in block if "=" in x}
+            w = windows.get(keys.get("id", ""), windows.get("*") if "window_s" not in keys
+                            else None)
+            if w is not None:
+                block[:] = [x for x in block if x.split("=")[0].strip() != "window_s"]
+                block.insert(1, f"window_s = [{w[0]}, {w[1]}]")
         out.extend(block)
         block.clear()
 
@@ -449,16 +456,20 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--speedup", type=float, default=10.0)
     ap.add_argument("--dropout", action="append", default=[], metavar="VEHICLE=START:DUR")
     ap.add_argument("--out", type=Path, default=None, help="keep logs and tlogs here")
-    ap.add_argument("--target-window", default=None, metavar="START:END",
-                    help="give every target without a window this one (mission seconds)")
+    ap.add_argument("--target-window", action="append", default=[], metavar="ID=START:END",
+                    help="time window of a target (mission s); ID '*': every target without")
     ns = ap.parse_args(argv)
     drops = dict(d.split("=", 1) for d in ns.dropout)
     work = ns.out or Path(tempfile.mkdtemp(prefix="companion-run-"))
     work.mkdir(parents=True, exist_ok=True)
     scenario = ns.scenario
     if ns.target_window:
-        lo, hi = (float(x) for x in ns.target_window.split(":"))
-        scenario = with_windows(scenario, work, (lo, hi))
+        windows: dict[str, tuple[float, float]] = {}
+        for spec in ns.target_window:
+            tid, span = spec.split("=", 1)
+            lo, hi = (float(x) for x in span.split(":"))
+            windows[tid] = (lo, hi)
+        scenario = with_windows(scenario, work, windows)
     t0 = time.monotonic()
     flight = fly(scenario, work, autopilot=ns.autopilot, speedup=ns.speedup, dropouts=drops,
                  progress=lambda m: sys.stderr.write(f"[{time.monotonic() - t0:6.1f}] {m}\n"))

@@ -12,9 +12,10 @@ zenoh events (mission time), never from the wall clock.
 - Fig. 13, PX4 personality (it flies item 0, so the daemon sets current = 1): same mission.
 - Fig. 11, two vehicles, two daemons, two SITLs: the targets are split by trading (none twice,
   none left out), both vehicles work, both daemons agree on one coordinator, both come home.
-  The targets get a time window closing at 240 s: with constant rewards one vehicle's tour of
+  t1 and t2 get a time window closing at 180 s: with constant rewards one vehicle's tour of
   all three (about 6.4 km) beats two tours (about 9 km) on team J (10), and trading rightly
   gives one vehicle everything; the paper's time-dependent weights are what make sharing pay.
+  One vehicle cannot reach both by 180 s (at least 207 s), two can (about 120 s each).
 
 Judged by sim time only (mission time from the daemons, tlog stamps from the SITL), so a
 loaded CPU makes them slower, not flaky. Cost on 2 shared cores: about 35-100 s of wall time
@@ -120,7 +121,7 @@ def test_fig13_px4(tmp_path: Path) -> None:
 
 
 def test_fig11_two_vehicles_share_the_targets(tmp_path: Path) -> None:
-    scenario = with_windows(FIG11, tmp_path, (0.0, 240.0))
+    scenario = with_windows(FIG11, tmp_path, {"t1": (0.0, 180.0), "t2": (0.0, 180.0)})
     flight = fly(scenario, tmp_path, autopilot="ardupilot", speedup=10.0)
     for vid in ("uav1", "uav2"):
         check_missions(flight, vid)
@@ -128,8 +129,10 @@ def test_fig11_two_vehicles_share_the_targets(tmp_path: Path) -> None:
     _visits_in_windows(flight)  # each target exactly once, none left out
     workers = {e["vehicle"] for e in flight.of("visited")}
     assert workers == {"uav1", "uav2"}, flight.visits()  # shared out: both vehicles work
+    windows = {t.id: t.window_s for t in flight.mission.targets}
     for e in flight.of("visited"):
-        assert e["t"] <= 240.0, e
+        w = windows[e["target"]]
+        assert w is None or w[0] <= e["t"] <= w[1], e
     # every visit was by the vehicle the market gave the target to at the time
     for e in flight.of("visited"):
         owned = list(flight.before[e["vehicle"]]["tasks"])
