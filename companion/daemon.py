@@ -320,7 +320,6 @@ class Daemon:
             self.notifier.close()
             for sig in (signal.SIGTERM, signal.SIGINT):
                 loop.remove_signal_handler(sig)
-        self._log_summary()
         log.info("ecops-companion %s stopped", self.vid)
         return 0
 
@@ -356,6 +355,7 @@ class Daemon:
     async def _shutdown(self) -> None:
         await self._stop.wait()
         log.info("stopping on signal")
+        self._log_summary()  # now: the hard stop below may end the process before the end
         # Cancelling MAVSDK's telemetry streams calls into its C library from the loop, and on
         # a loaded CPU that has been seen to block for good. SIGTERM must still end us within
         # 2 s with the zenoh session closed, so a thread holds the deadline.
