@@ -1,0 +1,1 @@
+"""Benchmarks against the best (issue 9): `python -m bench`; see docs/benchmarks.md."""
