@@ -47,11 +47,11 @@ def plan_rows(quick: bool) -> list[Row]:
             ("dp", "milp", "ours", "tour", "greedy", "cbba", "pyvrp", "ortools"), (1.0,)),
         Row("small, windows, exact", 2, 8, True, seeds,
             ("dp", "ours", "tour", "greedy", "cbba", "pyvrp", "ortools"), (1.0,)),
-        Row("medium", 4, 20, False, seeds, big, (1.0, 10.0)),
         Row("large", 8, 50, False, seeds, ("tour", "greedy", "cbba", "pyvrp", "ortools"),
             (1.0, 10.0)),
-        Row("medium, windows", 4, 20, True, seeds,
-            ("ours", "greedy", "cbba", "pyvrp", "ortools"), (1.0,)),
+        Row("medium, windows", 4, 20, True, seeds, ("greedy", "cbba", "pyvrp", "ortools"),
+            (1.0,)),
+        Row("medium", 4, 20, False, seeds, big, (1.0, 10.0)),
     ]
 
 
@@ -64,6 +64,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", type=Path, default=None, help="directory for benchmarks.md")
     ap.add_argument("--report-only", action="store_true",
                     help="rewrite benchmarks.md and the plots from <out>/benchmarks/results.json")
+    ap.add_argument("--merge", type=Path, action="append", default=[],
+                    help="with --report-only: take the sections of this results.json too")
     args = ap.parse_args(argv)
     only = [s.strip() for s in args.only.split(",") if s.strip()]
     bad = [s for s in only if s not in SECTIONS]
@@ -77,10 +79,24 @@ def main(argv: list[str] | None = None) -> int:
         if not saved.exists():
             sys.stderr.write(f"python -m bench: --report-only: {saved} does not exist\n")
             return 2
-        _out(f"wrote {report.write(json.loads(saved.read_text()), out_dir)}")
+        data = json.loads(saved.read_text())
+        for extra in args.merge:
+            other = json.loads(extra.read_text())
+            for k in ("alloc", "paths", "cycles", "paper_cycle", "memory", "sitl"):
+                if k in other and k not in data:
+                    data[k] = other[k]
+            data["elapsed_s"] = max(data.get("elapsed_s", 0.0), other.get("elapsed_s", 0.0))
+        _out(f"wrote {report.write(data, out_dir)}")
         return 0
     t0 = time.perf_counter()
     data: dict[str, Any] = {"machine": report.machine(), "quick": quick}
+    img = out_dir / "benchmarks"
+    img.mkdir(parents=True, exist_ok=True)
+
+    def save() -> None:  # after every row and section, so a cut-short run keeps its results
+        data["elapsed_s"] = time.perf_counter() - t0
+        (img / "results.json").write_text(json.dumps(data, indent=1, default=float))
+
     if "alloc" in only:
         data["alloc"] = []
         for row in plan_rows(quick):
@@ -88,6 +104,7 @@ def main(argv: list[str] | None = None) -> int:
                  f"{', windows' if row.windows else ''}, {len(row.seeds)} instances")
             data["alloc"].append(alloc.run_row(row, _out))
             _out(report.alloc_table(data["alloc"][-1]))
+            save()
     if "paths" in only:
         n, budgets = (2, (0.1, 0.3)) if quick else (10, (0.1, 1.0, 5.0))
         _out(f"paths: {n} crossings, budgets {budgets} s CPU")
@@ -96,6 +113,7 @@ def main(argv: list[str] | None = None) -> int:
         else:
             data["paths"] = pathplan.run(n, budgets, log=_out, with_ompl=False)
         _out(report.paths_table(data["paths"]))
+        save()
     if "live" in only:
         _out("real time: planning cycle CPU per vehicle")
         teams, tasks = ((2,), (3, 6)) if quick else ((2, 4, 8, 16), (3, 10, 25, 50))
@@ -103,14 +121,12 @@ def main(argv: list[str] | None = None) -> int:
         data["paper_cycle"] = live.paper_cycle(3 if quick else 10)
         data["memory"] = live.companion_memory(8.0 if quick else 15.0)
         _out(report.live_table(data))
+        save()
     if "sitl" in only:
         _out("sitl: real-time factor")
         data["sitl"] = live.sitl_speed_all(quick)
         _out(report.sitl_table(data["sitl"]))
-    data["elapsed_s"] = time.perf_counter() - t0
-    img = out_dir / "benchmarks"
-    img.mkdir(parents=True, exist_ok=True)
-    (img / "results.json").write_text(json.dumps(data, indent=1, default=float))
+    save()
     md = report.write(data, out_dir)
     _out(f"wrote {md} ({data['elapsed_s']:.0f} s)")
     return 0
