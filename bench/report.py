@@ -448,7 +448,10 @@ exchange freely. (3) The planner prices a bundle with a short evolutionary run
 windows the planner must find loiter loops by mutation; the VRP solvers wait for free in
 their model. The market's cost is its CPU: every bid is a planner query, so at 8 vehicles /
 50 targets market + planner does not finish in the time this benchmark allows (one instance
-ran over 15 min without converging) and the large row uses the tour valuer."""
+ran over 15 min without converging) and the large row uses the tour valuer. On 4 vehicles /
+20 targets with windows one instance took 26 s CPU (J 80 where OR-Tools found more); ten
+of them did not fit next to the medium row in this run, so the medium-windows row compares
+the baselines and anchors only and the windows evidence for ours is the small row."""
 
 PATHS_TEXT = """\
 Crossings from `ecops.bench.instances.crossing` (3-6 convex no-fly polygons of 200-700 m
