@@ -497,4 +497,10 @@ python -m bench --only paths     # one section (alloc, paths, live, sitl)
 python -m ecops.bench all        # the planner-only benchmark (speed, paths, tour)
 ```
 
-Anchors missing from the environment are skipped and named at the top of this file."""
+Anchors missing from the environment are skipped and named at the top of this file. On this
+machine (CPython 3.11.7, Linux x86-64) `pip install` took all four from PyPI as binary
+wheels: highspy 1.16.0, pyvrp 0.14.1, ortools 9.15.6755, ompl 2.0.1 — none had to be built
+from source or left out. OMPL 2.0.1's nanobind bindings print "leaked function" notices at
+interpreter exit; they are harmless. OMPL's own time limit is wall-clock and a Python
+termination callback deadlocks these bindings, so `bench/pathplan.py` resumes `solve()`
+until the CPU budget is spent."""
