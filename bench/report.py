@@ -448,7 +448,10 @@ exchange freely. (3) The planner prices a bundle with a short evolutionary run
 windows the planner must find loiter loops by mutation; the VRP solvers wait for free in
 their model. The market's cost is its CPU: every bid is a planner query, so at 8 vehicles /
 50 targets market + planner does not finish in the time this benchmark allows (one instance
-ran over 15 min without converging) and the large row uses the tour valuer."""
+ran over 15 min without converging) and the large row uses the tour valuer. On 4 vehicles /
+20 targets with windows one instance took 26 s CPU (J 80 where OR-Tools found more); ten
+of them did not fit next to the medium row in this run, so the medium-windows row compares
+the baselines and anchors only and the windows evidence for ours is the small row."""
 
 PATHS_TEXT = """\
 Crossings from `ecops.bench.instances.crossing` (3-6 convex no-fly polygons of 200-700 m
@@ -494,4 +497,10 @@ python -m bench --only paths     # one section (alloc, paths, live, sitl)
 python -m ecops.bench all        # the planner-only benchmark (speed, paths, tour)
 ```
 
-Anchors missing from the environment are skipped and named at the top of this file."""
+Anchors missing from the environment are skipped and named at the top of this file. On this
+machine (CPython 3.11.7, Linux x86-64) `pip install` took all four from PyPI as binary
+wheels: highspy 1.16.0, pyvrp 0.14.1, ortools 9.15.6755, ompl 2.0.1 — none had to be built
+from source or left out. OMPL 2.0.1's nanobind bindings print "leaked function" notices at
+interpreter exit; they are harmless. OMPL's own time limit is wall-clock and a Python
+termination callback deadlocks these bindings, so `bench/pathplan.py` resumes `solve()`
+until the CPU budget is spent."""
