@@ -355,6 +355,7 @@ class Daemon:
     async def _shutdown(self) -> None:
         await self._stop.wait()
         log.info("stopping on signal")
+        self.notifier.stopping()  # shutdown has begun (sent again on the way out; harmless)
         self._log_summary()  # now: the hard stop below may end the process before the end
         # Cancelling MAVSDK's telemetry streams calls into its C library from the loop, and on
         # a loaded CPU that has been seen to block for good. SIGTERM must still end us within
