@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 from pathlib import Path
@@ -53,6 +54,15 @@ def plan_rows(quick: bool) -> list[Row]:
             (1.0,)),
         Row("medium", 4, 20, False, seeds, big, (1.0, 10.0)),
     ]
+
+
+def _pin_hash_seed() -> None:
+    """Re-run under PYTHONHASHSEED=0: the vehicle agent hands the planner a frozenset of task
+    ids, whose iteration order (hence the planner's gene order and RNG use) follows the
+    string hash; pinning it makes market + planner rows repeat exactly."""
+    if os.environ.get("PYTHONHASHSEED") != "0":
+        env = {**os.environ, "PYTHONHASHSEED": "0"}
+        os.execve(sys.executable, [sys.executable, "-m", "bench", *sys.argv[1:]], env)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -133,4 +143,5 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
+    _pin_hash_seed()
     raise SystemExit(main())

@@ -395,6 +395,16 @@ def write(data: dict[str, Any], out_dir: Path) -> Path:
 
 
 INTRO_FAIRNESS = """\
+**Repeatability.** Instances, solver seeds and the simulated network are fixed, but the
+market + planner results also depend on Python's string-hash order: the vehicle agent
+passes the planner a `frozenset` of task ids, and its iteration order decides the planner's
+gene order and random-number use. `python -m bench` now re-executes itself with
+`PYTHONHASHSEED=0`; the run that produced this file predates that and used a random hash
+seed, and an earlier run gave a different ratio on some instances (medium row, instance 0:
+0.955 there, the figure below here). Treat single-instance ratios of ours as ±5 %, the
+medians as the result.
+
+
 **Fair by construction.** Same instances for every solver (fixed seeds); one objective
 function, `bench.routing.evaluate`, scores every solver from its routes alone (no solver's own
 objective value is used); CPU actually used is measured with `time.process_time` for
