@@ -95,7 +95,7 @@ def main(argv: list[str] | None = None) -> int:
             for k in ("alloc", "paths", "cycles", "paper_cycle", "memory", "sitl"):
                 if k in other and k not in data:
                     data[k] = other[k]
-            data["elapsed_s"] = max(data.get("elapsed_s", 0.0), other.get("elapsed_s", 0.0))
+            data["elapsed_parts_s"] = [data.get("elapsed_s", 0.0), other.get("elapsed_s", 0.0)]
         _out(f"wrote {report.write(data, out_dir)}")
         return 0
     t0 = time.perf_counter()

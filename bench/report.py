@@ -291,8 +291,12 @@ def headlines(data: dict[str, Any]) -> list[str]:
         if row and ours in _solvers(row) and "exhaustive DP" in _solvers(row):
             r = _paired(row, ours, "exhaustive DP")
             hit = np.mean(r >= 0.98 - 1e-9)
-            out.append(f"- Bar ≥ 98 % of the optimum ({name}; exhaustive DP, equal to the "
-                       f"HiGHS MILP where both ran): ours median "
+            agree = "MILP (HiGHS)" in _solvers(row) and all(
+                abs(i["results"]["MILP (HiGHS)"]["J"] - i["results"]["exhaustive DP"]["J"]) < 1e-6
+                for i in row["instances"])
+            out.append(f"- Bar ≥ 98 % of the optimum ({name}; exhaustive DP"
+                       + (", equal to the HiGHS MILP on every instance" if agree else "")
+                       + f"): ours median "
                        f"{_med(r):.1%}, worst {_min(r):.1%}; {hit:.0%} of "
                        f"instances at or above 98 % — "
                        f"{'met' if _min(r) >= 0.98 else 'not met on every instance'}.")
@@ -354,7 +358,14 @@ def write(data: dict[str, Any], out_dir: Path) -> Path:
         "",
         f"**Machine**: {m['cpu']}, {m['cores']} cores (shared), Python {m['python']}, "
         f"{m['platform']}; load average at start {m['load'][0]:.2f}; niceness {m['nice']}; "
-        f"{m['date']}; commit {m['commit']}. Run took {data['elapsed_s'] / 60:.1f} min.",
+        f"{m['date']}; commit {m['commit']}. "
+        + (f"Run as two niced processes side by side (allocation | paths, real time, SITL) "
+           f"to fit the session: {data['elapsed_parts_s'][0] / 60:.1f} and "
+           f"{data['elapsed_parts_s'][1] / 60:.1f} min, so about "
+           f"{sum(data['elapsed_parts_s']) / 60:.0f} min one after the other — over the "
+           "20 min the issue asks for; most of it is market + planner on the medium row and "
+           "the 10 s anchor budgets."
+           if "elapsed_parts_s" in data else f"Run took {data['elapsed_s'] / 60:.1f} min."),
         "",
         f"**Versions**: {vers}."
         + (f" **Not installed** (their rows are skipped): {', '.join(missing)}."
@@ -365,6 +376,7 @@ def write(data: dict[str, Any], out_dir: Path) -> Path:
         *headlines(data),
         "",
         INTRO_FAIRNESS,
+        "",
     ]
     if data.get("alloc"):
         parts += ["## Allocation + sequencing", "", ALLOC_TEXT, ""]
