@@ -336,9 +336,14 @@ def headlines(data: dict[str, Any]) -> list[str]:
                    + "; ".join(cmp) + f" — {'met' if met else 'not met at every budget'}.")
     if data.get("paper_cycle"):
         pc = data["paper_cycle"]
+        gen = pc.get("ms_per_generation", math.nan)
         out.append(f"- Bar planning cycle for the paper's case ≤ 50 ms CPU: median "
                    f"{pc['median_ms']:.1f} ms, worst {pc['worst_ms']:.1f} ms — "
-                   f"{'met' if pc['median_ms'] <= 50 else 'not met'}.")
+                   f"{'met' if pc['median_ms'] <= 50 else 'not met'}. Of it, the 10 "
+                   f"generations are {10 * gen:.0f} ms ({gen:.1f} ms each); the other "
+                   f"{pc['median_ms'] - 10 * gen:.0f} ms are `reroot` and building the `Plan` "
+                   "(`best()`, before and after): the place to cut, or run fewer generations "
+                   f"per tick ({int(50 // gen) if gen > 0 else 0} generations alone fit 50 ms).")
     return out
 
 
