@@ -511,7 +511,10 @@ SITL_TEXT = """\
 port, nothing listening), 1-4 instances at once, each asked to simulate D = S × the target
 wall time; real-time factor = D / wall time of the slowest (start-up included; the next
 column removes the one-instance start-up time). `--max-speed` rows: no pacing, the ceiling on
-this machine. CPU % is per instance (children's rusage over the wall time)."""
+this machine. CPU % is per instance (children's rusage over the wall time). These rows ran
+while other work (the allocation rows, other users) kept the 2-core machine at a load average
+of about 7: they show what a busy machine gives, not the ceiling of an idle one. Speed-up 1
+and 10 keep pace once start-up is discounted; 50 reaches about 40 at 1-4 instances."""
 
 HOW_TO_RUN = """\
 ## How to run
