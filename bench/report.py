@@ -313,17 +313,22 @@ def headlines(data: dict[str, Any]) -> list[str]:
             r = _paired(row, mine, anchor)
             bits.append(f"{_med(r):.1%} of {anchor} (worst {_min(r):.1%})")
         verdict = []
+        beaten: list[str] = []
+        behind: list[str] = []
         for other in [s for s in sols if s.startswith("OR-Tools")] + ["greedy auction", "CBBA"]:
             if other in sols:
                 r = _paired(row, mine, other)
                 ahead, tied = np.mean(r > 1 + 1e-9), np.mean(abs(r - 1) <= 1e-9)
                 verdict.append(f"{other} {_med(r):.1%} (ahead on {ahead:.0%}, tied {tied:.0%})")
+                (beaten if _med(r) > 1.0 else behind).append(other)
         out.append(f"- {name} ({row['row']['vehicles']} vehicles, {row['row']['targets']} "
                    f"targets), {mine}: " + "; ".join(bits)
                    + ". Against " + "; ".join(verdict) + ". Bar ≥ 97 % of PyVRP: "
                    + ("met" if all(_med(_paired(row, mine, a)) >= 0.97
                                    for a in sols if a.startswith("PyVRP")) else "not met")
-                   + " (median).")
+                   + " (median). Bar ahead of OR-Tools, greedy auction and CBBA (median): "
+                   + (f"ahead of {', '.join(beaten)}" if beaten else "ahead of none")
+                   + (f"; not ahead of {', '.join(behind)}" if behind else "") + ".")
     p = data.get("paths")
     if p and "BITstar" in p["rows"][0]:
         ours_st, bit_st = _path_stats(p, "ours"), _path_stats(p, "BITstar")
