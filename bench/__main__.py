@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 from pathlib import Path
@@ -55,6 +56,15 @@ def plan_rows(quick: bool) -> list[Row]:
     ]
 
 
+def _pin_hash_seed() -> None:
+    """Re-run under PYTHONHASHSEED=0: the vehicle agent hands the planner a frozenset of task
+    ids, whose iteration order (hence the planner's gene order and RNG use) follows the
+    string hash; pinning it makes market + planner rows repeat exactly."""
+    if os.environ.get("PYTHONHASHSEED") != "0":
+        env = {**os.environ, "PYTHONHASHSEED": "0"}
+        os.execve(sys.executable, [sys.executable, "-m", "bench", *sys.argv[1:]], env)
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m bench", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -85,7 +95,7 @@ def main(argv: list[str] | None = None) -> int:
             for k in ("alloc", "paths", "cycles", "paper_cycle", "memory", "sitl"):
                 if k in other and k not in data:
                     data[k] = other[k]
-            data["elapsed_s"] = max(data.get("elapsed_s", 0.0), other.get("elapsed_s", 0.0))
+            data["elapsed_parts_s"] = [data.get("elapsed_s", 0.0), other.get("elapsed_s", 0.0)]
         _out(f"wrote {report.write(data, out_dir)}")
         return 0
     t0 = time.perf_counter()
@@ -133,4 +143,5 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
+    _pin_hash_seed()
     raise SystemExit(main())

@@ -291,8 +291,12 @@ def headlines(data: dict[str, Any]) -> list[str]:
         if row and ours in _solvers(row) and "exhaustive DP" in _solvers(row):
             r = _paired(row, ours, "exhaustive DP")
             hit = np.mean(r >= 0.98 - 1e-9)
-            out.append(f"- Bar ≥ 98 % of the optimum ({name}; exhaustive DP, equal to the "
-                       f"HiGHS MILP where both ran): ours median "
+            agree = "MILP (HiGHS)" in _solvers(row) and all(
+                abs(i["results"]["MILP (HiGHS)"]["J"] - i["results"]["exhaustive DP"]["J"]) < 1e-6
+                for i in row["instances"])
+            out.append(f"- Bar ≥ 98 % of the optimum ({name}; exhaustive DP"
+                       + (", equal to the HiGHS MILP on every instance" if agree else "")
+                       + f"): ours median "
                        f"{_med(r):.1%}, worst {_min(r):.1%}; {hit:.0%} of "
                        f"instances at or above 98 % — "
                        f"{'met' if _min(r) >= 0.98 else 'not met on every instance'}.")
@@ -309,17 +313,22 @@ def headlines(data: dict[str, Any]) -> list[str]:
             r = _paired(row, mine, anchor)
             bits.append(f"{_med(r):.1%} of {anchor} (worst {_min(r):.1%})")
         verdict = []
+        beaten: list[str] = []
+        behind: list[str] = []
         for other in [s for s in sols if s.startswith("OR-Tools")] + ["greedy auction", "CBBA"]:
             if other in sols:
                 r = _paired(row, mine, other)
                 ahead, tied = np.mean(r > 1 + 1e-9), np.mean(abs(r - 1) <= 1e-9)
                 verdict.append(f"{other} {_med(r):.1%} (ahead on {ahead:.0%}, tied {tied:.0%})")
+                (beaten if _med(r) > 1.0 else behind).append(other)
         out.append(f"- {name} ({row['row']['vehicles']} vehicles, {row['row']['targets']} "
                    f"targets), {mine}: " + "; ".join(bits)
                    + ". Against " + "; ".join(verdict) + ". Bar ≥ 97 % of PyVRP: "
                    + ("met" if all(_med(_paired(row, mine, a)) >= 0.97
                                    for a in sols if a.startswith("PyVRP")) else "not met")
-                   + " (median).")
+                   + " (median). Bar ahead of OR-Tools, greedy auction and CBBA (median): "
+                   + (f"ahead of {', '.join(beaten)}" if beaten else "ahead of none")
+                   + (f"; not ahead of {', '.join(behind)}" if behind else "") + ".")
     p = data.get("paths")
     if p and "BITstar" in p["rows"][0]:
         ours_st, bit_st = _path_stats(p, "ours"), _path_stats(p, "BITstar")
@@ -332,9 +341,14 @@ def headlines(data: dict[str, Any]) -> list[str]:
                    + "; ".join(cmp) + f" — {'met' if met else 'not met at every budget'}.")
     if data.get("paper_cycle"):
         pc = data["paper_cycle"]
+        gen = pc.get("ms_per_generation", math.nan)
         out.append(f"- Bar planning cycle for the paper's case ≤ 50 ms CPU: median "
                    f"{pc['median_ms']:.1f} ms, worst {pc['worst_ms']:.1f} ms — "
-                   f"{'met' if pc['median_ms'] <= 50 else 'not met'}.")
+                   f"{'met' if pc['median_ms'] <= 50 else 'not met'}. Of it, the 10 "
+                   f"generations are {10 * gen:.0f} ms ({gen:.1f} ms each); the other "
+                   f"{pc['median_ms'] - 10 * gen:.0f} ms are `reroot` and building the `Plan` "
+                   "(`best()`, before and after): the place to cut, or run fewer generations "
+                   f"per tick ({int(50 // gen) if gen > 0 else 0} generations alone fit 50 ms).")
     return out
 
 
@@ -354,7 +368,14 @@ def write(data: dict[str, Any], out_dir: Path) -> Path:
         "",
         f"**Machine**: {m['cpu']}, {m['cores']} cores (shared), Python {m['python']}, "
         f"{m['platform']}; load average at start {m['load'][0]:.2f}; niceness {m['nice']}; "
-        f"{m['date']}; commit {m['commit']}. Run took {data['elapsed_s'] / 60:.1f} min.",
+        f"{m['date']}; commit {m['commit']}. "
+        + (f"Run as two niced processes side by side (allocation | paths, real time, SITL) "
+           f"to fit the session: {data['elapsed_parts_s'][0] / 60:.1f} and "
+           f"{data['elapsed_parts_s'][1] / 60:.1f} min, so about "
+           f"{sum(data['elapsed_parts_s']) / 60:.0f} min one after the other — over the "
+           "20 min the issue asks for; most of it is market + planner on the medium row and "
+           "the 10 s anchor budgets."
+           if "elapsed_parts_s" in data else f"Run took {data['elapsed_s'] / 60:.1f} min."),
         "",
         f"**Versions**: {vers}."
         + (f" **Not installed** (their rows are skipped): {', '.join(missing)}."
@@ -365,6 +386,7 @@ def write(data: dict[str, Any], out_dir: Path) -> Path:
         *headlines(data),
         "",
         INTRO_FAIRNESS,
+        "",
     ]
     if data.get("alloc"):
         parts += ["## Allocation + sequencing", "", ALLOC_TEXT, ""]
@@ -395,6 +417,16 @@ def write(data: dict[str, Any], out_dir: Path) -> Path:
 
 
 INTRO_FAIRNESS = """\
+**Repeatability.** Instances, solver seeds and the simulated network are fixed, but the
+market + planner results also depend on Python's string-hash order: the vehicle agent
+passes the planner a `frozenset` of task ids, and its iteration order decides the planner's
+gene order and random-number use. `python -m bench` now re-executes itself with
+`PYTHONHASHSEED=0`; the run that produced this file predates that and used a random hash
+seed, and an earlier run gave a different ratio on some instances (medium row, instance 0:
+0.955 there, the figure below here). Treat single-instance ratios of ours as ±5 %, the
+medians as the result.
+
+
 **Fair by construction.** Same instances for every solver (fixed seeds); one objective
 function, `bench.routing.evaluate`, scores every solver from its routes alone (no solver's own
 objective value is used); CPU actually used is measured with `time.process_time` for
@@ -484,7 +516,10 @@ SITL_TEXT = """\
 port, nothing listening), 1-4 instances at once, each asked to simulate D = S × the target
 wall time; real-time factor = D / wall time of the slowest (start-up included; the next
 column removes the one-instance start-up time). `--max-speed` rows: no pacing, the ceiling on
-this machine. CPU % is per instance (children's rusage over the wall time)."""
+this machine. CPU % is per instance (children's rusage over the wall time). These rows ran
+while other work (the allocation rows, other users) kept the 2-core machine at a load average
+of about 7: they show what a busy machine gives, not the ceiling of an idle one. Speed-up 1
+and 10 keep pace once start-up is discounted; 50 reaches about 40 at 1-4 instances."""
 
 HOW_TO_RUN = """\
 ## How to run
