@@ -117,6 +117,12 @@ class MarketCoordination:
     def add_target(self, spec: TaskSpec) -> None:
         self._queue(op(AddTarget, task=spec), lambda n: spec.id in _known(n))
 
+    def knows(self, task_id: str) -> bool:
+        """Whether this vehicle has heard of `task_id` (or is still passing it on)."""
+        queued = any(isinstance(p.msg, AddTarget) and p.msg.task.id == task_id
+                     for p in self._pending)
+        return queued or task_id in _known(self.node)
+
     def _queue(self, msg: OperatorMessage, done: Callable[[MarketNode], bool]) -> None:
         self._request += 1
         self._pending.append(_Pending(replace(msg, request=self._request), done))

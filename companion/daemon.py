@@ -560,13 +560,19 @@ class Daemon:
             tid = str(body["id"])
             lat, lon = float(body["lat"]), float(body["lon"])
             reward = float(body.get("reward", 100.0))
+            window = body.get("window_s")
+            window_s = None if window is None else (float(window[0]), float(window[1]))
+            vn, ve = body.get("velocity_mps", (0.0, 0.0))
             ne = self.mission.frame.to_local(lat, lon)
             spec = TaskSpec(id=tid, lat=lat, lon=lon, north_m=float(ne[0]),
-                            east_m=float(ne[1]), reward=reward)
-        except (KeyError, TypeError, ValueError) as exc:
+                            east_m=float(ne[1]), reward=reward, window_s=window_s,
+                            velocity_mps=(float(vn), float(ve)))
+        except (KeyError, IndexError, TypeError, ValueError) as exc:
             return {"ok": False, "error": f"bad target: {exc}"}
         if tid in self.visited or any(t.id == tid and not t.is_popup
                                       for t in self.mission.targets):
+            return {"ok": True, "known": True}
+        if await self.worker.run(self.market.knows, tid):
             return {"ok": True, "known": True}
         await self.worker.run(self.market.add_target, spec)
         self.event("target_added", target=tid, lat=round(lat, 7), lon=round(lon, 7))
