@@ -141,7 +141,10 @@ def test_partition_groups_and_the_host_side(topo3: Topology, tmp_path: Path) -> 
             assert count_between(probes, x, "c", t0, t_heal) == 0
             assert count_between(probes, "c", x, t0, t_heal) == 0
         assert host_reach == {"a": False, "b": False, "c": True}
-        assert all(host_can_reach(topo3, n) for n in topo3.members)
+        # The host's path comes back a moment after the members' own (its neighbour entries
+        # for the cut members failed during the partition and are re-resolved on demand).
+        wait_until(lambda: all(host_can_reach(topo3, n) for n in topo3.members), 10,
+                   "the host reaching every member after the heal")
         with pytest.raises(ValueError, match="two groups"):
             topo3.partition([["a"], ["a", "b"]])
         with pytest.raises(ValueError, match="unknown member"):
