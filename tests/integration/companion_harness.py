@@ -18,7 +18,6 @@ import json
 import math
 import os
 import signal
-import socket
 import subprocess
 import sys
 import tempfile
@@ -37,6 +36,7 @@ from companion.config import ZenohConfig
 from companion.network import ask, open_client
 from ecops.mission import Mission
 from ecops.scenario import parse_scenario
+from sitl.children import free_ports
 
 ROOT = Path(__file__).resolve().parents[2]
 SCENARIOS = ROOT / "scenarios"
@@ -118,24 +118,6 @@ class Proc:
                 os.kill(self.p.pid, signal.SIGCONT)
             self.p.kill()
             self.p.wait()
-
-
-def free_ports(n: int) -> list[int]:
-    """Distinct free local ports (UDP and TCP), never the well-known MAVLink ones."""
-    out: list[int] = []
-    while len(out) < n:
-        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as u:
-            u.bind(("127.0.0.1", 0))
-            port = int(u.getsockname()[1])
-        if port in out or port in (14540, 14550, 14556, 14557, 14580):
-            continue
-        try:
-            with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as t:
-                t.bind(("127.0.0.1", port))
-        except OSError:
-            continue
-        out.append(port)
-    return out
 
 
 def write_config(path: Path, *, vehicle: str, mav_port: int, listen: int,
