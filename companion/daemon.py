@@ -62,6 +62,7 @@ from ecops.planner import VehicleState
 from ecops.waypoints import (
     CommitPoint,
     FourItemMission,
+    KeepOut,
     Trajectory,
     WaypointGenerator,
     WaypointParams,
@@ -199,7 +200,10 @@ class Daemon:
             standard_waypoints=t.standard_waypoints, commit_horizon_s=t.commit_horizon_s,
             near_waypoint_m=t.near_waypoint_m,
             acceptance_radius_m=self.cfg.mavlink.acceptance_radius_m)
-        self.generator = WaypointGenerator(params, mission.frame, mission.home)
+        # Legs keep half the planner's margin: the plan keeps all of it, so splitting a leg
+        # a few times always gets there, and the other half is the aircraft's to wander in.
+        keep_out = KeepOut.of_mission(mission, 0.5 * mission.no_fly_margin_m)
+        self.generator = WaypointGenerator(params, mission.frame, mission.home, keep_out)
         if text is not None:
             self.state_dir.save_mission(text)
         self.event("mission_loaded", mission=mission.name, source=mission.source,

@@ -17,6 +17,15 @@ from ecops.geo import GeoPoint, LocalFrame
 NE = tuple[float, float]
 """A local position or vector: (north_m, east_m)."""
 
+DEFAULT_NO_FLY_MARGIN_M = 40.0
+"""Clearance the planner keeps from no-fly areas and the field edge when a scenario names none.
+
+An aircraft does not fly its plan exactly: waypoints are straight legs through a curved path,
+the autopilot turns in before a waypoint and overshoots after a sharp turn (our SITL: 30-70 m
+after a 90 degree turn at 30 degrees of bank), and GPS wanders. A plan that grazes a no-fly
+area is flown through it; this much room keeps the flown track out.
+"""
+
 
 @dataclass(frozen=True)
 class ObjectiveWeights:
@@ -114,6 +123,8 @@ class Mission:
     events: tuple[Event, ...] = ()
     source: str = "<string>"  # file name the mission came from, for messages
     description: str = ""  # free text from the scenario's optional `description`
+    no_fly_margin_m: float = DEFAULT_NO_FLY_MARGIN_M  # planned paths keep this far from no-fly
+    # areas and inside the field edge by as much
 
     @property
     def home_ne(self) -> NE:

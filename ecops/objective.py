@@ -28,6 +28,8 @@ Candidate paths arrive sampled at a fixed arc-length step `ds` (so a fixed time 
 * **Hard constraints** make a candidate infeasible (ranked below every feasible one, by amount of
   violation): a sample inside a no-fly polygon dilated by `ds / 2 + margin` or outside the field
   eroded by the same (so the continuous path between samples is clear too), or fuel exhausted.
+  `margin` is the mission's `no_fly_margin_m` (room for the aircraft's tracking error) plus a
+  metre.
   Turn radius is respected by construction of the segments (`ecops.paths`).
 """
 
@@ -164,7 +166,7 @@ class Objective:
         self.mission = mission
         self.vehicle = vehicle
         self.ds_m = ds_m
-        self.margin_m = ds_m / 2.0 + margin_m
+        self.margin_m = ds_m / 2.0 + margin_m + mission.no_fly_margin_m
         w = mission.objective
         self.vehicle_value = w.vehicle_value
         self.fuel_value = w.fuel_value

@@ -30,6 +30,7 @@ from shapely.ops import unary_union
 
 from ecops.geo import GeoPoint, LocalFrame
 from ecops.mission import (
+    DEFAULT_NO_FLY_MARGIN_M,
     NE,
     Event,
     Mission,
@@ -301,8 +302,8 @@ MAX_VEHICLES: Final = 250
 """MAVLink system ids 1-250 (251-255 are conventionally ground stations and tools)."""
 
 _TOP_KEYS: Final = (
-    "name", "description", "time_limit_s", "visit_radius_m", "home", "field", "objective",
-    "vehicles", "targets", "obstacles", "events",
+    "name", "description", "time_limit_s", "visit_radius_m", "no_fly_margin_m", "home", "field",
+    "objective", "vehicles", "targets", "obstacles", "events",
 )
 _HOME_KEYS: Final = ("lat", "lon", "alt_m")
 _FIELD_KEYS: Final = ("polygon",)
@@ -374,6 +375,9 @@ def mission_from_document(
         description = r.string(doc["description"], "description")
     time_limit_s = r.positive(r.get(doc, "", "time_limit_s"), "time_limit_s")
     visit_radius_m = r.positive(r.get(doc, "", "visit_radius_m"), "visit_radius_m")
+    no_fly_margin_m = DEFAULT_NO_FLY_MARGIN_M
+    if "no_fly_margin_m" in doc:
+        no_fly_margin_m = r.nonneg(doc["no_fly_margin_m"], "no_fly_margin_m")
 
     # Home first: it is the origin of the frame every other check runs in.
     home_t = r.table(r.get(doc, "", "home"), "home")
@@ -518,7 +522,7 @@ def mission_from_document(
 
     world = _World(frame, field_shape, tuple(no_fly), tuple(no_fly_shapes),
                    tuple(f"{z.id!r} ({k})" for z, k in zip(no_fly, no_fly_keys, strict=True)),
-                   time_limit_s)
+                   time_limit_s, no_fly_margin_m, visit_radius_m)
     for v, vkey in zip(vehicles, vehicle_keys, strict=True):
         if not world.reachable.covers(Point(*v.start_ne)):
             r.fail(f"{vkey}.start", {"lat": v.start.lat, "lon": v.start.lon},
@@ -548,6 +552,7 @@ def mission_from_document(
         events=events,
         source=source,
         description=description,
+        no_fly_margin_m=no_fly_margin_m,
     )
 
 
@@ -611,6 +616,8 @@ class _World:
     no_fly_shapes: tuple[Polygon, ...]
     no_fly_labels: tuple[str, ...]
     time_limit_s: float
+    no_fly_margin_m: float = 0.0
+    visit_radius_m: float = 0.0
 
     @cached_property
     def reachable(self) -> BaseGeometry:
@@ -626,7 +633,8 @@ class _World:
     def of(cls, mission: Mission) -> _World:
         shapes = tuple(Polygon(z.polygon_ne) for z in mission.no_fly)
         return cls(mission.frame, Polygon(mission.field_ne), mission.no_fly, shapes,
-                   tuple(repr(z.id) for z in mission.no_fly), mission.time_limit_s)
+                   tuple(repr(z.id) for z in mission.no_fly), mission.time_limit_s,
+                   mission.no_fly_margin_m, mission.visit_radius_m)
 
 
 def _target(
@@ -671,6 +679,17 @@ def _target(
             r.fail(path, val, f"{kind} {t.id!r} is inside no-fly area {label}")
     if not world.reachable.covers(p):
         r.fail(path, val, f"{kind} {t.id!r} is walled off from home by no-fly areas")
+    # The planner keeps no_fly_margin_m clear and visits from visit_radius_m away: a target
+    # nearer an edge than that can never be visited by a plan it accepts.
+    room = world.no_fly_margin_m - world.visit_radius_m
+    edges = [(world.field_shape.exterior.distance(p), "the field edge")]
+    edges += [(shape.distance(p), f"no-fly area {label}")
+              for shape, label in zip(world.no_fly_shapes, world.no_fly_labels, strict=True)]
+    for gap, what in edges:
+        if gap < room:
+            r.fail(path, val, f"{kind} {t.id!r} is {gap:.0f} m from {what}; with "
+                   f"no_fly_margin_m = {world.no_fly_margin_m:g} and visit_radius_m = "
+                   f"{world.visit_radius_m:g} no plan can reach it")
     if t.velocity_mps != (0.0, 0.0):
         # A moving target must stay in the field while it can still be visited.
         horizon = world.time_limit_s
@@ -828,6 +847,7 @@ def mission_to_document(mission: Mission) -> dict[str, Any]:
     doc |= {
         "time_limit_s": mission.time_limit_s,
         "visit_radius_m": mission.visit_radius_m,
+        "no_fly_margin_m": mission.no_fly_margin_m,
         "home": {"lat": mission.home.lat, "lon": mission.home.lon, "alt_m": mission.home.alt_m},
         "field": {"polygon": [[p.lat, p.lon] for p in mission.field_polygon]},
         "objective": {

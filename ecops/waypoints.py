@@ -13,6 +13,12 @@ forward; the mission and the display waypoints are sent; the counter goes back t
 Every mission has exactly four items, **Home, Current, Next, Home**: Home (the ground station)
 first and last for fail-safe, so an aircraft that hears nothing more flies Next and goes Home.
 Current is the first waypoint ahead of the vehicle when the mission is made.
+
+The aircraft flies straight legs between waypoints, not the planned curve: where the path bends
+round a no-fly area an evenly-timed chord would cut through it (a 180 m chord across a 60 m
+turn passes 60 m inside the arc). With a `KeepOut`, legs that come nearer a no-fly area (or the
+field edge) than its clearance are split at their mid-time, again and again, until they keep
+clear: the even-in-time waypoints stay, and only the legs that need it get more.
 """
 
 from __future__ import annotations
@@ -23,8 +29,14 @@ from enum import Enum
 
 import numpy as np
 import numpy.typing as npt
+import shapely
+from shapely.geometry import Polygon
+from shapely.geometry.base import BaseGeometry
 
 from ecops.geo import FloatArray, GeoPoint, LocalFrame
+from ecops.mission import Mission
+
+BoolArray = npt.NDArray[np.bool_]
 
 
 @dataclass(frozen=True, eq=False)
@@ -125,6 +137,43 @@ class Trajectory:
         )
 
 
+@dataclass(frozen=True, eq=False)
+class KeepOut:
+    """Where a straight waypoint leg must not go, in the local frame: the no-fly areas grown by
+    `clearance_m` and everything outside the field shrunk by it."""
+
+    clearance_m: float
+    no_fly: BaseGeometry | None  # union of the grown no-fly areas (None: there are none)
+    inner_field: BaseGeometry | None  # the shrunk field (None: no field constraint)
+
+    @classmethod
+    def of_mission(cls, mission: Mission, clearance_m: float) -> KeepOut:
+        if not (math.isfinite(clearance_m) and clearance_m >= 0.0):
+            raise ValueError("clearance must be finite and >= 0")
+        grown = [Polygon(z.polygon_ne).buffer(clearance_m, join_style="mitre")
+                 for z in mission.no_fly]
+        no_fly = shapely.union_all(grown) if grown else None
+        inner = Polygon(mission.field_ne).buffer(-clearance_m) if mission.field_ne else None
+        if no_fly is not None:
+            shapely.prepare(no_fly)
+        if inner is not None:
+            shapely.prepare(inner)
+        return cls(clearance_m, no_fly, inner)
+
+    def bad_legs(self, ne: npt.ArrayLike) -> BoolArray:
+        """One flag per leg of the polyline `ne` (N, 2): True where it is not clear."""
+        p = np.asarray(ne, dtype=float).reshape(-1, 2)
+        if p.shape[0] < 2:
+            return np.zeros(0, dtype=bool)
+        lines = shapely.linestrings(np.stack([p[:-1], p[1:]], axis=1))
+        bad = np.zeros(p.shape[0] - 1, dtype=bool)
+        if self.no_fly is not None:
+            bad |= shapely.intersects(lines, self.no_fly)
+        if self.inner_field is not None:
+            bad |= ~shapely.covers(self.inner_field, lines)
+        return np.asarray(bad, dtype=bool)
+
+
 def field_size_m(field_ne: npt.ArrayLike) -> float:
     """Size of the operating field: the diagonal of its bounding box, metres."""
     pts = np.asarray(field_ne, dtype=float).reshape(-1, 2)
@@ -141,7 +190,8 @@ def waypoint_spacing_s(field_m: float, standard_waypoints: int, speed_mps: float
 
 
 def discretise(traj: Trajectory, spacing_s: float, *, epoch_s: float | None = None,
-               from_s: float | None = None) -> Trajectory:
+               from_s: float | None = None, keep_out: KeepOut | None = None,
+               max_splits: int = 4) -> Trajectory:
     """Sample `traj` evenly in time every `spacing_s`, on a grid anchored at `epoch_s`.
 
     Anchoring the grid (e.g. at activation) keeps waypoints where they were from one re-commit
@@ -168,14 +218,29 @@ def discretise(traj: Trajectory, spacing_s: float, *, epoch_s: float | None = No
         grid = np.sort(np.concatenate([grid[:1], grid[1:][~near], marks]))
     times = np.concatenate([grid, [traj.end_s]])
     times = times[np.concatenate([np.diff(times) > 1e-9, [True]])]
+    ne, kept = _sample(traj, times, inside)
+    for _ in range(max_splits if keep_out is not None else 0):
+        assert keep_out is not None
+        bad = keep_out.bad_legs(ne)
+        if not bad.any():
+            break
+        mid = 0.5 * (times[:-1][bad] + times[1:][bad])
+        times = np.sort(np.concatenate([times, mid]))
+        ne, kept = _sample(traj, times, inside)
+    return Trajectory.of(times, ne, tuple(kept))
+
+
+def _sample(traj: Trajectory, times: FloatArray, marks: list[int]
+            ) -> tuple[FloatArray, list[float]]:
+    """The path at `times`, with each mark's waypoint put where the mark says (the target)."""
     ne = traj.position_at(times)
     kept: list[float] = []
-    for i in inside:
+    for i in marks:
         hit = np.flatnonzero(np.abs(times - traj.marks_s[i]) <= 1e-9)
         if hit.size:
             ne[hit[0]] = traj.mark_position(i)
             kept.append(float(traj.marks_s[i]))
-    return Trajectory.of(times, ne, tuple(kept))
+    return ne, kept
 
 
 def first_ahead(waypoints: FloatArray, position_ne: npt.ArrayLike, *, from_index: int = 0,
@@ -325,8 +390,10 @@ class WaypointOutput:
 class WaypointGenerator:
     """The 1 Hz waypoint behaviour of one vehicle (SPEC 2.2), as a pure state machine."""
 
-    def __init__(self, params: WaypointParams, frame: LocalFrame, home: GeoPoint) -> None:
+    def __init__(self, params: WaypointParams, frame: LocalFrame, home: GeoPoint,
+                 keep_out: KeepOut | None = None) -> None:
         self.params = params
+        self.keep_out = keep_out
         self.frame = frame
         self.home = home
         self.home_ne = frame.point(home).reshape(2)
@@ -458,7 +525,7 @@ class WaypointGenerator:
         self.committed = total.clipped(total.start_s, commit_end)
         assert self.epoch_s is not None
         self.waypoints = discretise(total, p.spacing_s, epoch_s=self.epoch_s,
-                                    from_s=now_s - p.spacing_s)
+                                    from_s=now_s - p.spacing_s, keep_out=self.keep_out)
         self.current_index = first_ahead(self.waypoints.ne, pos, from_index=0,
                                          near_m=self._near())
         self.counter = 0
@@ -497,10 +564,16 @@ class WaypointGenerator:
     def _near(self) -> FloatArray:
         """Per waypoint: how near counts as reached. A target's waypoint (a mark) is left to
         the autopilot's own acceptance radius: advancing at `near_waypoint_m` would have the
-        aircraft turn for the next one early and pass the target outside the visit radius."""
+        aircraft turn for the next one early and pass the target outside the visit radius.
+        Nor is a waypoint reached farther out than half the leg into it: where legs were split
+        to keep clear of a no-fly area, advancing at `near_waypoint_m` would skip several and
+        send the aircraft straight across the corner the split was for."""
         assert self.waypoints is not None
         wp = self.waypoints
         near = np.full(len(wp), self.params.near_waypoint_m)
+        if len(wp) >= 2:
+            legs = np.hypot(*np.diff(wp.ne, axis=0).T)
+            near[1:] = np.minimum(near[1:], 0.5 * legs)
         for m in wp.marks_s:
             near[np.abs(wp.times_s - m) <= 1e-9] = 0.5 * self.params.acceptance_radius_m
         return near

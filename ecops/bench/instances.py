@@ -64,6 +64,7 @@ def crossing(seed: int, n_obstacles: int | None = None) -> tuple[Mission, Vehicl
     mission = make_mission(
         field_ne=[(float(x), float(y)) for x, y in field.exterior.coords[:-1]],
         no_fly_zones=zones, start_ne=start, radius_m=RADIUS_M,
+        no_fly_margin_m=0.0,  # measured against the exact geometry's shortest path
     )
     home_bearing = math.atan2(-start[1], -start[0])
     heading = home_bearing + rng.uniform(-math.pi / 3, math.pi / 3)

@@ -6,6 +6,7 @@ from collections.abc import Sequence
 
 from ecops.geo import GeoPoint, LocalFrame
 from ecops.mission import (
+    DEFAULT_NO_FLY_MARGIN_M,
     NE,
     Mission,
     NoFlyZone,
@@ -55,6 +56,7 @@ def make_mission(
     visit_radius_m: float = 50.0,
     weights: ObjectiveWeights = ObjectiveWeights(),  # noqa: B008
     n_vehicles: int = 1,
+    no_fly_margin_m: float = DEFAULT_NO_FLY_MARGIN_M,
 ) -> Mission:
     vehicles = tuple(
         VehicleSpec(f"uav{i + 1}", i, _geo(start_ne), start_ne, speed_mps, radius_m, endurance_s)
@@ -73,6 +75,7 @@ def make_mission(
         targets=tuple(targets),
         no_fly=tuple(no_fly_zones),
         threats=tuple(threats),
+        no_fly_margin_m=no_fly_margin_m,
     )
 
 

@@ -47,10 +47,11 @@ def test_marks_are_at_the_targets() -> None:
 
 
 def test_a_committed_target_not_visited_is_planned_again() -> None:
-    v = make_planner(FIG13, "uav1", 4)
+    v = make_planner(FIG13, "uav1", 5)
     v.reroot(VehicleState(150.0, 0.0, 0.0, 0.0, 1.0))
     v.set_tasks(frozenset({"t1", "t2", "t3"}))
     v.planner.step(20)
+    assert v.planner.best().task_order[0] == "t1"  # the case under test: t1 is flown first
     visit = v.planner.best().visit_times_s["t1"]
     state = v.planner.best().state_at(visit + 20.0)  # the commit point is past t1
     v.reroot(state)

@@ -118,6 +118,19 @@ def test_hard_constraints_rank_below_any_feasible_plan() -> None:
 
 def test_sample_margin_makes_grazing_a_corner_infeasible() -> None:
     # samples every 5 m; a path passing 1 m from a corner is inside the dilated zone
-    m = make_mission(no_fly_zones=[box("o", 400, 1.0, 600, 200)])
+    m = make_mission(no_fly_zones=[box("o", 400, 1.0, 600, 200)], no_fly_margin_m=0.0)
     ev = _evaluate(m, [_line(0, 0, 1000, 0), _line(0, -10, 1000, -10)])
     assert list(ev.feasible) == [False, True]
+
+
+def test_no_fly_margin_keeps_paths_clear_of_areas_and_the_field_edge() -> None:
+    # 30 m from the zone is fine without a margin, infeasible with 40 m; 60 m is fine with it
+    zone = [box("o", 400, 30.0, 600, 200)]
+    paths = [_line(0, 0, 1000, 0), _line(0, -30, 1000, -30)]
+    assert list(_evaluate(make_mission(no_fly_zones=zone, no_fly_margin_m=0.0),
+                          paths).feasible) == [True, True]
+    assert list(_evaluate(make_mission(no_fly_zones=zone, no_fly_margin_m=40.0),
+                          paths).feasible) == [False, True]
+    # the field edge (north at 2000 m) the same way
+    edge = [_line(1900, -500, 1900, 500), _line(1975, -500, 1975, 500)]
+    assert list(_evaluate(make_mission(no_fly_margin_m=40.0), edge).feasible) == [True, False]

@@ -6,10 +6,14 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from shapely.geometry import LineString, Polygon
 
+from ecops.bench.missions import box, make_mission
 from ecops.geo import GeoPoint, LocalFrame
+from ecops.mission import Mission
 from ecops.waypoints import (
     ItemKind,
+    KeepOut,
     Trajectory,
     WaypointGenerator,
     WaypointParams,
@@ -382,3 +386,77 @@ def test_recommit_counts_time_not_ticks() -> None:
     gen.rejoin(60.0, plan.position_at(40.0))
     o = gen.tick(61.0, plan.position_at(41.0), None)
     assert not o.recommitted and gen.counter == 20
+
+
+# --- legs kept clear of no-fly areas ----------------------------------------------------------
+
+def around_corner(gap_m: float, start_n: float = -300.0) -> tuple[Trajectory, Mission]:
+    """A path `gap_m` from a square no-fly area (n, e in 0..400) all the way: north along its
+    west side, round its north-west corner on an arc centred on the corner, east along its
+    north side; and the mission with that area and a margin of `gap_m`."""
+    a = np.linspace(0.0, np.pi / 2.0, 60)  # west of the corner round to north of it
+    arc = np.stack([400.0 + gap_m * np.sin(a), -gap_m * np.cos(a)], axis=1)
+    north = np.stack([np.linspace(start_n, 400.0, 80), np.full(80, -gap_m)], axis=1)
+    east = np.stack([np.full(80, 400.0 + gap_m), np.linspace(0.0, 900.0, 80)], axis=1)
+    pts = np.concatenate([north[:-1], arc, east[1:]])
+    t = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(pts, axis=0).T))]) / SPEED
+    mission = make_mission(field_ne=FIELD, no_fly_zones=[box("o1", 0.0, 0.0, 400.0, 400.0)],
+                           no_fly_margin_m=gap_m)
+    return Trajectory.of(t, pts), mission
+
+
+def test_keep_out_splits_only_the_legs_that_cut_a_no_fly_corner() -> None:
+    # a sample lands 20 m before the turn, the next 180 m on: that leg crosses the corner
+    traj, mission = around_corner(40.0, start_n=380.0 - 720.0)
+    keep = KeepOut.of_mission(mission, 20.0)
+    spacing = 10.0
+    plain = discretise(traj, spacing)
+    assert keep.bad_legs(plain.ne).any()
+    zone = Polygon(mission.no_fly[0].polygon_ne)
+    assert any(LineString(plain.ne[i:i + 2]).intersects(zone) for i in range(len(plain) - 1))
+    split = discretise(traj, spacing, keep_out=keep)
+    assert not keep.bad_legs(split.ne).any()
+    assert LineString(split.ne).distance(zone) >= 20.0 - 1e-6
+    # the even-in-time waypoints are all still there; only a few were added, near the corner
+    assert set(np.round(plain.times_s, 9)) <= set(np.round(split.times_s, 9))
+    added = sorted(set(np.round(split.times_s, 9)) - set(np.round(plain.times_s, 9)))
+    assert 0 < len(added) <= 8
+    corner = np.array([400.0, 0.0])
+    assert all(np.hypot(*(traj.position_at(t) - corner)) < 200.0 for t in added)
+
+
+def test_keep_out_keeps_legs_inside_the_field_and_marks_in_place() -> None:
+    # a path along the field's north edge, 30 m inside it, with a turn in the corner
+    pts = np.array([(1470.0, 0.0), (1470.0, 1470.0), (0.0, 1470.0)])
+    r = route([tuple(p) for p in pts])
+    mark = float(r.times_s[len(r) // 3])
+    traj = Trajectory.of(r.times_s, r.ne, (mark,), ((1470.0, 500.0),))
+    mission = make_mission(field_ne=FIELD, no_fly_margin_m=30.0)
+    keep = KeepOut.of_mission(mission, 15.0)
+    split = discretise(traj, 10.0, keep_out=keep)
+    assert not keep.bad_legs(split.ne).any()
+    assert split.marks_s == (mark,)
+    assert tuple(split.ne[np.flatnonzero(split.times_s == mark)[0]]) == (1470.0, 500.0)
+
+
+def test_keep_out_gives_up_where_the_path_itself_is_not_clear() -> None:
+    traj, mission = around_corner(5.0)  # the plan passes 5 m from the area: 20 m is asked for
+    keep = KeepOut.of_mission(mission, 20.0)
+    split = discretise(traj, 10.0, keep_out=keep, max_splits=3)
+    assert len(split) <= 2 ** 3 * len(discretise(traj, 10.0)) + 1  # bounded work
+
+
+@settings(max_examples=40, deadline=None)
+@given(gap=st.floats(30.0, 120.0), start=st.floats(-400.0, 300.0),
+       spacing=st.floats(3.0, 14.0))
+def test_legs_clear_whenever_the_path_is(gap: float, start: float, spacing: float) -> None:
+    traj, mission = around_corner(gap, start)
+    keep = KeepOut.of_mission(mission, 0.5 * gap)
+    split = discretise(traj, spacing, keep_out=keep)
+    assert not keep.bad_legs(split.ne).any()
+
+
+def test_keep_out_rejects_a_bad_clearance() -> None:
+    _, mission = around_corner(40.0)
+    with pytest.raises(ValueError, match="clearance"):
+        KeepOut.of_mission(mission, -1.0)
