@@ -466,10 +466,36 @@ class WaypointGenerator:
         # Never rejoin past a target the vehicle was still on its way to: off the path, a
         # later leg (the way back home, say) can be nearer than the one it was flying.
         marks = [i for i in range(floor, idx) if self._is_mark(i)]
-        self.current_index = marks[0] if marks else idx
+        self.current_index = self._clear_rejoin(pos, marks[0] if marks else idx)
         self._retime(now_s, pos)
         self.last_upload = self._mission(now_s)
         return self.last_upload
+
+    def _clear_rejoin(self, pos: FloatArray, idx: int) -> int:
+        """The vehicle flies straight from where it is to Current. Off its path (it turned for
+        home in a dropout) that line can cross a no-fly area the path goes round: then rejoin
+        at the nearest waypoint it can reach clear, ahead first (never past a target's
+        waypoint), else back along the path."""
+        if self.keep_out is None:
+            return idx
+        assert self.waypoints is not None
+        wp = self.waypoints.ne
+        keep = self.keep_out
+
+        def clear(j: int) -> bool:
+            return not bool(keep.bad_legs(np.stack([pos, wp[j]])).any())
+
+        if clear(idx):
+            return idx
+        ahead: list[int] = []
+        for j in range(idx + 1, min(idx + 3, len(wp) - 1) + 1):
+            if self._is_mark(j - 1):
+                break
+            ahead.append(j)
+        for j in (*ahead, *range(idx - 1, max(idx - 6, -1), -1)):
+            if clear(j):
+                return j
+        return idx
 
     def lag_s(self, now_s: float, position_ne: npt.ArrayLike) -> float:
         """How late the vehicle is on the plan: its straight-line arrival at Current minus the

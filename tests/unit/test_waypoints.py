@@ -225,6 +225,28 @@ def test_rejoin_after_dropout_starts_from_where_the_vehicle_is() -> None:
     assert len(m.items) == 4
 
 
+def test_rejoin_does_not_cut_across_a_no_fly_area() -> None:
+    # the path runs north past a no-fly area on its east side; in a dropout the vehicle
+    # drifted south-east, below the area: straight to the waypoint ahead would cross it
+    plan = route([(0, -60), (1400, -60), (1400, -400), (0, -60)])
+    mission = make_mission(field_ne=FIELD, no_fly_zones=[box("o1", 300.0, 0.0, 700.0, 400.0)])
+    keep = KeepOut.of_mission(mission, 20.0)
+    gen = WaypointGenerator(params(), FRAME, HOME, keep)
+    fly(gen, plan, 20, evolve={0: plan})
+    pos = np.array([250.0, 150.0])
+    plain = WaypointGenerator(params(), FRAME, HOME)
+    fly(plain, plan, 20, evolve={0: plan})
+    m0 = plain.rejoin(30.0, pos)
+    assert m0 is not None
+    cur0 = FRAME.to_local(m0.current.lat, m0.current.lon)
+    assert keep.bad_legs(np.stack([pos, cur0])).any()  # the case under test
+    m = gen.rejoin(30.0, pos)
+    assert m is not None
+    cur = FRAME.to_local(m.current.lat, m.current.lon)
+    assert not keep.bad_legs(np.stack([pos, cur])).any()
+    assert abs(cur[1] + 60.0) < 1.0  # a waypoint of the commanded path
+
+
 def test_generator_is_deterministic() -> None:
     plan = route([(0, 0), (1200, 300), (0, 0)])
     runs = []
