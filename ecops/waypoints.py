@@ -492,7 +492,8 @@ class WaypointGenerator:
             if self._is_mark(j - 1):
                 break
             ahead.append(j)
-        for j in (*ahead, *range(idx - 1, max(idx - 6, -1), -1)):
+        behind = list(range(idx - 1, max(idx - 6, -1), -1))
+        for j in ahead + behind:
             if clear(j):
                 return j
         return idx
