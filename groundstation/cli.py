@@ -19,8 +19,9 @@ import re
 import sys
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, NoReturn
+from typing import Any
 
+from groundstation.argparsing import OneLineParser
 from groundstation.team import EXIT_OK, EXIT_PARTIAL, EXIT_USAGE, Answers, Team, TeamError
 
 DEFAULT_CONNECT = "tcp/127.0.0.1:7447"
@@ -30,14 +31,6 @@ _ID_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
 
 class UsageError(Exception):
     """Bad input found after parsing (files, cross-checks); exit 2."""
-
-
-class _Parser(argparse.ArgumentParser):
-    """argparse with one-line errors (no usage dump) and exit status 2."""
-
-    def error(self, message: str) -> NoReturn:
-        sys.stderr.write(f"{self.prog}: error: {message}\n")
-        sys.exit(EXIT_USAGE)
 
 
 def _number(text: str) -> float:
@@ -108,14 +101,14 @@ def _add_team_options(p: argparse.ArgumentParser) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = _Parser(prog="groundstation", description="ECoPS ground station: the operator's "
+    parser = OneLineParser(prog="groundstation", description="ECoPS ground station: the operator's "
                      "CLI for a team of companion daemons (docs/groundstation.md).")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND",
-                                parser_class=_Parser)
+                                parser_class=OneLineParser)
 
     mission = sub.add_parser("mission", help="mission load SCENARIO: send a mission to the team")
     msub = mission.add_subparsers(dest="action", required=True, metavar="ACTION",
-                                  parser_class=_Parser)
+                                  parser_class=OneLineParser)
     load = msub.add_parser("load", help="send field, home, targets, obstacles and weights of "
                            "SCENARIO to every vehicle of it")
     load.add_argument("scenario", type=Path, metavar="SCENARIO")
@@ -134,7 +127,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     target = sub.add_parser("target", help="target add ...: inject a pop-up target")
     tsub = target.add_subparsers(dest="action", required=True, metavar="ACTION",
-                                 parser_class=_Parser)
+                                 parser_class=OneLineParser)
     add = tsub.add_parser("add", help="tell the team of a new target")
     add.add_argument("--id", type=_ident, required=True)
     add.add_argument("--lat", type=_lat, required=True)

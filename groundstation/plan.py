@@ -19,16 +19,10 @@ import sys
 import time
 from collections.abc import Sequence
 from pathlib import Path
-from typing import NoReturn
+
+from groundstation.argparsing import EXIT_USAGE, OneLineParser
 
 EXIT_OK = 0
-EXIT_USAGE = 2
-
-
-class _Parser(argparse.ArgumentParser):
-    def error(self, message: str) -> NoReturn:
-        sys.stderr.write(f"{self.prog}: error: {message}\n")
-        sys.exit(EXIT_USAGE)
 
 
 def _seed(text: str) -> int:
@@ -52,7 +46,7 @@ def _budget(text: str) -> float:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = _Parser(
+    p = OneLineParser(
         prog="groundstation plan",
         description="Preview the team's allocation and planned routes in memory (SPEC 5.3).",
     )
