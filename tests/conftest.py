@@ -2,38 +2,26 @@
 
 from __future__ import annotations
 
-import socket
 from collections.abc import Callable, Iterator
 
 import pytest
 
-# Well-known MAVLink ports: other tools on this shared machine may own them.
-RESERVED_PORTS = frozenset({14540, 14550, 14556, 14557, 14580})
+from sitl.children import RESERVED_PORTS, free_ports
 
-
-def _probe_free_port(kind: int, taken: set[int]) -> int:
-    while True:
-        with socket.socket(socket.AF_INET, kind) as sock:
-            sock.bind(("127.0.0.1", 0))
-            port = int(sock.getsockname()[1])
-        if port not in RESERVED_PORTS and port not in taken:
-            taken.add(port)
-            return port
+__all__ = ["RESERVED_PORTS", "free_port"]
 
 
 @pytest.fixture
 def free_port() -> Iterator[Callable[[], int]]:
-    """Return a function handing out distinct free local ports (free for both UDP and TCP)."""
+    """Return a function handing out distinct free local ports (free for both UDP and TCP),
+    never a well-known MAVLink or zenoh one (`sitl.children.RESERVED_PORTS`)."""
     taken: set[int] = set()
 
     def allocate() -> int:
         while True:
-            port = _probe_free_port(socket.SOCK_DGRAM, taken)
-            try:
-                with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
-                    sock.bind(("127.0.0.1", port))
-            except OSError:
-                continue
-            return port
+            [port] = free_ports(1)
+            if port not in taken:
+                taken.add(port)
+                return port
 
     yield allocate
