@@ -159,6 +159,7 @@ def companion_memory(settle_s: float = 15.0) -> dict[str, object]:
             "[mavlink]", f'url = "udpin://127.0.0.1:{mav}"', "system_id = 1",
             "connect_timeout_s = 5",
             "[zenoh]", f'listen = ["tcp/127.0.0.1:{zport}"]', "connect = []", "lease_s = 1.0",
+            "[security]", "authenticate = false",
             "[runtime]", "speedup = 1", f'state_dir = "{tmp}"', ""]))
         s = subprocess.Popen([sitl, "run", "--out", f"udpout:127.0.0.1:{mav}",
                               "--seed", "1"], stdout=subprocess.DEVNULL,

@@ -46,6 +46,12 @@ def main(argv: list[str] | None = None) -> int:
         cfg: CompanionConfig = load_config(args.config)
     except ConfigError as exc:
         return _fail(str(exc))
+    from companion.security import load_team_key
+
+    try:
+        key = load_team_key(cfg.security, cfg.source)
+    except ConfigError as exc:
+        return _fail(str(exc))
     mission = None
     text = None
     if cfg.vehicle.scenario is not None:
@@ -70,7 +76,7 @@ def main(argv: list[str] | None = None) -> int:
     from companion.daemon import Daemon
 
     route_mavsdk_logs()
-    rc = asyncio.run(Daemon(cfg, mission=mission, mission_text=text).run())
+    rc = asyncio.run(Daemon(cfg, mission=mission, mission_text=text, key=key).run())
     # The zenoh session is closed by now; if MAVSDK's native threads still linger, do not
     # let them hold the exit (systemd would wait for TimeoutStopSec and kill us).
     logging.shutdown()

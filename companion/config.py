@@ -60,6 +60,28 @@ class ZenohConfig:
     listen: tuple[str, ...] = ()
     connect: tuple[str, ...] = ()
     lease_s: float = 3.0  # transport/link/tx/lease: a silent peer is seen gone after this
+    # scouting/gossip/enabled. Off (with each vehicle dialling only the ones before it in the
+    # roster) keeps one TCP link per pair, so a cut-off peer is seen gone after one lease on
+    # both sides (docs/reliability.md); on, a partial `connect` list still forms a mesh.
+    gossip: bool = True
+    open_timeout_ms: int | None = None  # transport/unicast/open_timeout (zenoh: 10000)
+    connect_retry_ms: int | None = None  # connect/retry, a flat period (zenoh: 1000 -> 4000)
+
+
+DEFAULT_KEY_CREDENTIAL = "ecops-team-key"
+
+
+@dataclass(frozen=True)
+class SecurityConfig:
+    """Where the team key comes from (companion.security loads it; never logged).
+
+    `authenticate = false` is the only way to run without a key: an unauthenticated team is an
+    explicit choice, never a fallback."""
+
+    authenticate: bool = True
+    key_file: Path | None = None  # else the systemd credential `key_credential`
+    key_credential: str = DEFAULT_KEY_CREDENTIAL  # in $CREDENTIALS_DIRECTORY (LoadCredential=)
+    command_max_age_s: float = 60.0  # operator commands older (or newer) than this: refused
 
 
 @dataclass(frozen=True)
@@ -91,6 +113,7 @@ class CompanionConfig:
     zenoh: ZenohConfig = field(default_factory=ZenohConfig)
     runtime: RuntimeConfig = field(default_factory=RuntimeConfig)
     timing: TimingConfig = field(default_factory=TimingConfig)
+    security: SecurityConfig = field(default_factory=SecurityConfig)
     source: str = "<string>"
 
 
@@ -232,6 +255,13 @@ def _check_endpoint(value: str) -> str | None:
     return "expected a zenoh endpoint such as tcp/0.0.0.0:7447 or tcp/192.168.1.10:7447"
 
 
+def _check_credential(value: str) -> str | None:
+    # systemd credential names are file names in $CREDENTIALS_DIRECTORY
+    if re.match(r"^[A-Za-z0-9_.-]{1,255}$", value) and value not in (".", ".."):
+        return None
+    return "expected a systemd credential name (letters, digits, '_', '-', '.')"
+
+
 def _check_level(value: str) -> str | None:
     return None if value.lower() in LOG_LEVELS else f"expected one of {', '.join(LOG_LEVELS)}"
 
@@ -280,8 +310,28 @@ def parse_config(text: str, source: str = "<string>", *, base_dir: Path | None =
         listen=z.strings("listen", _check_endpoint),
         connect=z.strings("connect", _check_endpoint),
         lease_s=_f(z.number("lease_s", 3.0, lo=0.5, hi=60.0)),
+        gossip=bool(z.get("gossip", bool, True)),
+        open_timeout_ms=z.integer("open_timeout_ms", None, allowed=range(100, 600_001)),
+        connect_retry_ms=z.integer("connect_retry_ms", None, allowed=range(10, 600_001)),
     )
     z.finish()
+
+    sec = root.table_of("security")
+    authenticate = bool(sec.get("authenticate", bool, True))
+    key_text = sec.string("key_file")
+    key_file: Path | None = None
+    if key_text is not None:
+        if not key_text:
+            raise sec.fail("key_file", key_text, "expected a file name")
+        key_file = Path(key_text)
+        if not key_file.is_absolute() and base_dir is not None:
+            key_file = base_dir / key_file
+    credential = str(sec.string("key_credential", DEFAULT_KEY_CREDENTIAL,
+                                check=_check_credential))
+    security = SecurityConfig(
+        authenticate=authenticate, key_file=key_file, key_credential=credential,
+        command_max_age_s=_f(sec.number("command_max_age_s", 60.0, lo=1.0, hi=86400.0)))
+    sec.finish()
 
     r = root.table_of("runtime")
     default_state = env.get("STATE_DIRECTORY", "").split(":")[0] or "/var/lib/ecops-companion"
@@ -314,7 +364,7 @@ def parse_config(text: str, source: str = "<string>", *, base_dir: Path | None =
     t.finish()
     root.finish()
     return CompanionConfig(vehicle=vehicle, mavlink=mav, zenoh=zen, runtime=run, timing=tim,
-                           source=source)
+                           security=security, source=source)
 
 
 def _f(x: float | None) -> float:

@@ -22,7 +22,8 @@ multiplied by the speed-up.
 from __future__ import annotations
 
 import logging
-from collections.abc import Callable, Mapping
+from collections import Counter
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field, replace
 
 from ecops.fleet import op
@@ -74,6 +75,7 @@ class MarketView:
     events: tuple[MarketEvent, ...] = ()
     acks: tuple[OperatorAck, ...] = ()
     bad_messages: int = 0
+    rejected: Mapping[str, int] = field(default_factory=dict)  # codec refusals by reason
 
 
 @dataclass
@@ -101,6 +103,7 @@ class MarketCoordination:
         self._pending: list[_Pending] = []
         self._request = 0
         self.bad_messages = 0
+        self.rejected: Counter[str] = Counter()  # by CodecError.reason
         self.sent = 0
         self.received = 0
 
@@ -128,17 +131,24 @@ class MarketCoordination:
         self._pending.append(_Pending(replace(msg, request=self._request), done))
 
     # --- the 10 Hz step ----------------------------------------------------------------------
-    def step(self, inbox: list[bytes], alive: frozenset[str] | None, visited: list[str],
-             now: float) -> tuple[list[bytes], MarketView]:
+    def step(self, inbox: Sequence[bytes | tuple[str, bytes]], alive: frozenset[str] | None,
+             visited: list[str], now: float) -> tuple[list[bytes], MarketView]:
+        """`inbox`: market payloads heard since the last step, each with the vehicle it was
+        heard from (the key expression market/<vehicle>, authenticated by its signature)."""
         node = self.node
         if alive is not None:
             node.presence_changed(frozenset(a for a in alive if a in self.roster), now)
-        for data in inbox:
+        for item in inbox:
+            heard_from, data = item if isinstance(item, tuple) else (None, item)
             try:
                 msg = decode(data)
             except CodecError as exc:
-                self.bad_messages += 1
-                log.warning("dropped a market message: %s", exc)
+                self._refuse(exc.reason, str(exc))
+                continue
+            if heard_from is not None and msg.sender not in (heard_from, OPERATOR):
+                # A member speaks for itself; only operator commands are relayed for others.
+                self._refuse("wrong_sender", f"{type(msg).__name__} from {msg.sender[:64]!r} "
+                             f"heard on market/{heard_from}")
                 continue
             self.received += 1
             if msg.sender == self.vehicle_id:
@@ -161,6 +171,13 @@ class MarketCoordination:
         self.sent += len(out)
         return out, self._view(acks)
 
+    def _refuse(self, reason: str, detail: str) -> None:
+        self.bad_messages += 1
+        self.rejected[reason] += 1
+        n = self.rejected[reason]
+        if n <= 20 or n & (n - 1) == 0:  # a flood must not flood the journal
+            log.warning("refused market message: %s: %s (%d so far)", reason, detail[:160], n)
+
     def _operator(self, now: float, out: list[bytes]) -> None:
         keep = []
         for p in self._pending:
@@ -181,7 +198,8 @@ class MarketCoordination:
         return MarketView(
             tasks=tasks, specs=specs, coordinator=v.coordinator,
             is_coordinator=node.is_coordinator, epoch=node.epoch, activated=node.activated,
-            events=tuple(node.drain_events()), acks=tuple(acks), bad_messages=self.bad_messages)
+            events=tuple(node.drain_events()), acks=tuple(acks), bad_messages=self.bad_messages,
+            rejected=dict(self.rejected))
 
 
 __all__ = ["MarketCoordination", "MarketView", "Message", "market_config"]

@@ -54,7 +54,9 @@ from companion.coordination import MarketCoordination, MarketView, market_config
 from companion.network import Command, MarketBytes, MissionText, Network, PeerPresence
 from companion.notify import Notifier
 from companion.planning import PlanningRunner, PlanResult, Worker, fuel_left, make_planner
+from companion.security import Guard, summarise
 from companion.state import StateDir
+from ecops.market.auth import TeamKey
 from ecops.market.messages import TaskSpec
 from ecops.market.tasks import target_of
 from ecops.mission import Mission, VehicleSpec
@@ -104,8 +106,10 @@ class Shutdown(Exception):
 
 class Daemon:
     def __init__(self, cfg: CompanionConfig, *, mission: Mission | None = None,
-                 mission_text: str | None = None, notifier: Notifier | None = None) -> None:
+                 mission_text: str | None = None, notifier: Notifier | None = None,
+                 key: TeamKey | None = None) -> None:
         self.cfg = cfg
+        self.key = key  # None: an unauthenticated team (security.authenticate = false)
         self.vid = cfg.vehicle.id
         self.clock = SimClock(cfg.runtime.speedup)
         self.notifier = notifier or Notifier()
@@ -138,7 +142,7 @@ class Daemon:
         self._stop = asyncio.Event()
         self._beats: dict[str, float] = {}
         self._tg: asyncio.TaskGroup | None = None
-        self._inbox: list[bytes] = []
+        self._inbox: list[tuple[str, bytes]] = []
         self._presence_dirty = True
         self._visited_q: list[str] = []
         self.visited: dict[str, float] = {}  # target -> mission time of the visit
@@ -266,7 +270,16 @@ class Daemon:
                 "cpu_s": round(self.planning.cpu_s, 3),
                 "last_tick_ms": round(self.planning.last_tick_ms, 1)},
             "incarnation": self.incarnation,
+            "auth": None if self.key is None else self.key.fingerprint,
+            "rejected": self.rejected(),
         }
+
+    def rejected(self) -> dict[str, Any]:
+        """Messages this daemon refused, by reason and subscriber: the network's (signature,
+        replay, age, queue) and the market's (codec: malformed, oversized, wrong version)."""
+        items = self.network.guard.items() if self.network is not None else []
+        items += [(("market", reason), n) for reason, n in self.view.rejected.items()]
+        return summarise(items)
 
     # --- main --------------------------------------------------------------------------------
 
@@ -278,6 +291,16 @@ class Daemon:
         try:
             self.state_dir.prepare()
             self.incarnation = self.state_dir.next_incarnation()
+            # The incarnation orders this daemon's signed frames after those of its former
+            # lives (the peers' replay windows).
+            self.network.guard = Guard(self.key, self.vid, self.incarnation,
+                                       command_max_age_s=self.cfg.security.command_max_age_s)
+            if self.key is not None:
+                log.info("team key loaded (fingerprint %s); every market message and command "
+                         "is signed and checked", self.key.fingerprint)
+            else:
+                log.warning("security.authenticate = false: this team is NOT authenticated; "
+                            "anyone on its network can command it")
             self.network.open()
             mission, text = self._initial_mission
             if mission is None:
@@ -492,7 +515,9 @@ class Daemon:
             self._beats["zenoh-pump"] = time.monotonic()
             if isinstance(item, MarketBytes):
                 if len(self._inbox) < MAX_INBOX:
-                    self._inbox.append(item.payload)
+                    self._inbox.append((item.sender, item.payload))
+                else:
+                    self.network.guard.reject("market", "overflow", "inbox full", item.sender)
             elif isinstance(item, PeerPresence):
                 if item.vehicle == self.vid:
                     continue

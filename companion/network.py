@@ -31,6 +31,7 @@ from typing import Any
 import zenoh
 
 from companion.config import ZenohConfig
+from companion.security import READ_ONLY_COMMANDS, Guard
 
 log = logging.getLogger(__name__)
 
@@ -96,6 +97,15 @@ def zenoh_config(cfg: ZenohConfig) -> zenoh.Config:
     conf.insert_json5("connect/timeout_ms", "-1")
     conf.insert_json5("connect/exit_on_failure", "false")
     conf.insert_json5("listen/exit_on_failure", "true")
+    conf.insert_json5("scouting/gossip/enabled", json.dumps(cfg.gossip))
+    if cfg.open_timeout_ms is not None:
+        # Bounds one connection attempt (TCP SYN retransmissions back off 1, 2, 4 s inside it).
+        conf.insert_json5("transport/unicast/open_timeout", str(cfg.open_timeout_ms))
+    if cfg.connect_retry_ms is not None:
+        # A flat period: after a heal the next attempt is at most this far away.
+        p = cfg.connect_retry_ms
+        conf.insert_json5("connect/retry", json.dumps(
+            {"period_init_ms": p, "period_max_ms": p, "period_increase_factor": 1}))
     return conf
 
 
@@ -103,11 +113,14 @@ class Network:
     """One zenoh session for one vehicle's daemon. Inbound traffic lands in `inbox`."""
 
     def __init__(self, cfg: ZenohConfig, team: str, vehicle_id: str,
-                 loop: asyncio.AbstractEventLoop, *, inbox_size: int = 10_000) -> None:
+                 loop: asyncio.AbstractEventLoop, *, inbox_size: int = 10_000,
+                 guard: Guard | None = None) -> None:
         self.cfg = cfg
         self.team = team
         self.vehicle_id = vehicle_id
         self.loop = loop
+        # Signs what goes out on market/<me>; verifies market, mission and cmd frames.
+        self.guard = guard or Guard(None, vehicle_id, 0)
         self.inbox: asyncio.Queue[Inbound] = asyncio.Queue(maxsize=inbox_size)
         self._session: Any = None
         self._declared: list[Any] = []
@@ -170,7 +183,7 @@ class Network:
     # --- outbound ----------------------------------------------------------------------------
 
     def publish_market(self, payload: bytes) -> None:
-        self._put("market", payload)
+        self._put("market", self.guard.seal(key(self.team, "market", self.vehicle_id), payload))
 
     def publish_state(self, state: dict[str, Any]) -> None:
         data = json.dumps(state, separators=(",", ":")).encode()
@@ -198,13 +211,20 @@ class Network:
             self.inbox.put_nowait(item)
         except asyncio.QueueFull:
             self.dropped += 1
+            self.guard.reject("inbox", "overflow", "inbound queue full", "?")
             if isinstance(item, Command):
                 item.reply({"ok": False, "vehicle": self.vehicle_id, "error": "busy"})
 
     def _on_market(self, sample: Any) -> None:
-        sender = str(sample.key_expr).rsplit("/", 1)[-1]
-        if sender != self.vehicle_id:
-            self._hand_over(MarketBytes(sender, bytes(sample.payload.to_bytes())))
+        channel = str(sample.key_expr)
+        sender = channel.rsplit("/", 1)[-1]
+        if sender == self.vehicle_id:
+            return
+        payload = self.guard.verify("market", bytes(sample.payload.to_bytes()),
+                                    channels=frozenset({channel}), sender=sender,
+                                    origin=f"market/{sender}")
+        if payload is not None:
+            self._hand_over(MarketBytes(sender, payload))
 
     def _on_presence(self, sample: Any) -> None:
         vehicle = str(sample.key_expr).rsplit("/", 1)[-1]
@@ -212,12 +232,17 @@ class Network:
         self._hand_over(PeerPresence(vehicle, alive))
 
     def _on_mission(self, sample: Any) -> None:
+        data = self.guard.verify("mission", bytes(sample.payload.to_bytes()),
+                                 channels=frozenset({key(self.team, "mission")}), operator=True,
+                                 origin="mission")
+        if data is None:
+            return
         try:
-            body = json.loads(bytes(sample.payload.to_bytes()))
+            body = json.loads(data)
             text = str(body["scenario"])
             sender = str(body.get("sender", "groundstation"))
         except (ValueError, KeyError, TypeError):
-            self.loop.call_soon_threadsafe(log.warning, "ignored a malformed mission message")
+            self.guard.reject("mission", "malformed", "not a JSON mission message", "mission")
             return
         self._hand_over(MissionText(sender, text))
 
@@ -227,18 +252,46 @@ class Network:
 
     def _on_command(self, query: Any) -> None:
         reply_key = key(self.team, "cmd", self.vehicle_id)
-        try:
-            payload = query.payload
-            body = json.loads(bytes(payload.to_bytes())) if payload is not None else {}
-            if not isinstance(body, dict):
-                raise ValueError("not an object")
-        except ValueError as exc:
+
+        def refuse(error: str) -> None:
             query.reply(reply_key, json.dumps(
-                {"ok": False, "vehicle": self.vehicle_id, "error": f"bad command: {exc}"}
-            ).encode())
+                {"ok": False, "vehicle": self.vehicle_id, "error": error}).encode())
             query.drop()
-            return
+
+        payload = query.payload
+        data = bytes(payload.to_bytes()) if payload is not None else b"{}"
+        body = _read_only(data)
+        if body is None:
+            # Everything that changes the vehicle must carry the team's signature.
+            data_ok, reason = self.guard.check(
+                "cmd", data, channels=frozenset({reply_key, key(self.team, "cmd", "*")}),
+                operator=True, origin="cmd")
+            if data_ok is None:
+                refuse(f"refused: {reason}: "
+                       + ("not a fresh command signed with this team's key"
+                          if self.guard.authenticated else "this vehicle has no team key"))
+                return
+            try:
+                body = json.loads(data_ok)
+                if not isinstance(body, dict):
+                    raise ValueError("not an object")
+            except ValueError as exc:
+                self.guard.reject("cmd", "malformed", f"bad command: {exc}", "cmd")
+                refuse(f"bad command: {exc}")
+                return
         self._hand_over(Command(query, reply_key, body))
+
+
+def _read_only(data: bytes) -> dict[str, Any] | None:
+    """An unsigned JSON `status` or `ping`: answered without the key (it changes nothing, and
+    the same state is published in the clear on state/<vehicle>)."""
+    try:
+        body = json.loads(data)
+    except ValueError:
+        return None
+    if isinstance(body, dict) and body.get("cmd") in READ_ONLY_COMMANDS:
+        return body
+    return None
 
 
 # --- client side, for the ground station and tests -----------------------------------------
@@ -250,10 +303,14 @@ def open_client(cfg: ZenohConfig) -> Any:
 
 
 def ask(session: Any, team: str, vehicle: str, body: dict[str, Any], *,
-        timeout_s: float = 5.0) -> list[dict[str, Any]]:
-    """Send a command to `vehicle` (or '*' for the team) and collect each vehicle's answer."""
-    replies = session.get(key(team, "cmd", vehicle), payload=json.dumps(body).encode(),
-                          timeout=timeout_s)
+        timeout_s: float = 5.0, guard: Guard | None = None) -> list[dict[str, Any]]:
+    """Send a command to `vehicle` (or '*' for the team) and collect each vehicle's answer.
+    With a keyed `guard` the command is signed (read-only ones are sent as they are)."""
+    channel = key(team, "cmd", vehicle)
+    payload = json.dumps(body).encode()
+    if guard is not None and body.get("cmd") not in READ_ONLY_COMMANDS:
+        payload = guard.seal(channel, payload)
+    replies = session.get(channel, payload=payload, timeout=timeout_s)
     out = []
     for reply in replies:
         if reply.ok is not None:

@@ -104,6 +104,10 @@ def _add_team_options(p: argparse.ArgumentParser) -> None:
                    help="wall seconds to wait for the vehicles' answers (default 5)")
     g.add_argument("--lease-s", type=_positive, default=3.0, metavar="S",
                    help="zenoh lease, as in the daemons' [zenoh] lease_s (default 3)")
+    g.add_argument("--key-file", type=Path, default=None, metavar="FILE",
+                   help="the team key that signs commands (env ECOPS_KEY_FILE, else the "
+                        "systemd credential ecops-team-key; without one, commands go unsigned "
+                        "and an authenticated team refuses them)")
     p.set_defaults(_env_connect=env_connect)
 
 
@@ -212,8 +216,27 @@ def _connect(ns: argparse.Namespace) -> list[str]:
     return list(eps)
 
 
+def _key(ns: argparse.Namespace) -> Any:
+    """The team key: --key-file, $ECOPS_KEY_FILE, the systemd credential, or none."""
+    from companion.security import KEY_CREDENTIAL, KeyFileError, credential_path, read_key
+
+    path = ns.key_file
+    option = "--key-file"
+    if path is None and os.environ.get("ECOPS_KEY_FILE"):
+        path, option = Path(os.environ["ECOPS_KEY_FILE"]), "ECOPS_KEY_FILE"
+    if path is None:
+        cred = credential_path(KEY_CREDENTIAL, os.environ)
+        if cred is None or not cred.exists():
+            return None
+        path, option = cred, "credential"
+    try:
+        return read_key(path)
+    except KeyFileError as exc:
+        raise UsageError(f"{option}: {exc}") from None
+
+
 def _team(ns: argparse.Namespace) -> Team:
-    return Team(ns.team, _connect(ns), lease_s=ns.lease_s, timeout_s=ns.timeout)
+    return Team(ns.team, _connect(ns), lease_s=ns.lease_s, timeout_s=ns.timeout, key=_key(ns))
 
 
 def _read_mission(path: Path) -> tuple[Any, str]:

@@ -14,7 +14,7 @@ from typing import Any
 from rich.table import Table
 
 COLUMNS = ("vehicle", "link", "mode", "lat", "lon", "alt_m", "speed_mps", "fuel_%", "tasks",
-           "waypoint", "coordinator")
+           "waypoint", "coordinator", "rejected")
 
 
 def team_coordinator(states: Mapping[str, Mapping[str, Any]]) -> str | None:
@@ -32,6 +32,8 @@ def status_document(team: str, states: Mapping[str, Mapping[str, Any]],
         "coordinator": team_coordinator(states),
         "vehicles": {vid: dict(states[vid]) for vid in sorted(states)},
         "missing": sorted(missing),
+        "rejected": {vid: (states[vid].get("rejected") or {}).get("total")
+                     for vid in sorted(states)},
     }
 
 
@@ -56,7 +58,21 @@ def row(state: Mapping[str, Any], coordinator: str | None) -> list[str]:
         _num(state.get("lat"), ".6f"), _num(state.get("lon"), ".6f"),
         _num(state.get("alt_m"), ".0f"), _num(state.get("ground_speed_mps"), ".1f"),
         _num(state.get("battery_percent"), ".0f"), ",".join(map(str, tasks)) or "-", wp, coord,
+        rejected_cell(state.get("rejected")),
     ]
+
+
+def rejected_cell(rejected: Any) -> str:
+    """Messages the vehicle refused: the total and the commonest reasons, e.g.
+    `12 (bad_signature 9, replay 3)`; `-` from a daemon that does not count them."""
+    if not isinstance(rejected, Mapping) or not isinstance(rejected.get("total"), int):
+        return "-"
+    total = int(rejected["total"])
+    reasons = rejected.get("by_reason")
+    if not total or not isinstance(reasons, Mapping):
+        return str(total)
+    top = sorted(reasons.items(), key=lambda kv: (-int(kv[1]), str(kv[0])))[:2]
+    return f"{total} (" + ", ".join(f"{r} {n}" for r, n in top) + ")"
 
 
 def status_table(team: str, states: Mapping[str, Mapping[str, Any]],

@@ -12,6 +12,7 @@ Answers are JSON objects from `ecops/<team>/cmd/<vehicle>`; states from `state/<
 from __future__ import annotations
 
 import json
+import secrets
 import time
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
@@ -19,6 +20,8 @@ from typing import Any
 
 from companion.config import ZenohConfig
 from companion.network import ask, key, open_client
+from companion.security import Guard, wall_ms
+from ecops.market.auth import TeamKey
 
 EXIT_OK = 0
 EXIT_PARTIAL = 1  # some vehicles did not answer or refused
@@ -54,11 +57,15 @@ class Team:
     """A zenoh client of team `team`, dialling `connect` endpoints."""
 
     def __init__(self, team: str, connect: Sequence[str], *, lease_s: float = 3.0,
-                 timeout_s: float = 5.0) -> None:
+                 timeout_s: float = 5.0, key: TeamKey | None = None,
+                 zenoh: ZenohConfig | None = None) -> None:
         self.team = team
         self.connect = tuple(connect)
         self.timeout_s = timeout_s
-        self._cfg = ZenohConfig(connect=self.connect, lease_s=lease_s)
+        self._cfg = zenoh or ZenohConfig(connect=self.connect, lease_s=lease_s)
+        # Commands are signed with the team key (if given) as a sender of their own: one per
+        # ground-station process, so two of them never share a replay window.
+        self.guard = Guard(key, f"gs-{secrets.token_hex(4)}", wall_ms())
         self.session: Any = None
         self.activate_sent_at: float | None = None  # time.monotonic() of the last activation
         self._opened_at = 0.0
@@ -98,7 +105,7 @@ class Team:
                 ) -> dict[str, dict[str, Any]]:
         """One `get` on cmd/*: vehicle id -> its answer."""
         out: dict[str, dict[str, Any]] = {}
-        for r in ask(self.session, self.team, "*", body,
+        for r in ask(self.session, self.team, "*", body, guard=self.guard,
                      timeout_s=self.timeout_s if timeout_s is None else timeout_s):
             vid = r.get("vehicle")
             if isinstance(vid, str):
@@ -111,7 +118,7 @@ class Team:
         result = Answers()
         wait = self.timeout_s if timeout_s is None else timeout_s
         for vid in sorted(set(vehicles)):
-            replies = ask(self.session, self.team, vid, body, timeout_s=wait)
+            replies = ask(self.session, self.team, vid, body, timeout_s=wait, guard=self.guard)
             if replies:
                 result.replies[vid] = replies[0]
             else:

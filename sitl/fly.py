@@ -96,6 +96,7 @@ class FlyOptions:
     startup_timeout_s: float = 120.0  # wall seconds for every daemon to find its autopilot
     progress: bool = True
     pictures: bool = True
+    authenticate: bool = True  # a per-run team key signs every market message and command
 
 
 class Fly:
@@ -146,6 +147,8 @@ class Fly:
         self.run_dir.mkdir(parents=True, exist_ok=True)
         for name in ("logs", "config", "state"):
             (self.run_dir / name).mkdir(exist_ok=True)
+        if self.opts.authenticate:
+            self._write_key()
         (self.run_dir / "scenario.toml").write_text(self.scenario_text, encoding="utf-8")
         self.events = JsonLines(self.run_dir / "events.jsonl")
         self.plans = JsonLines(self.run_dir / "plans.jsonl")
@@ -159,15 +162,36 @@ class Fly:
             (self.run_dir / "state" / spec.id).mkdir(exist_ok=True)
             self.vehicles[spec.id] = v
 
+    @property
+    def key_path(self) -> Path:
+        return self.run_dir / "config" / "team.key"
+
+    def _write_key(self) -> None:
+        """A fresh team key for this run (0600), read by every daemon and the ground station."""
+        import os
+        import secrets
+
+        self.key_path.unlink(missing_ok=True)
+        fd = os.open(self.key_path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+        with os.fdopen(fd, "w") as f:
+            f.write(secrets.token_hex(32) + "\n")
+
     def _companion_config(self, v: Vehicle, connect: list[int]) -> str:
+        # Each vehicle dials only the ones before it (`connect`), gossip off: one TCP link per
+        # pair, so a cut-off peer is seen gone after one lease on both sides; bounded open and
+        # retry times bring a healed link back within about a second (docs/reliability.md).
         peers = ", ".join(f'"tcp/127.0.0.1:{p}"' for p in connect)
+        security = ([f'key_file = "{self.key_path}"'] if self.opts.authenticate
+                    else ["authenticate = false"])
         return "\n".join([
             "# written by ecops-sitl fly", "[vehicle]", f'id = "{v.id}"',
             f'team = "{self.opts.team}"', "", "[mavlink]",
             f'url = "udpin://127.0.0.1:{v.mav_port}"', f"system_id = {v.spec.system_id}",
             "connect_timeout_s = 5.0", "", "[zenoh]",
             f'listen = ["tcp/127.0.0.1:{v.zenoh_port}"]', f"connect = [{peers}]",
-            "lease_s = 1.0", "", "[runtime]", f"speedup = {self.speedup:g}",
+            "lease_s = 1.0", "gossip = false", "open_timeout_ms = 1000", "connect_retry_ms = 250",
+            "", "[security]", *security,
+            "", "[runtime]", f"speedup = {self.speedup:g}",
             'log_level = "info"', f'state_dir = "{self.run_dir / "state" / v.id}"', "",
         ])
 
@@ -192,6 +216,8 @@ class Fly:
                             self.run_dir / "logs" / f"{v.id}-companion.log")
 
     def bring_up(self) -> None:
+        from companion.config import ZenohConfig
+        from companion.security import read_key
         from groundstation.team import Team
 
         for v in self.vehicles.values():
@@ -200,24 +226,28 @@ class Fly:
                            self.run_dir / "logs" / f"{v.id}-sitl.log")
         for v in self.vehicles.values():
             self._start_companion(v)
-        self.team = Team(self.opts.team, [f"tcp/127.0.0.1:{v.zenoh_port}"
-                                          for v in self.vehicles.values()],
-                         lease_s=1.0, timeout_s=5.0)
+        connect = tuple(f"tcp/127.0.0.1:{v.zenoh_port}" for v in self.vehicles.values())
+        self.team = Team(self.opts.team, connect, lease_s=1.0, timeout_s=5.0,
+                         key=read_key(self.key_path) if self.opts.authenticate else None,
+                         zenoh=ZenohConfig(connect=connect, lease_s=1.0, gossip=False,
+                                           open_timeout_ms=1000, connect_retry_ms=250))
         self.team.open()
         self._subscribe()
         # How an operator (or a test) reaches this team while it flies.
         from groundstation.record import write_json
 
         connect = list(self.team.connect)
+        key_note = f" --key-file {self.key_path}" if self.opts.authenticate else ""
         pids = {vid: {"sitl": v.sitl.p.pid if v.sitl else None,
                       "companion": v.companion.p.pid if v.companion else None}
                 for vid, v in self.vehicles.items()}
-        write_json(self.run_dir / "network.json", {"team": self.opts.team, "connect": connect,
-                                                   "pids": pids})
+        write_json(self.run_dir / "network.json", {
+            "team": self.opts.team, "connect": connect, "pids": pids,
+            "key_file": str(self.key_path) if self.opts.authenticate else None})
         if self.opts.progress:
             sys.stdout.write("watch it: groundstation watch --team "
                              f"{self.opts.team} --connect {' --connect '.join(connect)} "
-                             f"--scenario {self.run_dir / 'scenario.toml'}\n")
+                             f"--scenario {self.run_dir / 'scenario.toml'}{key_note}\n")
             sys.stdout.flush()
         self.event("started", vehicles=",".join(self.vehicles), speedup=self.speedup,
                    autopilot=self.opts.autopilot)
@@ -671,6 +701,9 @@ def add_fly_arguments(p: Any) -> None:
                    help="stop at this mission time (default: the scenario's time_limit_s)")
     p.add_argument("--no-pictures", action="store_true")
     p.add_argument("--quiet", action="store_true", help="no progress line")
+    p.add_argument("--unauthenticated", action="store_true",
+                   help="run the team without a key (default: a fresh key per run in "
+                        "RUN_DIR/config/team.key signs every market message and command)")
 
 
 def fly_main(ns: Any) -> int:
@@ -699,7 +732,8 @@ def fly_main(ns: Any) -> int:
                         format="ecops-sitl fly: %(message)s")
     opts = FlyOptions(speedup=ns.speedup, autopilot=ns.autopilot, team=ns.team,
                       hold_s=ns.hold, time_limit_s=ns.time_limit, progress=not ns.quiet,
-                      pictures=not ns.no_pictures)
+                      pictures=not ns.no_pictures,
+                      authenticate=not getattr(ns, "unauthenticated", False))
     t0 = time.monotonic()
     code, summary = fly(mission, raw.decode("utf-8-sig"), run_dir, opts)
     if summary is not None:

@@ -46,6 +46,7 @@ def write_config(path: Path, *, vehicle: str = "uav1", team: str = "test", mav_p
         "[zenoh]", f'listen = ["tcp/127.0.0.1:{listen}"]',
         "connect = [" + ", ".join(f'"tcp/127.0.0.1:{p}"' for p in connect) + "]",
         "lease_s = 1.0",
+        "[security]", "authenticate = false",  # these tests are about other things
         "[runtime]", f"speedup = {speedup}", f'state_dir = "{path.parent}"',
         extra,
     ]
