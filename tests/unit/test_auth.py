@@ -1,0 +1,203 @@
+"""Message authentication (ecops.market.auth, companion.security): a frame verifies only with
+the team key, on the channel and from the sender it was signed for, once; keys load from files
+and systemd credentials with one-line errors that never show the key."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from companion.config import ConfigError, SecurityConfig, parse_config
+from companion.security import Guard, KeyFileError, load_team_key, read_key, wall_ms
+from ecops.market import auth
+from ecops.market.auth import AuthError, ReplayGuard, TeamKey, open_frame, seal, unseal
+
+KEY = TeamKey(b"k" * 32)
+OTHER = TeamKey(b"x" * 32)
+CH = "ecops/t/market/uav1"
+
+
+def frame(counter: int = 1, *, key: TeamKey = KEY, channel: str = CH, sender: str = "uav1",
+          incarnation: int = 1, payload: bytes = b"hello", t_ms: int = 0) -> bytes:
+    return seal(key, channel, sender, incarnation, counter, t_ms, payload)
+
+
+def reason(fn: object, *args: object, **kw: object) -> str:
+    with pytest.raises(AuthError) as exc:
+        fn(*args, **kw)  # type: ignore[operator]
+    return exc.value.reason
+
+
+def test_round_trip_and_every_refusal_has_its_reason() -> None:
+    g = ReplayGuard()
+    chans = frozenset({CH})
+    f = open_frame(KEY, g, frame(), channels=chans, sender="uav1")
+    assert (f.sender, f.incarnation, f.counter, f.payload) == ("uav1", 1, 1, b"hello")
+    assert reason(open_frame, KEY, g, frame(), channels=chans) == auth.REPLAY
+    assert reason(unseal, KEY, b"\x93\x01\xa4junk") == auth.UNSIGNED
+    assert reason(unseal, KEY, frame(key=OTHER)) == auth.BAD_SIGNATURE
+    tampered = bytearray(frame(2))
+    tampered[10] ^= 1
+    assert reason(unseal, KEY, bytes(tampered)) == auth.BAD_SIGNATURE
+    assert reason(unseal, KEY, frame(2)[:-1]) == auth.BAD_SIGNATURE
+    assert reason(unseal, KEY, auth.MAGIC) == auth.BAD_SIGNATURE
+    assert reason(open_frame, KEY, g, frame(3, channel="ecops/t/cmd/uav2"),
+                  channels=chans) == auth.WRONG_CHANNEL
+    assert reason(open_frame, KEY, g, frame(4), channels=chans,
+                  sender="uav2") == auth.WRONG_SENDER
+    assert reason(open_frame, KEY, g, frame(5, t_ms=0), channels=chans, now_ms=61_000,
+                  max_age_ms=60_000) == auth.STALE
+    assert reason(unseal, KEY, b"\x00" * (auth.MAX_FRAME_BYTES + 1)) == auth.OVERSIZED
+    # refused frames used no replay slot: counters 3, 4 and 5 are still fresh
+    for c in (3, 4, 5):
+        assert open_frame(KEY, g, frame(c), channels=chans).counter == c
+
+
+def test_replay_window() -> None:
+    g = ReplayGuard()
+    assert g.check("a", 1, 10)
+    assert not g.check("a", 1, 10)
+    assert g.check("a", 1, 8)  # a little out of order: fine, once
+    assert not g.check("a", 1, 8)
+    assert g.check("a", 1, 10 + auth.WINDOW)
+    assert not g.check("a", 1, 10)  # fell out of the window
+    assert not g.check("a", 0, 10_000)  # a former life
+    assert g.check("a", 2, 1)  # a restart: a new incarnation starts its counter again
+    assert not g.check("a", 1, 10_000)
+    assert g.check("b", 0, 1)  # senders are independent
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.lists(st.integers(0, 300), min_size=1, max_size=200))
+def test_no_counter_is_ever_accepted_twice(counters: list[int]) -> None:
+    g = ReplayGuard()
+    accepted = [c for c in counters if g.check("s", 1, c)]
+    assert len(accepted) == len(set(accepted))
+    assert max(counters) in accepted
+
+
+def test_the_oldest_sender_is_forgotten_first() -> None:
+    g = ReplayGuard(max_senders=3)
+    for s in "abc":
+        assert g.check(s, 1, 1)
+    assert g.check("a", 1, 2)  # a heard again: b is now the oldest
+    assert g.check("d", 1, 1)
+    assert g.check("b", 1, 1)  # forgotten, so fresh again (hence the age bound on commands)
+    assert not g.check("a", 1, 2)
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.binary(max_size=300))
+def test_random_bytes_never_verify(data: bytes) -> None:
+    with pytest.raises(AuthError):
+        unseal(KEY, auth.MAGIC + data)
+    with pytest.raises(AuthError):
+        unseal(KEY, data)
+
+
+def test_key_never_shows() -> None:
+    secret = b"0123456789abcdef" * 4
+    k = TeamKey(secret)
+    assert secret.decode() not in repr(k) and len(k.fingerprint) == 12
+    with pytest.raises(ValueError, match="at least 32"):
+        TeamKey(b"short")
+
+
+def write_key(path: Path, text: str, mode: int = 0o600) -> Path:
+    path.write_text(text)
+    path.chmod(mode)
+    return path
+
+
+def test_key_files(tmp_path: Path) -> None:
+    good = write_key(tmp_path / "team.key", "a" * 64 + "\n")
+    assert read_key(good).fingerprint == TeamKey(b"a" * 64).fingerprint  # newline stripped
+    cases = {
+        write_key(tmp_path / "short.key", "tooshort\n"): "at least 32",
+        write_key(tmp_path / "open.key", "a" * 64, 0o644): "readable by others",
+        tmp_path / "none.key": "no such key file",
+        tmp_path: "not a regular file",
+    }
+    for path, needle in cases.items():
+        with pytest.raises(KeyFileError, match=needle) as exc:
+            read_key(path)
+        assert "\n" not in str(exc.value) and "tooshort" not in str(exc.value)
+    if os.geteuid() != 0:  # root reads anything
+        unreadable = write_key(tmp_path / "locked.key", "a" * 64, 0o000)
+        with pytest.raises(KeyFileError, match="cannot read"):
+            read_key(unreadable)
+
+
+BASE = """[vehicle]\nid = "uav1"\nteam = "t"\n[mavlink]\nurl = "udpin://127.0.0.1:1"
+system_id = 1\n"""
+
+
+def test_config_security_section(tmp_path: Path) -> None:
+    cfg = parse_config(BASE, "u.toml", base_dir=tmp_path, env={})
+    assert cfg.security == SecurityConfig()  # authenticate by default, from the credential
+    with pytest.raises(ConfigError, match=r"^u\.toml: security: no team key: .*"
+                       r"authenticate = false"):
+        load_team_key(cfg.security, "u.toml", env={})
+    cred = tmp_path / "creds"
+    cred.mkdir()
+    write_key(cred / "ecops-team-key", "c" * 40)
+    k = load_team_key(cfg.security, "u.toml", env={"CREDENTIALS_DIRECTORY": str(cred)})
+    assert k is not None and k.fingerprint == TeamKey(b"c" * 40).fingerprint
+
+    write_key(tmp_path / "team.key", "short")
+    cfg = parse_config(BASE + '[security]\nkey_file = "team.key"\n', "u.toml",
+                       base_dir=tmp_path, env={})
+    assert cfg.security.key_file == tmp_path / "team.key"
+    with pytest.raises(ConfigError, match=r"^u\.toml: security\.key_file = '.*team\.key': "
+                       r".*at least 32"):
+        load_team_key(cfg.security, "u.toml", env={})
+
+    cfg = parse_config(BASE + "[security]\nauthenticate = false\n", "u.toml", env={})
+    assert load_team_key(cfg.security, "u.toml", env={}) is None
+    for bad, needle in (("authenticate = 1", "security.authenticate = 1"),
+                        ('key_credential = "../x"', "security.key_credential"),
+                        ('key_file = ""', "security.key_file"),
+                        ("command_max_age_s = 0", "security.command_max_age_s"),
+                        ("keyfile = 'x'", "security.keyfile: unknown key")):
+        with pytest.raises(ConfigError, match=needle):
+            parse_config(BASE + f"[security]\n{bad}\n", "u.toml", env={})
+
+
+def test_zenoh_keys() -> None:
+    from companion.network import zenoh_config
+
+    text = BASE + "[zenoh]\ngossip = false\nopen_timeout_ms = 1000\nconnect_retry_ms = 250\n"
+    cfg = parse_config(text, "u.toml", env={})
+    assert (cfg.zenoh.gossip, cfg.zenoh.open_timeout_ms, cfg.zenoh.connect_retry_ms) == (
+        False, 1000, 250)
+    conf = str(zenoh_config(cfg.zenoh))
+    assert "open_timeout" in conf
+    default = parse_config(BASE, "u.toml", env={}).zenoh
+    assert (default.gossip, default.open_timeout_ms, default.connect_retry_ms) == (
+        True, None, None)
+    for bad in ("gossip = 0", "open_timeout_ms = 5", "connect_retry_ms = 1.5"):
+        with pytest.raises(ConfigError, match=f"zenoh.{bad.split()[0]}"):
+            parse_config(BASE + f"[zenoh]\n{bad}\n", "u.toml", env={})
+
+
+def test_guard_counts_and_signs() -> None:
+    gs = Guard(KEY, "gs-1", 5)
+    rx = Guard(KEY, "uav1", 1)
+    chans = frozenset({"ecops/t/cmd/uav1"})
+    sealed = gs.seal("ecops/t/cmd/uav1", b'{"cmd":"activate"}')
+    assert rx.verify("cmd", sealed, channels=chans, operator=True) == b'{"cmd":"activate"}'
+    assert rx.verify("cmd", sealed, channels=chans, operator=True) is None  # replayed
+    assert rx.verify("cmd", b'{"cmd":"activate"}', channels=chans) is None
+    old = auth.seal(KEY, "ecops/t/cmd/uav1", "gs-2", 1, 1, wall_ms() - 120_000, b"{}")
+    assert rx.check("cmd", old, channels=chans, operator=True) == (None, auth.STALE)
+    assert rx.counts() == {"total": 3, "by_reason": {"replay": 1, "stale": 1, "unsigned": 1},
+                           "by_channel": {"cmd": 3}}
+    plain = Guard(None, "uav1", 1)
+    assert plain.seal("x", b"p") == b"p"
+    assert plain.verify("market", b"p", channels=frozenset()) == b"p"
+    assert plain.verify("market", sealed, channels=frozenset()) is None
+    assert plain.counts()["by_reason"] == {"signed": 1}
