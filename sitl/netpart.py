@@ -438,6 +438,9 @@ def main(argv: Sequence[str] | None = None) -> int:
                          help="zenoh config override on top of the companion's settings, "
                               "e.g. transport/link/tx/queue/congestion_control/block/"
                               "wait_before_close=1000000")
+    measure.add_argument("--companion", action="append", default=[], metavar="KEY=TOML",
+                         help="a companion [zenoh] key the probes are built with, e.g. "
+                              "gossip=false, open_timeout_ms=1000, connect_retry_ms=250")
     ns = parser.parse_args(argv)
     logging.basicConfig(level="INFO", stream=sys.stderr, format="%(levelname)s %(message)s")
     if ns.cmd == "check":
@@ -459,8 +462,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             result = measure_recovery(Path(tmp), blackout_s=ns.blackout_s, lease_s=ns.lease_s,
                                       mode=ns.mode, peers=ns.peers,
                                       overrides=dict(o.split("=", 1) for o in ns.zenoh),
-                                      connect=ns.connect)
+                                      connect=ns.connect, companion=ns.companion)
             out = result.summary()
+            if ns.companion:
+                out["companion"] = list(ns.companion)
             if ns.detail:
                 out["directions"] = [dataclasses.asdict(d) for d in result.directions]
             sys.stdout.write(json.dumps(out) + "\n")

@@ -37,9 +37,17 @@ PERIOD_S = 0.05
 # --- the probe process -------------------------------------------------------------------------
 
 
+def companion_keys(pairs: Sequence[str]) -> dict[str, Any]:
+    """`KEY=VALUE` items of the companion's `[zenoh]` table (TOML values), e.g. gossip=false."""
+    import tomllib
+
+    return tomllib.loads("\n".join(pairs)) if pairs else {}
+
+
 def run_peer(name: str, prefix: str, listen: Sequence[str], connect: Sequence[str],
              lease_s: float, period_s: float = PERIOD_S,
-             overrides: Sequence[tuple[str, str]] = ()) -> int:
+             overrides: Sequence[tuple[str, str]] = (),
+             companion: Mapping[str, Any] | None = None) -> int:
     import zenoh
 
     zenoh.try_init_log_from_env()  # type: ignore[no-untyped-call]  # RUST_LOG=zenoh=debug to see why a transport closes
@@ -73,7 +81,7 @@ def run_peer(name: str, prefix: str, listen: Sequence[str], connect: Sequence[st
             emit(ev="alive" if alive else "gone", peer=peer)
 
     conf = zenoh_config(ZenohConfig(listen=tuple(listen), connect=tuple(connect),
-                                    lease_s=lease_s))
+                                    lease_s=lease_s, **dict(companion or {})))
     for key, value in overrides:  # experiments on top of the companion's settings
         conf.insert_json5(key, value)
     with zenoh.open(conf) as session:
@@ -145,7 +153,7 @@ class Probe:
 
 def start_probes(topo: Topology, tmp: Path, lease_s: float,
                  overrides: Mapping[str, str] | None = None,
-                 connect: str = "all") -> dict[str, Probe]:
+                 connect: str = "all", companion: Sequence[str] = ()) -> dict[str, Probe]:
     """One probe per member, listening on its bridge address and connecting to every other
     member (`connect="all"`) or only to those listed before it (`"lower"`: one TCP link per
     pair instead of two)."""
@@ -162,6 +170,8 @@ def start_probes(topo: Topology, tmp: Path, lease_s: float,
         argv += [a for e in connect_to for a in ("--connect", e)]
         for key, value in (overrides or {}).items():
             argv += ["--zenoh", f"{key}={value}"]
+        for item in companion:
+            argv += ["--companion", item]
         err = (tmp / f"probe-{topo.run_id}-{name}.err").open("wb")
         proc = topo.popen(name, argv, stdout=subprocess.PIPE, stderr=err)
         err.close()
@@ -275,13 +285,14 @@ def measure_recovery(tmp: Path, *, blackout_s: float, lease_s: float = 3.0,
                      mode: str = "blackout", peers: int = 2,
                      recover_timeout_s: float | None = None,
                      overrides: Mapping[str, str] | None = None,
-                     connect: str = "all") -> Recovery:
-    """Cut p0 off from the other probes for `blackout_s`, heal, and measure (see module doc)."""
+                     connect: str = "all", companion: Sequence[str] = ()) -> Recovery:
+    """Cut p0 off from the other probes for `blackout_s`, heal, and measure (see module doc).
+    `companion`: companion `[zenoh]` keys (KEY=TOML) the probes are built with."""
     names = [f"p{i}" for i in range(peers)]
     with Topology(names, host_address=False) as topo:
         result = Recovery(mode=mode, blackout_s=blackout_s, lease_s=lease_s, run_id=topo.run_id,
                           peers=peers, overrides=dict(overrides or {}), connect=connect)
-        probes = start_probes(topo, tmp, lease_s, overrides, connect)
+        probes = start_probes(topo, tmp, lease_s, overrides, connect, companion)
         try:
             wait_until(lambda: meshed(probes), 30.0, "first messages between all probes")
             time.sleep(1.0)
@@ -321,11 +332,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     peer.add_argument("--period-s", type=float, default=PERIOD_S)
     peer.add_argument("--zenoh", action="append", default=[], metavar="KEY=JSON5",
                       help="zenoh config override on top of the companion's settings")
+    peer.add_argument("--companion", action="append", default=[], metavar="KEY=TOML",
+                      help="a companion [zenoh] key, e.g. gossip=false, open_timeout_ms=1000")
     ns = parser.parse_args(argv)
     logging.basicConfig(level="WARNING", stream=sys.stderr)
     overrides = [(k, v) for k, _, v in (o.partition("=") for o in ns.zenoh)]
     return run_peer(ns.name, ns.prefix, ns.listen, ns.connect, ns.lease_s, ns.period_s,
-                    overrides)
+                    overrides, companion_keys(ns.companion))
 
 
 if __name__ == "__main__":

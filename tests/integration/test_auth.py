@@ -108,8 +108,8 @@ def test_strangers_are_refused_logged_and_counted(tmp_path: Path, free_port: Cal
     z1, z2 = free_port(), free_port()
     for vid in ("uav1", "uav2"):
         (tmp_path / vid).mkdir()  # a state directory each
-    c1 = write_config(tmp_path / "uav1" / "uav1.toml", vehicle="uav1", team=TEAM, mav_port=free_port(),
-                      listen=z1)
+    c1 = write_config(tmp_path / "uav1" / "uav1.toml", vehicle="uav1", team=TEAM,
+                      mav_port=free_port(), listen=z1)
     text = c1.read_text()
     c1.write_text(text.replace("authenticate = false", 'key_file = "gone.key"'))
     p = subprocess.run([companion_exe(), "--config", str(c1)], capture_output=True, text=True,
@@ -121,8 +121,8 @@ def test_strangers_are_refused_logged_and_counted(tmp_path: Path, free_port: Cal
     assert p.returncode == 78 and "no team key" in p.stderr, p.stderr
 
     c1.write_text(text.replace("authenticate = false", f'key_file = "{team_key}"'))
-    c2 = write_config(tmp_path / "uav2" / "uav2.toml", vehicle="uav2", team=TEAM, mav_port=free_port(),
-                      listen=z2, connect=[z1], system_id=2)
+    c2 = write_config(tmp_path / "uav2" / "uav2.toml", vehicle="uav2", team=TEAM,
+                      mav_port=free_port(), listen=z2, connect=[z1], system_id=2)
     c2.write_text(c2.read_text().replace("authenticate = false", f'key_file = "{team_key}"'))
     d1 = procs([companion_exe(), "--config", str(c1)])
     d2 = procs([companion_exe(), "--config", str(c2)])

@@ -201,3 +201,49 @@ def test_guard_counts_and_signs() -> None:
     assert plain.verify("market", b"p", channels=frozenset()) == b"p"
     assert plain.verify("market", sealed, channels=frozenset()) is None
     assert plain.counts()["by_reason"] == {"signed": 1}
+
+
+def test_the_unit_passes_the_key_as_a_credential() -> None:
+    from companion.security import KEY_CREDENTIAL
+
+    unit = (Path(__file__).resolve().parents[2] / "systemd" / "ecops-companion@.service")
+    lines = unit.read_text().splitlines()
+    assert f"LoadCredential={KEY_CREDENTIAL}:/etc/ecops/team.key" in lines
+    assert "RestartPreventExitStatus=243" in lines  # a missing key is not retried forever
+
+
+def test_fly_gives_every_process_the_run_key_and_the_recommended_zenoh_keys(
+        tmp_path: Path) -> None:
+    from companion.config import load_config
+    from sitl.fly import Fly, FlyOptions
+
+    root = Path(__file__).resolve().parents[2]
+    src = root / "scenarios" / "paper-fig11.toml"
+    text = src.read_text()
+    mission = parse_scenario_text(text, str(src))
+    f = Fly(mission, text, tmp_path / "run", FlyOptions(team="t1"))
+    f.prepare()
+    assert f.key_path.stat().st_mode & 0o777 == 0o600
+    fp = read_key(f.key_path).fingerprint
+    for i, v in enumerate(f.vehicles.values()):
+        cfg = load_config(v.config)
+        assert cfg.security.authenticate and cfg.security.key_file == f.key_path
+        key = load_team_key(cfg.security, str(v.config), env={})
+        assert key is not None and key.fingerprint == fp
+        z = cfg.zenoh
+        assert (z.gossip, z.open_timeout_ms, z.connect_retry_ms) == (False, 1000, 250)
+        assert len(z.connect) == i  # only the vehicles before it: one link per pair
+    again = Fly(mission, text, tmp_path / "run2", FlyOptions(team="t1"))
+    again.prepare()
+    assert read_key(again.key_path).fingerprint != fp  # a fresh key per run
+    plain = Fly(mission, text, tmp_path / "run3", FlyOptions(team="t1", authenticate=False))
+    plain.prepare()
+    assert not plain.key_path.exists()
+    for v in plain.vehicles.values():
+        assert load_config(v.config).security.authenticate is False
+
+
+def parse_scenario_text(text: str, source: str) -> object:
+    from ecops.scenario import parse_scenario
+
+    return parse_scenario(text, source)
