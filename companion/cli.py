@@ -46,12 +46,6 @@ def main(argv: list[str] | None = None) -> int:
         cfg: CompanionConfig = load_config(args.config)
     except ConfigError as exc:
         return _fail(str(exc))
-    from companion.security import load_team_key
-
-    try:
-        key = load_team_key(cfg.security, cfg.source)
-    except ConfigError as exc:
-        return _fail(str(exc))
     mission = None
     text = None
     if cfg.vehicle.scenario is not None:
@@ -68,6 +62,12 @@ def main(argv: list[str] | None = None) -> int:
                          f"{cfg.vehicle.scenario}")
         except ValueError as exc:
             return _fail(str(exc))
+    from companion.security import load_team_key
+
+    try:
+        key = load_team_key(cfg.security, cfg.source)  # the key is never printed, only named
+    except ConfigError as exc:
+        return _fail(str(exc))
     if args.check:
         sys.stdout.write(f"{args.config}: ok\n")
         return 0
