@@ -66,6 +66,11 @@ class ZenohConfig:
     gossip: bool = True
     open_timeout_ms: int | None = None  # transport/unicast/open_timeout (zenoh: 10000)
     connect_retry_ms: int | None = None  # connect/retry, a flat period (zenoh: 1000 -> 4000)
+    # Mutual TLS on the links (tls/ endpoints), under the message signatures: confidentiality,
+    # and strangers get no session at all (so cannot even declare a liveliness token).
+    tls_root_ca: Path | None = None  # the team CA that signed every member's certificate
+    tls_certificate: Path | None = None  # this node's certificate (PEM), for both directions
+    tls_private_key: Path | None = None  # and its key
 
 
 DEFAULT_KEY_CREDENTIAL = "ecops-team-key"
@@ -313,6 +318,7 @@ def parse_config(text: str, source: str = "<string>", *, base_dir: Path | None =
         gossip=bool(z.get("gossip", bool, True)),
         open_timeout_ms=z.integer("open_timeout_ms", None, allowed=range(100, 600_001)),
         connect_retry_ms=z.integer("connect_retry_ms", None, allowed=range(10, 600_001)),
+        **_tls_files(z, base_dir),
     )
     z.finish()
 
@@ -365,6 +371,35 @@ def parse_config(text: str, source: str = "<string>", *, base_dir: Path | None =
     root.finish()
     return CompanionConfig(vehicle=vehicle, mavlink=mav, zenoh=zen, runtime=run, timing=tim,
                            security=security, source=source)
+
+
+def _tls_files(z: _Section, base_dir: Path | None) -> dict[str, Path | None]:
+    """[zenoh] tls_root_ca, tls_certificate, tls_private_key: all three or none, existing
+    files; with them every listen/connect endpoint must be tls/ (mutual TLS)."""
+    names = ("tls_root_ca", "tls_certificate", "tls_private_key")
+    out: dict[str, Path | None] = {}
+    for name in names:
+        text = z.string(name)
+        if text is None:
+            out[name] = None
+            continue
+        path = Path(text)
+        if not path.is_absolute() and base_dir is not None:
+            path = base_dir / path
+        if not path.is_file():
+            raise z.fail(name, text, "no such file")
+        out[name] = path
+    given = [n for n in names if out[n] is not None]
+    if given and len(given) != len(names):
+        missing = next(n for n in names if out[n] is None)
+        raise ConfigError(f"{z.source}: zenoh.{missing}: required with zenoh.{given[0]} "
+                          "(mutual TLS needs the CA, a certificate and its key)")
+    if given:
+        for name in ("listen", "connect"):
+            for ep in z.table.get(name, []):
+                if isinstance(ep, str) and not ep.startswith("tls/"):
+                    raise z.fail(name, ep, "with zenoh.tls_* every endpoint must be tls/...")
+    return out
 
 
 def _f(x: float | None) -> float:

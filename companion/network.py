@@ -106,6 +106,13 @@ def zenoh_config(cfg: ZenohConfig) -> zenoh.Config:
         p = cfg.connect_retry_ms
         conf.insert_json5("connect/retry", json.dumps(
             {"period_init_ms": p, "period_max_ms": p, "period_increase_factor": 1}))
+    if cfg.tls_root_ca is not None:
+        tls = "transport/link/tls/"
+        conf.insert_json5(tls + "root_ca_certificate", json.dumps(str(cfg.tls_root_ca)))
+        for side in ("listen", "connect"):
+            conf.insert_json5(f"{tls}{side}_certificate", json.dumps(str(cfg.tls_certificate)))
+            conf.insert_json5(f"{tls}{side}_private_key", json.dumps(str(cfg.tls_private_key)))
+        conf.insert_json5(tls + "enable_mtls", "true")
     return conf
 
 

@@ -97,3 +97,32 @@ def test_only_team_certificates_get_a_session(tmp_path: Path,
     finally:
         for p in probes:
             p.stop()
+
+
+def companion_tls(d: Path, who: str, ca: str = "team") -> list[str]:
+    """The same, through the companion's own `[zenoh]` keys (companion.network.zenoh_config)."""
+    return ["--companion", f'tls_root_ca="{d / ca}.pem"',
+            "--companion", f'tls_certificate="{d / who}.pem"',
+            "--companion", f'tls_private_key="{d / who}.key"']
+
+
+def test_the_companion_tls_keys_make_the_same_mutual_tls(tmp_path: Path,
+                                                         free_port: Callable[[], int]) -> None:
+    make_pki(tmp_path)
+    port = free_port()
+    endpoint = f"tls/127.0.0.1:{port}"
+    probes = [peer(tmp_path, "a", [endpoint], [], companion_tls(tmp_path, "a"))]
+    try:
+        time.sleep(0.5)
+        probes += [peer(tmp_path, "b", [], [endpoint], companion_tls(tmp_path, "b")),
+                   peer(tmp_path, "rogue", [], [endpoint], companion_tls(tmp_path, "s"))]
+        a, b, rogue = probes
+        deadline = time.monotonic() + 20
+        while time.monotonic() < deadline and min(heard(a, "b"), heard(b, "a")) < 20:
+            time.sleep(0.1)
+        assert heard(a, "b") >= 20 and heard(b, "a") >= 20
+        time.sleep(1.0)
+        assert heard(a, "rogue") == 0 and heard(rogue, "a") == 0
+    finally:
+        for p in probes:
+            p.stop()

@@ -247,3 +247,18 @@ def parse_scenario_text(text: str, source: str) -> object:
     from ecops.scenario import parse_scenario
 
     return parse_scenario(text, source)
+
+
+def test_zenoh_tls_keys(tmp_path: Path) -> None:
+    for name in ("ca.pem", "me.pem", "me.key"):
+        (tmp_path / name).write_text("x")
+    tls = ('tls_root_ca = "ca.pem"\ntls_certificate = "me.pem"\ntls_private_key = "me.key"\n'
+           'listen = ["tls/0.0.0.0:7447"]\n')
+    cfg = parse_config(BASE + "[zenoh]\n" + tls, "u.toml", base_dir=tmp_path, env={})
+    assert cfg.zenoh.tls_root_ca == tmp_path / "ca.pem"
+    for text, needle in (
+            (tls.replace('tls_private_key = "me.key"\n', ""), "zenoh.tls_private_key: required"),
+            (tls.replace("me.key", "gone.key"), "zenoh.tls_private_key = 'gone.key': no such"),
+            (tls.replace("tls/0.0.0.0", "tcp/0.0.0.0"), "every endpoint must be tls/")):
+        with pytest.raises(ConfigError, match=needle):
+            parse_config(BASE + "[zenoh]\n" + text, "u.toml", base_dir=tmp_path, env={})
