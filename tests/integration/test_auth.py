@@ -2,8 +2,10 @@
 key, real zenoh; strangers — `groundstation` without the key or with a wrong one, and a raw zenoh
 peer publishing forged market messages — cannot load a mission, activate, inject a target, bid
 or become coordinator. Each refusal is logged by the vehicle and counted in its state
-(`groundstation status`), and nothing about the team changes; the same forged messages signed
-with the team key *do* change it (so the checks can fail). No autopilot: about 40 s.
+(`groundstation status`), and nothing about the team changes. A member's garbage (the codec
+fuzz corpus, signed) passes the signature, is refused by the codec and counted by reason,
+and changes nothing either; a forged claim signed with the team key *does* change the term (so
+the checks can fail). No autopilot: about 40 s.
 """
 
 from __future__ import annotations
@@ -42,6 +44,7 @@ from tests.integration.test_companion_daemon import (
     procs,
     write_config,
 )
+from tests.unit.test_fuzz_codec import NEVER_VALID, corpus
 
 pytestmark = pytest.mark.slow
 
@@ -207,9 +210,28 @@ def test_strangers_are_refused_logged_and_counted(tmp_path: Path, free_port: Cal
         table = gs(z1, "status").stdout
         assert "rejected" in table and "bad_signature" in table, table
 
+        # A member's garbage (the codec fuzz corpus, signed with the team key): past the
+        # signature, refused by the codec, counted by reason, and still nothing changes.
+        member = Guard(TeamKey(SECRET.encode()), "uav9", 1)
+        junk = [p for i, (kind, p) in enumerate(corpus()) if kind in NEVER_VALID and i % 40 == 0]
+        assert len(junk) > 50
+        ch = key(TEAM, "market", "uav9")
+        for payload in junk:
+            rogue.put(ch, member.seal(ch, payload))
+        end = time.monotonic() + 30
+        while True:
+            doc = states(z1)
+            r = doc["vehicles"]["uav1"]["rejected"]
+            if r["by_channel"]["market"] >= 20 + len(junk) or time.monotonic() > end:
+                break
+            time.sleep(0.5)
+        assert r["by_channel"]["market"] == 20 + len(junk), r
+        assert {"malformed", "wrong_version"} <= set(r["by_reason"]), r
+        assert settled(doc) == before, (before, doc)
+
         # Control: the same claim signed with the team key moves uav1 to term 1001 — the
         # refusals above are the authentication's doing, not the market ignoring the messages.
-        member = Guard(TeamKey(SECRET.encode()), "uav2", 10**6)
+        member = Guard(TeamKey(SECRET.encode()), "uav2", 10**6)  # (shadows the real uav2)
         claim = forged("hijack")[-1]
         ch = key(TEAM, "market", "uav2")
         rogue.put(ch, member.seal(ch, encode(claim)))
