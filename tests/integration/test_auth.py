@@ -78,9 +78,10 @@ def states(port: int, key_path: Path | None = None) -> dict[str, Any]:
 
 
 def settled(doc: dict[str, Any]) -> dict[str, tuple[Any, ...]]:
-    """What a stranger must not move: mission, activation, coordinator, term, tasks."""
-    return {v: (s["mission"], s["active"], s["coordinator"], s["epoch"], tuple(s["tasks"]))
-            for v, s in doc["vehicles"].items()}
+    """What a stranger must not move: mission, activation, coordinator, term, and the tasks
+    being the mission's (which vehicle holds which may change: the market trades)."""
+    return {v: (s["mission"], s["active"], s["coordinator"], s["epoch"],
+                set(s["tasks"]) <= {"t1", "t2", "t3"}) for v, s in doc["vehicles"].items()}
 
 
 def forged(mission_name: str) -> list[Message]:
@@ -176,7 +177,10 @@ def test_strangers_are_refused_logged_and_counted(tmp_path: Path, free_port: Cal
     sub = rogue.declare_subscriber(key(TEAM, "market", "uav1"),
                                    lambda s: heard.append(bytes(s.payload.to_bytes())))
     try:
-        time.sleep(1.0)  # meet both peers; hear some of uav1's frames
+        end = time.monotonic() + 30
+        while len(list(rogue.info.peers_zid())) < 2 or len(heard) < 5:  # meet both daemons
+            assert time.monotonic() < end, "the rogue peer did not meet the team"
+            time.sleep(0.1)
         stranger = Guard(TeamKey(b"0" * 64), "uav2", 10**6)
         for msg in forged("hijack"):
             for where in ("uav2", "rogue"):
@@ -216,16 +220,17 @@ def test_strangers_are_refused_logged_and_counted(tmp_path: Path, free_port: Cal
         junk = [p for i, (kind, p) in enumerate(corpus()) if kind in NEVER_VALID and i % 40 == 0]
         assert len(junk) > 50
         ch = key(TEAM, "market", "uav9")
+        market_before = doc["vehicles"]["uav1"]["rejected"]["by_channel"]["market"]
         for payload in junk:
             rogue.put(ch, member.seal(ch, payload))
         end = time.monotonic() + 30
         while True:
             doc = states(z1)
             r = doc["vehicles"]["uav1"]["rejected"]
-            if r["by_channel"]["market"] >= 20 + len(junk) or time.monotonic() > end:
+            if r["by_channel"]["market"] >= market_before + len(junk) or time.monotonic() > end:
                 break
             time.sleep(0.5)
-        assert r["by_channel"]["market"] == 20 + len(junk), r
+        assert r["by_channel"]["market"] == market_before + len(junk), r
         assert {"malformed", "wrong_version"} <= set(r["by_reason"]), r
         assert settled(doc) == before, (before, doc)
 
