@@ -226,10 +226,10 @@ class Fly:
                            self.run_dir / "logs" / f"{v.id}-sitl.log")
         for v in self.vehicles.values():
             self._start_companion(v)
-        connect = tuple(f"tcp/127.0.0.1:{v.zenoh_port}" for v in self.vehicles.values())
-        self.team = Team(self.opts.team, connect, lease_s=1.0, timeout_s=5.0,
+        endpoints = tuple(f"tcp/127.0.0.1:{v.zenoh_port}" for v in self.vehicles.values())
+        self.team = Team(self.opts.team, endpoints, lease_s=1.0, timeout_s=5.0,
                          key=read_key(self.key_path) if self.opts.authenticate else None,
-                         zenoh=ZenohConfig(connect=connect, lease_s=1.0, gossip=False,
+                         zenoh=ZenohConfig(connect=endpoints, lease_s=1.0, gossip=False,
                                            open_timeout_ms=1000, connect_retry_ms=250))
         self.team.open()
         self._subscribe()
