@@ -62,6 +62,12 @@ def main(argv: list[str] | None = None) -> int:
                          f"{cfg.vehicle.scenario}")
         except ValueError as exc:
             return _fail(str(exc))
+    from companion.security import load_team_key
+
+    try:
+        key = load_team_key(cfg.security, cfg.source)  # the key is never printed, only named
+    except ConfigError as exc:
+        return _fail(str(exc))
     if args.check:
         sys.stdout.write(f"{args.config}: ok\n")
         return 0
@@ -70,7 +76,7 @@ def main(argv: list[str] | None = None) -> int:
     from companion.daemon import Daemon
 
     route_mavsdk_logs()
-    rc = asyncio.run(Daemon(cfg, mission=mission, mission_text=text).run())
+    rc = asyncio.run(Daemon(cfg, mission=mission, mission_text=text, key=key).run())
     # The zenoh session is closed by now; if MAVSDK's native threads still linger, do not
     # let them hold the exit (systemd would wait for TimeoutStopSec and kill us).
     logging.shutdown()
