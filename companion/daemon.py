@@ -51,13 +51,21 @@ from companion.autopilot import (
 )
 from companion.config import CompanionConfig
 from companion.coordination import MarketCoordination, MarketView, market_config
-from companion.network import Command, MarketBytes, MissionText, Network, PeerPresence
+from companion.network import (
+    Command,
+    MarketBytes,
+    MissionText,
+    Network,
+    PeerPresence,
+    SensorBytes,
+)
 from companion.notify import Notifier
 from companion.planning import PlanningRunner, PlanResult, Worker, fuel_left, make_planner
+from companion.sensor import SensorError, decode_report
 from companion.state import StateDir
 from ecops.market.messages import TaskSpec
 from ecops.market.tasks import target_of
-from ecops.mission import Mission, VehicleSpec
+from ecops.mission import Mission, Target, VehicleSpec
 from ecops.planner import VehicleState
 from ecops.waypoints import (
     CommitPoint,
@@ -153,6 +161,10 @@ class Daemon:
         self.uploads = 0
         self.upload_ms: list[float] = []
         self.peers: set[str] = set()
+        self.sensor_reports = 0  # used to update a target
+        self.sensor_rejected = 0  # malformed or inconsistent, dropped
+        self.reported: dict[str, Target] = {}  # latest sensor-updated prediction per target
+        self._sensor_last_warn = -math.inf
 
     # --- mission -----------------------------------------------------------------------------
 
@@ -187,6 +199,7 @@ class Daemon:
                                        cpu_fraction=self.cfg.timing.planning_cpu_fraction)
         self.mission, self.spec = mission, spec
         self.view = MarketView()
+        self.reported = {}
         self._presence_dirty = True
         self._offline_rooted = False
         t = self.cfg.timing
@@ -258,6 +271,7 @@ class Daemon:
             "peers": sorted(self.peers),
             "current_waypoint": gen.current_index if gen and gen.active else None,
             "uploads": self.uploads,
+            "sensor": {"reports": self.sensor_reports, "rejected": self.sensor_rejected},
             "plan": None if best is None else {
                 "order": list(best.task_order), "J": round(best.J, 2),
                 "feasible": best.feasible},
@@ -503,6 +517,8 @@ class Daemon:
                 self.event("peer", peer=item.vehicle, alive=item.alive)
             elif isinstance(item, MissionText):
                 await self._load_text(item.scenario, f"zenoh:{item.sender}")
+            elif isinstance(item, SensorBytes):
+                await self._on_sensor(item)
             elif isinstance(item, Command):
                 try:
                     answer = await self._command(item.body)
@@ -578,6 +594,36 @@ class Daemon:
         self.event("target_added", target=tid, lat=round(lat, 7), lon=round(lon, 7))
         return {"ok": True}
 
+    async def _on_sensor(self, item: SensorBytes) -> None:
+        """A sensor report: update the planner's prediction of that target (SPEC 2.2, 2.4)."""
+        try:
+            rep = decode_report(item.payload, item.target)
+        except SensorError as exc:
+            self.sensor_rejected += 1
+            # At most one line every 10 s (wall): a flood of junk must not flood the log.
+            if time.monotonic() - self._sensor_last_warn >= 10.0:
+                self._sensor_last_warn = time.monotonic()
+                log.warning("sensor report on %s rejected (%d so far): %s", item.target,
+                            self.sensor_rejected, exc)
+            return
+        mission, worker, planning = self.mission, self.worker, self.planning
+        if mission is None or worker is None or planning is None or rep.target in self.visited:
+            return
+        ne = mission.frame.to_local(rep.lat, rep.lon)
+        pos = (float(ne[0]), float(ne[1]))
+        valuer = planning.valuer
+        outcome = await worker.run(valuer.report_target, rep.target, rep.t_s, pos,
+                                   rep.velocity_mps)
+        if outcome != "updated":
+            log.debug("sensor report of %s ignored: %s", rep.target, outcome)
+            return
+        self.sensor_reports += 1
+        before = self.reported.get(rep.target)
+        self.reported[rep.target] = await worker.run(valuer.planner.known_target, rep.target)
+        if before is None or math.dist(before.velocity_mps, rep.velocity_mps) > 0.5:
+            self.event("sensor_track", target=rep.target, t_report=round(rep.t_s, 1),
+                       velocity_mps=[round(v, 2) for v in rep.velocity_mps])
+
     # --- behaviours --------------------------------------------------------------------------
 
     async def _coordinate(self, now: float) -> None:
@@ -625,7 +671,9 @@ class Daemon:
             if tid in self.visited:
                 continue
             spec = self.view.specs.get(tid)
-            if spec is not None:
+            if tid in self.reported:
+                target = self.reported[tid]
+            elif spec is not None:
                 target = target_of(spec)
             else:
                 try:

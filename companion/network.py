@@ -16,6 +16,7 @@ Key space (see docs/companion.md): everything lives under `ecops/<team>/`.
     events/<vehicle>      put   JSON event lines (activation, upload, dropout, ...)
     cmd/<vehicle>         queryable  acknowledged ground-station commands (JSON in, JSON out)
     mission               put   JSON {"scenario": TOML text} (ground station's `mission load`)
+    sensor/<target>       put   JSON sensor report of a target (`companion.sensor`)
 """
 
 from __future__ import annotations
@@ -54,6 +55,12 @@ class PeerPresence:
 
 
 @dataclass(frozen=True)
+class SensorBytes:
+    target: str  # from the key; the body must agree
+    payload: bytes
+
+
+@dataclass(frozen=True)
 class MissionText:
     sender: str
     scenario: str
@@ -79,7 +86,7 @@ class Command:
             self._query.drop()  # finalise now, so the asking side gets its answer at once
 
 
-Inbound = MarketBytes | PeerPresence | MissionText | Command
+Inbound = MarketBytes | PeerPresence | MissionText | SensorBytes | Command
 
 
 def zenoh_config(cfg: ZenohConfig) -> zenoh.Config:
@@ -128,6 +135,7 @@ class Network:
                                               self._on_presence, history=True),
             s.declare_subscriber(key(self.team, "market", "*"), self._on_market),
             s.declare_subscriber(key(self.team, "mission"), self._on_mission),
+            s.declare_subscriber(key(self.team, "sensor", "*"), self._on_sensor),
             s.declare_queryable(key(self.team, "state", me), self._on_state_query),
             s.declare_queryable(key(self.team, "cmd", me), self._on_command),
         ]
@@ -210,6 +218,10 @@ class Network:
         vehicle = str(sample.key_expr).rsplit("/", 1)[-1]
         alive = sample.kind == zenoh.SampleKind.PUT
         self._hand_over(PeerPresence(vehicle, alive))
+
+    def _on_sensor(self, sample: Any) -> None:
+        target = str(sample.key_expr).rsplit("/", 1)[-1]
+        self._hand_over(SensorBytes(target, bytes(sample.payload.to_bytes())))
 
     def _on_mission(self, sample: Any) -> None:
         try:

@@ -73,6 +73,8 @@ class PlannerValuer:
         self.committed: dict[str, float] = {}  # task -> reward, flown by the committed part
         self.committed_at: dict[str, float] = {}  # task -> planned visit (mission time)
         self.owned: frozenset[str] = frozenset()
+        # target -> (t_s, position_ne, velocity_mps) of its latest sensor report
+        self.reports: dict[str, tuple[float, tuple[float, float], tuple[float, float]]] = {}
 
     # --- TaskValuer ----------------------------------------------------------------------
     def value_of(self, task_ids: frozenset[str]) -> float:
@@ -81,7 +83,39 @@ class PlannerValuer:
         return float(self.planner.value_of(ids - self.committed.keys()) + fixed)
 
     def update_target(self, target: Target) -> None:
+        seen = self.reports.get(target.id)
+        if seen is not None:  # the market's spec is the old prediction; the report is newer
+            t_s, ne, vel = seen
+            target = target.observed(t_s, ne, vel, self.planner.mission.frame)
         self.planner.update_target(target)
+
+    def report_target(self, target_id: str, t_s: float, position_ne: tuple[float, float],
+                      velocity_mps: tuple[float, float]) -> str:
+        """A sensor report: where `target_id` was at mission time `t_s`, how it moves.
+
+        Returns "updated", or why it changed nothing: "unknown" (not a target this planner
+        has heard of: a pop-up not revealed yet, a typo), "stale" (not newer than the last
+        report). A committed task whose prediction moved by more than half the visit radius
+        at its planned visit goes back to the planner: the committed path flies to where the
+        target was thought to be."""
+        last = self.reports.get(target_id)
+        if last is not None and t_s <= last[0]:
+            return "stale"
+        try:
+            old = self.planner.known_target(target_id)
+        except KeyError:
+            return "unknown"
+        self.reports[target_id] = (t_s, position_ne, velocity_mps)
+        new = old.observed(t_s, position_ne, velocity_mps, self.planner.mission.frame)
+        self.planner.update_target(new)
+        tv = self.committed_at.get(target_id)
+        if tv is not None:
+            a, b = old.position_at(tv), new.position_at(tv)
+            if math.hypot(a[0] - b[0], a[1] - b[1]) > 0.5 * self.planner.mission.visit_radius_m:
+                self.committed.pop(target_id, None)
+                self.committed_at.pop(target_id, None)
+                self.planner.set_tasks(sorted(self.owned - self.committed.keys()))
+        return "updated"
 
     def remove_target(self, target_id: str) -> None:
         self.committed.pop(target_id, None)

@@ -10,7 +10,7 @@ arrays, so the objects stay hashable and comparable.
 from __future__ import annotations
 
 from collections.abc import Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 from ecops.geo import GeoPoint, LocalFrame
 
@@ -63,6 +63,17 @@ class Target:
             self.position_ne[0] + self.velocity_mps[0] * t_s,
             self.position_ne[1] + self.velocity_mps[1] * t_s,
         )
+
+    def observed(self, t_s: float, position_ne: NE, velocity_mps: NE, frame: LocalFrame) -> Target:
+        """This target as a report taken at mission time `t_s` saw it: at `position_ne`, moving
+        with `velocity_mps` (SPEC 2.4: reports update what is predicted). The prediction is
+        re-anchored so that `position_at(t_s)` is the reported position; id, reward, window and
+        `appears_at_s` are kept."""
+        n0 = float(position_ne[0]) - float(velocity_mps[0]) * t_s
+        e0 = float(position_ne[1]) - float(velocity_mps[1]) * t_s
+        lat, lon = (float(x) for x in frame.to_geo((n0, e0)))
+        return replace(self, position=GeoPoint(lat, lon), position_ne=(n0, e0),
+                       velocity_mps=(float(velocity_mps[0]), float(velocity_mps[1])))
 
 
 @dataclass(frozen=True)

@@ -129,6 +129,7 @@ class EventKind:
     vehicle: str = "required"
     duration: str = "required"
     params: Mapping[str, Callable[[object, str, _Reader], object]] | None = None
+    required_params: tuple[str, ...] = ()
 
 
 def _check_groups(value: object, key: str, reader: _Reader) -> object:
@@ -170,6 +171,14 @@ EVENT_KINDS: dict[str, EventKind] = {
         "or the explicit `groups` (list of lists of vehicle ids)",
         vehicle="optional",
         params={"groups": _check_groups},
+    ),
+    "target_turn": EventKind(
+        "from `at_s` on, target `target` really moves with `velocity_mps` [north, east]; the "
+        "team is not told (it learns it from sensor reports); the run is judged against it",
+        vehicle="forbidden", duration="forbidden",
+        params={"target": lambda v, k, r: r.ident(v, k),
+                "velocity_mps": lambda v, k, r: r.vec2(v, k)},
+        required_params=("target", "velocity_mps"),
     ),
 }
 """Known `[[events]]` kinds. Parts that play new faults add entries here (or pass an extended
@@ -531,6 +540,9 @@ def mission_from_document(
         target_ids.add(targets[-1].id)
 
     events = _events(r, doc, kinds, time_limit_s)
+    for i, e in enumerate(events):
+        if e.kind == "target_turn" and e.params.get("target") not in target_ids:
+            r.fail(f"events[{i}].target", e.params.get("target"), "no target has this id")
 
     return Mission(
         name=name,
@@ -736,6 +748,9 @@ def _events(
         elif spec.duration == "required":
             r.fail(f"{path}.duration_s", MISSING, f"a {kind!r} event needs a duration")
         params: dict[str, object] = {}
+        for pk in spec.required_params:
+            if pk not in et:
+                r.fail(f"{path}.{pk}", MISSING, f"a {kind!r} event needs `{pk}`")
         for pk, check in params_spec.items():
             if pk in et:
                 params[pk] = check(et[pk], f"{path}.{pk}", r)

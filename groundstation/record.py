@@ -3,8 +3,9 @@
 The judge looks only at what the aircraft did, as the SITL recorded it in its tlog
 (GLOBAL_POSITION_INT from the autopilot, the missions the companion uploaded), never at what
 the daemons claim: a target is visited when a UAV passed within `visit_radius_m` of where the
-target was at that moment (after it appeared), an incursion is a track point inside a no-fly
-polygon, separation is 3-D between tracks resampled on a common 1 s grid.
+target really was at that moment (after it appeared; `target_turn` events count, see
+`ecops.truth`), an incursion is a track point inside a no-fly polygon, separation is 3-D
+between tracks resampled on a common 1 s grid.
 
 Mission time: `t = 0` at activation. Each SITL counts its own simulation time from its start
 (`time_boot_ms`), so the record keeps, per vehicle, the SITL time at activation
@@ -31,6 +32,7 @@ from pymavlink import mavutil
 from shapely.geometry import Polygon
 
 from ecops.mission import Mission
+from ecops.truth import true_positions
 
 ONBOARD_COMPONENTS = range(191, 195)
 HOME_RADIUS_M = 200.0  # "ends within 200 m of home" (issue 7 quality bar)
@@ -175,8 +177,8 @@ def judge(mission: Mission, flights: Mapping[str, Flight], tracks: Mapping[str, 
             if not m.any():
                 continue
             t = f.t_s[m]
-            pn = tgt.position_ne[0] + tgt.velocity_mps[0] * t
-            pe = tgt.position_ne[1] + tgt.velocity_mps[1] * t
+            # Against the truth (`target_turn` events included), not the team's prediction.
+            pn, pe = true_positions(mission, tgt, t).T
             d = np.hypot(f.ne[m, 0] - pn, f.ne[m, 1] - pe)
             hit = np.nonzero(d <= r)[0]
             if len(hit) and (best is None or t[hit[0]] < best[0]):

@@ -39,6 +39,7 @@ from pathlib import Path
 from typing import Any
 
 from ecops.mission import Mission, Target, VehicleSpec
+from ecops.truth import true_positions
 from sitl.children import RESERVED_PORTS, Child, JsonLines, free_ports
 from sitl.relay import Fix, Relay
 
@@ -52,7 +53,8 @@ EXIT_USAGE = 2
 EXIT_SOFTWARE = 70
 EXIT_INTERRUPTED = 130
 
-SUPPORTED_EVENTS = ("link_dropout", "kill_companion", "restart_companion", "stop_companion")
+SUPPORTED_EVENTS = ("link_dropout", "kill_companion", "restart_companion", "stop_companion",
+                    "target_turn")
 HOME_RADIUS_M = 200.0
 DEPARTED_M = 400.0  # a vehicle must have been this far from home before it counts as back
 LOOP_ASK_S = 1.0  # wall seconds an in-flight command may hold up the orchestrator's loop
@@ -124,6 +126,9 @@ class Fly:
         self._subs: list[Any] = []
         self._last_progress = 0.0
         self._last_sensor_t = -math.inf
+        # Targets whose truth moves at some time: their sensor reports are published.
+        self._moving = {tgt.id for tgt in mission.targets if tgt.velocity_mps != (0.0, 0.0)} | {
+            str(e.params.get("target")) for e in mission.events if e.kind == "target_turn"}
         self._tty = sys.stdout.isatty()
 
     # --- time --------------------------------------------------------------------------------
@@ -338,13 +343,17 @@ class Fly:
             time.sleep(0.1)
 
     def _target_body(self, tgt: Target, t: float) -> dict[str, Any]:
-        lat, lon = self.mission.frame.to_geo(tgt.position_at(t))
+        """Where `tgt` really is at mission time `t` (`ecops.truth`), as the wire says it."""
+        from ecops.truth import true_state
+
+        ne, vel = true_state(self.mission, tgt, t)
+        lat, lon = self.mission.frame.to_geo(ne)
         body: dict[str, Any] = {"id": tgt.id, "lat": round(float(lat), 7),
                                 "lon": round(float(lon), 7), "reward": tgt.reward}
         if tgt.window_s is not None:
             body["window_s"] = list(tgt.window_s)
-        if tgt.velocity_mps != (0.0, 0.0):
-            body["velocity_mps"] = list(tgt.velocity_mps)
+        if vel != (0.0, 0.0):
+            body["velocity_mps"] = list(vel)
         return body
 
     def _reachable(self) -> list[str]:
@@ -374,7 +383,7 @@ class Fly:
             return
         self._last_sensor_t = t
         for tgt in self.mission.targets:
-            if tgt.velocity_mps == (0.0, 0.0) or t < tgt.appears_at_s:
+            if tgt.id not in self._moving or t < tgt.appears_at_s:
                 continue
             body = self._target_body(tgt, t)
             self.team.publish("sensor", tgt.id, {"t": round(t, 2), "target": tgt.id,
@@ -383,6 +392,10 @@ class Fly:
     def _play_events(self, t: float) -> None:
         while self.pending_events and self.pending_events[0].at_s <= t:
             ev = self.pending_events.pop(0)
+            if ev.kind == "target_turn":  # the truth changes; the team hears of it by sensor
+                self.event("target_turn", target=ev.params["target"],
+                           velocity_mps=ev.params["velocity_mps"])
+                continue
             v = self.vehicles.get(ev.vehicle or "")
             if v is None:
                 continue
@@ -458,7 +471,7 @@ class Fly:
             for tgt in self.mission.targets:
                 if tgt.id in self.visited or t < tgt.appears_at_s:
                     continue
-                q = tgt.position_at(t)
+                q = true_positions(self.mission, tgt, [t])[0]
                 if math.hypot(p[0] - q[0], p[1] - q[1]) <= self.mission.visit_radius_m:
                     self.visited[tgt.id] = v.id
 
