@@ -301,6 +301,8 @@ def _random_event(
         event["vehicle"] = f"uav{int(rng.integers(n_vehicles)) + 1}"
     if spec.duration == "required":
         event["duration_s"] = round(float(rng.uniform(5.0, 30.0)), 1)
+    if kind == "target_turn":  # the first target stops: its truth stays inside the field
+        event |= {"target": "t1", "velocity_mps": [0.0, 0.0]}
     return event
 
 
