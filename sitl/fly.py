@@ -3,7 +3,16 @@
 Per vehicle one `ecops-sitl run` process (the aircraft), one `ecops-companion` process (the
 daemon) and, between them, a UDP relay in this process that plays the command link
 (`sitl.relay`). Ports are free local ports, never the well-known MAVLink ones. This process is
-also the environment and the ground station:
+also the environment and the ground station.
+
+With a `partition` event (or `--netns`) every vehicle lives in a network namespace of its own
+(`sitl.netpart`): its SITL, its companion and its relay's sockets are inside, so the MAVLink
+link stays on the namespace's loopback; the companions talk zenoh over a bridge between the
+namespaces, which a `partition` splits into groups for `duration_s` and then heals; this
+process (the ground station) reaches each vehicle over an observer link of its own that no
+partition touches, so the record sees both sides. Without a partition event nothing needs
+namespaces (or root).
+
 
 1. start every SITL, relay and companion, wait until every daemon has its autopilot;
 2. `mission load` (pop-up targets left out: the team learns of them when they appear), hold
@@ -25,6 +34,7 @@ autopilot, the team refused the mission); 130 interrupted (the record is still w
 from __future__ import annotations
 
 import contextlib
+import itertools
 import json
 import logging
 import math
@@ -54,7 +64,7 @@ EXIT_SOFTWARE = 70
 EXIT_INTERRUPTED = 130
 
 SUPPORTED_EVENTS = ("link_dropout", "kill_companion", "restart_companion", "stop_companion",
-                    "target_turn")
+                    "target_turn", "partition")
 HOME_RADIUS_M = 200.0
 DEPARTED_M = 400.0  # a vehicle must have been this far from home before it counts as back
 LOOP_ASK_S = 1.0  # wall seconds an in-flight command may hold up the orchestrator's loop
@@ -98,6 +108,7 @@ class FlyOptions:
     startup_timeout_s: float = 120.0  # wall seconds for every daemon to find its autopilot
     progress: bool = True
     pictures: bool = True
+    netns: bool = False  # namespaces even without a partition event
 
 
 class Fly:
@@ -130,6 +141,9 @@ class Fly:
         self._moving = {tgt.id for tgt in mission.targets if tgt.velocity_mps != (0.0, 0.0)} | {
             str(e.params.get("target")) for e in mission.events if e.kind == "target_turn"}
         self._tty = sys.stdout.isatty()
+        self.use_netns = opts.netns or any(e.kind == "partition" for e in mission.events)
+        self.topo: Any = None  # sitl.netpart.Topology when use_netns
+        self.partitioned: list[list[str]] | None = None
 
     # --- time --------------------------------------------------------------------------------
 
@@ -155,6 +169,8 @@ class Fly:
         self.events = JsonLines(self.run_dir / "events.jsonl")
         self.plans = JsonLines(self.run_dir / "plans.jsonl")
         n = len(self.mission.vehicles)
+        if self.use_netns:
+            self._open_topology()
         ports = free_ports(3 * n)
         zenoh_ports = ports[2 * n:]
         for i, spec in enumerate(self.mission.vehicles):
@@ -164,14 +180,44 @@ class Fly:
             (self.run_dir / "state" / spec.id).mkdir(exist_ok=True)
             self.vehicles[spec.id] = v
 
+    def _open_topology(self) -> None:
+        from sitl import netpart
+
+        reason = netpart.unavailable_reason()
+        if reason is not None:
+            raise FlyError(f"{self.mission.source}: partition events need network "
+                           f"namespaces: {reason}")
+        netpart.sweep_stale()  # leftovers of an orchestrator that was SIGKILLed
+        self.topo = netpart.Topology([v.id for v in self.mission.vehicles],
+                                     host_address=False, observer=True)
+        try:
+            self.topo.open()
+        except netpart.NetpartError as exc:
+            self.topo.close()
+            raise FlyError(f"network namespaces: {exc}") from None
+
+    def _zenoh_host(self, vid: str) -> str:
+        """Where vehicle `vid`'s team peers dial it."""
+        return self.topo.address(vid) if self.topo is not None else "127.0.0.1"
+
+    def _gs_endpoint(self, v: Vehicle) -> str:
+        """Where the ground station (this process) dials vehicle `v`."""
+        host = self.topo.observer_address(v.id) if self.topo is not None else "127.0.0.1"
+        return f"tcp/{host}:{v.zenoh_port}"
+
     def _companion_config(self, v: Vehicle, connect: list[int]) -> str:
-        peers = ", ".join(f'"tcp/127.0.0.1:{p}"' for p in connect)
+        earlier = [u.id for u in self.mission.vehicles[:len(connect)]]
+        peers = ", ".join(f'"tcp/{self._zenoh_host(u)}:{p}"'
+                          for u, p in zip(earlier, connect, strict=True))
+        listen = [f"tcp/{self._zenoh_host(v.id)}:{v.zenoh_port}"]
+        if self.topo is not None:
+            listen.append(self._gs_endpoint(v))
         return "\n".join([
             "# written by ecops-sitl fly", "[vehicle]", f'id = "{v.id}"',
             f'team = "{self.opts.team}"', "", "[mavlink]",
             f'url = "udpin://127.0.0.1:{v.mav_port}"', f"system_id = {v.spec.system_id}",
             "connect_timeout_s = 5.0", "", "[zenoh]",
-            f'listen = ["tcp/127.0.0.1:{v.zenoh_port}"]', f"connect = [{peers}]",
+            "listen = [" + ", ".join(f'"{e}"' for e in listen) + "]", f"connect = [{peers}]",
             "lease_s = 1.0", "", "[runtime]", f"speedup = {self.speedup:g}",
             'log_level = "info"', f'state_dir = "{self.run_dir / "state" / v.id}"', "",
         ])
@@ -191,22 +237,29 @@ class Fly:
                 "--cruise-speed", f"{v.spec.cruise_speed_mps:g}",
                 "--endurance", f"{v.spec.endurance_s:g}"]
 
+    def _inside(self, v: Vehicle, argv: list[str]) -> list[str]:
+        return self.topo.command(v.id, argv) if self.topo is not None else argv
+
     def _start_companion(self, v: Vehicle) -> None:
-        v.companion = Child(f"{v.id} companion",
-                            [sys.executable, "-m", "companion.cli", "--config", str(v.config)],
+        v.companion = Child(f"{v.id} companion", self._inside(
+                            v, [sys.executable, "-m", "companion.cli", "--config",
+                                str(v.config)]),
                             self.run_dir / "logs" / f"{v.id}-companion.log")
 
     def bring_up(self) -> None:
         from groundstation.team import Team
 
         for v in self.vehicles.values():
-            v.relay = Relay(v.relay_port, v.mav_port, v.id).start()
-            v.sitl = Child(f"{v.id} sitl", self._sitl_args(v),
+            # The relay's sockets are made inside the vehicle's namespace (its loopback).
+            with (self.topo.inside(v.id) if self.topo is not None
+                  else contextlib.nullcontext()):
+                relay = Relay(v.relay_port, v.mav_port, v.id)
+            v.relay = relay.start()
+            v.sitl = Child(f"{v.id} sitl", self._inside(v, self._sitl_args(v)),
                            self.run_dir / "logs" / f"{v.id}-sitl.log")
         for v in self.vehicles.values():
             self._start_companion(v)
-        self.team = Team(self.opts.team, [f"tcp/127.0.0.1:{v.zenoh_port}"
-                                          for v in self.vehicles.values()],
+        self.team = Team(self.opts.team, [self._gs_endpoint(v) for v in self.vehicles.values()],
                          lease_s=1.0, timeout_s=5.0)
         self.team.open()
         self._subscribe()
@@ -217,8 +270,13 @@ class Fly:
         pids = {vid: {"sitl": v.sitl.p.pid if v.sitl else None,
                       "companion": v.companion.p.pid if v.companion else None}
                 for vid, v in self.vehicles.items()}
+        netns = None if self.topo is None else {
+            "run": self.topo.run_id,
+            "vehicles": {vid: {"netns": self.topo.netns(vid), "address": self.topo.address(vid),
+                               "observer": self.topo.observer_address(vid)}
+                         for vid in self.vehicles}}
         write_json(self.run_dir / "network.json", {"team": self.opts.team, "connect": connect,
-                                                   "pids": pids})
+                                                   "pids": pids, "netns": netns})
         if self.opts.progress:
             sys.stdout.write("watch it: groundstation watch --team "
                              f"{self.opts.team} --connect {' --connect '.join(connect)} "
@@ -239,6 +297,11 @@ class Fly:
             if isinstance(ev, dict) and self.events is not None:
                 ev.setdefault("vehicle", vehicle)
                 ev.setdefault("source", "companion")
+                # This process's mission time on receipt: one clock for every vehicle's events
+                # and fly's own (each daemon's `t` starts when *it* heard the activation).
+                t_rx = self.t()
+                if t_rx is not None:
+                    ev["t_fly"] = round(t_rx, 2)
                 self.events.write(ev)
 
         def on_plan(vehicle: str, payload: bytes) -> None:
@@ -396,6 +459,9 @@ class Fly:
                 self.event("target_turn", target=ev.params["target"],
                            velocity_mps=ev.params["velocity_mps"])
                 continue
+            if ev.kind == "partition":
+                self._partition(ev, t)
+                continue
             v = self.vehicles.get(ev.vehicle or "")
             if v is None:
                 continue
@@ -420,6 +486,15 @@ class Fly:
         due = [x for x in self.timers if x[0] <= t]
         self.timers = [x for x in self.timers if x[0] > t]
         for _, action, vid in due:
+            if action == "heal":
+                begin = self.t()
+                self.topo.heal()
+                # `t` is when the heal was complete, `t_begin` when it began (the `ip` calls
+                # take a few tenths of a wall second: seconds of sim time at a high speed-up).
+                self.event("fault_end", fault="partition", t_begin=_round(begin),
+                           groups=[",".join(g) for g in self.partitioned or []])
+                self.partitioned = None
+                continue
             v = self.vehicles[vid]
             if action == "link_back":
                 self.event("fault_end", fault="link_dropout", vehicle=vid)
@@ -436,6 +511,16 @@ class Fly:
                 self.timers.append((t, "rejoin", vid))
             elif action == "rejoin":
                 self._rejoin(v, t)
+
+    def _partition(self, ev: Any, t: float) -> None:
+        groups = partition_groups(self.mission, ev)
+        begin = self.t()
+        self.topo.partition(groups)
+        self.partitioned = groups
+        # `t`: the cut is complete; `t_begin`: the first port moved.
+        self.event("fault", fault="partition", groups=[",".join(g) for g in groups],
+                   duration_s=ev.duration_s, t_begin=_round(begin))
+        self.timers.append((t + float(ev.duration_s), "heal", ""))
 
     def _rejoin(self, v: Vehicle, t: float) -> None:
         """A restarted daemon knows nothing: give it the mission, revealed pop-ups, activate."""
@@ -549,6 +634,9 @@ class Fly:
                 v.sitl.stop()
             if v.relay is not None:
                 v.relay.close()
+        if self.topo is not None:
+            self.topo.close()  # also kills whatever is still inside
+            self.topo = None
         if self.events is not None:
             self.events.close()
         if self.plans is not None:
@@ -574,6 +662,7 @@ class Fly:
                       "relay_dropped": v.relay.dropped if v.relay else 0}
                 for vid, v in self.vehicles.items()
             },
+            "netns": self.use_netns,
             "live_visited": dict(self.visited),
         }
 
@@ -622,6 +711,10 @@ def fly(mission: Mission, scenario_text: str, run_dir: Path, opts: FlyOptions
                          f"{', '.join(unsupported)} not supported by fly yet (supported: "
                          f"{', '.join(SUPPORTED_EVENTS)})\n")
         return EXIT_USAGE, None
+    problem = check_partitions(mission)
+    if problem:
+        sys.stderr.write(f"ecops-sitl fly: {mission.source}: {problem}\n")
+        return EXIT_USAGE, None
     f = Fly(mission, scenario_text, run_dir, opts)
     code = EXIT_OK
     error: str | None = None
@@ -660,6 +753,43 @@ def fly(mission: Mission, scenario_text: str, run_dir: Path, opts: FlyOptions
     return code, summary
 
 
+def _round(t: float | None) -> float | None:
+    return None if t is None else round(t, 2)
+
+
+def partition_groups(mission: Mission, ev: Any) -> list[list[str]]:
+    """The groups of a `partition` event: its `groups`, or `vehicle` alone against the rest.
+    Vehicles named in no group form one more group (they are cut off from every group)."""
+    if ev.vehicle is not None:
+        groups = [[ev.vehicle], [v.id for v in mission.vehicles if v.id != ev.vehicle]]
+    else:
+        groups = [list(g) for g in ev.params["groups"]]
+        named = {vid for g in groups for vid in g}
+        rest = [v.id for v in mission.vehicles if v.id not in named]
+        if rest:
+            groups.append(rest)
+    return [g for g in groups if g]
+
+
+def check_partitions(mission: Mission) -> str | None:
+    """What the scenario checks cannot: a partition must split someone off, and partitions
+    must not overlap in time (each heal would end the other). One line, or None."""
+    spans: list[tuple[float, float, int]] = []
+    for i, ev in enumerate(mission.events):
+        if ev.kind != "partition":
+            continue
+        if len(partition_groups(mission, ev)) < 2:
+            return (f"events[{i}]: a partition needs two groups of vehicles (the scenario has "
+                    f"{len(mission.vehicles)} vehicle(s))")
+        spans.append((ev.at_s, ev.at_s + float(ev.duration_s or 0.0), i))
+    spans.sort()
+    for (_, a1, i), (b0, _, j) in itertools.pairwise(spans):
+        if b0 < a1:
+            return (f"events[{j}].at_s = {b0:g}: partition starts before events[{i}]'s "
+                    f"heal at {a1:g} s (partitions must not overlap)")
+    return None
+
+
 def mission_ok(summary: dict[str, Any]) -> bool:
     t = summary["team"]
     return bool(t["targets_visited"] == t["targets_total"] and t["incursions"] == 0
@@ -683,6 +813,9 @@ def add_fly_arguments(p: Any) -> None:
     p.add_argument("--time-limit", type=_positive, default=None, metavar="S",
                    help="stop at this mission time (default: the scenario's time_limit_s)")
     p.add_argument("--no-pictures", action="store_true")
+    p.add_argument("--netns", action="store_true",
+                   help="run every vehicle in a network namespace of its own (root; implied by "
+                        "a partition event)")
     p.add_argument("--quiet", action="store_true", help="no progress line")
 
 
@@ -712,7 +845,7 @@ def fly_main(ns: Any) -> int:
                         format="ecops-sitl fly: %(message)s")
     opts = FlyOptions(speedup=ns.speedup, autopilot=ns.autopilot, team=ns.team,
                       hold_s=ns.hold, time_limit_s=ns.time_limit, progress=not ns.quiet,
-                      pictures=not ns.no_pictures)
+                      pictures=not ns.no_pictures, netns=ns.netns)
     t0 = time.monotonic()
     code, summary = fly(mission, raw.decode("utf-8-sig"), run_dir, opts)
     if summary is not None:

@@ -16,6 +16,15 @@ link-local address. Every namespace has its own loopback and port space: a compa
 MAVLink link to its SITL on 127.0.0.1 stays inside its vehicle's namespace (no partition
 touches it), and the same port numbers can be used in every namespace.
 
+Observer links (`observer=True`): each member also gets a point-to-point veth of its own to
+the host (`eob<run><i>` = 10.C.D.<4i+1>/30 on the host, `obs0` = 10.C.D.<4i+2>/30 inside),
+which no fault touches: the ground station's own radio to each vehicle, not part of the
+team's network. Members have no route between these /30s, so they cannot talk to each other
+over them; a zenoh peer does not forward other peers' traffic (checked: with gossip off, a
+peer connected only through a common third peer hears nothing from the other), so a host
+session connected to every member over its observer link sees both sides of a partition
+without joining them.
+
 Two faults, both leaving the carrier up (radio loss, not an unplugged cable: no interface
 event, no socket error inside the namespace):
 
@@ -52,7 +61,7 @@ import sys
 import tempfile
 import threading
 import types
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -62,6 +71,9 @@ log = logging.getLogger(__name__)
 NS_PREFIX = "ecops-"
 BRIDGE_PREFIX = "ebr"
 VETH_PREFIX = "evh"
+OBS_PREFIX = "eob"
+OBS_IFNAME = "obs0"
+MAX_OBSERVED = 63  # /30s in one /24
 NS_IFNAME = "eth0"
 MAX_MEMBERS = 200
 RECORD_DIR = Path("/run/ecops-netpart")
@@ -132,9 +144,12 @@ class Topology:
     """Namespaces + veths + bridge for `names`; use as a context manager."""
 
     def __init__(self, names: Sequence[str], *, host_address: bool = True,
-                 run_id: str | None = None, record_dir: Path = RECORD_DIR) -> None:
+                 observer: bool = False, run_id: str | None = None,
+                 record_dir: Path = RECORD_DIR) -> None:
         if not names or len(set(names)) != len(names) or len(names) > MAX_MEMBERS:
             raise ValueError(f"need 1-{MAX_MEMBERS} distinct member names, got {list(names)}")
+        if observer and len(names) > MAX_OBSERVED:
+            raise ValueError(f"observer links for at most {MAX_OBSERVED} members")
         self.run_id = run_id or secrets.token_hex(3)
         self.host_address_enabled = host_address
         self.bridge = f"{BRIDGE_PREFIX}{self.run_id}"
@@ -146,6 +161,8 @@ class Topology:
             for i, name in enumerate(names)
         }
         self.host_address = f"{self.subnet}.254" if host_address else None
+        self.observer = observer
+        self.obs_subnet = _pick_subnet(self.run_id, skip=(self.subnet,)) if observer else None
         self._group_bridges: list[str] = []
         self._blacked: set[str] = set()
         self._lock = threading.Lock()
@@ -194,8 +211,31 @@ class Topology:
             _ip("-n", m.netns, "link", "set", NS_IFNAME, "up")
             _ip("-n", m.netns, "link", "set", "lo", "up")
             _ip("link", "set", m.host_if, "master", self.bridge, "up")
+            if self.observer:
+                self._add_observer_link(m)
         log.info("netpart %s: %s on %s.0/24", self.run_id,
                  ", ".join(f"{m.name}={m.address}" for m in self.members.values()), self.subnet)
+
+    def _add_observer_link(self, m: Member) -> None:
+        host_end, ns_end = f"{OBS_PREFIX}{self.run_id}{m.index}", f"eon{self.run_id}{m.index}"
+        _ip("link", "add", host_end, "type", "veth", "peer", "name", ns_end)
+        _ip("link", "set", ns_end, "netns", m.netns)
+        _ip("-n", m.netns, "link", "set", ns_end, "name", OBS_IFNAME)
+        _ip("-n", m.netns, "addr", "add", f"{self.observer_address(m.name)}/30", "dev",
+            OBS_IFNAME)
+        _ip("-n", m.netns, "link", "set", OBS_IFNAME, "up")
+        _ip("addr", "add", f"{self._obs(m.index, 1)}/30", "dev", host_end)
+        _ip("link", "set", host_end, "up")
+
+    def _obs(self, index: int, k: int) -> str:
+        assert self.obs_subnet is not None
+        return f"{self.obs_subnet}.{4 * index + k}"
+
+    def observer_address(self, name: str) -> str:
+        """Member `name`'s end of its observer link (reachable from the host only)."""
+        if not self.observer:
+            raise ValueError("this topology has no observer links")
+        return self._obs(self.members[name].index, 2)
 
     def close(self) -> None:
         """Remove everything this run made; safe to call twice and after a failed open."""
@@ -263,6 +303,10 @@ class Topology:
         earlier = [m for m in self.members.values() if m.index < me.index]
         return ([f"tcp/{me.address}:{port}"], [f"tcp/{m.address}:{port}" for m in earlier])
 
+    def inside(self, name: str) -> contextlib.AbstractContextManager[None]:
+        """Sockets made by this thread inside the block live in member `name`'s namespace."""
+        return in_netns(self.members[name].netns)
+
     def pids(self, name: str) -> list[int]:
         out = _ip("netns", "pids", self.members[name].netns, check=False).stdout
         return [int(p) for p in out.split()]
@@ -321,15 +365,49 @@ class Topology:
         log.info("netpart %s: healed", self.run_id)
 
 
-def _pick_subnet(run_id: str) -> str:
+CLONE_NEWNET = 0x40000000
+
+
+@contextlib.contextmanager
+def in_netns(netns: str) -> Iterator[None]:
+    """Move the calling thread into network namespace `netns` for the block, then back.
+
+    A socket belongs to the namespace it was created in for its whole life, whichever thread
+    uses it later: so an in-process helper (the fly's MAVLink relay) can live in a vehicle's
+    namespace while the rest of the process stays on the host. Only this thread moves; do not
+    start processes or threads inside the block. (`os.setns` is Python 3.12+; libc's here.)"""
+    import ctypes
+
+    libc = ctypes.CDLL(None, use_errno=True)
+    home = os.open("/proc/thread-self/ns/net", os.O_RDONLY)
+    try:
+        target = os.open(f"/run/netns/{netns}", os.O_RDONLY)
+        try:
+            if libc.setns(target, CLONE_NEWNET) != 0:
+                err = ctypes.get_errno()
+                raise NetpartError(f"setns {netns}: {os.strerror(err)}")
+        finally:
+            os.close(target)
+        try:
+            yield
+        finally:
+            if libc.setns(home, CLONE_NEWNET) != 0:  # a thread stuck elsewhere is a bug
+                raise NetpartError(f"setns back from {netns}: "
+                                   f"{os.strerror(ctypes.get_errno())}")
+    finally:
+        os.close(home)
+
+
+def _pick_subnet(run_id: str, skip: Iterable[str] = ()) -> str:
     """10.A.B, from the run id; skips a /24 the host already routes (only matters with a host
-    address, but an unused one is picked either way)."""
+    address, but an unused one is picked either way) and those in `skip`."""
     routes = _run(["ip", "-4", "route", "show", "table", "all"], check=False).stdout
     seed = int(run_id, 16) if all(c in "0123456789abcdef" for c in run_id) else hash(run_id)
+    taken = set(skip)
     for k in range(512):
         v = (seed + k * 7919) % (56 * 256)
         a, b = 200 + v // 256, v % 256
-        if f"10.{a}.{b}." not in routes:
+        if f"10.{a}.{b}." not in routes and f"10.{a}.{b}" not in taken:
             return f"10.{a}.{b}"
     raise NetpartError("no free 10.200-255.x.0/24 subnet")
 
@@ -344,7 +422,8 @@ def _teardown(run_id: str, netns: Iterable[str]) -> None:
     # A namespace held open by a process that outlives it keeps its veth end: delete the host
     # ends (which takes the pair) and the bridges explicitly.
     for name in _links():
-        if name.startswith((f"{VETH_PREFIX}{run_id}", f"{BRIDGE_PREFIX}{run_id}")):
+        if name.startswith((f"{VETH_PREFIX}{run_id}", f"{BRIDGE_PREFIX}{run_id}",
+                            f"{OBS_PREFIX}{run_id}")):
             _ip("link", "del", name, check=False)
 
 
@@ -359,7 +438,7 @@ def _links() -> list[str]:
 
 
 def _run_id_of(name: str) -> str | None:
-    for prefix in (VETH_PREFIX, BRIDGE_PREFIX):
+    for prefix in (VETH_PREFIX, BRIDGE_PREFIX, OBS_PREFIX):
         rest = name.removeprefix(prefix)
         if rest != name and len(rest) >= 6 and all(c in "0123456789abcdef" for c in rest[:6]):
             return rest[:6]

@@ -4,6 +4,7 @@ planner update (`PlannerValuer.report_target`)."""
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 
@@ -134,10 +135,8 @@ def test_decode_rejects_a_body_naming_another_target_than_its_key() -> None:
 @given(st.binary(max_size=300))
 @settings(max_examples=300, deadline=None)
 def test_decode_raises_only_sensor_error(payload: bytes) -> None:
-    try:
+    with contextlib.suppress(SensorError):
         decode_report(payload, "t1")
-    except SensorError:
-        pass
 
 
 def test_a_report_moves_the_planned_visit_to_the_reported_track() -> None:
