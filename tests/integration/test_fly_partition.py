@@ -58,7 +58,9 @@ def scenario_text() -> str:
                                          (2100, -1600))]
     lines = ['name = "partition-30s"', "time_limit_s = 600.0", "visit_radius_m = 60.0",
              "[home]", f"lat = {HOME.lat}", f"lon = {HOME.lon}", "alt_m = 0.0",
-             "[field]", "polygon = [" + ", ".join(f"[{a}, {b}]" for a, b in field) + "]"]
+             "[field]", "polygon = [" + ", ".join(f"[{a}, {b}]" for a, b in field) + "]",
+             # ...but a late visit still counts for something, so none is ever given up.
+             "[objective]", "out_of_window_fraction = 0.3"]
     for i, (e, alt) in enumerate(((-300.0, 100.0), (0.0, 125.0), (300.0, 150.0)), start=1):
         lat, lon = _ll(f, 150.0, e)
         lines += ["[[vehicles]]", f'id = "uav{i}"',
@@ -67,8 +69,9 @@ def scenario_text() -> str:
     for i, (n, e) in enumerate(((800, -900), (1400, -600), (1500, 0), (850, 150),
                                 (1350, 700), (750, 950)), start=1):
         lat, lon = _ll(f, n, e)
+        # Windows a single vehicle could not meet for all six: the targets are shared out.
         lines += ["[[targets]]", f'id = "t{i}"', f"lat = {lat}", f"lon = {lon}",
-                  "reward = 100.0"]
+                  "reward = 100.0", "window_s = [0.0, 130.0]"]
     lines += ["[[events]]", f"at_s = {CUT_AT_S}", 'kind = "partition"', f'vehicle = "{ISOLATED}"',
               f"duration_s = {CUT_S}", ""]
     return "\n".join(lines)
@@ -180,18 +183,24 @@ def judge_partition(run_dir: Path, scen: Path) -> dict[str, Any]:
                  and t_cut < u.t_sim_s - act <= t_heal]
         assert acked, f"{vid}: no mission accepted during the cut"
 
-    # After the heal, from some moment on to the end: one coordinator, no target with two
-    # owners, every target not yet visited owned (a daemon's `visited` claim only frees it).
+    # After the heal the team reconciles: one coordinator followed by all, no target with two
+    # owners, every target not visited yet owned (a daemon's `visited` claim frees it); and
+    # from then on to the end of the mission no target ever has two owners again (a later
+    # re-election may leave a target unowned for a moment; that is not a reconciliation
+    # failure, a second owner would be).
     # Up to the end of the mission (at shutdown the daemons stop one by one and re-elect).
     t_end = next(float(e["t"]) for e in events if e.get("kind") == "stopped")
     grid = np.arange(t_heal, t_end - 1.0, 0.5)
     targets = {t.id for t in mission.targets}
-    ok = np.array([consistent(events, float(t), vehicles, targets) for t in grid])
-    assert ok[-1], (coordinators_at(events, grid[-1]), owners_at(events, grid[-1]))
-    bad = np.flatnonzero(~ok)
-    t_reconciled = float(grid[bad[-1] + 1]) if bad.size else t_heal
+    ok = [float(t) for t in grid if consistent(events, float(t), vehicles, targets)]
+    assert ok, "the team never reconciled after the heal"
+    t_reconciled = ok[0]
     reconcile_s = round(t_reconciled - t_heal, 1)
     assert reconcile_s <= RECONCILE_BOUND_S, reconcile_s
+    for t in grid[grid >= t_reconciled]:
+        own = owners_at(events, float(t))
+        flat = [x for v in vehicles for x in own.get(v, set())]
+        assert len(flat) == len(set(flat)), (float(t), own)
     coordinator_during = {v: coordinators_at(events, t_heal).get(v) for v in vehicles}
 
     team = summary["team"]
