@@ -18,8 +18,10 @@ gone, and from the heal to the reconciled allocation (sim s). About 75 s wall (s
 from __future__ import annotations
 
 import json
+import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 from typing import Any
 
@@ -221,3 +223,51 @@ def test_a_30_s_partition_each_side_flies_on_and_the_team_reconciles(tmp_path: P
     assert p.returncode == 0, (p.stdout + p.stderr)[-3000:]
     figures = judge_partition(run_dir, scen)
     print("partition figures:", json.dumps(figures))
+
+
+def test_sigterm_removes_the_namespaces_and_every_child(tmp_path: Path) -> None:
+    """`--netns` without a partition: SIGTERM while it flies ends with 130, the record, no
+    child left and no namespace, veth or bridge of the run left."""
+    doc = scenario_text()
+    scen = tmp_path / "one.toml"
+    scen.write_text(doc[:doc.index("[[events]]")])
+    run_dir = tmp_path / "run"
+    cmd = [sys.executable, "-m", "sitl.cli", "fly", str(scen), "--speedup", f"{SPEEDUP:g}",
+           "--out", str(run_dir), "--team", "partterm", "--quiet", "--no-pictures", "--netns"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        end = time.monotonic() + 120
+        while not any(e.get("kind") == "activated" for e in _events_so_far(run_dir)):
+            assert proc.poll() is None, proc.communicate()[0][-2000:]
+            assert time.monotonic() < end, "no activation"
+            time.sleep(0.2)
+        net = json.loads((run_dir / "network.json").read_text())
+        run_id = net["netns"]["run"]
+        assert len(_leftovers(run_id)) >= 3 * 3  # namespaces, veths, observer links
+        proc.send_signal(signal.SIGTERM)
+        out, _ = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 130, out[-2000:]
+    assert _leftovers(run_id) == []
+    for pids in net["pids"].values():
+        for pid in pids.values():
+            assert not Path(f"/proc/{pid}").exists() or "zombie" in Path(
+                f"/proc/{pid}/status").read_text()
+    assert (run_dir / "summary.json").exists()
+
+
+def _events_so_far(run_dir: Path) -> list[dict[str, Any]]:
+    try:
+        return read_jsonl(run_dir / "events.jsonl")
+    except Exception:  # not there yet, or half a line being written
+        return []
+
+
+def _leftovers(run_id: str) -> list[str]:
+    spaces = subprocess.run(["ip", "netns", "list"], capture_output=True, text=True).stdout
+    links = subprocess.run(["ip", "-o", "link"], capture_output=True, text=True).stdout
+    return [w for w in (spaces + links).replace(":", " ").replace("@", " ").split()
+            if run_id in w]
