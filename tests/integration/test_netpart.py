@@ -175,6 +175,9 @@ def host_can_reach(topo: Topology, name: str) -> bool:
 def test_close_on_exception_and_on_sigterm(tmp_path: Path) -> None:
     with pytest.raises(RuntimeError, match="boom"), Topology(["a", "b"]) as topo:
         proc = topo.popen("a", ["sleep", "60"])  # still inside when the topology goes
+        # Once it is inside: before `ip netns exec` has entered, no teardown can see it (on a
+        # loaded machine that moment can be late, and the test then raced the teardown).
+        wait_until(lambda: proc.pid in topo.pids("a"), 15, "sleep inside namespace a")
         raise RuntimeError("boom")
     assert our_leftovers(topo.run_id) == []
     assert proc.wait(timeout=5) == -signal.SIGKILL
