@@ -204,11 +204,15 @@ def judge_partition(run_dir: Path, scen: Path) -> dict[str, Any]:
         flat = [x for v in vehicles for x in own.get(v, set())]
         assert len(flat) == len(set(flat)), (float(t), own)
     coordinator_during = {v: coordinators_at(events, t_heal).get(v) for v in vehicles}
+    # The market's own detection: the majority side elects a coordinator of its own.
+    elected = [_t(e) for e in events if e.get("kind") == "market_coordinator_elected"
+               and e.get("vehicle") in OTHERS and t_cut <= _t(e) <= t_heal]
 
     team = summary["team"]
     assert team["targets_visited"] == team["targets_total"] == 6, summary["targets"]
     assert team["incursions"] == 0 and team["all_home"]
     return {"detect_s": detect, "peer_back_after_heal_s": back_s,
+            "majority_elects_s": round(min(elected) - t_cut, 1) if elected else None,
             "reconcile_after_heal_s": reconcile_s, "coordinators_before_heal": coordinator_during,
             "mission_time_s": team["mission_time_s"], "wall_s": summary["run"]["wall_s"]}
 
