@@ -62,29 +62,36 @@ def scenario_text() -> str:
 
 
 def publish_junk(run_dir: Path, proc: subprocess.Popen[str]) -> int:
-    """Once the team is active, put malformed reports on the sensor key of t2."""
+    """Once the team is active, put malformed reports on the sensor key of t2 until the
+    daemon's log shows it rejected one (a fresh session may take a moment to meet it)."""
     from companion.config import ZenohConfig
     from companion.network import key, open_client
 
     end = time.monotonic() + 120
+    events = run_dir / "events.jsonl"
     while time.monotonic() < end and proc.poll() is None:
-        events = (run_dir / "events.jsonl")
         if events.exists() and '"activated"' in events.read_text():
             break
         time.sleep(0.2)
     net = json.loads((run_dir / "network.json").read_text())
+    log = run_dir / "logs" / "uav1-companion.log"
     session = open_client(ZenohConfig(connect=tuple(net["connect"]), lease_s=1.0))
     junk = [b"not json", b'{"t": "soon", "target": "t2", "lat": 0, "lon": 0}',
             json.dumps({"t": 5.0, "target": "t1", "lat": 37.75, "lon": -92.14}).encode(),
             json.dumps({"t": 5.0, "target": "t2", "lat": 95.0, "lon": -92.14}).encode()]
+    sent = 0
     try:
-        time.sleep(1.0)  # let the session meet the daemons
-        for payload in junk:
-            session.put(key(net["team"], "sensor", "t2"), payload)
-            time.sleep(0.05)
+        end = time.monotonic() + 60
+        while time.monotonic() < end and proc.poll() is None:
+            for payload in junk:
+                session.put(key(net["team"], "sensor", "t2"), payload)
+                sent += 1
+            time.sleep(0.5)
+            if "sensor report on t2 rejected" in log.read_text():
+                break
     finally:
         session.close()
-    return len(junk)
+    return sent
 
 
 def test_the_uav_visits_a_moving_target_where_the_reports_say_not_where_predicted(
@@ -123,4 +130,4 @@ def test_the_uav_visits_a_moving_target_where_the_reports_say_not_where_predicte
     assert any(e.get("kind") == "target_turn" and e.get("source") == "fly" for e in events)
     log = (run_dir / "logs" / "uav1-companion.log").read_text()
     assert "sensor report on t2 rejected" in log, log[-2000:]
-    assert sent == 4
+    assert sent >= 4
