@@ -64,7 +64,7 @@ from companion.planning import PlanningRunner, PlanResult, Worker, fuel_left, ma
 from companion.sensor import SensorError, decode_report
 from companion.state import StateDir
 from ecops.market.messages import TaskSpec
-from ecops.market.tasks import target_of
+from ecops.market.tasks import spec_of, target_of
 from ecops.mission import Mission, Target, VehicleSpec
 from ecops.planner import VehicleState
 from ecops.waypoints import (
@@ -583,6 +583,13 @@ class Daemon:
             spec = TaskSpec(id=tid, lat=lat, lon=lon, north_m=float(ne[0]),
                             east_m=float(ne[1]), reward=reward, window_s=window_s,
                             velocity_mps=(float(vn), float(ve)))
+            now = self.mission_time()
+            if spec.velocity_mps != (0.0, 0.0) and now is not None and now > 0.0:
+                # The operator says where a moving target is *now*; a task's position is
+                # where it was at t = 0 (what `position_at` extrapolates from).
+                seen = target_of(spec).observed(now, (spec.north_m, spec.east_m),
+                                                spec.velocity_mps, self.mission.frame)
+                spec = spec_of(seen)
         except (KeyError, IndexError, TypeError, ValueError) as exc:
             return {"ok": False, "error": f"bad target: {exc}"}
         if tid in self.visited or any(t.id == tid and not t.is_popup
