@@ -29,6 +29,7 @@ from matplotlib.patches import Circle, Patch
 from matplotlib.patches import Polygon as PolygonPatch
 
 from ecops.mission import Mission
+from ecops.truth import true_positions
 
 __all__ = ["VEHICLE_COLOURS", "Snapshot", "draw_mission", "plot_mission", "plot_snapshots"]
 
@@ -156,7 +157,7 @@ def draw_mission(
 
     for t in mission.targets:
         known = t_s is None or t.appears_at_s <= t_s
-        n, e = t.position_ne if t_s is None else t.position_at(t_s)
+        n, e = t.position_ne if t_s is None else true_positions(mission, t, [t_s])[0]
         by = visited.get(t.id)
         edge = _POPUP if t.is_popup else _TARGET
         alpha = 1.0 if known else 0.35
