@@ -18,6 +18,7 @@ from companion.sensor import SensorError, decode_report
 from ecops.planner import VehicleState
 from ecops.scenario import ScenarioError, parse_scenario
 from ecops.truth import true_positions, true_state
+from tests.unit.fuzz_strategies import FUZZ_EXAMPLES
 
 BASE = """
 name = "sensor-unit"
@@ -177,3 +178,28 @@ def test_a_report_takes_a_committed_target_back_when_it_moved() -> None:
     assert "t1" in v.committed
     v.report_target("t1", 2.0, t1.position_at(2.0), (-4.0, 0.0))  # turned: far off by then
     assert "t1" not in v.committed and "t1" in v.planner.tasks
+
+
+_json = st.recursive(
+    st.none() | st.booleans() | st.integers() | st.floats(allow_nan=False)
+    | st.text(max_size=20),
+    lambda inner: st.lists(inner, max_size=4) | st.dictionaries(st.text(max_size=8), inner,
+                                                                 max_size=4),
+    max_leaves=12)
+_field = st.sampled_from(["t", "target", "lat", "lon", "velocity_mps", "id", "reward"])
+
+
+@given(st.dictionaries(_field, _json | st.floats(-1e9, 1e9), max_size=7),
+       st.sampled_from(["t1", "t2", None]))
+@settings(max_examples=3 * FUZZ_EXAMPLES, deadline=None)
+def test_structured_junk_is_refused_or_gives_a_sane_report(body: dict[str, object],
+                                                           key: str | None) -> None:
+    """Well-formed JSON with random fields: either SensorError, or a report whose numbers are
+    finite and in range and whose target is the key's."""
+    try:
+        r = decode_report(json.dumps(body).encode(), key)
+    except SensorError:
+        return
+    assert all(math.isfinite(x) for x in (r.t_s, r.lat, r.lon, *r.velocity_mps))
+    assert -90 <= r.lat <= 90 and -180 <= r.lon <= 180 and r.t_s >= 0
+    assert key is None or r.target == key
