@@ -9,7 +9,8 @@ for 30 s (sim), then healed. Judged from the tlogs and events.jsonl:
   flying on, a vehicle with targets making for them, its autopilot accepting the missions
   its companion uploads: the MAVLink link lives inside its namespace);
 - after the heal the team reconciles: one coordinator for all, no target owned by two
-  vehicles, every target not yet visited owned; never two owners again to the end;
+  vehicles, every target not yet visited owned; never two owners again to the end (a trade's
+  hand-over, bounded by a phase limit and the claim lease, is not two owners);
 - every target is visited, no incursion, everyone home (fly's own judge, exit 0).
 
 Measured and printed (docs/reliability.md): time from the cut to each side seeing the other
@@ -50,6 +51,7 @@ OTHERS = ("uav2", "uav3")
 # lease 1 s wall): presence 5 s, phase limit 5 s, so a trading round <= 4 phases = 20 s; a
 # term sync and one round, twice. Measured: 3-15 s (docs/reliability.md).
 RECONCILE_BOUND_S = (4.0 + 10.0) * SPEEDUP + 5.0 + 2 * 20.0
+HANDOVER_S = 5.0 + 3.0  # phase limit + claim lease at this speed-up
 
 
 def _ll(frame: LocalFrame, n: float, e: float) -> tuple[float, float]:
@@ -141,22 +143,28 @@ def judge_partition(run_dir: Path, scen: Path) -> dict[str, Any]:
     assert t_heal - t_cut == pytest.approx(CUT_S, abs=5.0)
     vehicles = [ISOLATED, *OTHERS]
 
-    # Both sides see the other side's peers gone during the cut, and back only after the heal.
+    # Nothing crosses the cut: for every pair across it, the zenoh liveliness of the other
+    # goes during the cut on at least one side, and once gone it does not come back before the
+    # heal. (Both sides usually see it within one lease; with gossip on — the companion's
+    # default — the side that holds a second, gossip-made TCP link to the peer may only see
+    # it go when TCP gives up, 8-13 s wall: docs/reliability.md.) Back after the heal.
     def peer_events(me: str, peer: str, alive: bool) -> list[float]:
         return [_t(e) for e in events if e.get("kind") == "peer" and e.get("vehicle") == me
                 and e.get("peer") == peer and e.get("alive") is alive]
 
-    detect: dict[str, float] = {}
+    detect: dict[str, float | None] = {}
     back_s: dict[str, float] = {}
-    for me, peers in ((ISOLATED, OTHERS), *((o, (ISOLATED,)) for o in OTHERS)):
-        for peer in peers:
+    for other in OTHERS:
+        pair = ((ISOLATED, other), (other, ISOLATED))
+        for me, peer in pair:
             gone = [t for t in peer_events(me, peer, False) if t_cut <= t <= t_heal]
+            detect[f"{me}->{peer}"] = round(min(gone) - t_cut, 1) if gone else None
+            if gone:
+                assert not [t for t in peer_events(me, peer, True) if min(gone) < t < t_heal]
             back = [t for t in peer_events(me, peer, True) if t >= t_heal]
-            assert gone, f"{me} never saw {peer} go during the cut"
             assert back, f"{me} never saw {peer} back after the heal"
-            assert not [t for t in peer_events(me, peer, True) if min(gone) < t < t_heal]
-            detect[f"{me}->{peer}"] = round(min(gone) - t_cut, 1)
             back_s[f"{me}->{peer}"] = round(min(back) - t_heal, 1)
+        assert any(detect[f"{a}->{b}"] is not None for a, b in pair), detect
 
     # Every vehicle flies on through the cut (judged from its tlog): airborne and flying; one
     # that owned targets keeps making for them and its autopilot keeps accepting the missions
@@ -201,10 +209,15 @@ def judge_partition(run_dir: Path, scen: Path) -> dict[str, Any]:
     t_reconciled = ok[0]
     reconcile_s = round(t_reconciled - t_heal, 1)
     assert reconcile_s <= RECONCILE_BOUND_S, reconcile_s
+    # A trade's hand-over lists the task on both sides for a moment (the seller keeps it as
+    # pending release until the buyer's claim is confirmed, so it never flies unowned): that
+    # is bounded by a phase limit plus the claim lease. Longer is two owners.
+    run_s = 0.0
     for t in grid[grid >= t_reconciled]:
         own = owners_at(events, float(t))
         flat = [x for v in vehicles for x in own.get(v, set())]
-        assert len(flat) == len(set(flat)), (float(t), own)
+        run_s = run_s + 0.5 if len(flat) != len(set(flat)) else 0.0
+        assert run_s <= HANDOVER_S, (float(t), own)
     coordinator_during = {v: coordinators_at(events, t_heal).get(v) for v in vehicles}
     # The market's own detection: the majority side elects a coordinator of its own.
     elected = [_t(e) for e in events if e.get("kind") == "market_coordinator_elected"
