@@ -49,7 +49,7 @@ from pathlib import Path
 from typing import Any
 
 from ecops.mission import Mission, Target, VehicleSpec
-from ecops.truth import true_positions
+from ecops.truth import true_positions, true_state
 from sitl.children import RESERVED_PORTS, Child, JsonLines, free_ports
 from sitl.relay import Fix, Relay
 
@@ -407,8 +407,6 @@ class Fly:
 
     def _target_body(self, tgt: Target, t: float) -> dict[str, Any]:
         """Where `tgt` really is at mission time `t` (`ecops.truth`), as the wire says it."""
-        from ecops.truth import true_state
-
         ne, vel = true_state(self.mission, tgt, t)
         lat, lon = self.mission.frame.to_geo(ne)
         body: dict[str, Any] = {"id": tgt.id, "lat": round(float(lat), 7),
@@ -488,7 +486,7 @@ class Fly:
         for _, action, vid in due:
             if action == "heal":
                 begin = self.t()
-                self.topo.heal()
+                self._netpart(self.topo.heal)
                 # `t` is when the heal was complete, `t_begin` when it began (the `ip` calls
                 # take a few tenths of a wall second: seconds of sim time at a high speed-up).
                 self.event("fault_end", fault="partition", t_begin=_round(begin),
@@ -512,10 +510,19 @@ class Fly:
             elif action == "rejoin":
                 self._rejoin(v, t)
 
+    @staticmethod
+    def _netpart(action: Any, *args: Any) -> None:
+        from sitl.netpart import NetpartError
+
+        try:
+            action(*args)
+        except NetpartError as exc:  # an `ip`/`tc` call failed: one line, exit 70
+            raise FlyError(f"network namespaces: {exc}") from None
+
     def _partition(self, ev: Any, t: float) -> None:
         groups = partition_groups(self.mission, ev)
         begin = self.t()
-        self.topo.partition(groups)
+        self._netpart(self.topo.partition, groups)
         self.partitioned = groups
         # `t`: the cut is complete; `t_begin`: the first port moved.
         self.event("fault", fault="partition", groups=[",".join(g) for g in groups],
