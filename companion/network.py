@@ -247,8 +247,15 @@ class Network:
         self._hand_over(PeerPresence(vehicle, alive))
 
     def _on_sensor(self, sample: Any) -> None:
-        target = str(sample.key_expr).rsplit("/", 1)[-1]
-        self._hand_over(SensorBytes(target, bytes(sample.payload.to_bytes())))
+        # A forged report moves where the planners think a target is, so it would steer the
+        # team: reports are signed like commands (and must be as recent as a command).
+        channel = str(sample.key_expr)
+        target = channel.rsplit("/", 1)[-1]
+        data = self.guard.verify("sensor", bytes(sample.payload.to_bytes()),
+                                 channels=frozenset({channel}), operator=True,
+                                 origin=f"sensor/{target}")
+        if data is not None:
+            self._hand_over(SensorBytes(target, data))
 
     def _on_mission(self, sample: Any) -> None:
         data = self.guard.verify("mission", bytes(sample.payload.to_bytes()),

@@ -238,5 +238,7 @@ class Team:
         return states, missing
 
     def publish(self, what: str, name: str, payload: dict[str, Any]) -> None:
-        """Put JSON on `ecops/<team>/<what>/<name>` (e.g. sensor reports of moving targets)."""
-        self.session.put(key(self.team, what, name), json.dumps(payload).encode())
+        """Put JSON on `ecops/<team>/<what>/<name>` (e.g. sensor reports of moving targets),
+        signed with the team key when there is one."""
+        channel = key(self.team, what, name)
+        self.session.put(channel, self.guard.seal(channel, json.dumps(payload).encode()))

@@ -5,7 +5,8 @@ target where it really is, which the scenario's prediction says it is not.
 One UAV, one stationary and one moving target; at t = 20 s the moving target turns (a
 `target_turn` event: the team is not told), so from then on the scenario's constant-velocity
 prediction drifts away from the truth at 5.7 m/s. Judged from the tlog against the truth.
-Junk published on the sensor key is rejected, counted and logged, and changes nothing.
+Junk published on the sensor key (unsigned, or signed but malformed) is rejected, counted and
+logged, and changes nothing.
 About 45 s wall (speed-up 10).
 """
 
@@ -62,10 +63,13 @@ def scenario_text() -> str:
 
 
 def publish_junk(run_dir: Path, proc: subprocess.Popen[str]) -> int:
-    """Once the team is active, put malformed reports on the sensor key of t2 until the
-    daemon's log shows it rejected one (a fresh session may take a moment to meet it)."""
+    """Once the team is active, put reports on the sensor key of t2 that must change nothing
+    until the daemon's log shows it refused both kinds (a fresh session may take a moment to
+    meet it): unsigned ones (a stranger's: a forged report would steer the team) and malformed
+    ones signed with the run's team key (a member's bug)."""
     from companion.config import ZenohConfig
     from companion.network import key, open_client
+    from companion.security import Guard, read_key
 
     end = time.monotonic() + 120
     events = run_dir / "events.jsonl"
@@ -79,15 +83,21 @@ def publish_junk(run_dir: Path, proc: subprocess.Popen[str]) -> int:
     junk = [b"not json", b'{"t": "soon", "target": "t2", "lat": 0, "lon": 0}',
             json.dumps({"t": 5.0, "target": "t1", "lat": 37.75, "lon": -92.14}).encode(),
             json.dumps({"t": 5.0, "target": "t2", "lat": 95.0, "lon": -92.14}).encode()]
+    forged = json.dumps({"t": 5.0, "target": "t2", "lat": 37.75, "lon": -92.14,
+                         "velocity_mps": [0.0, 0.0]}).encode()
+    channel = key(net["team"], "sensor", "t2")
+    member = Guard(read_key(Path(net["key_file"])), "sensor-test", 1)
     sent = 0
     try:
         end = time.monotonic() + 60
         while time.monotonic() < end and proc.poll() is None:
+            session.put(channel, forged)
             for payload in junk:
-                session.put(key(net["team"], "sensor", "t2"), payload)
+                session.put(channel, member.seal(channel, payload))
                 sent += 1
             time.sleep(0.5)
-            if "sensor report on t2 rejected" in log.read_text():
+            text = log.read_text()
+            if "sensor report on t2 rejected" in text and "refused sensor message" in text:
                 break
     finally:
         session.close()
@@ -130,4 +140,5 @@ def test_the_uav_visits_a_moving_target_where_the_reports_say_not_where_predicte
     assert any(e.get("kind") == "target_turn" and e.get("source") == "fly" for e in events)
     log = (run_dir / "logs" / "uav1-companion.log").read_text()
     assert "sensor report on t2 rejected" in log, log[-2000:]
+    assert "refused sensor message from sensor/t2: unsigned" in log, log[-2000:]
     assert sent >= 4
