@@ -14,10 +14,11 @@ import os
 import sys
 
 from companion.config import EX_CONFIG, CompanionConfig, ConfigError, load_config
+from groundstation.argparsing import OneLineParser
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = OneLineParser(
         prog="ecops-companion",
         description="ECoPS companion daemon: one per UAV companion computer.",
     )

@@ -1,10 +1,14 @@
-"""argparse as the operator's commands use it: one-line errors, exit status 2, no usage dump."""
+"""argparse as every command of the project uses it: one-line errors, exit status 2.
+
+Shared by `groundstation`, `ecops-sitl` and `ecops-companion` (standard library only, so the
+daemon and the SITL take nothing else of the ground station with it).
+"""
 
 from __future__ import annotations
 
 import argparse
 import sys
-from typing import NoReturn
+from typing import Any, NoReturn
 
 EXIT_USAGE = 2  # bad input: the same status for every command
 
@@ -15,3 +19,11 @@ class OneLineParser(argparse.ArgumentParser):
     def error(self, message: str) -> NoReturn:
         sys.stderr.write(f"{self.prog}: error: {message}\n")
         sys.exit(EXIT_USAGE)
+
+    def _get_values(self, action: argparse.Action, arg_strings: list[str]) -> Any:
+        # Python 3.11's argparse drops a value of "--" (`--timeout=--`) as if it were the
+        # end-of-options marker and hands the option an empty list, unconverted and unchecked.
+        if action.option_strings and action.nargs is None and arg_strings == ["--"]:
+            self.error(f"argument {'/'.join(action.option_strings)}: expected a value, "
+                       "got '--'")
+        return super()._get_values(action, arg_strings)

@@ -9,7 +9,8 @@ import math
 import sys
 import time
 from pathlib import Path
-from typing import NoReturn
+
+from groundstation.argparsing import OneLineParser
 
 EXIT_NOT_BUILT = 2
 EXIT_USAGE = 2
@@ -21,12 +22,7 @@ FAILSAFE_MIN_PERIODS = 3.5
 log = logging.getLogger("sitl")
 
 
-class _Parser(argparse.ArgumentParser):
-    """argparse with one-line errors (no usage dump), exit status 2."""
-
-    def error(self, message: str) -> NoReturn:
-        sys.stderr.write(f"{self.prog}: error: {message}\n")
-        sys.exit(EXIT_USAGE)
+_Parser = OneLineParser  # one-line errors, exit 2 (groundstation.argparsing)
 
 
 def _floats(text: str, n: int, what: str) -> list[float]:
