@@ -66,6 +66,17 @@ class NotConnected(AutopilotError):
     """No autopilot is connected right now."""
 
 
+# A mission upload that times out (no answer, or MAVSDK's own retransmissions ran out on a lossy
+# link: MissionRawResult TIMEOUT, 3-5 of 20 uploads at 20 % loss) or finds a transfer still
+# running (BUSY) is tried again here, a bounded number of times with growing pauses (wall s).
+# Anything else (the autopilot said no) is not retried: it would say no again.
+UPLOAD_ATTEMPTS = 4
+UPLOAD_BACKOFF_S = (0.2, 0.5, 1.0)
+_RETRYABLE_RESULTS = frozenset({"TIMEOUT", "BUSY"})
+
+RetryHook = Callable[[str, int, "AutopilotError"], None]
+
+
 class Personality(Enum):
     ARDUPILOT = "ardupilot"
     PX4 = "px4"
@@ -267,15 +278,42 @@ class AutopilotLink:
 
     # --- commands ----------------------------------------------------------------------------
 
-    async def upload(self, mission: FourItemMission) -> None:
-        """Upload Home, Current, Next, Home and make Current (seq 1) the active item."""
-        if self._mission is None or not self.connected:
+    async def upload(self, mission: FourItemMission, *,
+                     on_retry: RetryHook | None = None) -> int:
+        """Upload Home, Current, Next, Home and make Current (seq 1) the active item.
+
+        A step that times out is tried again (`UPLOAD_ATTEMPTS` in all, pauses
+        `UPLOAD_BACKOFF_S`); each retry is logged and reported to `on_retry(step, attempt,
+        error)`. Returns the number of retries it took; raises the last error when every
+        attempt failed."""
+        mission_raw = self._mission
+        if mission_raw is None or not self.connected:
             raise NotConnected("autopilot link is down")
         items = mission_items(mission, self.personality or Personality.GENERIC)
-        await self._call("mission upload", self._mission.upload_mission(items),
-                         self.upload_timeout_s)
-        await self._call("set current item", self._mission.set_current_mission_item(1),
-                         self.command_timeout_s)
+        retries = await self._retrying("mission upload",
+                                       lambda: mission_raw.upload_mission(items),
+                                       self.upload_timeout_s, on_retry)
+        retries += await self._retrying("set current item",
+                                        lambda: mission_raw.set_current_mission_item(1),
+                                        self.command_timeout_s, on_retry)
+        return retries
+
+    async def _retrying(self, what: str, call: Callable[[], Awaitable[Any]], timeout_s: float,
+                        on_retry: RetryHook | None) -> int:
+        for attempt in range(1, UPLOAD_ATTEMPTS + 1):
+            try:
+                await self._call(what, call(), timeout_s)
+                return attempt - 1
+            except AutopilotTimeout as exc:
+                if attempt == UPLOAD_ATTEMPTS or not self.connected:
+                    raise
+                pause = UPLOAD_BACKOFF_S[min(attempt, len(UPLOAD_BACKOFF_S)) - 1]
+                log.warning("%s (attempt %d of %d); again in %.1f s", exc, attempt,
+                            UPLOAD_ATTEMPTS, pause)
+                if on_retry is not None:
+                    on_retry(what, attempt, exc)
+                await asyncio.sleep(pause)
+        raise AssertionError("unreachable")  # the last attempt returned or raised
 
     async def set_mode(self, mode: FlightMode) -> None:
         if self._mission is None or self._action is None or not self.connected:
@@ -297,6 +335,9 @@ class AutopilotLink:
         except TimeoutError:
             raise AutopilotTimeout(f"{what}: no answer within {timeout_s:g} s") from None
         except MavsdkError as exc:
+            result = getattr(getattr(exc, "result", None), "name", "")
+            if result in _RETRYABLE_RESULTS:  # MAVSDK's retransmissions ran out / still busy
+                raise AutopilotTimeout(f"{what}: {result}") from None
             raise AutopilotRejected(f"{what}: {exc}") from None
 
     # --- streams -----------------------------------------------------------------------------

@@ -151,6 +151,7 @@ class Daemon:
         self._rejoin_until = -math.inf
         self._off_auto_ticks = 0
         self.uploads = 0
+        self.upload_retries = 0  # call-site retries of a timed-out upload step, all told
         self.upload_ms: list[float] = []
         self.peers: set[str] = set()
 
@@ -258,6 +259,7 @@ class Daemon:
             "peers": sorted(self.peers),
             "current_waypoint": gen.current_index if gen and gen.active else None,
             "uploads": self.uploads,
+            "upload_retries": self.upload_retries,
             "plan": None if best is None else {
                 "order": list(best.task_order), "J": round(best.J, 2),
                 "feasible": best.feasible},
@@ -459,14 +461,14 @@ class Daemon:
                 pending = self._pending
                 if pending is not None:
                     t0 = time.monotonic()
-                    await self.autopilot.upload(pending)
+                    retries = await self.autopilot.upload(pending, on_retry=self._upload_retry)
                     self.upload_ms.append(1000 * (time.monotonic() - t0))
                     self.uploads += 1
                     if self._pending is pending:
                         self._pending = None
                     self.event("upload", current=pending.current_index,
                                lat=round(pending.current.lat, 6),
-                               lon=round(pending.current.lon, 6))
+                               lon=round(pending.current.lon, 6), retries=retries)
                 if self._need_auto and self._pending is None:
                     await self.autopilot.set_mode(FlightMode.AUTO)
                     self._need_auto = False
@@ -477,6 +479,11 @@ class Daemon:
                 self._command_wake.set()
             if self._pending is not None or self._need_auto:
                 self._command_wake.set()
+
+    def _upload_retry(self, step: str, attempt: int, error: AutopilotError) -> None:
+        self.upload_retries += 1
+        self.event("upload_retry", step=step, attempt=attempt, error=str(error),
+                   total=self.upload_retries)
 
     def _send(self, mission: FourItemMission) -> None:
         self._pending = mission

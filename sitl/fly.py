@@ -96,6 +96,9 @@ class FlyOptions:
     startup_timeout_s: float = 120.0  # wall seconds for every daemon to find its autopilot
     progress: bool = True
     pictures: bool = True
+    # Random loss on the companion<->autopilot link, percent per packet and direction, given
+    # to the vehicle's `ecops-sitl run --loss-pct`; key "*" is every vehicle without its own.
+    loss_pct: dict[str, float] = field(default_factory=dict)
 
 
 class Fly:
@@ -184,7 +187,13 @@ class Fly:
                 "--out", f"udpout:127.0.0.1:{v.relay_port}",
                 "--tlog", str(self.run_dir / f"{v.id}.tlog"),
                 "--cruise-speed", f"{v.spec.cruise_speed_mps:g}",
-                "--endurance", f"{v.spec.endurance_s:g}"]
+                "--endurance", f"{v.spec.endurance_s:g}", *self._loss_args(v)]
+
+    def _loss_args(self, v: Vehicle) -> list[str]:
+        pct = self.opts.loss_pct.get(v.id, self.opts.loss_pct.get("*", 0.0))
+        if pct <= 0.0:
+            return []
+        return ["--loss-pct", f"{pct:g}", "--seed", str(v.spec.system_id)]
 
     def _start_companion(self, v: Vehicle) -> None:
         v.companion = Child(f"{v.id} companion",
@@ -670,7 +679,26 @@ def add_fly_arguments(p: Any) -> None:
     p.add_argument("--time-limit", type=_positive, default=None, metavar="S",
                    help="stop at this mission time (default: the scenario's time_limit_s)")
     p.add_argument("--no-pictures", action="store_true")
+    p.add_argument("--loss-pct", type=_loss, action="append", default=[],
+                   metavar="[VEHICLE=]PCT",
+                   help="random packet loss on a vehicle's companion<->autopilot link "
+                        "(ecops-sitl run --loss-pct), percent; without VEHICLE= every "
+                        "vehicle's; repeatable")
     p.add_argument("--quiet", action="store_true", help="no progress line")
+
+
+def _loss(text: str) -> tuple[str, float]:
+    import argparse
+
+    vid, _, pct = text.rpartition("=")
+    try:
+        value = float(pct)
+    except ValueError:
+        value = math.nan
+    if not 0.0 <= value < 100.0:
+        raise argparse.ArgumentTypeError(f"expected [VEHICLE=]PCT with PCT in [0, 100), got "
+                                         f"{text!r}")
+    return vid or "*", value
 
 
 def fly_main(ns: Any) -> int:
@@ -697,7 +725,13 @@ def fly_main(ns: Any) -> int:
         return fail(f"--speedup {ns.speedup:g}: at most 50 (the daemons' timers would starve)")
     logging.basicConfig(level=logging.WARNING, stream=sys.stderr,
                         format="ecops-sitl fly: %(message)s")
+    unknown = sorted({vid for vid, _ in ns.loss_pct} - {"*"}
+                     - {v.id for v in mission.vehicles})
+    if unknown:
+        return fail(f"--loss-pct {unknown[0]}=...: no vehicle {unknown[0]!r} in "
+                    f"{ns.scenario}")
     opts = FlyOptions(speedup=ns.speedup, autopilot=ns.autopilot, team=ns.team,
+                      loss_pct=dict(ns.loss_pct),
                       hold_s=ns.hold, time_limit_s=ns.time_limit, progress=not ns.quiet,
                       pictures=not ns.no_pictures)
     t0 = time.monotonic()
