@@ -129,6 +129,10 @@ class Telemetry:
     mission_current: int = -1
     mission_total: int = 0
     battery_percent: float = math.nan
+    # Status texts from the autopilot that mention its failsafe (on or cleared), counted: on a
+    # lossy link the autopilot may miss our heartbeats while we hear it fine.
+    failsafe_texts: int = 0
+    last_failsafe_text: str = ""
 
     @property
     def has_position(self) -> bool:
@@ -269,6 +273,7 @@ class AutopilotLink:
             "telemetry-battery": self._stream(tel.subscribe_battery(), self._set_battery),
             "telemetry-mission": self._stream(self._mission.subscribe_mission_progress(),
                                               self._set_progress),
+            "telemetry-status-text": self._stream(tel.subscribe_status_text(), self._set_text),
         }
 
     async def changed(self) -> None:
@@ -381,6 +386,13 @@ class AutopilotLink:
 
     def _set_battery(self, b: Any) -> None:
         self.telemetry = replace(self.telemetry, battery_percent=float(b.remaining_percent))
+
+    def _set_text(self, st: Any) -> None:
+        text = str(getattr(st, "text", ""))
+        if "failsafe" in text.lower():
+            self.telemetry = replace(self.telemetry,
+                                     failsafe_texts=self.telemetry.failsafe_texts + 1,
+                                     last_failsafe_text=text[:80])
 
     def _set_progress(self, p: Any) -> None:
         self.telemetry = replace(self.telemetry, mission_current=int(p.current),

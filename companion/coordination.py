@@ -74,6 +74,7 @@ class MarketView:
     events: tuple[MarketEvent, ...] = ()
     acks: tuple[OperatorAck, ...] = ()
     bad_messages: int = 0
+    versions: Mapping[str, tuple[int, int]] = field(default_factory=dict)  # of `tasks`' rows
 
 
 @dataclass
@@ -116,6 +117,10 @@ class MarketCoordination:
 
     def add_target(self, spec: TaskSpec) -> None:
         self._queue(op(AddTarget, task=spec), lambda n: spec.id in _known(n))
+
+    def restore(self, claims: dict[str, tuple[int, int]], visited: list[str]) -> None:
+        """Claims and visits saved before a restart (`companion.state.Progress`)."""
+        self.node.vehicle.restore(claims, visited, activated=True)
 
     def knows(self, task_id: str) -> bool:
         """Whether this vehicle has heard of `task_id` (or is still passing it on)."""
@@ -181,7 +186,8 @@ class MarketCoordination:
         return MarketView(
             tasks=tasks, specs=specs, coordinator=v.coordinator,
             is_coordinator=node.is_coordinator, epoch=node.epoch, activated=node.activated,
-            events=tuple(node.drain_events()), acks=tuple(acks), bad_messages=self.bad_messages)
+            events=tuple(node.drain_events()), acks=tuple(acks), bad_messages=self.bad_messages,
+            versions={t: v.rows[t].version for t in tasks if t in v.rows})
 
 
 __all__ = ["MarketCoordination", "MarketView", "Message", "market_config"]

@@ -54,7 +54,7 @@ from companion.coordination import MarketCoordination, MarketView, market_config
 from companion.network import Command, MarketBytes, MissionText, Network, PeerPresence
 from companion.notify import Notifier
 from companion.planning import PlanningRunner, PlanResult, Worker, fuel_left, make_planner
-from companion.state import StateDir
+from companion.state import Progress, StateDir, boot_id
 from ecops.market.messages import TaskSpec
 from ecops.market.tasks import target_of
 from ecops.mission import Mission, VehicleSpec
@@ -150,6 +150,10 @@ class Daemon:
         self._offline_rooted = False
         self._rejoin_until = -math.inf
         self._off_auto_ticks = 0
+        self._failsafe_texts = 0
+        self._activated_mono: tuple[float, float] | None = None  # (monotonic, unix) at activation
+        self._restored_at: float | None = None  # clock time of a restore from the state dir
+        self._saved_claims: dict[str, tuple[int, int]] = {}
         self.uploads = 0
         self.upload_retries = 0  # call-site retries of a timed-out upload step, all told
         self.upload_ms: list[float] = []
@@ -201,8 +205,9 @@ class Daemon:
             near_waypoint_m=t.near_waypoint_m,
             acceptance_radius_m=self.cfg.mavlink.acceptance_radius_m)
         self.generator = WaypointGenerator(params, mission.frame, mission.home)
-        if text is not None:
+        if text is not None:  # from the ground station: a new flight
             self.state_dir.save_mission(text)
+            self.state_dir.clear_progress()
         self.event("mission_loaded", mission=mission.name, source=mission.source,
                    targets=len(mission.targets), altitude_m=round(alt, 1))
 
@@ -286,6 +291,8 @@ class Daemon:
                 mission, text = self._mission_from_state_dir()
             if mission is not None:
                 await self.load_mission(mission, text)
+                if text is None:
+                    await self._restore()
             self.notifier.ready(f"{self.vid}: waiting for autopilot")
             log.info("ecops-companion %s (team %s) up; speed-up %g; incarnation %d", self.vid,
                      self.cfg.vehicle.team, self.cfg.runtime.speedup, self.incarnation)
@@ -339,6 +346,35 @@ class Daemon:
             return None, None
         log.info("mission %s from the state directory", mission.name)
         return mission, None
+
+    async def _restore(self) -> None:
+        """Carry on a flight after a restart: the mission clock, visits and claims saved in the
+        state directory (the mission itself came from there too)."""
+        progress = self.state_dir.load_progress()
+        if progress is None or self.mission is None or self.market is None or self.worker is None:
+            return
+        if progress.mission != self.mission.name:
+            log.warning("ignoring saved progress of mission %s", progress.mission)
+            return
+        now = self.clock.now()
+        self.active = True
+        self.activated_at_s = now - progress.activated_ago_s() * self.cfg.runtime.speedup
+        self._restored_at = now
+        self._activated_mono = (progress.activated_mono_s, progress.activated_unix_s)
+        self.visited = dict(progress.visited)
+        claims = {t: v for t, v in progress.claims.items() if t not in self.visited}
+        await self.worker.run(self.market.restore, claims, sorted(self.visited))
+        self._saved_claims = dict(claims)
+        self.event("restored", mission=self.mission.name, visited=",".join(self.visited) or "-",
+                   claims=",".join(sorted(claims)) or "-", incarnation=self.incarnation)
+
+    def _save_progress(self) -> None:
+        if self.mission is None or self._activated_mono is None:
+            return
+        self.state_dir.save_progress(Progress(
+            mission=self.mission.name, activated_mono_s=self._activated_mono[0],
+            activated_unix_s=self._activated_mono[1], boot_id=boot_id(),
+            visited=dict(self.visited), claims=dict(self._saved_claims)))
 
     def _log_summary(self) -> None:
         p = self.planning
@@ -557,8 +593,10 @@ class Daemon:
             return
         self.active = True
         self.activated_at_s = self.clock.now()
+        self._activated_mono = (time.monotonic(), time.time())
         assert self.mission is not None
         self.event("activated", mission=self.mission.name, source=source)
+        self._save_progress()
 
     async def _add_target(self, body: dict[str, Any]) -> dict[str, Any]:
         if self.mission is None or self.market is None or self.worker is None:
@@ -605,6 +643,8 @@ class Daemon:
         old, self.view = self.view, view
         if view.tasks != old.tasks:
             self.event("allocation", tasks=",".join(view.tasks) or "-")
+            self._saved_claims = {t: view.versions[t] for t in view.tasks if t in view.versions}
+            self._save_progress()
         if view.coordinator != old.coordinator:
             self.event("coordinator", coordinator=view.coordinator, epoch=view.epoch,
                        me=view.is_coordinator)
@@ -644,6 +684,7 @@ class Daemon:
                 self.visited[tid] = t
                 self._visited_q.append(tid)
                 self.event("visited", target=tid)
+                self._save_progress()  # before the team hears of it: never flown twice
 
     def _vehicle_state(self, t_s: float) -> VehicleState | None:
         pos = self.position_ne()
@@ -688,7 +729,8 @@ class Daemon:
         if not gen.active:
             # Activation: the first plan starts where the vehicle is now, once the team has
             # given this vehicle a task (or has had a while to: a vehicle may get none).
-            if not self.view.tasks and now - t0 < ALLOCATION_WAIT_S:
+            hold_from = t0 if self._restored_at is None else self._restored_at
+            if not self.view.tasks and now - hold_from < ALLOCATION_WAIT_S:
                 return
             start = self._vehicle_state(now - t0)
             if start is None or planning.busy:  # (a busy planner would hand back an old plan)
@@ -733,7 +775,14 @@ class Daemon:
         our heartbeats, 1 Hz wall = 10 s sim at speed-up 10): within `FAILSAFE_GRACE_S` of a
         link_back an RTL/LOITER the daemon did not ask for is taken back (rejoin again). Later
         mode changes are someone else's (the pilot's) and are left alone."""
-        mode = self.autopilot.telemetry.mode
+        tel = self.autopilot.telemetry
+        if tel.failsafe_texts != self._failsafe_texts:
+            # The autopilot says its failsafe fired although our link looked up (it missed our
+            # heartbeats on a lossy link): the same grace as after a link_back.
+            self._failsafe_texts = tel.failsafe_texts
+            self._rejoin_until = max(self._rejoin_until, now + FAILSAFE_GRACE_S)
+            self.event("autopilot_failsafe", text=tel.last_failsafe_text)
+        mode = tel.mode
         off = mode in (FlightMode.RTL, FlightMode.LOITER)
         self._off_auto_ticks = self._off_auto_ticks + 1 if off else 0
         if (now < self._rejoin_until and self._off_auto_ticks >= 2 and not self._rejoin

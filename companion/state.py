@@ -5,7 +5,12 @@ What survives a restart (systemd restarts the daemon on a crash, the watchdog on
   life are void (the market's `StateReport.incarnation`);
 - `mission.toml`: the last mission the ground station loaded, so a restarted daemon mid-flight
   has it again without the operator;
-- `state.json`: the last state published for the ground station (for post-flight looks).
+- `state.json`: the last state published for the ground station (for post-flight looks);
+- `progress.json`: the flight so far (`Progress`): when the mission was activated, the targets
+  this vehicle visited and the tasks it held with their table versions. Written at activation,
+  at every visit and at every change of its tasks, so a daemon restarted mid-flight (SIGKILL,
+  then systemd `Restart=`) carries on: same mission clock, no target visited twice, its claims
+  reported to the coordinator (which decides by version whether they still stand).
 
 Every write goes to a temporary file in the same directory, is flushed to disk and renamed
 over the old one: a power cut leaves the old file or the new one, never half of either.
@@ -18,6 +23,8 @@ import json
 import logging
 import os
 import tempfile
+import time
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -44,6 +51,48 @@ def atomic_write(path: Path, data: bytes) -> None:
             os.fsync(dfd)
         finally:
             os.close(dfd)
+
+
+def boot_id() -> str:
+    """This boot of the machine: CLOCK_MONOTONIC readings compare only within one boot."""
+    try:
+        return Path("/proc/sys/kernel/random/boot_id").read_text().strip()
+    except OSError:
+        return ""
+
+
+@dataclass(frozen=True)
+class Progress:
+    """What a restarted daemon needs to carry on a flight (`progress.json`)."""
+
+    mission: str
+    activated_mono_s: float  # time.monotonic() at activation (valid on the same boot)
+    activated_unix_s: float  # time.time() at activation (after a reboot)
+    boot_id: str
+    visited: dict[str, float] = field(default_factory=dict)  # target -> mission time
+    claims: dict[str, tuple[int, int]] = field(default_factory=dict)  # task -> (epoch, seq)
+
+    def activated_ago_s(self) -> float:
+        """Wall seconds since activation."""
+        if self.boot_id and self.boot_id == boot_id():
+            return time.monotonic() - self.activated_mono_s
+        return time.time() - self.activated_unix_s
+
+    def to_json(self) -> bytes:
+        return json.dumps({
+            "mission": self.mission, "activated_mono_s": self.activated_mono_s,
+            "activated_unix_s": self.activated_unix_s, "boot_id": self.boot_id,
+            "visited": self.visited,
+            "claims": {t: list(v) for t, v in sorted(self.claims.items())}}, indent=1).encode()
+
+    @classmethod
+    def from_json(cls, data: bytes) -> Progress:
+        d = json.loads(data)
+        return cls(mission=str(d["mission"]), activated_mono_s=float(d["activated_mono_s"]),
+                   activated_unix_s=float(d["activated_unix_s"]), boot_id=str(d["boot_id"]),
+                   visited={str(k): float(v) for k, v in dict(d["visited"]).items()},
+                   claims={str(k): (int(v[0]), int(v[1]))
+                           for k, v in dict(d["claims"]).items()})
 
 
 class StateDir:
@@ -74,6 +123,23 @@ class StateDir:
             return (self.root / "mission.toml").read_text(encoding="utf-8")
         except (OSError, UnicodeDecodeError):
             return None
+
+    def save_progress(self, progress: Progress) -> None:
+        self._write("progress.json", progress.to_json())
+
+    def load_progress(self) -> Progress | None:
+        path = self.root / "progress.json"
+        try:
+            return Progress.from_json(path.read_bytes())
+        except FileNotFoundError:
+            return None
+        except (OSError, ValueError, KeyError, TypeError, IndexError) as exc:
+            log.warning("ignoring %s: %s", path, exc)
+            return None
+
+    def clear_progress(self) -> None:
+        with contextlib.suppress(OSError):
+            (self.root / "progress.json").unlink()
 
     def save_state(self, state: dict[str, Any]) -> None:
         self._write("state.json", json.dumps(state, indent=1).encode())

@@ -47,6 +47,9 @@ class NetConfig:
     crash_detect_s: float = 0.002  # a killed process is reported gone this late
     join_detect_s: float = 0.01  # a (re)appearing peer is reported this late
     fifo: bool = True  # keep each link's order (zenoh over TCP does); False: may reorder
+    # Deliver addressed messages to every node, as the daemons do (one zenoh key per sender,
+    # every member subscribed): a node must ignore what is meant for another.
+    broadcast_all: bool = False
 
 
 class Route(Protocol):
@@ -96,6 +99,7 @@ class Fleet:
         }
         self.incarnation = dict.fromkeys(self.roster, 0)
         self.crashed: set[str] = set()
+        self.frozen: set[str] = set()  # SIGSTOPped: alive, holding state, running nothing
         self.groups: list[frozenset[str]] | None = None
         self.views: dict[str, set[str]] = {v: set() for v in self.roster}
         self.stats = Stats()
@@ -127,6 +131,30 @@ class Fleet:
 
     def restart(self, t: float, vehicle: str) -> None:
         self.at(t, lambda: self._restart(vehicle))
+
+    def freeze(self, t: float, vehicle: str) -> None:
+        """At `t` the vehicle's process stops (SIGSTOP): it runs, hears and sends nothing; the
+        others see it gone after the presence timeout. `thaw` continues it (SIGCONT)."""
+
+        def go() -> None:
+            self.frozen.add(vehicle)
+            self._refresh_presence()
+
+        self.at(t, go)
+
+    def thaw(self, t: float, vehicle: str) -> None:
+        def go() -> None:
+            if vehicle not in self.frozen:
+                return
+            self.frozen.discard(vehicle)
+            self._refresh_presence()
+            node = self.nodes[vehicle]
+            d = node.next_deadline()
+            if d is not None and d <= self.now:
+                node.handle_timer(self.now)  # its overdue timers run first, as in a process
+            self._after(vehicle)
+
+        self.at(t, go)
 
     def partition(self, t: float, groups: Iterable[Iterable[str]]) -> None:
         gs = [frozenset(g) for g in groups]
@@ -284,6 +312,8 @@ class Fleet:
     def reachable(self, a: str, b: str) -> bool:
         if a in self.crashed or b in self.crashed:
             return False
+        if a != b and (a in self.frozen or b in self.frozen):
+            return False
         if self.groups is None or a == b:
             return True
         return any(a in g and b in g for g in self.groups)
@@ -319,7 +349,7 @@ class Fleet:
                     if msg.ok:
                         self.pending_requests.discard(msg.request)
                 return
-            if to in self.crashed:
+            if to in self.crashed or to in self.frozen:
                 return
             msg = decode(data)
             for tap in self._taps:
@@ -329,7 +359,7 @@ class Fleet:
         elif item.kind == "timer":
             (v,) = item.args
             assert isinstance(v, str)
-            if v in self.crashed:
+            if v in self.crashed or v in self.frozen:
                 return
             node = self.nodes[v]
             d = node.next_deadline()
@@ -339,7 +369,7 @@ class Fleet:
         elif item.kind == "presence":
             v, peer, present = item.args
             assert isinstance(v, str) and isinstance(peer, str)
-            if v in self.crashed or self.reachable(v, peer) != present:
+            if v in self.crashed or v in self.frozen or self.reachable(v, peer) != present:
                 return
             if not present:
                 # Only a link down for the whole detection lag counts (a report scheduled by
@@ -373,7 +403,8 @@ class Fleet:
         node = self.nodes[v]
         for o in node.messages_to_send():
             data = encode(o.msg)
-            targets = [u for u in self.roster if u != v] if o.to is None else [o.to]
+            everyone = o.to is None or (self.net.broadcast_all and o.to != OPERATOR)
+            targets = [u for u in self.roster if u != v] if everyone else [o.to]
             for u in targets:
                 self._count(o.msg, data)
                 if self.rng.random() < self.net.loss:

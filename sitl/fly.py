@@ -434,12 +434,17 @@ class Fly:
                 self._rejoin(v, t)
 
     def _rejoin(self, v: Vehicle, t: float) -> None:
-        """A restarted daemon knows nothing: give it the mission, revealed pop-ups, activate."""
+        """A restarted daemon that did not carry on from its state directory knows nothing:
+        give it the mission, revealed pop-ups, activate."""
         from groundstation.cli import without_popups
 
-        replies = self.team.ask_each([v.id], {"cmd": "ping"}, timeout_s=LOOP_ASK_S)
+        replies = self.team.ask_each([v.id], {"cmd": "status"}, timeout_s=LOOP_ASK_S)
         if v.id in replies.missing:
             self.timers.append((t + self.speedup, "rejoin", v.id))  # again in a second
+            return
+        state = replies.replies[v.id].get("state") or {}
+        if state.get("active") and state.get("mission") == self.mission.name:
+            self.event("rejoined", vehicle=v.id, ok=True, restored=True)
             return
         text = without_popups(self.mission) if any(
             x.is_popup for x in self.mission.targets) else self.scenario_text

@@ -148,6 +148,23 @@ class CoordinatorAgent:
             for s in msg.tasks:
                 self.specs.setdefault(s.id, s)
 
+    def resign(self, now: float, silent_s: float) -> None:
+        """End this term without a successor in sight: the agent was not running for
+        `silent_s` (longer than the team needs to see it gone), so the team may follow a newer
+        term already."""
+        if not self.active:
+            return
+        log.info("%s resigns epoch %d: silent for %.1f s", self.id, self.epoch, silent_s)
+        self._event(now, "coordinator_resigned", epoch=self.epoch, silent_s=silent_s)
+        self.active = False
+        self.phase, self.deadline = "idle", None
+        self._answers = {}
+
+    @property
+    def last_sent(self) -> float:
+        """When this agent last broadcast (-inf: never)."""
+        return self._last_sent
+
     def learn_specs(self, specs: Sequence[TaskSpec]) -> None:
         for s in specs:
             self.specs.setdefault(s.id, s)
@@ -193,6 +210,8 @@ class CoordinatorAgent:
             self._operator(msg, now)
             return
         if isinstance(msg, EpochNotice):
+            if msg.addressee is not None and msg.addressee != self.id:
+                return  # meant for another (stale) coordinator
             # (equal: we claimed an epoch a follower saw our former incarnation hold)
             if msg.epoch >= self.epoch and msg.sender in self.view:
                 # Part of the team follows a newer term we never heard: start one above it

@@ -299,6 +299,11 @@ class EpochNotice(Header):
     broadcast's sender its `epoch`, so a coordinator cut off from the newer term (it never
     heard its claim) re-claims above it instead of coordinating vehicles that ignore it."""
 
+    # The stale coordinator the notice is for (None from older senders: whoever hears it).
+    # The daemons broadcast every market message, so the coordinator of the newest term hears
+    # notices meant for a stale one too, and must not take them as its own.
+    addressee: Id | None = None
+
 
 @dataclass(frozen=True, kw_only=True)
 class TaskDone(Header):

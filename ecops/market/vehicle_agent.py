@@ -126,6 +126,42 @@ class VehicleAgent:
         if self.coordinator is not None:
             self._send(self.coordinator, TaskDone, "idle", 0, task_id=task_id)
 
+    def forget_term(self) -> None:
+        """Stop following the current term: claims are suspended (and carried, to be reported
+        to whichever term is followed next), as at the start of a new term."""
+        keep = self.claim_versions()
+        keep.update({t: self.rows[t].version for t in self.pending_release if t in self.rows})
+        if self.table_seq >= 0:
+            self._carried = keep
+        else:
+            self._carried.update(keep)
+        self.coordinator = None
+        self.table_seq = -1
+        self.seen_seq = -1
+        self.listed = False
+        self.lease_until = float("-inf")
+        self.pending_release.clear()
+        self.rows = {}
+        self._replan()
+
+    def restore(
+        self, claims: dict[str, tuple[int, int]], done: Sequence[str], activated: bool
+    ) -> None:
+        """A restarted vehicle's saved claims (task -> table version) and completed tasks, from
+        before any term is followed: the claims go out with the first state report (the
+        coordinator keeps them only where no newer row names someone else), the completed
+        tasks are repeated until a table lists them done."""
+        if self.epoch != 0:
+            raise ValueError("restore before following any term")
+        self.activated = self.activated or activated
+        for t in done:
+            if t not in self.done:
+                self.done.add(t)
+                self.tasks.pop(t, None)
+                self.valuer.remove_target(t)
+                self._unsent_done.add(t)
+        self._carried = {t: v for t, v in claims.items() if t not in self.done}
+
     def learn(self, specs: Sequence[TaskSpec]) -> None:
         for s in specs:
             if s.id not in self.done and self.tasks.get(s.id) != s:
@@ -170,7 +206,7 @@ class VehicleAgent:
         if now < self._noticed.get(msg.sender, float("-inf")) + self.config.heartbeat_s:
             return
         self._noticed[msg.sender] = now
-        self._send(msg.sender, EpochNotice, "idle", msg.round)
+        self._send(msg.sender, EpochNotice, "idle", msg.round, addressee=msg.sender)
 
     def _accept_term(self, msg: CoordinatorBroadcast) -> bool:
         if msg.epoch == 0 or epoch_owner(msg.epoch, self.roster) != msg.sender:

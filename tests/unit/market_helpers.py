@@ -61,9 +61,9 @@ class Invariants:
                 self.violations.append(
                     f"{now:.3f}: epoch {e} held by {self.epoch_holders[e]} and {n.id}"
                 )
-            # Every phase ends by its deadline, answers or not.
+            # Every phase ends by its deadline, answers or not (a stopped process runs late).
             d = n.coordinator.deadline
-            if d is not None and d < now - 1e-9:
+            if d is not None and d < now - 1e-9 and n.id not in fleet.frozen:
                 self.violations.append(
                     f"{now:.3f}: {n.id} phase {n.coordinator.phase} overran {d:.3f}"
                 )
