@@ -403,8 +403,10 @@ class Fleet:
         node = self.nodes[v]
         for o in node.messages_to_send():
             data = encode(o.msg)
-            everyone = o.to is None or (self.net.broadcast_all and o.to != OPERATOR)
-            targets = [u for u in self.roster if u != v] if everyone else [o.to]
+            if o.to is None or (self.net.broadcast_all and o.to != OPERATOR):
+                targets = [u for u in self.roster if u != v]
+            else:
+                targets = [o.to]
             for u in targets:
                 self._count(o.msg, data)
                 if self.rng.random() < self.net.loss:
