@@ -134,8 +134,10 @@ class MarketCoordination:
 
     # --- the 10 Hz step ----------------------------------------------------------------------
     def step(self, inbox: list[bytes], alive: frozenset[str] | None, visited: list[str],
-             now: float) -> tuple[list[bytes], MarketView]:
+             now: float, stopped_s: float = 0.0) -> tuple[list[bytes], MarketView]:
         node = self.node
+        if stopped_s > 0.0:  # first: what was heard or decided before the stop is stale
+            node.resumed(now, stopped_s)
         if alive is not None:
             node.presence_changed(frozenset(a for a in alive if a in self.roster), now)
         for data in inbox:

@@ -54,6 +54,7 @@ from companion.coordination import MarketCoordination, MarketView, market_config
 from companion.network import Command, MarketBytes, MissionText, Network, PeerPresence
 from companion.notify import Notifier
 from companion.planning import PlanningRunner, PlanResult, Worker, fuel_left, make_planner
+from companion.stall import StallWatch
 from companion.state import Progress, StateDir, boot_id
 from ecops.market.messages import TaskSpec
 from ecops.market.tasks import target_of
@@ -110,6 +111,7 @@ class Daemon:
         self.clock = SimClock(cfg.runtime.speedup)
         self.notifier = notifier or Notifier()
         self.state_dir = StateDir(cfg.runtime.state_dir)
+        self.stall = StallWatch()
         self.incarnation = 0
         self.autopilot = AutopilotLink(
             cfg.mavlink.url, system_id=cfg.mavlink.system_id,
@@ -284,6 +286,7 @@ class Daemon:
         self.network = Network(self.cfg.zenoh, self.cfg.vehicle.team, self.vid, loop)
         try:
             self.state_dir.prepare()
+            self.stall.start()
             self.incarnation = self.state_dir.next_incarnation()
             self.network.open()
             mission, text = self._initial_mission
@@ -315,6 +318,7 @@ class Daemon:
                 pass
         finally:
             self.notifier.stopping()
+            self.stall.close()
             if self.worker is not None:
                 self.worker.close()
             if self.network is not None:
@@ -635,7 +639,10 @@ class Daemon:
         alive = frozenset(self.peers | {self.vid}) if self._presence_dirty else None
         self._presence_dirty = False
         visited, self._visited_q = self._visited_q, []
-        out, view = await worker.run(market.step, inbox, alive, visited, now)
+        stopped_s = self.stall.take() * self.cfg.runtime.speedup
+        if stopped_s > self.cfg.zenoh.lease_s * self.cfg.runtime.speedup:
+            self.event("resumed", stopped_s=round(stopped_s, 2))  # SIGCONT, or a frozen host
+        out, view = await worker.run(market.step, inbox, alive, visited, now, stopped_s)
         if market is not self.market:
             return  # a new mission replaced this one meanwhile
         for payload in out:
@@ -651,7 +658,13 @@ class Daemon:
         for ev in view.events:
             if ev.kind == "round" and not ev.data.get("trades"):
                 continue  # a quiet trading round every second or two: not worth a line
-            self.event(f"market_{ev.kind}", **{k: _plain(v) for k, v in ev.data.items()})
+            # The worker may have run a long step (a lone coordinator's whole auction): the
+            # market's own time of the event is kept too, as mission time.
+            at = {} if self.activated_at_s is None else {
+                "t_market": round(ev.t_s - self.activated_at_s, 2)}
+            # `node`: this daemon (the event's own `vehicle`, if any, overrides the sender's)
+            self.event(f"market_{ev.kind}", **at, node=self.vid,
+                       **{k: _plain(v) for k, v in ev.data.items()})
         for ack in view.acks:
             log.info("operator command taken: %s (ok=%s)", ack.detail, ack.ok)
         if view.activated and not self.active:

@@ -100,6 +100,7 @@ class Fleet:
         self.incarnation = dict.fromkeys(self.roster, 0)
         self.crashed: set[str] = set()
         self.frozen: set[str] = set()  # SIGSTOPped: alive, holding state, running nothing
+        self._frozen_at: dict[str, float] = {}
         self.groups: list[frozenset[str]] | None = None
         self.views: dict[str, set[str]] = {v: set() for v in self.roster}
         self.stats = Stats()
@@ -138,6 +139,7 @@ class Fleet:
 
         def go() -> None:
             self.frozen.add(vehicle)
+            self._frozen_at[vehicle] = self.now
             self._refresh_presence()
 
         self.at(t, go)
@@ -149,9 +151,11 @@ class Fleet:
             self.frozen.discard(vehicle)
             self._refresh_presence()
             node = self.nodes[vehicle]
+            # What the daemon does: it measures the stop and tells the node, first thing.
+            node.resumed(self.now, self.now - self._frozen_at.pop(vehicle, self.now))
             d = node.next_deadline()
             if d is not None and d <= self.now:
-                node.handle_timer(self.now)  # its overdue timers run first, as in a process
+                node.handle_timer(self.now)
             self._after(vehicle)
 
         self.at(t, go)

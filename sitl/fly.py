@@ -243,6 +243,10 @@ class Fly:
             if isinstance(ev, dict) and self.events is not None:
                 ev.setdefault("vehicle", vehicle)
                 ev.setdefault("source", "companion")
+                # One clock for every vehicle's events: each daemon's `t` starts at its own
+                # receipt of `activate`, which a loaded CPU can delay by seconds.
+                t = self.t()
+                ev.setdefault("t_fly", None if t is None else round(t, 2))
                 self.events.write(ev)
 
         def on_plan(vehicle: str, payload: bytes) -> None:

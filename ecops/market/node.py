@@ -44,7 +44,6 @@ class MarketNode:
         self.alive: frozenset[str] = frozenset({vehicle_id})
         self._listen_until: float | None = None  # set by the first presence report
         self._listen_over = False
-        self._last_call: float | None = None  # time of the latest input or timer
         self._out: list[Outgoing] = []
 
     # --- state other parts read -------------------------------------------------------------
@@ -99,12 +98,10 @@ class MarketNode:
 
     # --- inputs -----------------------------------------------------------------------------
     def receive(self, msg: Message, now: float) -> None:
-        self._wake(now)
         self._dispatch(msg, now)
         self._settle(now)
 
     def presence_changed(self, alive: frozenset[str], now: float) -> None:
-        self._wake(now)
         self.alive = frozenset(alive) | {self.id}
         if self._listen_until is None:
             # Listen before claiming: a (re)started node must first hear any running term.
@@ -113,14 +110,29 @@ class MarketNode:
         self._settle(now)
 
     def handle_timer(self, now: float) -> None:
-        self._wake(now)
         self.vehicle.handle_timer(now)
         self.coordinator.handle_timer(now)
         self._settle(now)
 
     def task_completed(self, task_id: str, now: float) -> None:
-        self._wake(now)
         self.vehicle.task_completed(task_id, now)
+        self._settle(now)
+
+    def resumed(self, now: float, stopped_s: float) -> None:
+        """The process running this node was stopped (SIGSTOP, a hung host) for `stopped_s`,
+        as its adapter measured (a market step that merely took long is not a stop: the
+        transport ran on meanwhile). Longer than the presence timeout, the team has seen it gone
+        and may follow a newer term with this vehicle's tasks re-auctioned: the node resigns its
+        term, suspends its claims (reported, by version, to the next term it hears) and listens
+        for two presence timeouts (about one for the transport to see it back, then its
+        coordinator speaks within a heartbeat) before it may claim again. So it rejoins instead
+        of flying, or handing out, tasks that are someone else's by now."""
+        if stopped_s <= self.config.presence_timeout_s:
+            return
+        self.coordinator.resign(now, stopped_s)
+        self.vehicle.forget_term()
+        self._listen_until = now + 2.0 * self.config.presence_timeout_s
+        self._listen_over = False
         self._settle(now)
 
     def operator(self, msg: LoadMission | Activate | AddTarget, now: float) -> None:
@@ -147,14 +159,7 @@ class MarketNode:
         c = self.vehicle.coordinator
         if c is not None and c != self.id and not self.coordinator.active:
             ds.append(self.vehicle.last_heard + self.config.presence_timeout_s)
-        if self._last_call is not None and self._on_duty():
-            # Called at least once a heartbeat while on duty, so a longer gap means that this
-            # node was not running (see `_wake`).
-            ds.append(self._last_call + self.config.heartbeat_s)
         return min(ds) if ds else None
-
-    def _on_duty(self) -> bool:
-        return self.coordinator.active or bool(self.vehicle.claims())
 
     def drain_events(self) -> list[MarketEvent]:
         return self.coordinator.drain_events()
@@ -166,28 +171,6 @@ class MarketNode:
             self.vehicle.receive(msg, now)
         else:
             self.coordinator.receive(msg, now)
-
-    def _wake(self, now: float) -> None:
-        """Notice that this node was not running (SIGSTOP, a hung host): a node with a duty to
-        be called regularly (an active coordinator's heartbeat, a vehicle's claim lease) that
-        was not called for longer than the presence timeout has been seen gone by the team,
-        which may follow a newer term and have re-auctioned its tasks. So it resigns its term,
-        suspends its claims (reported, by version, to the next term it hears) and listens for a
-        presence timeout before it may claim: it rejoins instead of flying or handing out
-        tasks that are someone else's by now. (`next_deadline` asks for a call every
-        heartbeat while on duty, so only a stopped process shows such a gap.)"""
-        last, self._last_call = self._last_call, now
-        if last is None:
-            return
-        silent = now - last
-        if silent <= self.config.presence_timeout_s + self.config.heartbeat_s:
-            return
-        if not self._on_duty():
-            return
-        self.coordinator.resign(now, silent)
-        self.vehicle.forget_term()
-        self._listen_until = now + self.config.presence_timeout_s
-        self._listen_over = False
 
     def _followed(self, now: float) -> str | None:
         """The coordinator this node follows, unless its term has been silent for a presence

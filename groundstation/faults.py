@@ -1,0 +1,288 @@
+"""Fault timelines from a run record (issue 8, docs/reliability.md).
+
+For every fault `ecops-sitl fly` played (`fault` events), when the team noticed it, when the
+lost vehicle's tasks had new owners and when those were visited; who owned what when; which
+target was reported visited by whom. Every time is the orchestrator's mission time: its own
+events' `t`, the daemons' events' `t_fly` (stamped on receipt; a daemon's own `t` starts at its
+own receipt of `activate`, which a loaded CPU delays by seconds). A market event's `t_market`
+(the market's time of the event, from a daemon clock) is moved onto the same clock by that
+event's `t_fly - t`.
+
+`python -m groundstation.faults RUN_DIR [--json]` prints the timeline of a run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from collections.abc import Iterable
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+from groundstation.record import read_jsonl
+
+Event = dict[str, Any]
+
+
+def when(e: Event) -> float:
+    """The event's time on the orchestrator's clock (nan before activation)."""
+    t = e.get("t_fly", e.get("t"))
+    return math.nan if t is None else float(t)
+
+
+def market_when(e: Event) -> float:
+    """A market event's own time (when the market decided it), on the orchestrator's clock."""
+    tm, t = e.get("t_market"), e.get("t")
+    if tm is None or t is None:
+        return when(e)
+    return float(tm) + (when(e) - float(t))
+
+
+def companion(events: Iterable[Event], kind: str | None = None,
+              vehicle: str | None = None) -> list[Event]:
+    return [e for e in events if e.get("source") == "companion"
+            and (kind is None or e.get("kind") == kind)
+            and (vehicle is None or e.get("node", e.get("vehicle")) == vehicle)
+            and not math.isnan(when(e))]
+
+
+def tasks_of(e: Event) -> frozenset[str]:
+    raw = str(e.get("tasks", "-"))
+    return frozenset() if raw in ("", "-") else frozenset(raw.split(","))
+
+
+@dataclass
+class Life:
+    """When a vehicle's daemon was running and able to act (not killed, not stopped)."""
+
+    down: list[tuple[float, float]] = field(default_factory=list)  # [start, end)
+
+    def up(self, t: float) -> bool:
+        return not any(a <= t < b for a, b in self.down)
+
+
+def lives(events: list[Event]) -> dict[str, Life]:
+    out: dict[str, Life] = {}
+    end = max((when(e) for e in events if not math.isnan(when(e))), default=0.0)
+    for e in events:
+        if e.get("source") != "fly" or e.get("kind") != "fault":
+            continue
+        v, t0 = str(e["vehicle"]), when(e)
+        kind = e["fault"]
+        if kind not in ("kill_companion", "stop_companion", "restart_companion"):
+            continue
+        back = [when(x) for x in events if x.get("source") == "fly"
+                and x.get("kind") == "fault_end" and x.get("vehicle") == v
+                and x.get("fault") in ("stop_companion", "restart_companion") and when(x) > t0]
+        t1 = min(back, default=math.inf) if kind != "kill_companion" else math.inf
+        if kind == "kill_companion":  # a restart_companion right after brings it back
+            restarts = [when(x) for x in events if x.get("source") == "fly"
+                        and x.get("kind") == "fault_end" and x.get("vehicle") == v
+                        and x.get("fault") == "restart_companion" and when(x) > t0]
+            t1 = min(restarts, default=math.inf)
+        out.setdefault(v, Life()).down.append((t0, min(t1, end + 1.0)))
+    return out
+
+
+def ownership(events: list[Event]) -> dict[str, list[tuple[float, frozenset[str]]]]:
+    """vehicle -> [(t, tasks it flies for from t on)], from its `allocation` events."""
+    out: dict[str, list[tuple[float, frozenset[str]]]] = {}
+    for e in companion(events, "allocation"):
+        out.setdefault(str(e["vehicle"]), []).append((when(e), tasks_of(e)))
+    for v in out:
+        out[v].sort(key=lambda x: x[0])
+    return out
+
+
+def owned_at(own: dict[str, list[tuple[float, frozenset[str]]]], v: str,
+             t: float) -> frozenset[str]:
+    cur: frozenset[str] = frozenset()
+    for ti, tasks in own.get(v, []):
+        if ti > t:
+            break
+        cur = tasks
+    return cur
+
+
+def visits(events: list[Event]) -> dict[str, list[tuple[str, float]]]:
+    """target -> [(vehicle, t)] of the daemons' `visited` reports."""
+    out: dict[str, list[tuple[str, float]]] = {}
+    for e in companion(events, "visited"):
+        out.setdefault(str(e["target"]), []).append((str(e["vehicle"]), when(e)))
+    return out
+
+
+@dataclass(frozen=True)
+class Overlap:
+    task: str
+    vehicles: tuple[str, str]
+    start: float
+    end: float
+
+    @property
+    def duration(self) -> float:
+        return self.end - self.start
+
+
+def overlaps(events: list[Event], end_t: float) -> list[Overlap]:
+    """Every span in which two running daemons both flew for one task."""
+    own = ownership(events)
+    life = lives(events)
+    times = sorted({t for v in own.values() for t, _ in v}
+                   | {t for lf in life.values() for a, b in lf.down for t in (a, b)})
+    times = [t for t in times if t <= end_t] + [end_t]
+    out: list[Overlap] = []
+    open_: dict[tuple[str, str, str], float] = {}
+    for i, t in enumerate(times[:-1]):
+        held: dict[str, list[str]] = {}
+        for v in own:
+            if v in life and not life[v].up(t):
+                continue
+            for task in owned_at(own, v, t):
+                held.setdefault(task, []).append(v)
+        now = set()
+        for task, vs in held.items():
+            for a in vs:
+                for b in vs:
+                    if a < b:
+                        now.add((task, a, b))
+                        open_.setdefault((task, a, b), t)
+        for key in [k for k in open_ if k not in now]:
+            out.append(Overlap(key[0], (key[1], key[2]), open_.pop(key), t))
+        if i == len(times) - 2:
+            for key, t0 in open_.items():
+                out.append(Overlap(key[0], (key[1], key[2]), t0, times[-1]))
+    return out
+
+
+@dataclass
+class Timeline:
+    """One fault, on the orchestrator's clock (mission s)."""
+
+    fault: str
+    vehicle: str
+    at: float
+    ended: float | None = None
+    was_coordinator: bool = False
+    tasks: list[str] = field(default_factory=list)  # the vehicle flew for these at the fault
+    visited_before: list[str] = field(default_factory=list)
+    peers_saw_gone: float | None = None  # first other daemon's zenoh liveliness loss
+    market_noticed: float | None = None  # market_vehicle_lost / a new coordinator elected
+    new_coordinator: str | None = None
+    elected: float | None = None
+    reowned: dict[str, float] = field(default_factory=dict)  # task -> first other owner at
+    reowned_by: dict[str, str] = field(default_factory=dict)
+    visited: dict[str, float] = field(default_factory=dict)  # task -> first visit by another
+    resumed: float | None = None  # stop: the daemon measured its stop (`resumed` event)
+    resigned: float | None = None
+    restored: float | None = None  # restart: the daemon carried on from its state directory
+    restored_visited: list[str] = field(default_factory=list)
+    restored_claims: list[str] = field(default_factory=list)
+
+    def rows(self) -> list[tuple[str, float | None]]:
+        def rel(t: float | None) -> float | None:
+            return None if t is None else round(t - self.at, 2)
+
+        out = [("peers saw it gone", rel(self.peers_saw_gone)),
+               ("market noticed", rel(self.market_noticed))]
+        if self.elected is not None:
+            out.append((f"new coordinator {self.new_coordinator}", rel(self.elected)))
+        if self.reowned:
+            out.append(("all its tasks re-owned", rel(max(self.reowned.values()))))
+        if self.visited:
+            out.append(("all its tasks visited", rel(max(self.visited.values()))))
+        if self.resumed is not None:
+            out.append(("resumed (measured its stop)", rel(self.resumed)))
+        if self.restored is not None:
+            out.append(("restored from its state directory", rel(self.restored)))
+        return out
+
+
+def timelines(run_dir: Path) -> list[Timeline]:
+    events = read_jsonl(run_dir / "events.jsonl")
+    own = ownership(events)
+    seen = visits(events)
+    out: list[Timeline] = []
+    for f in events:
+        if f.get("source") != "fly" or f.get("kind") != "fault":
+            continue
+        v, t0 = str(f["vehicle"]), when(f)
+        tl = Timeline(str(f["fault"]), v, t0)
+        if tl.fault == "restart_companion":
+            continue  # part of the kill_companion before it (a crash and systemd's restart)
+        ends = [when(x) for x in events if x.get("source") == "fly"
+                and x.get("kind") == "fault_end" and x.get("vehicle") == v and when(x) > t0]
+        tl.ended = min(ends) if ends else None
+        # (before activation too: the first term is usually elected then)
+        coord = [e for e in events if e.get("source") == "companion"
+                 and e.get("kind") == "coordinator" and e.get("vehicle") == v
+                 and (e.get("t") is None or when(e) <= t0)]
+        tl.was_coordinator = bool(coord and coord[-1].get("me"))
+        held = owned_at(own, v, t0)
+        tl.visited_before = sorted(t for t, vs in seen.items()
+                                   if any(u == v and ti <= t0 for u, ti in vs))
+        tl.tasks = sorted(held)
+        gone = [when(e) for e in companion(events, "peer") if e.get("peer") == v
+                and e.get("alive") is False and when(e) >= t0 - 1.0]
+        tl.peers_saw_gone = min(gone) if gone else None
+        lost = [market_when(e) for e in companion(events, "market_vehicle_lost")
+                if e.get("vehicle") == v and market_when(e) >= t0 - 1.0]
+        elected = [e for e in companion(events, "market_coordinator_elected")
+                   if e.get("coordinator") != v and market_when(e) >= t0 - 1.0]
+        if tl.was_coordinator and elected:
+            first = min(elected, key=market_when)
+            tl.elected, tl.new_coordinator = market_when(first), str(first["coordinator"])
+            lost.append(tl.elected)
+        tl.market_noticed = min(lost) if lost else None
+        for task in sorted(held - set(tl.visited_before)):
+            for u, series in own.items():
+                if u == v:
+                    continue
+                got = [t for t, ts in series if t >= t0 - 1.0 and task in ts]
+                if got and (task not in tl.reowned or min(got) < tl.reowned[task]):
+                    tl.reowned[task], tl.reowned_by[task] = min(got), u
+            by_other = [ti for u, ti in seen.get(task, []) if u != v and ti >= t0 - 1.0]
+            if by_other:
+                tl.visited[task] = min(by_other)
+        res = [when(e) for e in companion(events, "resumed", v) if when(e) >= t0]
+        tl.resumed = min(res) if res else None
+        rsg = [market_when(e) for e in companion(events, "market_coordinator_resigned", v)
+               if when(e) >= t0]
+        tl.resigned = min(rsg) if rsg else None
+        rst = [e for e in companion(events, "restored", v) if when(e) >= t0]
+        if rst:
+            tl.restored = when(rst[0])
+            tl.restored_visited = sorted(tasks_of({"tasks": rst[0].get("visited", "-")}))
+            tl.restored_claims = sorted(tasks_of({"tasks": rst[0].get("claims", "-")}))
+        out.append(tl)
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m groundstation.faults",
+                                 description="fault timelines of an ecops-sitl fly run record")
+    ap.add_argument("run_dir", type=Path, metavar="RUN_DIR")
+    ap.add_argument("--json", action="store_true")
+    ns = ap.parse_args(argv)
+    if not (ns.run_dir / "events.jsonl").is_file():
+        sys.stderr.write(f"groundstation.faults: {ns.run_dir}: no events.jsonl\n")
+        return 2
+    tls = timelines(ns.run_dir)
+    if ns.json:
+        sys.stdout.write(json.dumps([asdict(t) for t in tls], indent=1) + "\n")
+        return 0
+    for tl in tls:
+        role = " (coordinator)" if tl.was_coordinator else ""
+        sys.stdout.write(f"{tl.fault} {tl.vehicle}{role} at t={tl.at:.1f} s; tasks "
+                         f"{','.join(tl.tasks) or '-'}; visited before "
+                         f"{','.join(tl.visited_before) or '-'}\n")
+        for name, dt in tl.rows():
+            sys.stdout.write(f"  {name:36s} {'-' if dt is None else f'+{dt:.1f} s'}\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
