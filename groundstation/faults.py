@@ -2,11 +2,15 @@
 
 For every fault `ecops-sitl fly` played (`fault` events), when the team noticed it, when the
 lost vehicle's tasks had new owners and when those were visited; who owned what when; which
-target was reported visited by whom. Every time is the orchestrator's mission time: its own
-events' `t`, the daemons' events' `t_fly` (stamped on receipt; a daemon's own `t` starts at its
-own receipt of `activate`, which a loaded CPU delays by seconds). A market event's `t_market`
-(the market's time of the event, from a daemon clock) is moved onto the same clock by that
-event's `t_fly - t`.
+target was reported visited by whom.
+
+The daemons' events are read from their logs (`logs/<vehicle>-companion.log`, one line per
+event): what a daemon publishes on zenoh in the moment it comes back (SIGCONT, a restart) is
+lost while its sessions open again, the log has it. Every time is the orchestrator's mission
+time: its own events' `t`; a daemon's `t` (which starts at its own receipt of `activate`, which
+a loaded CPU delays by seconds) plus the offset its zenoh events show (`t_fly`, stamped on
+receipt, minus `t`). A market event's `t_market` (when the market decided it, on the daemon's
+clock) is moved by the same offset.
 
 `python -m groundstation.faults RUN_DIR [--json]` prints the timeline of a run.
 """
@@ -16,6 +20,8 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import re
+import statistics
 import sys
 from collections.abc import Iterable
 from dataclasses import asdict, dataclass, field
@@ -39,6 +45,30 @@ def market_when(e: Event) -> float:
     if tm is None or t is None:
         return when(e)
     return float(tm) + (when(e) - float(t))
+
+
+def _value(text: str) -> Any:
+    if text in ("True", "False"):
+        return text == "True"
+    if text == "None":
+        return None
+    try:
+        return float(text)
+    except ValueError:
+        return text
+
+
+def read_record(run_dir: Path) -> list[Event]:
+    """The orchestrator's events and every daemon's (from its log where there is one)."""
+    raw = read_jsonl(run_dir / "events.jsonl")
+    fly = [e for e in raw if e.get("source") != "companion"]
+    vehicles = sorted({str(e["vehicle"]) for e in raw if e.get("vehicle")})
+    daemon: list[Event] = []
+    for v in vehicles:
+        logged = log_events(run_dir, v, raw)
+        daemon += logged if logged else [e for e in raw if e.get("source") == "companion"
+                                          and e.get("vehicle") == v]
+    return fly + daemon
 
 
 def companion(events: Iterable[Event], kind: str | None = None,
@@ -88,10 +118,20 @@ def lives(events: list[Event]) -> dict[str, Life]:
 
 
 def ownership(events: list[Event]) -> dict[str, list[tuple[float, frozenset[str]]]]:
-    """vehicle -> [(t, tasks it flies for from t on)], from its `allocation` events."""
+    """vehicle -> [(t, tasks it flies for from t on)], from its `allocation` events (those
+    before activation count from the start)."""
     out: dict[str, list[tuple[float, frozenset[str]]]] = {}
-    for e in companion(events, "allocation"):
-        out.setdefault(str(e["vehicle"]), []).append((when(e), tasks_of(e)))
+    for e in events:
+        if e.get("source") != "companion" or e.get("kind") != "allocation":
+            continue
+        t = when(e)
+        out.setdefault(str(e["vehicle"]), []).append((-math.inf if math.isnan(t) else t,
+                                                      tasks_of(e)))
+    for v, lf in lives(events).items():  # a killed daemon flies for nothing; restarted, it
+        for a, _b in lf.down:          # starts from nothing
+            if any(e.get("kind") == "fault" and e.get("fault") == "kill_companion"
+                   and e.get("vehicle") == v and when(e) == a for e in events):
+                out.setdefault(v, []).append((a, frozenset()))
     for v in out:
         out[v].sort(key=lambda x: x[0])
     return out
@@ -112,6 +152,36 @@ def visits(events: list[Event]) -> dict[str, list[tuple[str, float]]]:
     out: dict[str, list[tuple[str, float]]] = {}
     for e in companion(events, "visited"):
         out.setdefault(str(e["target"]), []).append((str(e["vehicle"]), when(e)))
+    return out
+
+
+_LOG_LINE = re.compile(r" INFO companion: ([a-z_]+) ?(.*?)(?: \(t=(-?[0-9.]+)\))?$")
+
+
+def log_events(run_dir: Path, vehicle: str, events: list[Event]) -> list[Event]:
+    """The daemon's own events from its log (`logs/<vehicle>-companion.log`), `t_fly` from the
+    daemon's `t` by the offset its zenoh events in `events` show (median of `t_fly - t`)."""
+    offsets = [when(e) - float(e["t"]) for e in events if e.get("source") == "companion"
+               and e.get("vehicle") == vehicle and e.get("t") is not None
+               and e.get("t_fly") is not None]
+    offset = statistics.median(offsets) if offsets else 0.0
+    path = run_dir / "logs" / f"{vehicle}-companion.log"
+    out: list[Event] = []
+    if not path.exists():
+        return out
+    for line in path.read_text(encoding="utf-8", errors="replace").splitlines():
+        m = _LOG_LINE.search(line)
+        if m is None:
+            continue
+        t = None if m.group(3) is None else float(m.group(3))
+        ev: Event = {"kind": m.group(1), "vehicle": vehicle, "source": "companion",
+                     "from_log": True, "t": t}
+        for part in m.group(2).split(" "):
+            k, eq, val = part.partition("=")
+            if eq and k not in ev:
+                ev[k] = _value(val)
+        ev["t_fly"] = None if t is None else round(t + offset, 2)
+        out.append(ev)
     return out
 
 
@@ -175,7 +245,7 @@ class Timeline:
     elected: float | None = None
     reowned: dict[str, float] = field(default_factory=dict)  # task -> first other owner at
     reowned_by: dict[str, str] = field(default_factory=dict)
-    visited: dict[str, float] = field(default_factory=dict)  # task -> first visit by another
+    visited: dict[str, float] = field(default_factory=dict)  # task -> first visit after it
     resumed: float | None = None  # stop: the daemon measured its stop (`resumed` event)
     resigned: float | None = None
     restored: float | None = None  # restart: the daemon carried on from its state directory
@@ -201,8 +271,8 @@ class Timeline:
         return out
 
 
-def timelines(run_dir: Path) -> list[Timeline]:
-    events = read_jsonl(run_dir / "events.jsonl")
+def timelines(run_dir: Path, events: list[Event] | None = None) -> list[Timeline]:
+    events = read_record(run_dir) if events is None else events
     own = ownership(events)
     seen = visits(events)
     out: list[Timeline] = []
@@ -221,7 +291,7 @@ def timelines(run_dir: Path) -> list[Timeline]:
                  and e.get("kind") == "coordinator" and e.get("vehicle") == v
                  and (e.get("t") is None or when(e) <= t0)]
         tl.was_coordinator = bool(coord and coord[-1].get("me"))
-        held = owned_at(own, v, t0)
+        held = owned_at(own, v, t0 - 1e-6)  # (a killed one holds nothing from t0 on)
         tl.visited_before = sorted(t for t, vs in seen.items()
                                    if any(u == v and ti <= t0 for u, ti in vs))
         tl.tasks = sorted(held)
@@ -244,9 +314,10 @@ def timelines(run_dir: Path) -> list[Timeline]:
                 got = [t for t, ts in series if t >= t0 - 1.0 and task in ts]
                 if got and (task not in tl.reowned or min(got) < tl.reowned[task]):
                     tl.reowned[task], tl.reowned_by[task] = min(got), u
-            by_other = [ti for u, ti in seen.get(task, []) if u != v and ti >= t0 - 1.0]
-            if by_other:
-                tl.visited[task] = min(by_other)
+            # (by anyone: the vehicle itself may get it back once it is running again)
+            later = [ti for _, ti in seen.get(task, []) if ti >= t0 - 1.0]
+            if later:
+                tl.visited[task] = min(later)
         res = [when(e) for e in companion(events, "resumed", v) if when(e) >= t0]
         tl.resumed = min(res) if res else None
         rsg = [market_when(e) for e in companion(events, "market_coordinator_resigned", v)

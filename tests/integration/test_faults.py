@@ -5,12 +5,13 @@ record (tlogs for what the aircraft did, events.jsonl for who owned what when).
 Two `ecops-sitl fly` runs (speed-up 5, three UAVs, six targets in a small field), each proving
 several things, read by `groundstation.faults` on the orchestrator's clock:
 
-- `faults-lost.toml`, with `--loss-pct uav2=20`: uav3's daemon is SIGKILLed (vehicle lost),
-  later uav1's, the coordinator (coordinator lost); uav2 flies on alone over a link that loses
-  a fifth of the packets each way (uploads retried at the call site).
+- `faults-lost.toml`, with `--loss-pct uav2=20`: uav3's daemon is SIGKILLed (vehicle lost)
+  while uav2 flies over a command link that loses a fifth of the packets each way (uploads
+  retried at the call site).
 - `faults-coord.toml`: uav1's daemon, the coordinator, is SIGSTOPped for 15 s and continued
-  (silent coordinator); later uav3's daemon is SIGKILLed and started again 4 s later (systemd's
-  `Restart=`), carrying on from its state directory.
+  (silent coordinator); then uav2's, the coordinator by then, is SIGKILLed (coordinator lost);
+  then uav3's is SIGKILLed and started again 4 s later (systemd's `Restart=`), carrying on
+  from its state directory.
 
 Every bound is in simulation seconds and derived from the trading protocol's own time limits
 for this speed-up and lease (`companion.coordination.market_config`), never from wall time.
@@ -37,6 +38,7 @@ from groundstation.faults import (
     market_when,
     overlaps,
     ownership,
+    read_record,
     timelines,
     visits,
     when,
@@ -55,7 +57,8 @@ class Run:
     out: str
     dir: Path
     summary: dict[str, Any]
-    events: list[dict[str, Any]]
+    events: list[dict[str, Any]]  # the orchestrator's and the daemons' (from their logs)
+    raw: list[dict[str, Any]]  # events.jsonl as written (the daemons' as heard on zenoh)
     faults: list[Timeline]
     cfg: MarketConfig
 
@@ -86,8 +89,9 @@ def fly(tmp: Path, scenario: str, *extra: str) -> Run:
     out = p.stdout + p.stderr
     summary = json.loads((run_dir / "summary.json").read_text())
     lease_s = tomllib.loads((run_dir / "config" / "uav1.toml").read_text())["zenoh"]["lease_s"]
-    return Run(p.returncode, out, run_dir, summary, read_jsonl(run_dir / "events.jsonl"),
-               timelines(run_dir), market_config(SPEEDUP, float(lease_s)))
+    events = read_record(run_dir)
+    return Run(p.returncode, out, run_dir, summary, events, read_jsonl(run_dir / "events.jsonl"),
+               timelines(run_dir, events), market_config(SPEEDUP, float(lease_s)))
 
 
 @pytest.fixture(scope="module")
@@ -154,22 +158,6 @@ def test_a_lost_vehicles_targets_are_reowned_within_lease_and_two_rounds(lost: R
     assert lost.summary["vehicles"]["uav3"]["final_distance_to_home_m"] <= 200.0
 
 
-def test_a_lost_coordinator_is_replaced_by_exactly_one(lost: Run) -> None:
-    tl = lost.fault("kill_companion", "uav1")
-    assert tl.was_coordinator, tl
-    assert tl.new_coordinator == "uav2" and tl.elected is not None, tl
-    assert tl.elected - tl.at <= lost.cfg.presence_timeout_s + lost.cfg.phase_limit_s, tl
-    after = [e for e in lost.before_stop(companion(lost.events,
-                                                   "market_coordinator_elected"))
-             if market_when(e) >= tl.at - 1.0]
-    assert [e["coordinator"] for e in after] == ["uav2"], after
-    # trading went on under the new term: the lost coordinator's targets went to uav2
-    orphans = sorted(set(tl.tasks) - set(tl.visited_before))
-    for task in orphans:
-        assert tl.reowned_by.get(task) == "uav2" and task in tl.visited, (task, tl)
-    never_reassigned(lost, "uav1", tl.visited_before, tl.at)
-
-
 def test_uploads_over_a_lossy_link_are_retried_and_get_through(lost: Run) -> None:
     retries = companion(lost.events, "upload_retry", "uav2")
     assert retries, "20 % loss each way and not one upload step timed out?"
@@ -193,15 +181,17 @@ def test_a_silent_coordinator_is_replaced_and_rejoins_without_two_owners(coord: 
     assert tl.was_coordinator and tl.ended is not None, tl
     assert tl.tasks, f"uav1 flew for nothing when it was stopped: {tl}"
     # one new coordinator within the lease (the peers' presence timeout) and a phase
-    assert tl.new_coordinator is not None and tl.elected is not None, tl
+    assert tl.new_coordinator == "uav2" and tl.elected is not None, tl
     assert tl.elected - tl.at <= coord.cfg.presence_timeout_s + coord.cfg.phase_limit_s, tl
-    elected = [e for e in coord.before_stop(companion(coord.events,
-                                                      "market_coordinator_elected"))
-               if market_when(e) >= tl.at - 1.0]
-    assert [e["coordinator"] for e in elected] == [tl.new_coordinator], elected
+    killed = coord.fault("kill_companion", "uav2").at  # the next fault
+    elected = [e for e in companion(coord.events, "market_coordinator_elected")
+               if tl.at - 1.0 <= market_when(e) < killed]
+    assert [e["coordinator"] for e in elected] == ["uav2"], elected
     # continued, it measured its stop, resigned and suspended its claims at once
     assert tl.resumed is not None and tl.resumed - tl.ended <= coord.cfg.phase_limit_s, tl
     assert tl.resigned is not None, tl
+    # (events from the daemon's log: what it publishes in the first moment after SIGCONT is
+    # lost while its zenoh sessions open again)
     first = [e for e in companion(coord.events, "allocation", "uav1")
              if when(e) >= tl.resumed - 1e-6]
     assert first and first[0]["tasks"] == "-", first[:2]
@@ -214,6 +204,24 @@ def test_a_silent_coordinator_is_replaced_and_rejoins_without_two_owners(coord: 
             and p.duration > coord.cfg.heartbeat_s] == []
 
 
+def test_a_lost_coordinator_is_replaced_by_exactly_one(coord: Run) -> None:
+    tl = coord.fault("kill_companion", "uav2")
+    assert tl.was_coordinator, tl
+    assert tl.new_coordinator == "uav1" and tl.elected is not None, tl  # lowest left
+    assert tl.elected - tl.at <= coord.cfg.presence_timeout_s + coord.cfg.phase_limit_s, tl
+    after = [e for e in coord.before_stop(companion(coord.events,
+                                                   "market_coordinator_elected"))
+             if market_when(e) >= tl.at - 1.0]
+    assert [e["coordinator"] for e in after] == ["uav1"], after
+    # trading went on under the new term: the lost coordinator's targets went to the others
+    orphans = sorted(set(tl.tasks) - set(tl.visited_before))
+    for task in orphans:
+        assert task in tl.reowned and task in tl.visited, (task, tl)
+    assert [e for e in companion(coord.events, "market_term_synced", "uav1")
+            if market_when(e) >= tl.elected - 1e-6]
+    never_reassigned(coord, "uav2", tl.visited_before, tl.at)
+
+
 def test_a_restarted_daemon_carries_on_from_its_state_directory(coord: Run) -> None:
     tl = coord.fault("kill_companion", "uav3")
     assert tl.ended is not None and tl.ended - tl.at <= 5.0, tl  # started again within 5 s
@@ -222,8 +230,9 @@ def test_a_restarted_daemon_carries_on_from_its_state_directory(coord: Run) -> N
     assert set(tl.restored_claims) <= set(tl.tasks), tl
     [back] = [e for e in coord.events if e["kind"] == "rejoined" and e["vehicle"] == "uav3"]
     assert back["ok"] and back.get("restored"), back  # nothing re-sent by the ground station
-    # the same mission clock: its events' own t against the orchestrator's, before and after
-    mine = companion(coord.events, vehicle="uav3")
+    # the same mission clock: its events' own t against the orchestrator's (as heard on
+    # zenoh), before and after
+    mine = companion(coord.raw, vehicle="uav3")
     skew_before = [when(e) - e["t"] for e in mine if e.get("t") is not None
                    and when(e) < tl.at]
     skew_after = [when(e) - e["t"] for e in mine if e.get("t") is not None
