@@ -178,6 +178,8 @@ def log_events(run_dir: Path, vehicle: str, events: list[Event]) -> list[Event]:
                      "from_log": True, "t": t}
         for part in m.group(2).split(" "):
             k, eq, val = part.partition("=")
+            if k == "vehicle":  # a market event about another vehicle (lost, joined, ...)
+                k = "subject"
             if eq and k not in ev:
                 ev[k] = _value(val)
         ev["t_fly"] = None if t is None else round(t + offset, 2)
@@ -299,7 +301,7 @@ def timelines(run_dir: Path, events: list[Event] | None = None) -> list[Timeline
                 and e.get("alive") is False and when(e) >= t0 - 1.0]
         tl.peers_saw_gone = min(gone) if gone else None
         lost = [market_when(e) for e in companion(events, "market_vehicle_lost")
-                if e.get("vehicle") == v and market_when(e) >= t0 - 1.0]
+                if e.get("subject", e.get("vehicle")) == v and market_when(e) >= t0 - 1.0]
         elected = [e for e in companion(events, "market_coordinator_elected")
                    if e.get("coordinator") != v and market_when(e) >= t0 - 1.0]
         if tl.was_coordinator and elected:

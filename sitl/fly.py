@@ -52,6 +52,7 @@ EXIT_USAGE = 2
 EXIT_SOFTWARE = 70
 EXIT_INTERRUPTED = 130
 
+COMPANION_COMPONENT_ID = 191  # `[mavlink] component_id` of the configs written below (default)
 SUPPORTED_EVENTS = ("link_dropout", "kill_companion", "restart_companion", "stop_companion")
 HOME_RADIUS_M = 200.0
 DEPARTED_M = 400.0  # a vehicle must have been this far from home before it counts as back
@@ -187,7 +188,11 @@ class Fly:
                 "--out", f"udpout:127.0.0.1:{v.relay_port}",
                 "--tlog", str(self.run_dir / f"{v.id}.tlog"),
                 "--cruise-speed", f"{v.spec.cruise_speed_mps:g}",
-                "--endurance", f"{v.spec.endurance_s:g}", *self._loss_args(v)]
+                "--endurance", f"{v.spec.endurance_s:g}", *self._loss_args(v),
+                # The failsafe watches the companion from its first heartbeat (ArduPilot's
+                # SYSID_MYGCS), not only once it commanded something: a daemon that dies before
+                # its first upload still sends its aircraft home.
+                "--controller", f"{v.spec.system_id}:{COMPANION_COMPONENT_ID}"]
 
     def _loss_args(self, v: Vehicle) -> list[str]:
         pct = self.opts.loss_pct.get(v.id, self.opts.loss_pct.get("*", 0.0))
@@ -480,13 +485,20 @@ class Fly:
                 if math.hypot(p[0] - q[0], p[1] - q[1]) <= self.mission.visit_radius_m:
                     self.visited[tgt.id] = v.id
 
+    def _tasks(self, v: Vehicle) -> list[str]:
+        """What the vehicle's daemon last said it flies for; nothing once it is dead (its last
+        state is stale: the team has re-auctioned those tasks)."""
+        if v.companion is None or not v.companion.alive():
+            return []
+        return list(v.state.get("tasks") or [])
+
     def _all_home(self, t: float) -> bool:
         if any(tgt.is_popup and tgt.id not in self.revealed for tgt in self.mission.targets):
             return False
         if self.pending_events or self.timers:
             return False
         everything = len(self.visited) == len(self.mission.targets)
-        idle = t >= IDLE_AFTER_S and not any(v.state.get("tasks") for v in self.vehicles.values())
+        idle = t >= IDLE_AFTER_S and not any(self._tasks(v) for v in self.vehicles.values())
         if not (everything or idle):
             return False
         for v in self.vehicles.values():
@@ -494,7 +506,7 @@ class Fly:
             if p is None or math.hypot(*p) > HOME_RADIUS_M:
                 return False
             # A vehicle that was given nothing to do may never have left its holding pattern.
-            if not v.departed and v.state.get("tasks"):
+            if not v.departed and self._tasks(v):
                 return False
         return any(v.departed for v in self.vehicles.values())
 

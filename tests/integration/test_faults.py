@@ -5,9 +5,9 @@ record (tlogs for what the aircraft did, events.jsonl for who owned what when).
 Two `ecops-sitl fly` runs (speed-up 5, three UAVs, six targets in a small field), each proving
 several things, read by `groundstation.faults` on the orchestrator's clock:
 
-- `faults-lost.toml`, with `--loss-pct uav2=20`: uav3's daemon is SIGKILLed (vehicle lost)
-  while uav2 flies over a command link that loses a fifth of the packets each way (uploads
-  retried at the call site).
+- `faults-lost.toml`, with `--loss-pct uav1=20 --loss-pct uav2=20`: uav3's daemon is SIGKILLed
+  (vehicle lost) while the other two fly over command links that lose a fifth of the packets
+  each way (uploads retried at the call site).
 - `faults-coord.toml`: uav1's daemon, the coordinator, is SIGSTOPped for 15 s and continued
   (silent coordinator); then uav2's, the coordinator by then, is SIGKILLed (coordinator lost);
   then uav3's is SIGKILLed and started again 4 s later (systemd's `Restart=`), carrying on
@@ -96,7 +96,8 @@ def fly(tmp: Path, scenario: str, *extra: str) -> Run:
 
 @pytest.fixture(scope="module")
 def lost(tmp_path_factory: pytest.TempPathFactory) -> Run:
-    return fly(tmp_path_factory.mktemp("faults"), "faults-lost", "--loss-pct", "uav2=20")
+    return fly(tmp_path_factory.mktemp("faults"), "faults-lost", "--loss-pct", "uav1=20",
+               "--loss-pct", "uav2=20")
 
 
 @pytest.fixture(scope="module")
@@ -159,15 +160,16 @@ def test_a_lost_vehicles_targets_are_reowned_within_lease_and_two_rounds(lost: R
 
 
 def test_uploads_over_a_lossy_link_are_retried_and_get_through(lost: Run) -> None:
-    retries = companion(lost.events, "upload_retry", "uav2")
+    lossy = ("uav1", "uav2")
+    retries = [e for v in lossy for e in companion(lost.events, "upload_retry", v)]
     assert retries, "20 % loss each way and not one upload step timed out?"
     assert all(e["attempt"] < 4 for e in retries)  # each got through within its attempts
-    v = lost.summary["vehicles"]["uav2"]
-    assert v["uploads"] == v["uploads_four_item"] > len(retries) / 4
-    ok = [e for e in companion(lost.events, "upload", "uav2") if e.get("retries")]
+    for v in lossy:
+        s = lost.summary["vehicles"][v]
+        assert s["uploads"] == s["uploads_four_item"] > 0, v
+    ok = [e for v in lossy for e in companion(lost.events, "upload", v) if e.get("retries")]
     assert ok, "no upload reported success after a retry"
-    for other in ("uav1", "uav3"):  # the clean links needed none
-        assert not companion(lost.events, "upload_retry", other)
+    assert not companion(lost.events, "upload_retry", "uav3")  # its link is clean
 
 
 # --- faults-coord: silent coordinator, restart -------------------------------------------------
