@@ -153,6 +153,7 @@ class Daemon:
         self._rejoin_until = -math.inf
         self._off_auto_ticks = 0
         self._failsafe_texts = 0
+        self._resume_pending = False  # stopped (SIGSTOP) and the market not told yet
         self._activated_mono: tuple[float, float] | None = None  # (monotonic, unix) at activation
         self._restored_at: float | None = None  # clock time of a restore from the state dir
         self._saved_claims: dict[str, tuple[int, int]] = {}
@@ -469,7 +470,26 @@ class Daemon:
     def _on_mavsdk_link(self, state: LinkState) -> None:
         self.mavsdk_connected = state.connected
 
+    def _check_stopped(self) -> bool:
+        """Whether this process was stopped for longer than the team needs to see it gone and
+        the market has not yet been told (see `_coordinate`). Then what it flew for is stale —
+        the team has re-auctioned it — so from the first moment it runs again it flies for
+        nothing and neither rejoins nor uploads its old plan until the market has spoken."""
+        if self._resume_pending:
+            return True
+        if self.stall.peek() <= self.cfg.zenoh.lease_s:
+            return False
+        self._resume_pending = True
+        self._rejoin = False
+        self._pending = None
+        if self.view.tasks:
+            self.view = MarketView(coordinator=self.view.coordinator, epoch=self.view.epoch,
+                                   activated=self.view.activated)
+            self.event("allocation", tasks="-")
+        return True
+
     def _set_link(self, up: bool, *, reason: str) -> None:
+        self._check_stopped()
         if up == self.link_up:
             return
         self.link_up = up
@@ -486,7 +506,7 @@ class Daemon:
         while True:
             await self._command_wake.wait()
             self._command_wake.clear()
-            if not self.link_up:
+            if not self.link_up or self._check_stopped():
                 continue
             if self._rejoin and self.generator is not None:
                 self._rejoin = False
@@ -634,6 +654,7 @@ class Daemon:
         market, worker, network = self.market, self.worker, self.network
         if market is None or worker is None or network is None:
             return
+        self._check_stopped()  # first: after a stop, what this vehicle flew for is stale
         self._check_visits()
         inbox, self._inbox = self._inbox, []
         alive = frozenset(self.peers | {self.vid}) if self._presence_dirty else None
@@ -643,6 +664,7 @@ class Daemon:
         if stopped_s > self.cfg.zenoh.lease_s * self.cfg.runtime.speedup:
             self.event("resumed", stopped_s=round(stopped_s, 2))  # SIGCONT, or a frozen host
         out, view = await worker.run(market.step, inbox, alive, visited, now, stopped_s)
+        self._resume_pending = False  # the market knows now
         if market is not self.market:
             return  # a new mission replaced this one meanwhile
         for payload in out:
@@ -731,7 +753,7 @@ class Daemon:
                 self._last_save = time.monotonic()
                 self.state_dir.save_state(state)
         gen, planning = self.generator, self.planning
-        if gen is None or planning is None or self.spec is None:
+        if gen is None or planning is None or self.spec is None or self._check_stopped():
             return
         if not self.active or self.activated_at_s is None:
             if planning.best is not None and self.network is not None:

@@ -29,6 +29,13 @@ class StallWatch:
     def close(self) -> None:
         self._stop.set()
 
+    def peek(self) -> float:
+        """The longest stop (wall s) not yet taken, without taking it."""
+        now = time.monotonic()
+        with self._lock:
+            worst = max(self._worst, now - self._last)
+        return worst if worst > 4 * self.period_s else 0.0
+
     def take(self) -> float:
         """The longest stop (wall s) since the last call; 0.0 if none. Also counts a stop the
         thread has not had the chance to note yet (the caller woke first)."""

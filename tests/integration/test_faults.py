@@ -201,9 +201,14 @@ def test_a_silent_coordinator_is_replaced_and_rejoins_without_two_owners(coord: 
     orphans = sorted(set(tl.tasks) - set(tl.visited_before))
     for task in orphans:
         assert task in tl.reowned and task in tl.visited, (task, tl)
+    # ...and before the market had spoken, it neither rejoined its old plan nor kept flying
+    # for its old tasks (beyond the moment it takes a continued process to run)
+    stale = [e for e in companion(coord.events, "rejoin", "uav1")
+             if tl.ended - 1e-6 <= when(e) < tl.resumed]
+    assert stale == [], stale
     assert [p for p in overlaps(coord.before_stop(coord.events), coord.end_t)
-            if "uav1" in p.vehicles and p.start >= tl.ended
-            and p.duration > coord.cfg.heartbeat_s] == []
+            if "uav1" in p.vehicles and p.start >= tl.ended - 1e-6
+            and p.duration > coord.cfg.phase_limit_s] == []
 
 
 def test_a_lost_coordinator_is_replaced_by_exactly_one(coord: Run) -> None:
