@@ -23,6 +23,8 @@ class StallWatch:
         self._thread = threading.Thread(target=self._run, name="stall-watch", daemon=True)
 
     def start(self) -> StallWatch:
+        with self._lock:
+            self._last = time.monotonic()  # (not from construction: that may be a while ago)
         self._thread.start()
         return self
 
