@@ -76,6 +76,7 @@ class MarketView:
     acks: tuple[OperatorAck, ...] = ()
     bad_messages: int = 0
     rejected: Mapping[str, int] = field(default_factory=dict)  # codec refusals by reason
+    versions: Mapping[str, tuple[int, int]] = field(default_factory=dict)  # of `tasks`' rows
 
 
 @dataclass
@@ -120,6 +121,10 @@ class MarketCoordination:
     def add_target(self, spec: TaskSpec) -> None:
         self._queue(op(AddTarget, task=spec), lambda n: spec.id in _known(n))
 
+    def restore(self, claims: dict[str, tuple[int, int]], visited: list[str]) -> None:
+        """Claims and visits saved before a restart (`companion.state.Progress`)."""
+        self.node.vehicle.restore(claims, visited, activated=True)
+
     def knows(self, task_id: str) -> bool:
         """Whether this vehicle has heard of `task_id` (or is still passing it on)."""
         queued = any(isinstance(p.msg, AddTarget) and p.msg.task.id == task_id
@@ -132,10 +137,14 @@ class MarketCoordination:
 
     # --- the 10 Hz step ----------------------------------------------------------------------
     def step(self, inbox: Sequence[bytes | tuple[str, bytes]], alive: frozenset[str] | None,
-             visited: list[str], now: float) -> tuple[list[bytes], MarketView]:
+             visited: list[str], now: float, stopped_s: float = 0.0
+             ) -> tuple[list[bytes], MarketView]:
         """`inbox`: market payloads heard since the last step, each with the vehicle it was
-        heard from (the key expression market/<vehicle>, authenticated by its signature)."""
+        heard from (the key expression market/<vehicle>, authenticated by its signature);
+        `stopped_s`: how long this process was stopped (SIGSTOP) since the last step."""
         node = self.node
+        if stopped_s > 0.0:  # first: what was heard or decided before the stop is stale
+            node.resumed(now, stopped_s)
         if alive is not None:
             node.presence_changed(frozenset(a for a in alive if a in self.roster), now)
         for item in inbox:
@@ -199,7 +208,8 @@ class MarketCoordination:
             tasks=tasks, specs=specs, coordinator=v.coordinator,
             is_coordinator=node.is_coordinator, epoch=node.epoch, activated=node.activated,
             events=tuple(node.drain_events()), acks=tuple(acks), bad_messages=self.bad_messages,
-            rejected=dict(self.rejected))
+            rejected=dict(self.rejected),
+            versions={t: v.rows[t].version for t in tasks if t in v.rows})
 
 
 __all__ = ["MarketCoordination", "MarketView", "Message", "market_config"]

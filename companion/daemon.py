@@ -63,7 +63,8 @@ from companion.notify import Notifier
 from companion.planning import PlanningRunner, PlanResult, Worker, fuel_left, make_planner
 from companion.security import Guard, summarise
 from companion.sensor import SensorError, decode_report
-from companion.state import StateDir
+from companion.stall import StallWatch
+from companion.state import Progress, StateDir, boot_id
 from ecops.market.auth import TeamKey
 from ecops.market.messages import TaskSpec
 from ecops.market.tasks import spec_of, target_of
@@ -123,6 +124,7 @@ class Daemon:
         self.clock = SimClock(cfg.runtime.speedup)
         self.notifier = notifier or Notifier()
         self.state_dir = StateDir(cfg.runtime.state_dir)
+        self.stall = StallWatch()
         self.incarnation = 0
         self.autopilot = AutopilotLink(
             cfg.mavlink.url, system_id=cfg.mavlink.system_id,
@@ -163,7 +165,13 @@ class Daemon:
         self._offline_rooted = False
         self._rejoin_until = -math.inf
         self._off_auto_ticks = 0
+        self._failsafe_texts = 0
+        self._resume_pending = False  # stopped (SIGSTOP) and the market not told yet
+        self._activated_mono: tuple[float, float] | None = None  # (monotonic, unix) at activation
+        self._restored_at: float | None = None  # clock time of a restore from the state dir
+        self._saved_claims: dict[str, tuple[int, int]] = {}
         self.uploads = 0
+        self.upload_retries = 0  # call-site retries of a timed-out upload step, all told
         self.upload_ms: list[float] = []
         self.peers: set[str] = set()
         self.sensor_reports = 0  # used to update a target
@@ -221,8 +229,9 @@ class Daemon:
         # a few times always gets there, and the other half is the aircraft's to wander in.
         keep_out = KeepOut.of_mission(mission, 0.5 * mission.no_fly_margin_m)
         self.generator = WaypointGenerator(params, mission.frame, mission.home, keep_out)
-        if text is not None:
+        if text is not None:  # from the ground station: a new flight
             self.state_dir.save_mission(text)
+            self.state_dir.clear_progress()
         self.event("mission_loaded", mission=mission.name, source=mission.source,
                    targets=len(mission.targets), altitude_m=round(alt, 1))
 
@@ -280,6 +289,7 @@ class Daemon:
             "current_waypoint": gen.current_index if gen and gen.active else None,
             "uploads": self.uploads,
             "sensor": {"reports": self.sensor_reports, "rejected": self.sensor_rejected},
+            "upload_retries": self.upload_retries,
             "plan": None if best is None else {
                 "order": list(best.task_order), "J": round(best.J, 2),
                 "feasible": best.feasible},
@@ -308,6 +318,7 @@ class Daemon:
         self.network = Network(self.cfg.zenoh, self.cfg.vehicle.team, self.vid, loop)
         try:
             self.state_dir.prepare()
+            self.stall.start()
             self.incarnation = self.state_dir.next_incarnation()
             # The incarnation orders this daemon's signed frames after those of its former
             # lives (the peers' replay windows).
@@ -325,6 +336,8 @@ class Daemon:
                 mission, text = self._mission_from_state_dir()
             if mission is not None:
                 await self.load_mission(mission, text)
+                if text is None:
+                    await self._restore()
             self.notifier.ready(f"{self.vid}: waiting for autopilot")
             log.info("ecops-companion %s (team %s) up; speed-up %g; incarnation %d", self.vid,
                      self.cfg.vehicle.team, self.cfg.runtime.speedup, self.incarnation)
@@ -347,6 +360,7 @@ class Daemon:
                 pass
         finally:
             self.notifier.stopping()
+            self.stall.close()
             if self.worker is not None:
                 self.worker.close()
             if self.network is not None:
@@ -378,6 +392,35 @@ class Daemon:
             return None, None
         log.info("mission %s from the state directory", mission.name)
         return mission, None
+
+    async def _restore(self) -> None:
+        """Carry on a flight after a restart: the mission clock, visits and claims saved in the
+        state directory (the mission itself came from there too)."""
+        progress = self.state_dir.load_progress()
+        if progress is None or self.mission is None or self.market is None or self.worker is None:
+            return
+        if progress.mission != self.mission.name:
+            log.warning("ignoring saved progress of mission %s", progress.mission)
+            return
+        now = self.clock.now()
+        self.active = True
+        self.activated_at_s = now - progress.activated_ago_s() * self.cfg.runtime.speedup
+        self._restored_at = now
+        self._activated_mono = (progress.activated_mono_s, progress.activated_unix_s)
+        self.visited = dict(progress.visited)
+        claims = {t: v for t, v in progress.claims.items() if t not in self.visited}
+        await self.worker.run(self.market.restore, claims, sorted(self.visited))
+        self._saved_claims = dict(claims)
+        self.event("restored", mission=self.mission.name, visited=",".join(self.visited) or "-",
+                   claims=",".join(sorted(claims)) or "-", incarnation=self.incarnation)
+
+    def _save_progress(self) -> None:
+        if self.mission is None or self._activated_mono is None:
+            return
+        self.state_dir.save_progress(Progress(
+            mission=self.mission.name, activated_mono_s=self._activated_mono[0],
+            activated_unix_s=self._activated_mono[1], boot_id=boot_id(),
+            visited=dict(self.visited), claims=dict(self._saved_claims)))
 
     def _log_summary(self) -> None:
         p = self.planning
@@ -468,7 +511,26 @@ class Daemon:
     def _on_mavsdk_link(self, state: LinkState) -> None:
         self.mavsdk_connected = state.connected
 
+    def _check_stopped(self) -> bool:
+        """Whether this process was stopped for longer than the team needs to see it gone and
+        the market has not yet been told (see `_coordinate`). Then what it flew for is stale —
+        the team has re-auctioned it — so from the first moment it runs again it flies for
+        nothing and neither rejoins nor uploads its old plan until the market has spoken."""
+        if self._resume_pending:
+            return True
+        if self.stall.peek() <= self.cfg.zenoh.lease_s:
+            return False
+        self._resume_pending = True
+        self._rejoin = False
+        self._pending = None
+        if self.view.tasks:
+            self.view = MarketView(coordinator=self.view.coordinator, epoch=self.view.epoch,
+                                   activated=self.view.activated)
+            self.event("allocation", tasks="-")
+        return True
+
     def _set_link(self, up: bool, *, reason: str) -> None:
+        self._check_stopped()
         if up == self.link_up:
             return
         self.link_up = up
@@ -485,7 +547,7 @@ class Daemon:
         while True:
             await self._command_wake.wait()
             self._command_wake.clear()
-            if not self.link_up:
+            if not self.link_up or self._check_stopped():
                 continue
             if self._rejoin and self.generator is not None:
                 self._rejoin = False
@@ -500,14 +562,14 @@ class Daemon:
                 pending = self._pending
                 if pending is not None:
                     t0 = time.monotonic()
-                    await self.autopilot.upload(pending)
+                    retries = await self.autopilot.upload(pending, on_retry=self._upload_retry)
                     self.upload_ms.append(1000 * (time.monotonic() - t0))
                     self.uploads += 1
                     if self._pending is pending:
                         self._pending = None
                     self.event("upload", current=pending.current_index,
                                lat=round(pending.current.lat, 6),
-                               lon=round(pending.current.lon, 6))
+                               lon=round(pending.current.lon, 6), retries=retries)
                 if self._need_auto and self._pending is None:
                     await self.autopilot.set_mode(FlightMode.AUTO)
                     self._need_auto = False
@@ -518,6 +580,11 @@ class Daemon:
                 self._command_wake.set()
             if self._pending is not None or self._need_auto:
                 self._command_wake.set()
+
+    def _upload_retry(self, step: str, attempt: int, error: AutopilotError) -> None:
+        self.upload_retries += 1
+        self.event("upload_retry", step=step, attempt=attempt, error=str(error),
+                   total=self.upload_retries)
 
     def _send(self, mission: FourItemMission) -> None:
         self._pending = mission
@@ -595,8 +662,10 @@ class Daemon:
             return
         self.active = True
         self.activated_at_s = self.clock.now()
+        self._activated_mono = (time.monotonic(), time.time())
         assert self.mission is not None
         self.event("activated", mission=self.mission.name, source=source)
+        self._save_progress()
 
     async def _add_target(self, body: dict[str, Any]) -> dict[str, Any]:
         if self.mission is None or self.market is None or self.worker is None:
@@ -667,12 +736,17 @@ class Daemon:
         market, worker, network = self.market, self.worker, self.network
         if market is None or worker is None or network is None:
             return
+        self._check_stopped()  # first: after a stop, what this vehicle flew for is stale
         self._check_visits()
         inbox, self._inbox = self._inbox, []
         alive = frozenset(self.peers | {self.vid}) if self._presence_dirty else None
         self._presence_dirty = False
         visited, self._visited_q = self._visited_q, []
-        out, view = await worker.run(market.step, inbox, alive, visited, now)
+        stopped_s = self.stall.take() * self.cfg.runtime.speedup
+        if stopped_s > self.cfg.zenoh.lease_s * self.cfg.runtime.speedup:
+            self.event("resumed", stopped_s=round(stopped_s, 2))  # SIGCONT, or a frozen host
+        out, view = await worker.run(market.step, inbox, alive, visited, now, stopped_s)
+        self._resume_pending = False  # the market knows now
         if market is not self.market:
             return  # a new mission replaced this one meanwhile
         for payload in out:
@@ -680,13 +754,21 @@ class Daemon:
         old, self.view = self.view, view
         if view.tasks != old.tasks:
             self.event("allocation", tasks=",".join(view.tasks) or "-")
+            self._saved_claims = {t: view.versions[t] for t in view.tasks if t in view.versions}
+            self._save_progress()
         if view.coordinator != old.coordinator:
             self.event("coordinator", coordinator=view.coordinator, epoch=view.epoch,
                        me=view.is_coordinator)
         for ev in view.events:
             if ev.kind == "round" and not ev.data.get("trades"):
                 continue  # a quiet trading round every second or two: not worth a line
-            self.event(f"market_{ev.kind}", **{k: _plain(v) for k, v in ev.data.items()})
+            # The worker may have run a long step (a lone coordinator's whole auction): the
+            # market's own time of the event is kept too, as mission time.
+            at = {} if self.activated_at_s is None else {
+                "t_market": round(ev.t_s - self.activated_at_s, 2)}
+            # `node`: this daemon (the event's own `vehicle`, if any, overrides the sender's)
+            self.event(f"market_{ev.kind}", **at, node=self.vid,
+                       **{k: _plain(v) for k, v in ev.data.items()})
         for ack in view.acks:
             log.info("operator command taken: %s (ok=%s)", ack.detail, ack.ok)
         if view.activated and not self.active:
@@ -721,6 +803,7 @@ class Daemon:
                 self.visited[tid] = t
                 self._visited_q.append(tid)
                 self.event("visited", target=tid)
+                self._save_progress()  # before the team hears of it: never flown twice
 
     def _vehicle_state(self, t_s: float) -> VehicleState | None:
         pos = self.position_ne()
@@ -754,7 +837,7 @@ class Daemon:
                 self._last_save = time.monotonic()
                 self.state_dir.save_state(state)
         gen, planning = self.generator, self.planning
-        if gen is None or planning is None or self.spec is None:
+        if gen is None or planning is None or self.spec is None or self._check_stopped():
             return
         if not self.active or self.activated_at_s is None:
             if planning.best is not None and self.network is not None:
@@ -765,7 +848,8 @@ class Daemon:
         if not gen.active:
             # Activation: the first plan starts where the vehicle is now, once the team has
             # given this vehicle a task (or has had a while to: a vehicle may get none).
-            if not self.view.tasks and now - t0 < ALLOCATION_WAIT_S:
+            hold_from = t0 if self._restored_at is None else self._restored_at
+            if not self.view.tasks and now - hold_from < ALLOCATION_WAIT_S:
                 return
             start = self._vehicle_state(now - t0)
             if start is None or planning.busy:  # (a busy planner would hand back an old plan)
@@ -810,7 +894,14 @@ class Daemon:
         our heartbeats, 1 Hz wall = 10 s sim at speed-up 10): within `FAILSAFE_GRACE_S` of a
         link_back an RTL/LOITER the daemon did not ask for is taken back (rejoin again). Later
         mode changes are someone else's (the pilot's) and are left alone."""
-        mode = self.autopilot.telemetry.mode
+        tel = self.autopilot.telemetry
+        if tel.failsafe_texts != self._failsafe_texts:
+            # The autopilot says its failsafe fired although our link looked up (it missed our
+            # heartbeats on a lossy link): the same grace as after a link_back.
+            self._failsafe_texts = tel.failsafe_texts
+            self._rejoin_until = max(self._rejoin_until, now + FAILSAFE_GRACE_S)
+            self.event("autopilot_failsafe", text=tel.last_failsafe_text)
+        mode = tel.mode
         off = mode in (FlightMode.RTL, FlightMode.LOITER)
         self._off_auto_ticks = self._off_auto_ticks + 1 if off else 0
         if (now < self._rejoin_until and self._off_auto_ticks >= 2 and not self._rejoin

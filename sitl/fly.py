@@ -63,6 +63,7 @@ EXIT_USAGE = 2
 EXIT_SOFTWARE = 70
 EXIT_INTERRUPTED = 130
 
+COMPANION_COMPONENT_ID = 191  # `[mavlink] component_id` of the configs written below (default)
 SUPPORTED_EVENTS = ("link_dropout", "kill_companion", "restart_companion", "stop_companion",
                     "target_turn", "partition")
 HOME_RADIUS_M = 200.0
@@ -110,6 +111,9 @@ class FlyOptions:
     pictures: bool = True
     authenticate: bool = True  # a per-run team key signs every market message and command
     netns: bool = False  # namespaces even without a partition event
+    # Random loss on the companion<->autopilot link, percent per packet and direction, given
+    # to the vehicle's `ecops-sitl run --loss-pct`; key "*" is every vehicle without its own.
+    loss_pct: dict[str, float] = field(default_factory=dict)
 
 
 class Fly:
@@ -259,7 +263,17 @@ class Fly:
                 "--out", f"udpout:127.0.0.1:{v.relay_port}",
                 "--tlog", str(self.run_dir / f"{v.id}.tlog"),
                 "--cruise-speed", f"{v.spec.cruise_speed_mps:g}",
-                "--endurance", f"{v.spec.endurance_s:g}"]
+                "--endurance", f"{v.spec.endurance_s:g}", *self._loss_args(v),
+                # The failsafe watches the companion from its first heartbeat (ArduPilot's
+                # SYSID_MYGCS), not only once it commanded something: a daemon that dies before
+                # its first upload still sends its aircraft home.
+                "--controller", f"{v.spec.system_id}:{COMPANION_COMPONENT_ID}"]
+
+    def _loss_args(self, v: Vehicle) -> list[str]:
+        pct = self.opts.loss_pct.get(v.id, self.opts.loss_pct.get("*", 0.0))
+        if pct <= 0.0:
+            return []
+        return ["--loss-pct", f"{pct:g}", "--seed", str(v.spec.system_id)]
 
     def _inside(self, v: Vehicle, argv: list[str]) -> list[str]:
         return self.topo.command(v.id, argv) if self.topo is not None else argv
@@ -328,11 +342,10 @@ class Fly:
             if isinstance(ev, dict) and self.events is not None:
                 ev.setdefault("vehicle", vehicle)
                 ev.setdefault("source", "companion")
-                # This process's mission time on receipt: one clock for every vehicle's events
-                # and fly's own (each daemon's `t` starts when *it* heard the activation).
-                t_rx = self.t()
-                if t_rx is not None:
-                    ev["t_fly"] = round(t_rx, 2)
+                # One clock for every vehicle's events: each daemon's `t` starts at its own
+                # receipt of `activate`, which a loaded CPU can delay by seconds.
+                t = self.t()
+                ev.setdefault("t_fly", None if t is None else round(t, 2))
                 self.events.write(ev)
 
         def on_plan(vehicle: str, payload: bytes) -> None:
@@ -561,12 +574,17 @@ class Fly:
         self.timers.append((t + float(ev.duration_s), "heal", ""))
 
     def _rejoin(self, v: Vehicle, t: float) -> None:
-        """A restarted daemon knows nothing: give it the mission, revealed pop-ups, activate."""
+        """A restarted daemon that did not carry on from its state directory knows nothing:
+        give it the mission, revealed pop-ups, activate."""
         from groundstation.cli import without_popups
 
-        replies = self.team.ask_each([v.id], {"cmd": "ping"}, timeout_s=LOOP_ASK_S)
+        replies = self.team.ask_each([v.id], {"cmd": "status"}, timeout_s=LOOP_ASK_S)
         if v.id in replies.missing:
             self.timers.append((t + self.speedup, "rejoin", v.id))  # again in a second
+            return
+        state = replies.replies[v.id].get("state") or {}
+        if state.get("active") and state.get("mission") == self.mission.name:
+            self.event("rejoined", vehicle=v.id, ok=True, restored=True)
             return
         text = without_popups(self.mission) if any(
             x.is_popup for x in self.mission.targets) else self.scenario_text
@@ -598,13 +616,20 @@ class Fly:
                 if math.hypot(p[0] - q[0], p[1] - q[1]) <= self.mission.visit_radius_m:
                     self.visited[tgt.id] = v.id
 
+    def _tasks(self, v: Vehicle) -> list[str]:
+        """What the vehicle's daemon last said it flies for; nothing once it is dead (its last
+        state is stale: the team has re-auctioned those tasks)."""
+        if v.companion is None or not v.companion.alive():
+            return []
+        return list(v.state.get("tasks") or [])
+
     def _all_home(self, t: float) -> bool:
         if any(tgt.is_popup and tgt.id not in self.revealed for tgt in self.mission.targets):
             return False
         if self.pending_events or self.timers:
             return False
         everything = len(self.visited) == len(self.mission.targets)
-        idle = t >= IDLE_AFTER_S and not any(v.state.get("tasks") for v in self.vehicles.values())
+        idle = t >= IDLE_AFTER_S and not any(self._tasks(v) for v in self.vehicles.values())
         if not (everything or idle):
             return False
         for v in self.vehicles.values():
@@ -612,7 +637,7 @@ class Fly:
             if p is None or math.hypot(*p) > HOME_RADIUS_M:
                 return False
             # A vehicle that was given nothing to do may never have left its holding pattern.
-            if not v.departed and v.state.get("tasks"):
+            if not v.departed and self._tasks(v):
                 return False
         return any(v.departed for v in self.vehicles.values())
 
@@ -854,10 +879,29 @@ def add_fly_arguments(p: Any) -> None:
     p.add_argument("--netns", action="store_true",
                    help="run every vehicle in a network namespace of its own (root; implied by "
                         "a partition event)")
+    p.add_argument("--loss-pct", type=_loss, action="append", default=[],
+                   metavar="[VEHICLE=]PCT",
+                   help="random packet loss on a vehicle's companion<->autopilot link "
+                        "(ecops-sitl run --loss-pct), percent; without VEHICLE= every "
+                        "vehicle's; repeatable")
     p.add_argument("--quiet", action="store_true", help="no progress line")
     p.add_argument("--unauthenticated", action="store_true",
                    help="run the team without a key (default: a fresh key per run in "
                         "RUN_DIR/config/team.key signs every market message and command)")
+
+
+def _loss(text: str) -> tuple[str, float]:
+    import argparse
+
+    vid, _, pct = text.rpartition("=")
+    try:
+        value = float(pct)
+    except ValueError:
+        value = math.nan
+    if not 0.0 <= value < 100.0:
+        raise argparse.ArgumentTypeError(f"expected [VEHICLE=]PCT with PCT in [0, 100), got "
+                                         f"{text!r}")
+    return vid or "*", value
 
 
 def fly_main(ns: Any) -> int:
@@ -884,7 +928,13 @@ def fly_main(ns: Any) -> int:
         return fail(f"--speedup {ns.speedup:g}: at most 50 (the daemons' timers would starve)")
     logging.basicConfig(level=logging.WARNING, stream=sys.stderr,
                         format="ecops-sitl fly: %(message)s")
+    unknown = sorted({vid for vid, _ in ns.loss_pct} - {"*"}
+                     - {v.id for v in mission.vehicles})
+    if unknown:
+        return fail(f"--loss-pct {unknown[0]}=...: no vehicle {unknown[0]!r} in "
+                    f"{ns.scenario}")
     opts = FlyOptions(speedup=ns.speedup, autopilot=ns.autopilot, team=ns.team,
+                      loss_pct=dict(ns.loss_pct),
                       hold_s=ns.hold, time_limit_s=ns.time_limit, progress=not ns.quiet,
                       pictures=not ns.no_pictures, netns=ns.netns,
                       authenticate=not getattr(ns, "unauthenticated", False))

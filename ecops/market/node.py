@@ -118,6 +118,23 @@ class MarketNode:
         self.vehicle.task_completed(task_id, now)
         self._settle(now)
 
+    def resumed(self, now: float, stopped_s: float) -> None:
+        """The process running this node was stopped (SIGSTOP, a hung host) for `stopped_s`,
+        as its adapter measured (a market step that merely took long is not a stop: the
+        transport ran on meanwhile). Longer than the presence timeout, the team has seen it gone
+        and may follow a newer term with this vehicle's tasks re-auctioned: the node resigns its
+        term, suspends its claims (reported, by version, to the next term it hears) and listens
+        for two presence timeouts (about one for the transport to see it back, then its
+        coordinator speaks within a heartbeat) before it may claim again. So it rejoins instead
+        of flying, or handing out, tasks that are someone else's by now."""
+        if stopped_s <= self.config.presence_timeout_s:
+            return
+        self.coordinator.resign(now, stopped_s)
+        self.vehicle.forget_term()
+        self._listen_until = now + 2.0 * self.config.presence_timeout_s
+        self._listen_over = False
+        self._settle(now)
+
     def operator(self, msg: LoadMission | Activate | AddTarget, now: float) -> None:
         """An operator command that reached this node (only an active coordinator acts)."""
         self.receive(msg, now)
