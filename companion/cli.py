@@ -14,7 +14,7 @@ import os
 import sys
 
 from companion.config import EX_CONFIG, CompanionConfig, ConfigError, load_config
-from groundstation.argparsing import OneLineParser
+from groundstation.argparsing import OneLineParser, write_error
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -37,7 +37,7 @@ def setup_logging(level: str) -> None:
 
 
 def _fail(message: str) -> int:
-    sys.stderr.write(f"ecops-companion: {message}\n")
+    write_error("ecops-companion", message)
     return EX_CONFIG
 
 

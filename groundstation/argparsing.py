@@ -13,11 +13,22 @@ from typing import Any, NoReturn
 EXIT_USAGE = 2  # bad input: the same status for every command
 
 
+def one_line(message: str) -> str:
+    """`message` with control characters escaped: a newline in a file name or a value the
+    user typed must not split the one-line error (scripts read the first line)."""
+    return "".join(c if c.isprintable() else repr(c)[1:-1] for c in message)
+
+
+def write_error(prog: str, message: str) -> None:
+    """The one line a command writes to stderr before it exits non-zero."""
+    sys.stderr.write(f"{prog}: {one_line(message)}\n")
+
+
 class OneLineParser(argparse.ArgumentParser):
     """argparse with one-line errors (no usage dump) and exit status 2."""
 
     def error(self, message: str) -> NoReturn:
-        sys.stderr.write(f"{self.prog}: error: {message}\n")
+        write_error(self.prog, f"error: {message}")
         sys.exit(EXIT_USAGE)
 
     def _get_values(self, action: argparse.Action, arg_strings: list[str]) -> Any:

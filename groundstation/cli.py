@@ -21,7 +21,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from groundstation.argparsing import OneLineParser
+from groundstation.argparsing import OneLineParser, write_error
 from groundstation.team import EXIT_OK, EXIT_PARTIAL, EXIT_USAGE, Answers, Team, TeamError
 
 DEFAULT_CONNECT = "tcp/127.0.0.1:7447"
@@ -184,7 +184,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _err(message: str) -> None:
-    sys.stderr.write(f"groundstation: {message}\n")
+    write_error("groundstation", message)
 
 
 def _out(text: str) -> None:

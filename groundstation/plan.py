@@ -20,7 +20,7 @@ import time
 from collections.abc import Sequence
 from pathlib import Path
 
-from groundstation.argparsing import EXIT_USAGE, OneLineParser
+from groundstation.argparsing import EXIT_USAGE, OneLineParser, write_error
 
 EXIT_OK = 0
 
@@ -63,7 +63,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _fail(message: str) -> int:
-    sys.stderr.write(f"groundstation plan: {message}\n")
+    write_error("groundstation plan", message)
     return EXIT_USAGE
 
 

@@ -10,7 +10,7 @@ import sys
 import time
 from pathlib import Path
 
-from groundstation.argparsing import OneLineParser
+from groundstation.argparsing import OneLineParser, write_error
 
 EXIT_NOT_BUILT = 2
 EXIT_USAGE = 2
@@ -174,7 +174,7 @@ def run_main(ns: argparse.Namespace) -> int:
     from sitl.vehicle import Home, VehicleConfig
 
     def fail(message: str) -> int:
-        sys.stderr.write(f"ecops-sitl: error: {message}\n")
+        write_error("ecops-sitl", f"error: {message}")
         return EXIT_USAGE
 
     if not ns.out:

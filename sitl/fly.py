@@ -50,6 +50,7 @@ from typing import Any
 
 from ecops.mission import Mission, Target, VehicleSpec
 from ecops.truth import true_positions, true_state
+from groundstation.argparsing import write_error
 from sitl.children import RESERVED_PORTS, Child, JsonLines, free_ports
 from sitl.relay import Fix, Relay
 
@@ -770,13 +771,13 @@ def fly(mission: Mission, scenario_text: str, run_dir: Path, opts: FlyOptions
     """Fly one scenario; returns (exit code, summary or None)."""
     unsupported = sorted({e.kind for e in mission.events} - set(SUPPORTED_EVENTS))
     if unsupported:
-        sys.stderr.write(f"ecops-sitl fly: {mission.source}: events kind "
-                         f"{', '.join(unsupported)} not supported by fly yet (supported: "
-                         f"{', '.join(SUPPORTED_EVENTS)})\n")
+        write_error("ecops-sitl fly", f"{mission.source}: events kind "
+                    f"{', '.join(unsupported)} not supported by fly yet (supported: "
+                    f"{', '.join(SUPPORTED_EVENTS)})")
         return EXIT_USAGE, None
     problem = check_partitions(mission)
     if problem:
-        sys.stderr.write(f"ecops-sitl fly: {mission.source}: {problem}\n")
+        write_error("ecops-sitl fly", f"{mission.source}: {problem}")
         return EXIT_USAGE, None
     f = Fly(mission, scenario_text, run_dir, opts)
     code = EXIT_OK
@@ -804,7 +805,7 @@ def fly(mission: Mission, scenario_text: str, run_dir: Path, opts: FlyOptions
             f.event("stopped", ended=f.ended)
             f.shut_down()
     if error:
-        sys.stderr.write(f"ecops-sitl fly: {error}\n")
+        write_error("ecops-sitl fly", str(error))
     run = f.run_metadata()
     if error:
         run["error"] = error
@@ -908,7 +909,7 @@ def fly_main(ns: Any) -> int:
     from ecops.scenario import ScenarioError, parse_scenario
 
     def fail(message: str) -> int:
-        sys.stderr.write(f"ecops-sitl fly: {message}\n")
+        write_error("ecops-sitl fly", message)
         return EXIT_USAGE
 
     try:

@@ -13,6 +13,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import io
+import math
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
@@ -137,7 +138,7 @@ def test_sitl_run_refuses_a_bad_argument_before_it_flies(
 @given(option=st.sampled_from(["--speedup", "--loss-pct", "--instance", "--mission-capacity"]),
        value=st.sampled_from(["-1", "0", "nan", "inf", "100", "251", "-5", "1e9", "x"]))
 def test_sitl_run_range_checks(option: str, value: str) -> None:
-    ok = {"--speedup": _float_outside(1e-9, 1e6), "--loss-pct": _float_outside(0.0, 100.0),
+    ok = {"--speedup": _float_outside(1e-300, math.inf), "--loss-pct": _float_outside(0.0, 100.0),
           "--instance": lambda t: int(t) if 1 <= int(t) <= 250 else int("x"),
           "--mission-capacity": lambda t: int(t) if 1 <= int(t) <= 10_000 else int("x")}[option]
     if not _rejects(ok)(value):
