@@ -116,15 +116,29 @@ class SegmentArrays:
         mask them with `arc_s <= total_length`).
         """
         n_paths, n_segs = self.length.shape
+        arc_s = np.asarray(arc_s, dtype=np.float64)
+        n_q = arc_s.size
+        sort = None
+        if n_q > 1 and bool(np.any(arc_s[1:] < arc_s[:-1])):
+            sort = np.argsort(arc_s, kind="stable")
+            arc_s = arc_s[sort]
         cum = self.cum_start
-        span = float(max(arc_s[-1] if arc_s.size else 0.0, cum.max(initial=0.0))) + 1.0
-        offsets = np.arange(n_paths, dtype=np.float64)[:, None] * span
-        flat = (cum + offsets).ravel()
-        queries = (arc_s[None, :] + offsets).ravel()
-        idx = np.searchsorted(flat, queries, side="right") - 1
-        row = np.repeat(np.arange(n_paths), arc_s.size)
-        idx = np.clip(idx, row * n_segs, row * n_segs + n_segs - 1)
-        local = queries - flat[idx]
+        # Segment of each query: the last one starting at or before it, i.e. (number of
+        # segment starts <= the query) - 1, counted per row from where each start falls among
+        # the (sorted) queries. Row by row, so a path's samples do not depend on the batch.
+        first_q = np.searchsorted(arc_s, cum.ravel(), side="left").reshape(n_paths, n_segs)
+        flat_at = (np.arange(n_paths)[:, None] * (n_q + 1) + first_q).ravel()
+        marks = np.bincount(flat_at, minlength=n_paths * (n_q + 1)).reshape(n_paths, n_q + 1)
+        seg = np.clip(np.cumsum(marks[:, :n_q], axis=1) - 1, 0, n_segs - 1)
+        row = np.repeat(np.arange(n_paths), n_q)
+        idx = (seg + np.arange(n_paths)[:, None] * n_segs).ravel()
+        local = (arc_s[None, :] - np.take_along_axis(cum, seg, axis=1)).ravel()
+        if sort is not None:
+            inv = np.empty_like(sort)
+            inv[sort] = np.arange(n_q)
+            back = (np.arange(n_paths)[:, None] * n_q + inv[None, :]).ravel()
+            idx, local = idx[back], local[back]
+            arc_s = arc_s[inv]
         pos, head = advance(
             self.start_ne.reshape(-1, 2)[idx],
             self.start_heading.ravel()[idx],

@@ -32,7 +32,14 @@ from ecops.genome import (
 )
 from ecops.mission import NE, Mission, Target
 from ecops.objective import Evaluation, Objective, TaskTable
-from ecops.paths import FloatArray, IntArray, SegmentArrays, advance, turn_then_straight
+from ecops.paths import (
+    BoolArray,
+    FloatArray,
+    IntArray,
+    SegmentArrays,
+    advance,
+    turn_then_straight,
+)
 from ecops.visgraph import VisibilityGraph
 
 
@@ -350,18 +357,30 @@ class VehiclePlanner:
                 mu: int | None = None) -> tuple[Genome, Evaluation]:
         mu = mu or self.config.mu
         for _ in range(generations):
-            children = self._variation(pop)
-            ev_c = self._evaluate(children, table)
+            children, src = self._variation(pop)
+            # a child the operators left as its parent was scores as its parent: reuse that
+            same = _rows_equal(children, pop, src)
+            if same.any():
+                fresh = np.flatnonzero(~same)
+                ev_new = self._evaluate(children.take(fresh), table)
+                where = np.empty(children.size, dtype=np.intp)
+                where[fresh] = np.arange(fresh.size)
+                where[same] = fresh.size + np.arange(int(same.sum()))
+                ev_c = Evaluation.concat([ev_new, ev.take(src[same])]).take(where)
+            else:
+                ev_c = self._evaluate(children, table)
             merged = Genome.concat([pop, children])
             ev_all = Evaluation.concat([ev, ev_c])
             keep = self._select(ev_all.rank_key, mu)
             pop, ev = merged.take(keep), ev_all.take(keep)
         return pop, ev
 
-    def _variation(self, pop: Genome) -> Genome:
+    def _variation(self, pop: Genome) -> tuple[Genome, IntArray]:
+        """Children and, per child, the parent it was copied from before variation."""
         cfg, rng = self.config, self._rng
         mu = pop.size
-        child = pop.take(rng.integers(0, mu, cfg.lam))
+        src = rng.integers(0, mu, cfg.lam)
+        child = pop.take(src)
         op = rng.choice(6, size=cfg.lam, p=cfg.operator_weights())
         rows = [np.flatnonzero(op == i) for i in range(6)]
         if rows[0].size:
@@ -375,7 +394,7 @@ class VehiclePlanner:
         mutate_shrink(rng, child, rows[4], self.limits)
         mutate_sequence(rng, child, rows[5], cfg.p_skip_toggle)
         child.pack()
-        return child
+        return child, np.asarray(src, dtype=np.intp)
 
     def _select(self, key: FloatArray, mu: int) -> IntArray:
         """q-fold binary tournament over all mu + lambda; exact duplicates count as losers."""
@@ -452,22 +471,58 @@ class VehiclePlanner:
         return SegmentArrays(starts, np.mod(heads, 2.0 * np.pi), curv, lens), leg_end
 
     def _evaluate(self, g: Genome, table: TaskTable) -> Evaluation:
+        """Objective of every candidate of `g`; identical candidates are scored once (the
+        score of one candidate does not depend on the others in the batch)."""
+        if g.size > 1:
+            first, inverse = _unique_rows(g)
+            if first.size < g.size:
+                return self._evaluate_all(g.take(first), table).take(inverse)
+        return self._evaluate_all(g, table)
+
+    def _evaluate_all(self, g: Genome, table: TaskTable) -> Evaluation:
         segs, _ = self._build(g, table)
+        self.evaluations += g.size
+        return self._score(segs, table)
+
+    def _score(self, segs: SegmentArrays, table: TaskTable) -> Evaluation:
+        """Sample and score built candidates. Every candidate is sampled as far as the longest
+        one of its batch, so when a few long ones would make most samples padding, the batch
+        is scored in two parts: the shorter candidates, then the longer ones."""
         total = segs.total_length
         ds = self.sample_step_m
         fuel_range = max(self._root.fuel_fraction, 0.0) * self.vehicle.endurance_s * self.speed_mps
         q_cap = int(fuel_range / ds) + 2
+        q_each = np.minimum(np.ceil(total / ds) + 1, q_cap)
+        p = total.size
+        if p >= 4:
+            by_len = np.argsort(total, kind="stable")
+            q_sorted = q_each[by_len]
+            cut = np.arange(1, p)
+            cost = cut * q_sorted[:-1] + (p - cut) * q_sorted[-1]
+            i = int(np.argmin(cost))
+            if cost[i] < _SPLIT_GAIN * p * q_sorted[-1]:
+                parts = (by_len[: i + 1], by_len[i + 1:])
+                ev = Evaluation.concat([self._score_rows(_rows(segs, r), table, q_cap)
+                                        for r in parts])
+                back = np.empty(p, dtype=np.intp)
+                back[np.concatenate(parts)] = np.arange(p)
+                return ev.take(back)
+        return self._score_rows(segs, table, q_cap)
+
+    def _score_rows(self, segs: SegmentArrays, table: TaskTable, q_cap: int) -> Evaluation:
+        total = segs.total_length
+        ds = self.sample_step_m
         q = min(math.ceil(float(total.max(initial=0.0)) / ds) + 1, q_cap)
         arc_s = np.arange(q, dtype=np.float64) * ds
         pos, _, _ = segs.sample(arc_s)
         valid = arc_s[None, :] <= total[:, None]
         times = np.asarray(self._root.t_s + arc_s / self.speed_mps, dtype=np.float64)
-        self.evaluations += g.size
         return self.objective.evaluate(pos, valid, times, total, self._root.fuel_fraction, table)
 
     def _make_plan(self, g: Genome, table: TaskTable) -> Plan:
         segs, _ = self._build(g, table)
-        ev = self._evaluate(g, table)
+        ev = self._score(segs, table)
+        self.evaluations += g.size
         keep = segs.length[0] > 0
         segments = tuple(
             Segment((float(p[0]), float(p[1])), float(h), float(kk), float(ln))
@@ -667,6 +722,45 @@ class VehiclePlanner:
     def _plan_value(self, ev: Evaluation, i: int) -> float:
         j = float(ev.J[i])
         return j if ev.feasible[i] else j - self.objective.vehicle_value
+
+
+_SPLIT_GAIN = 0.9
+"""Score a batch in two parts when that leaves at most this share of its samples."""
+
+
+def _rows(segs: SegmentArrays, rows: IntArray) -> SegmentArrays:
+    return SegmentArrays(segs.start_ne[rows], segs.start_heading[rows], segs.curvature[rows],
+                         segs.length[rows])
+
+
+def _flat(g: Genome) -> FloatArray:
+    """Each candidate as one row of numbers (equal rows: the same candidate)."""
+    p = g.size
+    return np.concatenate([g.order.reshape(p, -1).astype(np.float64),
+                           g.skip.reshape(p, -1).astype(np.float64),
+                           g.seg_len.reshape(p, -1), g.seg_k.reshape(p, -1)], axis=1)
+
+
+def _unique_rows(g: Genome) -> tuple[IntArray, IntArray]:
+    """(first row of each distinct candidate, in order of appearance; for every row, the
+    index of its candidate among them). Equality is bitwise."""
+    flat = np.ascontiguousarray(_flat(g))
+    keys = flat.view(np.dtype((np.void, flat.dtype.itemsize * flat.shape[1]))).ravel()
+    _, first, inverse = np.unique(keys, return_index=True, return_inverse=True)
+    order = np.argsort(first, kind="stable")  # keep the batch's own order
+    rank = np.empty_like(order)
+    rank[order] = np.arange(order.size)
+    return (np.asarray(first[order], dtype=np.intp),
+            np.asarray(rank[inverse.reshape(-1)], dtype=np.intp))
+
+
+def _rows_equal(a: Genome, b: Genome, rows_b: IntArray) -> BoolArray:
+    """Per row i: candidate a[i] is bitwise the same as b[rows_b[i]]."""
+    p = a.size
+    same = np.all(a.order == b.order[rows_b], axis=1) & np.all(a.skip == b.skip[rows_b], axis=1)
+    same &= np.all((a.seg_len == b.seg_len[rows_b]).reshape(p, -1), axis=1)
+    same &= np.all((a.seg_k == b.seg_k[rows_b]).reshape(p, -1), axis=1)
+    return np.asarray(same, dtype=np.bool_)
 
 
 def _cleared(g: Genome, legs: IntArray) -> Genome:
