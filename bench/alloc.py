@@ -63,33 +63,51 @@ def solvers_for(row: Row) -> list[tuple[str, Solver]]:
     return out
 
 
-def run_row(row: Row, log: Callable[[str], None]) -> dict[str, object]:
+def available(row: Row) -> tuple[Row, list[str]]:
+    """The row without the solvers whose extra is not installed, and their names."""
     missing = [s for s in row.solvers
                if s in NEEDS and importlib.util.find_spec(NEEDS[s]) is None]
-    row_solvers = Row(row.name, row.vehicles, row.targets, row.windows, row.seeds,
-                      tuple(s for s in row.solvers if s not in missing), row.budgets_s)
-    solvers = solvers_for(row_solvers)
-    instances: list[dict[str, object]] = []
-    for seed in row.seeds:
-        inst = random_instance(seed, row.vehicles, row.targets, row.windows)
-        results: dict[str, dict[str, object]] = {}
-        for label, fn in solvers:
-            r = score(inst, fn(inst, seed))
-            results[label] = {"J": r.J, "feasible": r.feasible, "cpu_s": r.cpu_s,
-                              "wall_s": r.wall_s, "rounds": r.rounds, "messages": r.messages,
-                              "visited": sum(len(v) for v in r.routes.values()),
-                              "routes": {str(k): v for k, v in r.routes.items()}, **r.extra}
-        best = max(float(v["J"]) for v in results.values() if v["feasible"])  # type: ignore[arg-type]
-        home, _ = evaluate(inst, {})  # everybody straight home: the floor of any solution
-        for v in results.values():
-            j = float(v["J"])  # type: ignore[arg-type]
-            # J / best is the bars' measure (NaN if best <= 0); the gain ratio is the share of
-            # the improvement over flying straight home, defined on every instance
-            v["ratio"] = j / best if v["feasible"] and best > 0 else (0.0 if best > 0 else np.nan)
-            v["gain_ratio"] = ((j - home) / (best - home) if v["feasible"] and best > home
-                               else (1.0 if best <= home else 0.0))
-        instances.append({"seed": seed, "name": inst.name, "best": best, "home_J": home,
-                          "results": results})
-        log(f"  {inst.name}: best J {best:8.1f}  " + "  ".join(
-            f"{k.split(' (')[0][:14]}={float(v['ratio']):.3f}" for k, v in results.items()))  # type: ignore[arg-type]
+    return (Row(row.name, row.vehicles, row.targets, row.windows, row.seeds,
+                tuple(s for s in row.solvers if s not in missing), row.budgets_s), missing)
+
+
+def run_instance(row: Row, seed: int) -> dict[str, object]:
+    """Every solver of `row` on its instance `seed`, scored by the one objective."""
+    row, _ = available(row)
+    inst = random_instance(seed, row.vehicles, row.targets, row.windows)
+    results: dict[str, dict[str, object]] = {}
+    for label, fn in solvers_for(row):
+        r = score(inst, fn(inst, seed))
+        results[label] = {"J": r.J, "feasible": r.feasible, "cpu_s": r.cpu_s,
+                          "wall_s": r.wall_s, "rounds": r.rounds, "messages": r.messages,
+                          "visited": sum(len(v) for v in r.routes.values()),
+                          "routes": {str(k): v for k, v in r.routes.items()}, **r.extra}
+    best = max(float(v["J"]) for v in results.values() if v["feasible"])  # type: ignore[arg-type]
+    home, _ = evaluate(inst, {})  # everybody straight home: the floor of any solution
+    for v in results.values():
+        j = float(v["J"])  # type: ignore[arg-type]
+        # J / best is the bars' measure (NaN if best <= 0); the gain ratio is the share of
+        # the improvement over flying straight home, defined on every instance
+        v["ratio"] = j / best if v["feasible"] and best > 0 else (0.0 if best > 0 else np.nan)
+        v["gain_ratio"] = ((j - home) / (best - home) if v["feasible"] and best > home
+                           else (1.0 if best <= home else 0.0))
+    return {"seed": seed, "name": inst.name, "best": best, "home_J": home, "results": results}
+
+
+def instance_line(out: dict[str, object]) -> str:
+    results: dict[str, dict[str, object]] = out["results"]  # type: ignore[assignment]
+    return f"  {out['name']}: best J {float(out['best']):8.1f}  " + "  ".join(  # type: ignore[arg-type]
+        f"{k.split(' (')[0][:14]}={float(v['ratio']):.3f}" for k, v in results.items())  # type: ignore[arg-type]
+
+
+def row_result(row: Row, instances: list[dict[str, object]]) -> dict[str, object]:
+    _, missing = available(row)
     return {"row": row.__dict__, "missing": missing, "instances": instances}
+
+
+def run_row(row: Row, log: Callable[[str], None]) -> dict[str, object]:
+    instances = []
+    for seed in row.seeds:
+        instances.append(run_instance(row, seed))
+        log(instance_line(instances[-1]))
+    return row_result(row, instances)

@@ -55,31 +55,40 @@ def _cycle_ms(p: VehiclePlanner, market_items: list[str], cycles: int) -> tuple[
     return 1000 * plan_s / cycles, 1000 * market_s / cycles
 
 
+def cycle_sample(nv: int, nt: int, seed: int, cycles: int = 1) -> tuple[float, float]:
+    """(planning ms, market ms) per cycle of one vehicle of a team of `nv` sharing `nt`
+    targets (instance `500 + seed`, vehicle `seed % nv`; all vehicles run the same code)."""
+    inst = random_instance(500 + seed, nv, nt)
+    mission = mission_of(inst)
+    alloc = greedy_auction(inst).routes
+    k = seed % nv
+    p = VehiclePlanner(mission, f"uav{k + 1}", np.random.default_rng(seed),
+                       start=start_state(inst, k))
+    p.set_tasks([f"t{i}" for i in alloc.get(k, [])])
+    p.step(10)
+    others = [f"t{i}" for v, r in alloc.items() if v != k for i in r[:1]]
+    return _cycle_ms(p, others[: nv - 1], cycles)
+
+
+def cycle_rows(samples: dict[tuple[int, int], list[tuple[float, float]]]
+               ) -> list[dict[str, float]]:
+    """Median and worst per (team size, targets) over the seeds' samples."""
+    rows = []
+    for (nv, nt), got in sorted(samples.items()):
+        plan_ms = [a for a, _ in got]
+        market_ms = [b for _, b in got]
+        tot = np.add(plan_ms, market_ms)
+        rows.append({"vehicles": nv, "tasks": nt, "plan_ms": float(np.median(plan_ms)),
+                     "market_ms": float(np.median(market_ms)),
+                     "total_ms": float(np.median(tot)), "worst_ms": float(tot.max()),
+                     "samples": len(got)})
+    return rows
+
+
 def planning_cycles(teams: tuple[int, ...], tasks: tuple[int, ...], seeds: int,
                     cycles: int = 5) -> list[dict[str, float]]:
-    rows = []
-    for nv in teams:
-        for nt in tasks:
-            plan_ms: list[float] = []
-            market_ms: list[float] = []
-            for seed in range(seeds):
-                inst = random_instance(500 + seed, nv, nt)
-                mission = mission_of(inst)
-                alloc = greedy_auction(inst).routes
-                k = seed % nv  # one vehicle per seed measured (all run the same code)
-                p = VehiclePlanner(mission, f"uav{k + 1}", np.random.default_rng(seed),
-                                   start=start_state(inst, k))
-                p.set_tasks([f"t{i}" for i in alloc.get(k, [])])
-                p.step(10)
-                others = [f"t{i}" for v, r in alloc.items() if v != k for i in r[:1]]
-                a, b = _cycle_ms(p, others[: nv - 1], cycles)
-                plan_ms.append(a)
-                market_ms.append(b)
-            tot = np.add(plan_ms, market_ms)
-            rows.append({"vehicles": nv, "tasks": nt, "plan_ms": float(np.median(plan_ms)),
-                         "market_ms": float(np.median(market_ms)),
-                         "total_ms": float(np.median(tot)), "worst_ms": float(tot.max())})
-    return rows
+    return cycle_rows({(nv, nt): [cycle_sample(nv, nt, seed, cycles) for seed in range(seeds)]
+                       for nv in teams for nt in tasks})
 
 
 def paper_cycle(seeds: int = 10, cycles: int = 10) -> dict[str, float]:
@@ -226,16 +235,11 @@ def sitl_startup_s() -> float:
 
 
 def sitl_speed_all(quick: bool) -> dict[str, object]:
-    """The SITL rows; `python -m sitl.bench` is used instead if the sitl package ships one."""
-    import importlib.util
-
-    if importlib.util.find_spec("sitl.bench") is not None:
-        out = subprocess.run([sys.executable, "-m", "sitl.bench", *(["--quick"] if quick else [])],
-                             capture_output=True, text=True, timeout=1800, check=False)
-        return {"external": "python -m sitl.bench", "stdout": out.stdout, "rc": out.returncode}
+    """The SITL rows (`python -m sitl.bench` is the SITL's own, longer benchmark: pacing
+    error, client-side real-time factor, flight quality)."""
     speedups = (10.0, 50.0) if quick else (1.0, 10.0, 50.0)
     counts = (1,) if quick else (1, 2, 3, 4)
-    wall = 3.0 if quick else 8.0
+    wall = 3.0 if quick else 5.0
     startup = min(sitl_startup_s() for _ in range(1 if quick else 3))
     rows = sitl_speed(speedups, counts, wall)
     rows += sitl_max_speed(counts, 200.0 if quick else 1000.0)

@@ -157,30 +157,45 @@ def have_ompl() -> bool:
     return importlib.util.find_spec("ompl") is not None
 
 
+def run_instance(inst: int, budgets_s: tuple[float, ...],
+                 with_ompl: bool = True) -> dict[str, object]:
+    """One crossing: its bound, and per planner per budget (length ratio, feasible, cpu)."""
+    mission, st = crossing(inst)
+    lb, poly = shortest_path(st.ne, mission.home_ne, [z.polygon_ne for z in mission.no_fly],
+                             mission.field_ne)
+    (a, b) = poly[-2], poly[-1]
+    goal_heading = math.atan2(b[1] - a[1], b[0] - a[0]) % (2 * math.pi)
+    row: dict[str, object] = {"instance": inst, "bound_m": lb, "zones": len(mission.no_fly)}
+    row["ours"] = [(length / lb, ok, cpu) for length, ok, cpu in
+                   ours(mission, st, budgets_s, inst)]
+    for planner in ("RRTstar", "BITstar") if with_ompl else ():
+        res = []
+        for budget in budgets_s:
+            length, ok, cpu = ompl_plan(mission, st, goal_heading, planner, budget, inst)
+            res.append((length / lb, ok, cpu))
+        row[planner] = res
+    return row
+
+
+def instance_line(row: dict[str, object]) -> str:
+    return (f"  paths instance {row['instance']}: bound {float(row['bound_m']):.0f} m, ours "  # type: ignore[arg-type]
+            + " ".join(f"{r:.3f}{'' if ok else '!'}" for r, ok, _ in row["ours"])  # type: ignore[attr-defined]
+            + "".join(f", {p} " + " ".join(f"{r:.3f}{'' if ok else '!'}"
+                                           for r, ok, _ in row[p])  # type: ignore[attr-defined]
+                      for p in ("BITstar", "RRTstar") if p in row))
+
+
+def result(rows: list[dict[str, object]], budgets_s: tuple[float, ...],
+           with_ompl: bool) -> dict[str, object]:
+    return {"rows": rows, "budgets_s": budgets_s, "radius_m": RADIUS_M, "ompl": with_ompl}
+
+
 def run(n_instances: int, budgets_s: tuple[float, ...], log: object = None,
         with_ompl: bool = True) -> dict[str, object]:
     """Per instance: bound, and per planner per budget (length ratio, feasible, cpu)."""
     rows: list[dict[str, object]] = []
     for inst in range(n_instances):
-        mission, st = crossing(inst)
-        lb, poly = shortest_path(st.ne, mission.home_ne, [z.polygon_ne for z in mission.no_fly],
-                                 mission.field_ne)
-        (a, b) = poly[-2], poly[-1]
-        goal_heading = math.atan2(b[1] - a[1], b[0] - a[0]) % (2 * math.pi)
-        row: dict[str, object] = {"instance": inst, "bound_m": lb, "zones": len(mission.no_fly)}
-        row["ours"] = [(length / lb, ok, cpu) for length, ok, cpu in
-                       ours(mission, st, budgets_s, inst)]
-        for planner in ("RRTstar", "BITstar") if with_ompl else ():
-            res = []
-            for budget in budgets_s:
-                length, ok, cpu = ompl_plan(mission, st, goal_heading, planner, budget, inst)
-                res.append((length / lb, ok, cpu))
-            row[planner] = res
-        rows.append(row)
+        rows.append(run_instance(inst, budgets_s, with_ompl))
         if callable(log):
-            log(f"  paths instance {inst}: bound {lb:.0f} m, ours "
-                + " ".join(f"{r:.3f}{'' if ok else '!'}" for r, ok, _ in row["ours"])  # type: ignore[attr-defined]
-                + "".join(f", {p} " + " ".join(f"{r:.3f}{'' if ok else '!'}"
-                                               for r, ok, _ in row[p])  # type: ignore[attr-defined]
-                          for p in ("BITstar", "RRTstar") if p in row))
-    return {"rows": rows, "budgets_s": budgets_s, "radius_m": RADIUS_M, "ompl": with_ompl}
+            log(instance_line(rows[-1]))
+    return result(rows, budgets_s, with_ompl)

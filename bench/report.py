@@ -162,6 +162,10 @@ def live_table(data: dict[str, Any]) -> str:
             + mem_line)
 
 
+def _sitl_load(s: dict[str, Any], load: float | None) -> str:
+    return "" if load is None else f"load average when the SITL rows started: {load:.1f}; "
+
+
 def sitl_table(s: dict[str, Any]) -> str:
     if "external" in s:
         return f"from `{s['external']}` (exit {s['rc']}):\n\n```\n{s['stdout']}\n```"
@@ -342,14 +346,39 @@ def headlines(data: dict[str, Any]) -> list[str]:
     if data.get("paper_cycle"):
         pc = data["paper_cycle"]
         gen = pc.get("ms_per_generation", math.nan)
+        load = data.get("paper_cycle_load")
         out.append(f"- Bar planning cycle for the paper's case ≤ 50 ms CPU: median "
                    f"{pc['median_ms']:.1f} ms, worst {pc['worst_ms']:.1f} ms — "
-                   f"{'met' if pc['median_ms'] <= 50 else 'not met'}. Of it, the 10 "
-                   f"generations are {10 * gen:.0f} ms ({gen:.1f} ms each); the other "
-                   f"{pc['median_ms'] - 10 * gen:.0f} ms are `reroot` and building the `Plan` "
-                   "(`best()`, before and after): the place to cut, or run fewer generations "
-                   f"per tick ({int(50 // gen) if gen > 0 else 0} generations alone fit 50 ms).")
+                   f"{'met' if pc['median_ms'] <= 50 else 'not met'} (median). Of it, the 10 "
+                   f"generations are {10 * gen:.0f} ms ({gen:.1f} ms each), `reroot` and "
+                   f"`best()` the other {max(pc['median_ms'] - 10 * gen, 0.0):.0f} ms"
+                   + (f"; measured at a load average of {load:.1f} on the 2 cores (CPU time "
+                      "per cycle roughly doubles when the other core's hyperthread sibling is "
+                      "busy)" if load is not None else "") + ".")
+    s = data.get("sitl")
+    if s and s.get("rows"):
+        best = max(s["rows"], key=lambda r: r["rtf"])
+        paced = [r for r in s["rows"] if math.isfinite(r["speedup"])]
+        worst50 = min((r["rtf"] for r in paced if r["speedup"] == max(x["speedup"]
+                                                                       for x in paced)),
+                      default=math.nan)
+        out.append(f"- SITL: maximum real-time factor {best['rtf']:.0f} (`--max-speed`, "
+                   f"{best['instances']} instance(s), start-up included); at speed-up "
+                   f"{max(r['speedup'] for r in paced):g} the slowest of 1-4 instances "
+                   f"reaches {worst50:.0f}.")
     return out
+
+
+def _timing_note(data: dict[str, Any]) -> str:
+    if "elapsed_parts_s" in data:  # an older run merged from two results files
+        return (f"Run as two processes side by side: {data['elapsed_parts_s'][0] / 60:.1f} and "
+                f"{data['elapsed_parts_s'][1] / 60:.1f} min.")
+    note = f"Whole run: {data['elapsed_s'] / 60:.1f} min wall"
+    if "pool_s" in data:
+        note += (f" ({data['pool_s'] / 60:.1f} min of them the CPU-timed jobs, one per "
+                 f"instance, on {data.get('jobs', 1)} worker processes; then the paper's "
+                 "planning cycle and the SITL rows alone)")
+    return note + "."
 
 
 def write(data: dict[str, Any], out_dir: Path) -> Path:
@@ -369,13 +398,7 @@ def write(data: dict[str, Any], out_dir: Path) -> Path:
         f"**Machine**: {m['cpu']}, {m['cores']} cores (shared), Python {m['python']}, "
         f"{m['platform']}; load average at start {m['load'][0]:.2f}; niceness {m['nice']}; "
         f"{m['date']}; commit {m['commit']}. "
-        + (f"Run as two niced processes side by side (allocation | paths, real time, SITL) "
-           f"to fit the session: {data['elapsed_parts_s'][0] / 60:.1f} and "
-           f"{data['elapsed_parts_s'][1] / 60:.1f} min, so about "
-           f"{sum(data['elapsed_parts_s']) / 60:.0f} min one after the other — over the "
-           "20 min the issue asks for; most of it is market + planner on the medium row and "
-           "the 10 s anchor budgets."
-           if "elapsed_parts_s" in data else f"Run took {data['elapsed_s'] / 60:.1f} min."),
+        + _timing_note(data),
         "",
         f"**Versions**: {vers}."
         + (f" **Not installed** (their rows are skipped): {', '.join(missing)}."
@@ -407,7 +430,9 @@ def write(data: dict[str, Any], out_dir: Path) -> Path:
             parts += ["![cycle](benchmarks/cycle_ms.png)", ""]
         parts += [LIVE_DISCUSSION, ""]
     if data.get("sitl"):
-        parts += ["## SITL", "", SITL_TEXT, "", sitl_table(data["sitl"]), ""]
+        parts += ["## SITL", "", SITL_TEXT, "",
+                  _sitl_load(data["sitl"], data.get("sitl_load")) + sitl_table(data["sitl"]),
+                  ""]
         if "sitl_rtf" in plots:
             parts += ["![sitl](benchmarks/sitl_rtf.png)", ""]
     parts += [HOW_TO_RUN, ""]
@@ -417,15 +442,14 @@ def write(data: dict[str, Any], out_dir: Path) -> Path:
 
 
 INTRO_FAIRNESS = """\
-**Repeatability.** Instances, solver seeds and the simulated network are fixed, but the
-market + planner results also depend on Python's string-hash order: the vehicle agent
-passes the planner a `frozenset` of task ids, and its iteration order decides the planner's
-gene order and random-number use. `python -m bench` now re-executes itself with
-`PYTHONHASHSEED=0`; the run that produced this file predates that and used a random hash
-seed, and an earlier run gave a different ratio on some instances (medium row, instance 0:
-0.955 there, the figure below here). Treat single-instance ratios of ours as ±5 %, the
-medians as the result.
-
+**Repeatability.** Instances, solver seeds and the simulated network are fixed, and
+`python -m bench` re-executes itself with `PYTHONHASHSEED=0`: the vehicle agent passes the
+planner a `frozenset` of task ids whose iteration order (string hashes) decides the
+planner's gene order and random-number use, so market + planner rows repeat exactly only with
+the hash seed pinned. Each instance is one job in a pool of worker processes; results do not
+depend on which worker ran it or when. What does vary with the machine's load is the
+wall-clock-budgeted anchors (PyVRP, OR-Tools: how much CPU they got in their budget) and every
+CPU-time figure (a busy hyperthread sibling slows a core).
 
 **Fair by construction.** Same instances for every solver (fixed seeds); one objective
 function, `bench.routing.evaluate`, scores every solver from its routes alone (no solver's own
@@ -478,12 +502,13 @@ collapses with windows (it does not know them). (2) Trades move at most
 exchange freely. (3) The planner prices a bundle with a short evolutionary run
 (`value_query_generations` = 3) rather than an exact tour, so some bids are off. (4) With
 windows the planner must find loiter loops by mutation; the VRP solvers wait for free in
-their model. The market's cost is its CPU: every bid is a planner query, so at 8 vehicles /
-50 targets market + planner does not finish in the time this benchmark allows (one instance
-ran over 15 min without converging) and the large row uses the tour valuer. On 4 vehicles /
-20 targets with windows one instance took 26 s CPU (J 80 where OR-Tools found more); ten
-of them did not fit next to the medium row in this run, so the medium-windows row compares
-the baselines and anchors only and the windows evidence for ours is the small row."""
+their model. (5) The market's cost is its CPU: every bid is a planner query (a batch of
+insertions, 8 heuristic seeds and 3 generations), and the sequential single-item allocation
+needs one round per target, with every vehicle pricing every open target; the "CPU s" column
+of market + planner is the whole team's CPU, for the whole allocation and trading.
+
+The 10 s anchor budget runs on the large row only; on the medium row, in the previous full
+run, PyVRP and OR-Tools at 1 s had reached the J they reach at 10 s on every instance."""
 
 PATHS_TEXT = """\
 Crossings from `ecops.bench.instances.crossing` (3-6 convex no-fly polygons of 200-700 m
@@ -516,17 +541,17 @@ SITL_TEXT = """\
 port, nothing listening), 1-4 instances at once, each asked to simulate D = S × the target
 wall time; real-time factor = D / wall time of the slowest (start-up included; the next
 column removes the one-instance start-up time). `--max-speed` rows: no pacing, the ceiling on
-this machine. CPU % is per instance (children's rusage over the wall time). These rows ran
-while other work (the allocation rows, other users) kept the 2-core machine at a load average
-of about 7: they show what a busy machine gives, not the ceiling of an idle one. Speed-up 1
-and 10 keep pace once start-up is discounted; 50 reaches about 40 at 1-4 instances."""
+this machine. CPU % is per instance (children's rusage over the wall time). The rows run
+after every other part of the benchmark, so none of our own work competes with them; other
+users of the shared machine may."""
 
 HOW_TO_RUN = """\
 ## How to run
 
 ```
 pip install -e '.[bench]'        # highspy, pyvrp, ortools, ompl (wheels, CPython 3.11 x86-64)
-nice python -m bench             # full run: tables on stdout, docs/benchmarks.md + docs/benchmarks/
+nice python -m bench             # full run (~20 min): tables, docs/benchmarks.md + docs/benchmarks/
+nice python -m bench --jobs 1    # the same in one process (the default pool has 2 workers)
 nice python -m bench --quick     # smoke run, a few minutes, into build/bench-quick/
 python -m bench --only paths     # one section (alloc, paths, live, sitl)
 python -m ecops.bench all        # the planner-only benchmark (speed, paths, tour)
