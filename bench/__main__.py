@@ -60,7 +60,8 @@ def plan_rows(quick: bool) -> list[Row]:
 MEDIUM_BUDGETS_S = (1.0,)
 """The 10 s anchor budget is spent on the large row only: on the medium row PyVRP and
 OR-Tools reach at 1 s the J they reach at 10 s (run of 2026-12-16, every instance)."""
-LARGE_SOLVERS = ("ours", "tour", "greedy", "cbba", "pyvrp", "ortools")
+LARGE_SOLVERS = ("tour", "greedy", "cbba", "pyvrp", "ortools")
+"""market + planner does not fit the large row: see ALLOC_DISCUSSION in bench/report.py."""
 
 def _estimate(row: Row) -> float:
     """Rough CPU seconds of one instance of `row`: the pool starts the longest first, so its

@@ -101,6 +101,8 @@ def paper_cycle(seeds: int = 10, cycles: int = 10) -> dict[str, float]:
     v = m.vehicles[0]
     out: dict[str, float] = {}
     samples = []
+    plan = []
+    market = []
     gen_ms = []
     for seed in range(seeds):
         p = VehiclePlanner(m, v.id, np.random.default_rng(seed),
@@ -109,9 +111,16 @@ def paper_cycle(seeds: int = 10, cycles: int = 10) -> dict[str, float]:
         p.step(10)
         a, b = _cycle_ms(p, [], cycles)
         samples.append(a + b)
+        plan.append(a)
+        market.append(b)
         c0 = time.process_time()
         p.step(20)
         gen_ms.append(1000 * (time.process_time() - c0) / 20)
+    # the bar is on the planning part; the market part is the sell-bid pricing of a
+    # trading round (one value_without per owned task), reported beside it
+    out["plan_median_ms"] = float(np.median(plan))
+    out["plan_worst_ms"] = float(np.max(plan))
+    out["market_median_ms"] = float(np.median(market))
     out["median_ms"] = float(np.median(samples))
     out["ms_per_generation"] = float(np.median(gen_ms))
     out["worst_ms"] = float(np.max(samples))

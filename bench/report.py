@@ -157,8 +157,11 @@ def live_table(data: dict[str, Any]) -> str:
             + _md(["vehicles", "targets", "plan ms", "market ms", "total ms median",
                    "total ms worst"], rows)
             + f"\n\nPaper's case (paper-fig11, one vehicle, 3 targets, 2 no-fly + 1 threat): "
-            f"median {pc['median_ms']:.1f} ms, worst {pc['worst_ms']:.1f} ms per cycle "
-            f"(of which {pc.get('ms_per_generation', math.nan):.1f} ms per generation).\n\n"
+            f"planning median {pc.get('plan_median_ms', math.nan):.1f} ms, worst "
+            f"{pc.get('plan_worst_ms', math.nan):.1f} ms ("
+            f"{pc.get('ms_per_generation', math.nan):.1f} ms per generation); with the "
+            f"market part ({pc.get('market_median_ms', math.nan):.1f} ms) median "
+            f"{pc['median_ms']:.1f} ms, worst {pc['worst_ms']:.1f} ms per cycle.\n\n"
             + mem_line)
 
 
@@ -347,11 +350,15 @@ def headlines(data: dict[str, Any]) -> list[str]:
         pc = data["paper_cycle"]
         gen = pc.get("ms_per_generation", math.nan)
         load = data.get("paper_cycle_load")
-        out.append(f"- Bar planning cycle for the paper's case ≤ 50 ms CPU: median "
-                   f"{pc['median_ms']:.1f} ms, worst {pc['worst_ms']:.1f} ms — "
-                   f"{'met' if pc['median_ms'] <= 50 else 'not met'} (median). Of it, the 10 "
-                   f"generations are {10 * gen:.0f} ms ({gen:.1f} ms each), `reroot` and "
-                   f"`best()` the other {max(pc['median_ms'] - 10 * gen, 0.0):.0f} ms"
+        plan = pc.get("plan_median_ms", pc["median_ms"])
+        out.append(f"- Bar planning cycle for the paper's case ≤ 50 ms CPU: planning "
+                   f"(reroot + 10 generations + best()) median {plan:.1f} ms, worst "
+                   f"{pc.get('plan_worst_ms', pc['worst_ms']):.1f} ms — "
+                   f"{'met' if plan <= 50 else 'not met'} (median); the 10 generations are "
+                   f"{10 * gen:.0f} ms of it ({gen:.1f} ms each). With the market's share of "
+                   f"a trading round (pricing its sell bid: one value query per owned task, "
+                   f"{pc.get('market_median_ms', math.nan):.0f} ms) median "
+                   f"{pc['median_ms']:.1f} ms, worst {pc['worst_ms']:.1f} ms"
                    + (f"; measured at a load average of {load:.1f} on the 2 cores (CPU time "
                       "per cycle roughly doubles when the other core's hyperthread sibling is "
                       "busy)" if load is not None else "") + ".")

@@ -429,21 +429,24 @@ class VehiclePlanner:
         home = np.array(self.mission.home_ne, dtype=float)
         t0, v = self._root.t_s, self.speed_mps
         col = 0
+        seg_len = np.where(active[:, :, None], g.seg_len, 0.0)
+        used = np.flatnonzero((seg_len > 0.0).any(axis=(0, 1)))
+        k_used = int(used[-1]) + 1 if used.size else 0  # slots are packed: the rest are empty
         for leg in range(legs):
             on = active[:, leg]
-            for j in range(k):
-                ln = np.where(on, g.seg_len[:, leg, j], 0.0)
-                kk = g.seg_k[:, leg, j]
-                starts[:, col], heads[:, col], curv[:, col], lens[:, col] = pos, head, kk, ln
-                col += 1
-                if not ln.any():
-                    # slots are packed: the rest of this leg's free slots are empty too
-                    for _ in range(j + 1, k):
-                        starts[:, col], heads[:, col], curv[:, col], lens[:, col] = pos, head, 0, 0
-                        col += 1
-                    break
-                pos, head = advance(pos, head, kk, ln)
-                s = s + ln
+            if k_used:
+                # the leg's free segments laid end to end in one go (running sums in flight
+                # order: the same additions as advancing one segment at a time)
+                ln, kk = seg_len[:, leg, :k_used], g.seg_k[:, leg, :k_used]
+                hs, ps, s_end = _lay(pos, head, s, kk, ln)
+                sl = slice(col, col + k_used)
+                starts[:, sl], heads[:, sl] = ps[:, :-1], hs[:, :-1]
+                curv[:, sl], lens[:, sl] = kk, ln
+                pos, head, s = ps[:, -1], hs[:, -1], s_end
+            rest = slice(col + k_used, col + k)
+            starts[:, rest], heads[:, rest] = pos[:, None, :], head[:, None]
+            curv[:, rest], lens[:, rest] = 0.0, 0.0
+            col += k
             if leg < n:
                 ti = g.order[:, leg]
                 p0, vel = table.pos0_ne[ti], table.vel_ne[ti]
@@ -722,6 +725,24 @@ class VehiclePlanner:
     def _plan_value(self, ev: Evaluation, i: int) -> float:
         j = float(ev.J[i])
         return j if ev.feasible[i] else j - self.objective.vehicle_value
+
+
+def _lay(pos: FloatArray, head: FloatArray, s: FloatArray, curvature: FloatArray,
+         length: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """Chain J segments (P, J) from (pos (P, 2), head (P,), arc length s (P,)): headings
+    (P, J + 1) and positions (P, J + 1, 2) at each segment's start and the chain's end, and the
+    arc length at the end. `advance`'s chord form, summed left to right."""
+    half = 0.5 * curvature * length
+    small = np.abs(half) < 1e-6
+    safe = np.where(small, 1.0, half)
+    ratio = np.where(small, 1.0 - half * half / 6.0, np.sin(safe) / safe)
+    chord = length * ratio
+    heads = np.cumsum(np.concatenate([head[:, None], 2.0 * half], axis=1), axis=1)
+    mid = heads[:, :-1] + half
+    north = np.cumsum(np.concatenate([pos[:, :1], chord * np.cos(mid)], axis=1), axis=1)
+    east = np.cumsum(np.concatenate([pos[:, 1:], chord * np.sin(mid)], axis=1), axis=1)
+    s_end = np.cumsum(np.concatenate([s[:, None], length], axis=1), axis=1)[:, -1]
+    return heads, np.stack([north, east], axis=-1), s_end
 
 
 _SPLIT_GAIN = 0.9
