@@ -161,7 +161,11 @@ def live_table(data: dict[str, Any]) -> str:
             f"{pc.get('plan_worst_ms', math.nan):.1f} ms ("
             f"{pc.get('ms_per_generation', math.nan):.1f} ms per generation); with the "
             f"market part ({pc.get('market_median_ms', math.nan):.1f} ms) median "
-            f"{pc['median_ms']:.1f} ms, worst {pc['worst_ms']:.1f} ms per cycle.\n\n"
+            f"{pc['median_ms']:.1f} ms, worst {pc['worst_ms']:.1f} ms per cycle"
+            + "".join(f"; {r['when']} (load average {r['load']:.1f}): planning median "
+                      f"{r['plan_median_ms']:.1f} ms, with the market part "
+                      f"{r['median_ms']:.1f} ms" for r in data.get("paper_cycle_runs", []))
+            + ".\n\n"
             + mem_line)
 
 
@@ -359,9 +363,10 @@ def headlines(data: dict[str, Any]) -> list[str]:
                    f"a trading round (pricing its sell bid: one value query per owned task, "
                    f"{pc.get('market_median_ms', math.nan):.0f} ms) median "
                    f"{pc['median_ms']:.1f} ms, worst {pc['worst_ms']:.1f} ms"
-                   + (f"; measured at a load average of {load:.1f} on the 2 cores (CPU time "
-                      "per cycle roughly doubles when the other core's hyperthread sibling is "
-                      "busy)" if load is not None else "") + ".")
+                   + (f"; the quieter of two measurements (before and after the pool), at a "
+                      f"load average of {load:.1f} on the 2 cores (CPU time per cycle roughly "
+                      "doubles when the other core's hyperthread sibling is busy)"
+                      if load is not None else "") + ".")
     s = data.get("sitl")
     if s and s.get("rows"):
         best = max(s["rows"], key=lambda r: r["rtf"])
