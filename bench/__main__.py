@@ -57,9 +57,8 @@ def plan_rows(quick: bool) -> list[Row]:
     ]
 
 
-MEDIUM_BUDGETS_S = (1.0,)
-"""The 10 s anchor budget is spent on the large row only: on the medium row PyVRP and
-OR-Tools reach at 1 s the J they reach at 10 s (run of 2026-12-16, every instance)."""
+MEDIUM_BUDGETS_S = (1.0, 10.0)
+"""Both budgets where ours is compared at scale (the bar is equal budget; ours takes more)."""
 LARGE_SOLVERS = ("tour", "greedy", "cbba", "pyvrp", "ortools")
 """market + planner does not fit the large row: see ALLOC_DISCUSSION in bench/report.py."""
 

@@ -517,10 +517,7 @@ windows the planner must find loiter loops by mutation; the VRP solvers wait for
 their model. (5) The market's cost is its CPU: every bid is a planner query (a batch of
 insertions, 8 heuristic seeds and 3 generations), and the sequential single-item allocation
 needs one round per target, with every vehicle pricing every open target; the "CPU s" column
-of market + planner is the whole team's CPU, for the whole allocation and trading.
-
-The 10 s anchor budget runs on the large row only; on the medium row, in the previous full
-run, PyVRP and OR-Tools at 1 s had reached the J they reach at 10 s on every instance."""
+of market + planner is the whole team's CPU, for the whole allocation and trading."""
 
 PATHS_TEXT = """\
 Crossings from `ecops.bench.instances.crossing` (3-6 convex no-fly polygons of 200-700 m
