@@ -68,7 +68,7 @@ def _estimate(row: Row) -> float:
     size = row.vehicles * row.targets
     est = sum(row.budgets_s) * 2 + 0.05 * size
     if "ours" in row.solvers:
-        est += 0.04 * size * (2.0 if row.windows else 1.0) * (3.0 if row.vehicles >= 8 else 1.0)
+        est += 0.3 * size * (2.0 if row.windows else 1.0)
     return est
 
 
