@@ -390,7 +390,31 @@ def _timing_note(data: dict[str, Any]) -> str:
         note += (f" ({data['pool_s'] / 60:.1f} min of them the CPU-timed jobs, one per "
                  f"instance, on {data.get('jobs', 1)} worker processes; then the paper's "
                  "planning cycle and the SITL rows alone)")
+    work = _work_s(data)
+    if work > 0:
+        note += (f". The solvers' own CPU (the VRP anchors: their wall-clock budgets) and "
+                 f"the path planners' CPU add up to {work / 60:.1f} min, i.e. "
+                 f"{work / 60 / max(data.get('jobs', 1), 1):.1f} min per worker had the "
+                 "machine's two cores been ours; the rest of the pool's time is the "
+                 "planning-cycle jobs, set-up, and the share other users' work took")
     return note + "."
+
+
+def _work_s(data: dict[str, Any]) -> float:
+    total = 0.0
+    for row in data.get("alloc", []):
+        for inst in row["instances"]:
+            # CPU for our solvers and the exact ones; the VRP anchors stop on wall time
+            total += sum(float(r.get("wall_s" if k.startswith(("PyVRP", "OR-Tools"))
+                                     else "cpu_s", 0.0))
+                         for k, r in inst["results"].items())
+    p = data.get("paths")
+    if p:
+        for row in p["rows"]:
+            total += float(row["ours"][-1][2])
+            for k in ("RRTstar", "BITstar"):
+                total += sum(float(x[2]) for x in row.get(k, []))
+    return total
 
 
 def write(data: dict[str, Any], out_dir: Path) -> Path:
@@ -517,7 +541,16 @@ windows the planner must find loiter loops by mutation; the VRP solvers wait for
 their model. (5) The market's cost is its CPU: every bid is a planner query (a batch of
 insertions, 8 heuristic seeds and 3 generations), and the sequential single-item allocation
 needs one round per target, with every vehicle pricing every open target; the "CPU s" column
-of market + planner is the whole team's CPU, for the whole allocation and trading."""
+of market + planner is the whole team's CPU, for the whole allocation and trading.
+
+**Why the large row has no market + planner.** It does not fit a 20-minute run. Measured on
+this machine during the session (large instance 0, same code): after 140 s of CPU the team
+had answered 12,346 value queries and the market had not converged, the latest queries
+taking about 2 s each. A query for a vehicle owning n tasks scores up to 8 × 2 × (n + 2)
+insertion candidates, each sampled every 10 m over up to 16 km and tested against all n
+tasks, then evolves 3 generations: the work grows with n², and once trading starts every
+vehicle answers about 20 such queries a round. The large row therefore shows the same
+protocol with the exact tour valuer, which is what the market costs without the planner."""
 
 PATHS_TEXT = """\
 Crossings from `ecops.bench.instances.crossing` (3-6 convex no-fly polygons of 200-700 m
