@@ -544,7 +544,7 @@ needs one round per target, with every vehicle pricing every open target; the "C
 of market + planner is the whole team's CPU, for the whole allocation and trading.
 
 **Why the large row has no market + planner.** It does not fit a 20-minute run. Measured on
-this machine during the session (large instance 0, same code): after 140 s of CPU the team
+this machine on 2026-12-16 (large instance 0, this planner): after 140 s of CPU the team
 had answered 12,346 value queries and the market had not converged, the latest queries
 taking about 2 s each. A query for a vehicle owning n tasks scores up to 8 × 2 × (n + 2)
 insertion candidates, each sampled every 10 m over up to 16 km and tested against all n
