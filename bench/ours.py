@@ -50,7 +50,8 @@ def mission_of(inst: RoutingInstance) -> Mission:
         home=ORIGIN, frame=FRAME, field_polygon=tuple(_geo(p) for p in field), field_ne=field,
         objective=ObjectiveWeights(vehicle_value=500.0, fuel_value=inst.fuel_value,
                                    out_of_window_fraction=0.0),
-        vehicles=vehicles, targets=targets)
+        vehicles=vehicles, targets=targets,
+        no_fly_margin_m=0.0)  # the anchors route points in the plane: no edge to keep off
 
 
 def start_state(inst: RoutingInstance, k: int) -> VehicleState:
