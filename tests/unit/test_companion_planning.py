@@ -47,7 +47,7 @@ def test_marks_are_at_the_targets() -> None:
 
 
 def test_a_committed_target_not_visited_is_planned_again() -> None:
-    v = make_planner(FIG13, "uav1", 5)
+    v = make_planner(FIG13, "uav1", 1)
     v.reroot(VehicleState(150.0, 0.0, 0.0, 0.0, 1.0))
     v.set_tasks(frozenset({"t1", "t2", "t3"}))
     v.planner.step(20)

@@ -37,9 +37,9 @@ def test_each_vehicle_can_fly_all_known_targets(name: str) -> None:
 def test_fig12_pop_up_is_added_mid_flight() -> None:
     m = _load("paper-fig12")
     popup = next(t for t in m.targets if t.is_popup)
-    v = m.vehicles[0]
+    v = m.vehicles[1]  # uav2 flies to t2, the target nearest the pop-up (the market's choice)
     p = VehiclePlanner(m, v.id, np.random.default_rng(0))
-    p.set_tasks([t.id for t in m.known_targets(0.0)][:1])
+    p.set_tasks(["t2"])
     plan = p.step(30)
     # commit the plan up to the pop-up time, then learn about it
     state = plan.state_at(popup.appears_at_s)
