@@ -15,8 +15,8 @@ from ecops.market.config import MarketConfig
 from ecops.market.messages import Activate, AddTarget
 from ecops.market.planner_valuer import PlannerValuer
 from ecops.market.tasks import spec_of
-from ecops.planner import VehiclePlanner
 from ecops.mission import Mission
+from ecops.planner import VehiclePlanner
 from ecops.scenario import mission_from_document
 from tests.unit.market_helpers import Invariants
 
