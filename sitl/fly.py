@@ -237,7 +237,7 @@ class Fly:
         listen = [f"tcp/{self._zenoh_host(v.id)}:{v.zenoh_port}"]
         if self.topo is not None:
             listen.append(self._gs_endpoint(v))
-        security = ([f'key_file = "{self.key_path}"'] if self.opts.authenticate
+        security = ([f'key_file = "{self.key_path.resolve()}"'] if self.opts.authenticate
                     else ["authenticate = false"])
         return "\n".join([
             "# written by ecops-sitl fly", "[vehicle]", f'id = "{v.id}"',

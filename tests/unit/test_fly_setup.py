@@ -5,6 +5,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import pytest
+
 from companion.config import load_config
 from ecops.scenario import dump_scenario, mission_to_document, parse_scenario
 from groundstation.cli import without_popups
@@ -59,3 +61,24 @@ def test_popups_are_held_back_from_the_mission() -> None:
     held = parse_scenario(without_popups(mission), "held")
     assert [t.id for t in held.targets] == ["t1", "t2"]
     assert held.vehicles == mission.vehicles and held.no_fly == mission.no_fly
+
+
+def test_a_relative_run_dir_still_gives_the_daemons_their_key(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    # `make demo` writes to runs/<scenario>: the daemon reads key_file relative to its config
+    # file's directory, so the path fly writes must not be relative to the working directory.
+    from companion.security import load_team_key
+
+    src = ROOT / "scenarios" / "paper-fig13.toml"
+    mission = parse_scenario(src.read_bytes(), str(src))
+    monkeypatch.chdir(tmp_path)
+    f = Fly(mission, src.read_text(), Path("runs") / "fig13", FlyOptions(speedup=5.0, team="t1"))
+    f.prepare()
+    try:
+        for v in f.vehicles.values():
+            cfg = load_config(v.config)
+            assert cfg.security.key_file is not None and cfg.security.key_file.is_absolute()
+            assert load_team_key(cfg.security, cfg.source) is not None
+    finally:
+        f.events.close()  # type: ignore[union-attr]
+        f.plans.close()  # type: ignore[union-attr]
