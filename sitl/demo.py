@@ -83,13 +83,13 @@ def summarise(results: list[tuple[Path, Path, int, float]], wall_s: float) -> in
                 "min sep [m]", "wall [s]", "checks", "pictures"):
         table.add_column(col, justify="left" if col in ("scenario", "checks", "pictures")
                          else "right")
-    missing = 0
+    failed = 0
     for scen, run_dir, rc, wall in results:
         path = run_dir / "summary.json"
         try:
             s = json.loads(path.read_text(encoding="utf-8"))
         except (OSError, ValueError):
-            missing += 1
+            failed += 1
             table.add_row(scen.stem, "-", "-", "-", "-", "-", f"{wall:.0f}",
                           f"no run record (exit {rc})", "-")
             continue
@@ -97,12 +97,15 @@ def summarise(results: list[tuple[Path, Path, int, float]], wall_s: float) -> in
         sep = t.get("min_separation_m")
         names = [Path(p).name for p in s.get("pictures", [])]
         pics = f"{run_dir}/{{{','.join(names)}}}" if names else "-"
+        checks = verdict(s)
+        failed += checks != "ok"
         table.add_row(scen.stem, f"{t['targets_visited']}/{t['targets_total']}",
                       str(t["incursions"]), f"{t['mission_time_s']:.0f}",
                       f"{t['distance_flown_m']:.0f}",
-                      "-" if sep is None else f"{sep:.0f}", f"{wall:.0f}", verdict(s), pics)
+                      "-" if sep is None else f"{sep:.0f}", f"{wall:.0f}", checks, pics)
     Console(width=None if sys.stdout.isatty() else 200).print(table)
-    return 1 if missing else 0
+    # Non-zero when a paper scenario missed a bar: the demo is the product's own acceptance run.
+    return 1 if failed else 0
 
 
 if __name__ == "__main__":
