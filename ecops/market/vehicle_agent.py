@@ -126,15 +126,20 @@ class VehicleAgent:
         if self.coordinator is not None:
             self._send(self.coordinator, TaskDone, "idle", 0, task_id=task_id)
 
-    def forget_term(self) -> None:
-        """Stop following the current term: claims are suspended (and carried, to be reported
-        to whichever term is followed next), as at the start of a new term."""
+    def _carry_claims(self) -> None:
+        """Suspend this term's claims: carried, to be reported to the next term followed (on
+        top of those already carried when no table of this term was seen yet)."""
         keep = self.claim_versions()
         keep.update({t: self.rows[t].version for t in self.pending_release if t in self.rows})
         if self.table_seq >= 0:
             self._carried = keep
         else:
             self._carried.update(keep)
+
+    def forget_term(self) -> None:
+        """Stop following the current term: claims are suspended (and carried, to be reported
+        to whichever term is followed next), as at the start of a new term."""
+        self._carry_claims()
         self.coordinator = None
         self.table_seq = -1
         self.seen_seq = -1
@@ -218,12 +223,7 @@ class VehicleAgent:
         if msg.epoch > self.epoch:
             # New term: claims are suspended until its first table lists us.
             log.debug("%s follows %s in epoch %d", self.id, msg.sender, msg.epoch)
-            keep = self.claim_versions()
-            keep.update({t: self.rows[t].version for t in self.pending_release if t in self.rows})
-            if self.table_seq >= 0:
-                self._carried = keep
-            else:
-                self._carried.update(keep)
+            self._carry_claims()
             self.epoch = msg.epoch
             self.coordinator = msg.sender
             self.coordinator_incarnation = msg.incarnation
