@@ -520,6 +520,12 @@ class Daemon:
             return True
         if self.stall.peek() <= self.cfg.zenoh.lease_s:
             return False
+        self._mark_stopped()
+        return True
+
+    def _mark_stopped(self) -> None:
+        if self._resume_pending:
+            return
         self._resume_pending = True
         self._rejoin = False
         self._pending = None
@@ -527,7 +533,6 @@ class Daemon:
             self.view = MarketView(coordinator=self.view.coordinator, epoch=self.view.epoch,
                                    activated=self.view.activated)
             self.event("allocation", tasks="-")
-        return True
 
     def _set_link(self, up: bool, *, reason: str) -> None:
         self._check_stopped()
@@ -736,16 +741,26 @@ class Daemon:
         market, worker, network = self.market, self.worker, self.network
         if market is None or worker is None or network is None:
             return
-        self._check_stopped()  # first: after a stop, what this vehicle flew for is stale
+        # First the stop, then the time: a stop can begin anywhere, also after this tick read
+        # `now`, and the market must not date its resume (and the listening that follows it)
+        # before the stop ended — it would claim a term the moment it runs again.
+        stopped_wall_s = self.stall.take()
+        now = self.clock.now()
+        if stopped_wall_s > self.cfg.zenoh.lease_s:
+            self._mark_stopped()  # what this vehicle flew for is stale
+            self.event("resumed", stopped_s=round(stopped_wall_s * self.cfg.runtime.speedup, 2))
         self._check_visits()
         inbox, self._inbox = self._inbox, []
         alive = frozenset(self.peers | {self.vid}) if self._presence_dirty else None
         self._presence_dirty = False
         visited, self._visited_q = self._visited_q, []
-        stopped_s = self.stall.take() * self.cfg.runtime.speedup
-        if stopped_s > self.cfg.zenoh.lease_s * self.cfg.runtime.speedup:
-            self.event("resumed", stopped_s=round(stopped_s, 2))  # SIGCONT, or a frozen host
+        stopped_s = stopped_wall_s * self.cfg.runtime.speedup
         out, view = await worker.run(market.step, inbox, alive, visited, now, stopped_s)
+        if self.stall.peek() > self.cfg.zenoh.lease_s:
+            # Stopped while the step ran: what it decided predates the stop, so it is neither
+            # sent nor flown (a lost burst to the team); the next step tells the market.
+            self._check_stopped()
+            return
         self._resume_pending = False  # the market knows now
         if market is not self.market:
             return  # a new mission replaced this one meanwhile

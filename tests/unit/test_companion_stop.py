@@ -1,0 +1,138 @@
+"""The daemon's 10 Hz coordination tick around a stop (SIGSTOP, a frozen host): the stop may
+begin anywhere — after the tick read its time, or while the market step runs on the worker —
+and the market must hear of it with the time the process runs again, never with a time from
+before it (a node told it resumed "at" a pre-stop time ends its listen-first window at once and
+claims a term of its own: seen in a CI run, two coordinators for one team).
+
+A real `Daemon` with a real mission, planner, market node and worker thread; only the clock,
+the stall watch and the zenoh side are stand-ins, so the test can place the stop exactly.
+"""
+
+from __future__ import annotations
+
+import asyncio
+from pathlib import Path
+from typing import Any
+
+from companion.config import parse_config
+from companion.daemon import Daemon
+from ecops.scenario import parse_scenario
+
+ROOT = Path(__file__).resolve().parents[2]
+SPEEDUP = 5.0
+LEASE_S = 1.0
+
+
+class Clock:
+    def __init__(self) -> None:
+        self.t = 0.0
+
+    def now(self) -> float:
+        return self.t
+
+    def wall(self, sim_s: float) -> float:
+        return sim_s / SPEEDUP
+
+    async def sleep(self, sim_s: float) -> None:
+        await asyncio.sleep(0)
+
+
+class Stall:
+    """Stops to report: `take()` hands out the queued stop once; `peek()` sees it queued."""
+
+    def __init__(self) -> None:
+        self.stop_wall_s = 0.0
+
+    def take(self) -> float:
+        s, self.stop_wall_s = self.stop_wall_s, 0.0
+        return s
+
+    def peek(self) -> float:
+        return self.stop_wall_s
+
+
+class Net:
+    is_open = False  # (events go to the log only)
+
+    def __init__(self) -> None:
+        self.market: list[bytes] = []
+
+    def publish_market(self, payload: bytes) -> None:
+        self.market.append(payload)
+
+    def publish_event(self, event: dict[str, Any]) -> None:
+        pass
+
+
+def daemon(tmp_path: Path) -> tuple[Daemon, Clock, Stall, Net]:
+    cfg = parse_config(f"""[vehicle]\nid = "uav1"\nteam = "t"\n[mavlink]
+url = "udpin://127.0.0.1:1"\nsystem_id = 1\n[runtime]\nspeedup = {SPEEDUP}
+state_dir = "{tmp_path / 'state'}"\n[zenoh]\nlease_s = {LEASE_S}\n[security]
+authenticate = false\n""", "uav1.toml", env={})
+    d = Daemon(cfg)
+    clock, stall, net = Clock(), Stall(), Net()
+    d.clock, d.stall, d.network = clock, stall, net  # type: ignore[assignment]
+    mission = parse_scenario((ROOT / "scenarios" / "paper-fig11.toml").read_text(), "fig11")
+    asyncio.run(d.load_mission(mission))
+    return d, clock, stall, net
+
+
+def tick(d: Daemon, clock: Clock, at: float | None = None) -> None:
+    """One coordination tick; `at` is the time the tick read before a stop began."""
+    asyncio.run(d._coordinate(clock.now() if at is None else at))
+
+
+def lone_coordinator(tmp_path: Path) -> tuple[Daemon, Clock, Stall, Net]:
+    d, clock, stall, net = daemon(tmp_path)
+    for _ in range(40):  # alone (uav2 not seen): it listens, then claims the first term
+        tick(d, clock)
+        clock.t += 0.1
+    assert d.market is not None and d.market.node.is_coordinator
+    return d, clock, stall, net
+
+
+def test_a_stop_after_the_tick_read_its_time_is_dated_after_the_stop(tmp_path: Path) -> None:
+    d, clock, stall, _net = lone_coordinator(tmp_path)
+    assert d.market is not None and d.worker is not None
+    node = d.market.node
+    try:
+        read_at = clock.t
+        stall.stop_wall_s = 3.0  # 15 s of mission time, three presence timeouts
+        clock.t += 3.0 * SPEEDUP
+        tick(d, clock, at=read_at)
+        assert not node.is_coordinator  # resigned: the team may follow a newer term
+        assert not d._resume_pending  # the market knows
+        # ...and it listens for the team's term from the moment it runs again, so it does not
+        # claim a term of its own a tick later (it would, dated at `read_at`)
+        for _ in range(5):
+            clock.t += 0.1
+            tick(d, clock)
+            assert not node.is_coordinator, clock.t
+    finally:
+        d.worker.close()
+
+
+def test_a_stop_during_the_market_step_is_not_published_nor_flown(tmp_path: Path) -> None:
+    d, clock, stall, net = lone_coordinator(tmp_path)
+    assert d.market is not None and d.worker is not None
+    node = d.market.node
+    try:
+        run = d.worker.run
+
+        async def stopped_inside(fn: Any, *args: Any) -> Any:
+            out = await run(fn, *args)
+            stall.stop_wall_s = 3.0  # the process stopped while the step ran
+            clock.t += 3.0 * SPEEDUP
+            return out
+
+        d.worker.run = stopped_inside  # type: ignore[method-assign]
+        sent = len(net.market)
+        tick(d, clock)
+        d.worker.run = run  # type: ignore[method-assign]
+        assert len(net.market) == sent  # what it decided before the stop stays unsent
+        assert d._resume_pending and d.view.tasks == ()
+        assert node.is_coordinator  # the market is told by the next tick
+        tick(d, clock)
+        assert not node.is_coordinator and not d._resume_pending
+    finally:
+        d.worker.close()
