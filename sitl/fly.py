@@ -51,6 +51,7 @@ from typing import Any
 from ecops.mission import Mission, Target, VehicleSpec
 from ecops.truth import true_positions, true_state
 from groundstation.argparsing import write_error
+from groundstation.record import HOME_RADIUS_M
 from sitl.children import RESERVED_PORTS, Child, JsonLines, free_ports
 from sitl.relay import Fix, Relay
 
@@ -67,7 +68,13 @@ EXIT_INTERRUPTED = 130
 COMPANION_COMPONENT_ID = 191  # `[mavlink] component_id` of the configs written below (default)
 SUPPORTED_EVENTS = ("link_dropout", "kill_companion", "restart_companion", "stop_companion",
                     "target_turn", "partition")
-HOME_RADIUS_M = 200.0
+# The orchestrator ends the run on its live fixes, the record judges "ended home" from the tlog's
+# last sample before that moment, which trails the live fix by up to a telemetry period (and
+# the two clocks' offset): an aircraft coming in at 22 m/s is decided home this far inside the
+# record's radius, so the two never disagree (a run once ended "all_home" at 199 m live and
+# was judged not home at 202.5 m).
+HOME_ARRIVED_M = HOME_RADIUS_M - 50.0
+HOME_SETTLE_S = 40.0  # longer than an aircraft at 12 m/s takes to cross that circle
 DEPARTED_M = 400.0  # a vehicle must have been this far from home before it counts as back
 LOOP_ASK_S = 1.0  # wall seconds an in-flight command may hold up the orchestrator's loop
 IDLE_AFTER_S = 60.0  # mission seconds before "nobody has a task" can mean "all done"
@@ -136,6 +143,7 @@ class Fly:
         self.started_utc = datetime.now(UTC).isoformat(timespec="seconds")
         self.revealed: set[str] = set()
         self.visited: dict[str, str] = {}
+        self._home_since: float | None = None  # mission time all were first back, this time
         self.pending_events = sorted(mission.events, key=lambda e: e.at_s)
         self.timers: list[tuple[float, str, str]] = []  # (mission t, action, vehicle)
         self.ended = "not started"
@@ -630,17 +638,29 @@ class Fly:
         if self.pending_events or self.timers:
             return False
         everything = len(self.visited) == len(self.mission.targets)
-        idle = t >= IDLE_AFTER_S and not any(self._tasks(v) for v in self.vehicles.values())
-        if not (everything or idle):
+        busy = any(self._tasks(v) for v in self.vehicles.values())
+        idle = t >= IDLE_AFTER_S and not busy
+        if not (everything or idle) or not self._all_near_home():
+            self._home_since = None
             return False
+        if self._home_since is None:
+            self._home_since = t
+        # Every target seen visited, yet a running daemon still flies for one (another
+        # aircraft passed over it, or a dead daemon's aircraft did on its last mission): that
+        # one may only be crossing home on its way there. Done once all have stayed home.
+        if busy and t - self._home_since < HOME_SETTLE_S:
+            return False
+        return any(v.departed for v in self.vehicles.values())
+
+    def _all_near_home(self) -> bool:
         for v in self.vehicles.values():
             p = self._position_ne(v)
-            if p is None or math.hypot(*p) > HOME_RADIUS_M:
+            if p is None or math.hypot(*p) > HOME_ARRIVED_M:
                 return False
             # A vehicle that was given nothing to do may never have left its holding pattern.
             if not v.departed and self._tasks(v):
                 return False
-        return any(v.departed for v in self.vehicles.values())
+        return True
 
     # --- output ------------------------------------------------------------------------------
 

@@ -1,0 +1,83 @@
+"""When `ecops-sitl fly` calls a run done ("all_home"): every target seen visited (or nobody with
+anything left to do) and every aircraft back inside the home circle — decided far enough inside
+the record's 200 m that the tlog's last sample agrees, and, while a running daemon still flies
+for a task, only once all have *stayed* home (an aircraft crossing home on its way to that
+target is not back: a CI run once ended there, its last target re-owned and never flown to)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from types import SimpleNamespace
+
+from ecops.scenario import parse_scenario
+from groundstation.record import HOME_RADIUS_M
+from sitl.fly import HOME_ARRIVED_M, HOME_SETTLE_S, Fly, FlyOptions, Vehicle
+from sitl.relay import Fix
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def fly_at(tmp_path: Path) -> tuple[Fly, dict[str, SimpleNamespace]]:
+    text = (ROOT / "scenarios" / "paper-fig11.toml").read_text()
+    mission = parse_scenario(text, "fig11")
+    f = Fly(mission, text, tmp_path, FlyOptions(progress=False, pictures=False))
+    f.pending_events = []
+    relays = {}
+    for spec in mission.vehicles:
+        v = Vehicle(spec, 0, 0, 0, tmp_path / f"{spec.id}.toml", departed=True)
+        v.companion = SimpleNamespace(alive=lambda: True)  # type: ignore[assignment]
+        relays[spec.id] = SimpleNamespace(fix=None, blacked_out=False)
+        v.relay = relays[spec.id]  # type: ignore[assignment]
+        f.vehicles[spec.id] = v
+    f.visited = {t.id: mission.vehicles[0].id for t in mission.targets}
+    return f, relays
+
+
+def put(f: Fly, relays: dict[str, SimpleNamespace], vid: str, north_m: float) -> None:
+    lat, lon = f.mission.frame.to_geo([north_m, 0.0])
+    relays[vid].fix = Fix(0.0, 0.0, float(lat), float(lon), 100.0, 0.0, 0.0)
+
+
+def test_done_at_once_when_nobody_flies_for_anything(tmp_path: Path) -> None:
+    f, relays = fly_at(tmp_path)
+    for vid in f.vehicles:
+        put(f, relays, vid, 100.0)
+    assert f._all_home(120.0)
+
+
+def test_decided_inside_the_records_radius(tmp_path: Path) -> None:
+    assert HOME_ARRIVED_M < HOME_RADIUS_M - 20.0  # 22 m/s for a telemetry period, and more
+    f, relays = fly_at(tmp_path)
+    for vid in f.vehicles:
+        put(f, relays, vid, 100.0)
+    put(f, relays, "uav2", 0.5 * (HOME_ARRIVED_M + HOME_RADIUS_M))
+    assert not f._all_home(120.0)
+    put(f, relays, "uav2", HOME_ARRIVED_M - 1.0)
+    assert f._all_home(121.0)
+
+
+def test_a_daemon_still_flying_for_a_task_is_only_passing_home(tmp_path: Path) -> None:
+    f, relays = fly_at(tmp_path)
+    for vid in f.vehicles:
+        put(f, relays, vid, 100.0)
+    f.vehicles["uav2"].state = {"tasks": ["t3"]}  # another aircraft passed over t3
+    assert not f._all_home(300.0)
+    assert not f._all_home(300.0 + HOME_SETTLE_S - 1.0)
+    put(f, relays, "uav2", 600.0)  # it was crossing: on its way out again
+    assert not f._all_home(300.0 + HOME_SETTLE_S + 1.0)
+    put(f, relays, "uav2", 50.0)  # back, loitering with its task (it gave up on it)
+    assert not f._all_home(400.0)
+    assert f._all_home(400.0 + HOME_SETTLE_S)
+    f.vehicles["uav2"].state = {"tasks": []}
+
+
+def test_not_done_while_a_target_is_unvisited_and_someone_has_work(tmp_path: Path) -> None:
+    f, relays = fly_at(tmp_path)
+    for vid in f.vehicles:
+        put(f, relays, vid, 100.0)
+    f.visited.pop(next(iter(f.visited)))
+    f.vehicles["uav1"].state = {"tasks": ["t1"]}
+    assert not f._all_home(1000.0)
+    assert not f._all_home(1000.0 + 2 * HOME_SETTLE_S)
+    f.vehicles["uav1"].state = {"tasks": []}  # nobody has anything left: done (idle)
+    assert f._all_home(1000.0 + 2 * HOME_SETTLE_S)
