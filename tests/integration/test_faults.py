@@ -193,9 +193,12 @@ def test_a_silent_coordinator_is_replaced_and_rejoins_without_two_owners(coord: 
     assert tl.resumed is not None and tl.resumed - tl.ended <= coord.cfg.phase_limit_s, tl
     assert tl.resigned is not None, tl
     # (events from the daemon's log: what it publishes in the first moment after SIGCONT is
-    # lost while its zenoh sessions open again)
-    first = [e for e in companion(coord.events, "allocation", "uav1")
-             if when(e) >= tl.resumed - 1e-6]
+    # lost while its zenoh sessions open again). The stopped process wrote nothing, so every
+    # line later than the middle of the stop is from after it, whichever of its loops noticed
+    # the stop first (the log's t has a tenth of a second and its offset to this clock is an
+    # estimate: `resumed` itself may read a little later than the first line after the stop).
+    mid = (tl.at + tl.ended) / 2.0
+    first = [e for e in companion(coord.events, "allocation", "uav1") if when(e) >= mid]
     assert first and first[0]["tasks"] == "-", first[:2]
     # the orphaned tasks: re-owned by the others, each visited once
     orphans = sorted(set(tl.tasks) - set(tl.visited_before))
