@@ -160,11 +160,17 @@ class PlannerValuer:
     def depart(self, state: VehicleState, generations: int) -> float:
         """Activation: plan from where the holding vehicle really is. Re-laying the off-line
         population from another point of the holding circle (another heading) can strand it
-        in a poor task order, so a re-seeded copy is evolved too and the better one kept."""
+        in a poor task order, so a re-seeded copy is evolved too and the better one kept.
+        The holding vehicle flew none of the off-line plan, however long it held (a vehicle
+        given its first task well after activation): the plans are re-timed to the departure
+        before they are re-laid, or the re-rooting would trim the holding time off them as
+        flown and drop every task they reached by then as done."""
         kept = copy.deepcopy(self.planner)
+        kept.retime(state.t_s)
         kept.reroot(state)
         kept.step(generations)
         fresh = copy.deepcopy(self.planner)
+        fresh.retime(state.t_s)
         fresh.reroot(state)
         fresh.reseed(fresh.config.mu)  # every heuristic seed, detours included, from `state`
         fresh.step(generations)

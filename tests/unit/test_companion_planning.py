@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -32,6 +33,25 @@ def test_departure_keeps_t1_in_its_window_from_any_point_of_the_hold(heading_deg
     plan = v.planner.best()
     assert plan.task_order == ("t1", "t2", "t3") and plan.feasible, plan.task_order
     assert j > 290.0
+
+
+def test_a_late_departure_keeps_the_task_the_off_line_plan_reached_while_holding() -> None:
+    """A vehicle given its first task well after activation departs late: the off-line plan,
+    rooted at the hold at mission time 0, reached the task (350 m ahead) before the departure
+    time, and a plain re-rooting took those 20 s of holding as flown and the task as done by
+    them. The departure plan then flew home without it while the market still counted it
+    this vehicle's (a fault-test run: one UAV sold every task and the other ran out of time)."""
+    lost = Path(__file__).parents[1] / "integration" / "data" / "faults-lost.toml"
+    mission = parse_scenario(lost.read_text(), str(lost))
+    v = make_planner(mission, "uav2", 2000)
+    v.set_tasks(frozenset({"t2"}))
+    v.planner.step(40)  # off-line, from the start at mission time 0
+    assert v.planner.best().visit_times_s["t2"] < 21.6
+    j = v.depart(VehicleState(176.9, -73.4, math.radians(37.2), 21.6, 1.0), 20)
+    plan = v.planner.best()
+    assert plan.task_order == ("t2",) and plan.feasible
+    assert plan.visit_times_s["t2"] > 21.6 and j > 80.0
+    assert "t2" in v.planner.tasks and not v.committed
 
 
 def test_marks_are_at_the_targets() -> None:
