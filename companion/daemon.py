@@ -166,6 +166,7 @@ class Daemon:
         self._rejoin_until = -math.inf
         self._off_auto_ticks = 0
         self._failsafe_texts = 0
+        self._failsafe_owed = False  # a failsafe RTL/LOITER not taken back yet
         self._resume_pending = False  # stopped (SIGSTOP) and the market not told yet
         self._activated_mono: tuple[float, float] | None = None  # (monotonic, unix) at activation
         self._restored_at: float | None = None  # clock time of a restore from the state dir
@@ -906,9 +907,10 @@ class Daemon:
 
     def _failsafe_check(self, now: float) -> None:
         """The autopilot's link-loss failsafe may fire late, after the link is back (it counts
-        our heartbeats, 1 Hz wall = 10 s sim at speed-up 10): within `FAILSAFE_GRACE_S` of a
-        link_back an RTL/LOITER the daemon did not ask for is taken back (rejoin again). Later
-        mode changes are someone else's (the pilot's) and are left alone."""
+        our heartbeats, 1 Hz wall = 10 s sim at speed-up 10): an RTL/LOITER the daemon did not
+        ask for, seen within `FAILSAFE_GRACE_S` of a link_back (or of the autopilot's failsafe
+        text), is taken back (rejoin again) as soon as no upload is in flight. Mode changes
+        first seen later are someone else's (the pilot's) and are left alone."""
         tel = self.autopilot.telemetry
         if tel.failsafe_texts != self._failsafe_texts:
             # The autopilot says its failsafe fired although our link looked up (it missed our
@@ -919,8 +921,16 @@ class Daemon:
         mode = tel.mode
         off = mode in (FlightMode.RTL, FlightMode.LOITER)
         self._off_auto_ticks = self._off_auto_ticks + 1 if off else 0
-        if (now < self._rejoin_until and self._off_auto_ticks >= 2 and not self._rejoin
-                and not self._need_auto and self._pending is None):
+        if not off:
+            self._failsafe_owed = False
+        elif now < self._rejoin_until and self._off_auto_ticks >= 2:
+            # Seen within the grace: the failsafe's doing, taken back however long an upload
+            # in flight holds the take-back up (on a lossy link one can take past the grace,
+            # and the aircraft then circled home with its task for five minutes).
+            self._failsafe_owed = True
+        if (self._failsafe_owed and not self._rejoin and not self._need_auto
+                and self._pending is None):
+            self._failsafe_owed = False
             self._off_auto_ticks = 0
             self.event("failsafe_mode", mode=mode.value)
             self._rejoin = True

@@ -1,21 +1,26 @@
-"""The daemon's 10 Hz coordination tick around a stop (SIGSTOP, a frozen host): the stop may
+"""The daemon around a stop and around the autopilot's failsafe.
+
+Its 10 Hz coordination tick around a stop (SIGSTOP, a frozen host): the stop may
 begin anywhere — after the tick read its time, or while the market step runs on the worker —
 and the market must hear of it with the time the process runs again, never with a time from
 before it (a node told it resumed "at" a pre-stop time ends its listen-first window at once and
 claims a term of its own: seen in a CI run, two coordinators for one team).
 
 A real `Daemon` with a real mission, planner, market node and worker thread; only the clock,
-the stall watch and the zenoh side are stand-ins, so the test can place the stop exactly.
+the stall watch, the zenoh side and (for the failsafe) the telemetry are stand-ins, so the
+tests can place the stop, the mode change and the upload exactly.
 """
 
 from __future__ import annotations
 
 import asyncio
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
+from companion.autopilot import FlightMode
 from companion.config import parse_config
-from companion.daemon import Daemon
+from companion.daemon import FAILSAFE_GRACE_S, Daemon
 from ecops.scenario import parse_scenario
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -134,5 +139,43 @@ def test_a_stop_during_the_market_step_is_not_published_nor_flown(tmp_path: Path
         assert node.is_coordinator  # the market is told by the next tick
         tick(d, clock)
         assert not node.is_coordinator and not d._resume_pending
+    finally:
+        d.worker.close()
+
+
+# --- the autopilot's failsafe RTL on a lossy link -----------------------------------------------
+
+def test_a_failsafe_rtl_held_up_by_an_upload_is_taken_back_after_the_grace(tmp_path: Path) -> None:
+    """On a lossy command link the autopilot's failsafe fires now and then (it missed our
+    heartbeats) and takes the aircraft home; the daemon takes that RTL back. An upload in
+    flight holds the take-back up, and at 20 % loss one upload kept failing for longer than the
+    grace: the take-back never came and the aircraft circled home with its task for five
+    minutes (a fault-test run). What was seen within the grace is taken back when it can be;
+    a mode change first seen after the grace is the pilot's."""
+    d, _clock, _stall, _net = daemon(tmp_path)
+    assert d.worker is not None
+    try:
+        ap = d.autopilot
+        ap.telemetry = replace(ap.telemetry, mode=FlightMode.AUTO)
+        d._failsafe_check(100.0)
+        tel = ap.telemetry
+        ap.telemetry = replace(tel, mode=FlightMode.RTL, failsafe_texts=tel.failsafe_texts + 1,
+                               last_failsafe_text="Mode RTL (link-loss failsafe)")
+        d._pending = object()  # type: ignore[assignment]  # an upload still retrying
+        for t in range(101, 101 + int(FAILSAFE_GRACE_S) + 30):
+            d._failsafe_check(float(t))
+            assert not d._rejoin, t
+        d._pending = None  # it got through, long after the grace
+        d._failsafe_check(200.0)
+        assert d._rejoin  # the failsafe's RTL is taken back now
+
+        # back in AUTO, then RTL again with no failsafe anywhere near: the pilot's, left alone
+        d._rejoin = False
+        ap.telemetry = replace(ap.telemetry, mode=FlightMode.AUTO)
+        d._failsafe_check(201.0)
+        ap.telemetry = replace(ap.telemetry, mode=FlightMode.RTL)
+        for t in range(202, 240):
+            d._failsafe_check(float(t))
+        assert not d._rejoin
     finally:
         d.worker.close()
