@@ -74,7 +74,7 @@ SUPPORTED_EVENTS = ("link_dropout", "kill_companion", "restart_companion", "stop
 # record's radius, so the two never disagree (a run once ended "all_home" at 199 m live and
 # was judged not home at 202.5 m).
 HOME_ARRIVED_M = HOME_RADIUS_M - 50.0
-HOME_SETTLE_S = 40.0  # longer than an aircraft at 12 m/s takes to cross that circle
+HOME_SETTLE_S = 40.0  # sim s: many planning ticks (1 Hz) for a plan to take up a new task
 DEPARTED_M = 400.0  # a vehicle must have been this far from home before it counts as back
 LOOP_ASK_S = 1.0  # wall seconds an in-flight command may hold up the orchestrator's loop
 IDLE_AFTER_S = 60.0  # mission seconds before "nobody has a task" can mean "all done"
@@ -639,18 +639,27 @@ class Fly:
             return False
         everything = len(self.visited) == len(self.mission.targets)
         busy = any(self._tasks(v) for v in self.vehicles.values())
+        # Every target may be seen visited while a running daemon still flies for one: another
+        # aircraft passed over it, or a dead daemon's aircraft did on its last mission. One whose
+        # plan goes there is not done, wherever it is (it may be crossing home on its way).
+        working = any(self._planned(v) for v in self.vehicles.values())
         idle = t >= IDLE_AFTER_S and not busy
-        if not (everything or idle) or not self._all_near_home():
+        if working or not (everything or idle) or not self._all_near_home():
             self._home_since = None
             return False
         if self._home_since is None:
             self._home_since = t
-        # Every target seen visited, yet a running daemon still flies for one (another
-        # aircraft passed over it, or a dead daemon's aircraft did on its last mission): that
-        # one may only be crossing home on its way there. Done once all have stayed home.
+        # One that holds a task its plan skips has given up on it, unless the task is new to
+        # it and its plan has not caught up yet: done once all have stayed home a while.
         if busy and t - self._home_since < HOME_SETTLE_S:
             return False
         return any(v.departed for v in self.vehicles.values())
+
+    def _planned(self, v: Vehicle) -> list[str]:
+        """The tasks the vehicle's daemon flies for that its current plan visits."""
+        plan = v.state.get("plan")
+        order = plan.get("order") if isinstance(plan, dict) else None
+        return [t for t in self._tasks(v) if t in (order or [])]
 
     def _all_near_home(self) -> bool:
         for v in self.vehicles.values():

@@ -1,8 +1,9 @@
 """When `ecops-sitl fly` calls a run done ("all_home"): every target seen visited (or nobody with
 anything left to do) and every aircraft back inside the home circle — decided far enough inside
-the record's 200 m that the tlog's last sample agrees, and, while a running daemon still flies
-for a task, only once all have *stayed* home (an aircraft crossing home on its way to that
-target is not back: a CI run once ended there, its last target re-owned and never flown to)."""
+the record's 200 m that the tlog's last sample agrees. A running daemon whose plan still goes to
+one of its tasks is not done wherever it is (runs ended with an aircraft crossing home on its
+way to a target another aircraft had flown over, and with one that had just bought it); one
+holding a task its plan skips is done once all have stayed home a while."""
 
 from __future__ import annotations
 
@@ -56,19 +57,32 @@ def test_decided_inside_the_records_radius(tmp_path: Path) -> None:
     assert f._all_home(121.0)
 
 
-def test_a_daemon_still_flying_for_a_task_is_only_passing_home(tmp_path: Path) -> None:
+def test_a_daemon_whose_plan_goes_to_a_task_is_not_done_wherever_it_is(tmp_path: Path) -> None:
     f, relays = fly_at(tmp_path)
     for vid in f.vehicles:
         put(f, relays, vid, 100.0)
-    f.vehicles["uav2"].state = {"tasks": ["t3"]}  # another aircraft passed over t3
+    # another aircraft passed over t3; uav2's plan goes there (it is crossing home)
+    f.vehicles["uav2"].state = {"tasks": ["t3"], "plan": {"order": ["t3"], "J": 80.0}}
+    for t in range(300, 300 + 5 * int(HOME_SETTLE_S)):
+        assert not f._all_home(float(t)), t
+    f.vehicles["uav2"].state = {"tasks": [], "plan": {"order": [], "J": -1.0}}  # visited
+    assert f._all_home(600.0)
+
+
+def test_a_daemon_holding_a_task_its_plan_skips_is_done_once_all_stayed_home(
+        tmp_path: Path) -> None:
+    f, relays = fly_at(tmp_path)
+    for vid in f.vehicles:
+        put(f, relays, vid, 100.0)
+    # just bought t3: its plan has not taken it up yet (a trade at 331 s, plan at 332 s)
+    f.vehicles["uav2"].state = {"tasks": ["t3"], "plan": {"order": [], "J": -4.1}}
     assert not f._all_home(300.0)
     assert not f._all_home(300.0 + HOME_SETTLE_S - 1.0)
-    put(f, relays, "uav2", 600.0)  # it was crossing: on its way out again
+    put(f, relays, "uav2", 600.0)  # away from home: the wait starts again when it is back
     assert not f._all_home(300.0 + HOME_SETTLE_S + 1.0)
-    put(f, relays, "uav2", 50.0)  # back, loitering with its task (it gave up on it)
+    put(f, relays, "uav2", 50.0)  # back, circling with a task it skips: it gave up on it
     assert not f._all_home(400.0)
     assert f._all_home(400.0 + HOME_SETTLE_S)
-    f.vehicles["uav2"].state = {"tasks": []}
 
 
 def test_not_done_while_a_target_is_unvisited_and_someone_has_work(tmp_path: Path) -> None:
