@@ -293,7 +293,8 @@ class Daemon:
             "upload_retries": self.upload_retries,
             "plan": None if best is None else {
                 "order": list(best.task_order), "J": round(best.J, 2),
-                "feasible": best.feasible},
+                "feasible": best.feasible,
+                "committed": list(best.committed)},  # flown by the committed part, not `order`
             "planning": None if self.planning is None else {
                 "ticks": self.planning.ticks, "generations": self.planning.generations,
                 "cpu_s": round(self.planning.cpu_s, 3),

@@ -166,8 +166,9 @@ class Fly:
             return None
         return (time.monotonic() - self.activated_wall) * self.speedup
 
-    def event(self, kind: str, **fields: Any) -> None:
-        t = self.t()
+    def event(self, kind: str, *, at: float | None = None, **fields: Any) -> None:
+        """One run-record line; `at`: the mission time it happened, if not now."""
+        t = self.t() if at is None else at
         ev = {"t": None if t is None else round(t, 2), "kind": kind, "source": "fly", **fields}
         if self.events is not None:
             self.events.write(ev)
@@ -517,22 +518,26 @@ class Fly:
             if v is None:
                 continue
             dur = ev.duration_s
+            # A fault's time is read before it is done: on a loaded machine this process may
+            # run again only after the team has reacted to it (a peer elected 0.2 s "before" a
+            # kill that was stamped after the signal).
+            at = self.t()
             if ev.kind == "link_dropout" and v.relay is not None and dur:
                 v.relay.blackout(dur / self.speedup)
-                self.event("fault", fault=ev.kind, vehicle=v.id, duration_s=dur)
+                self.event("fault", at=at, fault=ev.kind, vehicle=v.id, duration_s=dur)
                 self.timers.append((t + dur, "link_back", v.id))
             elif ev.kind == "kill_companion" and v.companion is not None:
                 v.companion.signal(signal.SIGKILL)
-                self.event("fault", fault=ev.kind, vehicle=v.id)
+                self.event("fault", at=at, fault=ev.kind, vehicle=v.id)
             elif ev.kind == "stop_companion" and v.companion is not None:
                 v.companion.signal(signal.SIGSTOP)
                 v.companion.stopped = True
-                self.event("fault", fault=ev.kind, vehicle=v.id, duration_s=dur)
+                self.event("fault", at=at, fault=ev.kind, vehicle=v.id, duration_s=dur)
                 if dur:
                     self.timers.append((t + dur, "continue", v.id))
             elif ev.kind == "restart_companion" and v.companion is not None:
                 v.companion.terminate()
-                self.event("fault", fault=ev.kind, vehicle=v.id, duration_s=dur or 0.0)
+                self.event("fault", at=at, fault=ev.kind, vehicle=v.id, duration_s=dur or 0.0)
                 self.timers.append((t + (dur or 0.0), "restart", v.id))
         due = [x for x in self.timers if x[0] <= t]
         self.timers = [x for x in self.timers if x[0] > t]
@@ -550,9 +555,10 @@ class Fly:
             if action == "link_back":
                 self.event("fault_end", fault="link_dropout", vehicle=vid)
             elif action == "continue" and v.companion is not None:
+                at = self.t()  # (read first, as for the fault)
                 v.companion.signal(signal.SIGCONT)
                 v.companion.stopped = False
-                self.event("fault_end", fault="stop_companion", vehicle=vid)
+                self.event("fault_end", at=at, fault="stop_companion", vehicle=vid)
             elif action == "restart":
                 if v.companion is not None and not v.companion.reap():
                     self.timers.append((t + 0.2 * self.speedup, "restart", vid))  # not gone yet
@@ -656,10 +662,13 @@ class Fly:
         return any(v.departed for v in self.vehicles.values())
 
     def _planned(self, v: Vehicle) -> list[str]:
-        """The tasks the vehicle's daemon flies for that its current plan visits."""
+        """The tasks the vehicle's daemon flies for that its plan visits: the committed part
+        (already uploaded, a task there has left the evolving plan's order) or the rest."""
         plan = v.state.get("plan")
-        order = plan.get("order") if isinstance(plan, dict) else None
-        return [t for t in self._tasks(v) if t in (order or [])]
+        if not isinstance(plan, dict):
+            return []
+        going = set(plan.get("order") or []) | set(plan.get("committed") or [])
+        return [t for t in self._tasks(v) if t in going]
 
     def _all_near_home(self) -> bool:
         for v in self.vehicles.values():

@@ -65,6 +65,9 @@ def test_a_daemon_whose_plan_goes_to_a_task_is_not_done_wherever_it_is(tmp_path:
     f.vehicles["uav2"].state = {"tasks": ["t3"], "plan": {"order": ["t3"], "J": 80.0}}
     for t in range(300, 300 + 5 * int(HOME_SETTLE_S)):
         assert not f._all_home(float(t)), t
+    # ...also once t3 is in the committed part (uploaded), which the evolving order leaves out
+    f.vehicles["uav2"].state = {"tasks": ["t3"], "plan": {"order": [], "committed": ["t3"]}}
+    assert not f._all_home(300.0 + 6 * HOME_SETTLE_S)
     f.vehicles["uav2"].state = {"tasks": [], "plan": {"order": [], "J": -1.0}}  # visited
     assert f._all_home(600.0)
 
