@@ -77,6 +77,14 @@ _RETRYABLE_RESULTS = frozenset({"TIMEOUT", "BUSY"})
 RetryHook = Callable[[str, int, "AutopilotError"], None]
 
 
+@dataclass(frozen=True)
+class Uploaded:
+    """A mission the autopilot took, and how many retries it needed."""
+
+    mission: FourItemMission
+    retries: int
+
+
 class Personality(Enum):
     ARDUPILOT = "ardupilot"
     PX4 = "px4"
@@ -283,25 +291,36 @@ class AutopilotLink:
 
     # --- commands ----------------------------------------------------------------------------
 
-    async def upload(self, mission: FourItemMission, *,
-                     on_retry: RetryHook | None = None) -> int:
+    async def upload(self, mission: FourItemMission, *, on_retry: RetryHook | None = None,
+                     refresh: Callable[[], FourItemMission] | None = None) -> Uploaded:
         """Upload Home, Current, Next, Home and make Current (seq 1) the active item.
 
         A step that times out is tried again (`UPLOAD_ATTEMPTS` in all, pauses
         `UPLOAD_BACKOFF_S`); each retry is logged and reported to `on_retry(step, attempt,
-        error)`. Returns the number of retries it took; raises the last error when every
-        attempt failed."""
+        error)`. A mission upload tried again sends `refresh()` when given: on a lossy link the
+        attempts can take tens of seconds, in which the aircraft flew its old mission's Next
+        and turned for Home, and the first mission, sent at last, took it back to a waypoint it
+        had passed long before. Returns what was sent and the retries it took; raises the last
+        error when every attempt failed."""
         mission_raw = self._mission
         if mission_raw is None or not self.connected:
             raise NotConnected("autopilot link is down")
-        items = mission_items(mission, self.personality or Personality.GENERIC)
-        retries = await self._retrying("mission upload",
-                                       lambda: mission_raw.upload_mission(items),
-                                       self.upload_timeout_s, on_retry)
+        personality = self.personality or Personality.GENERIC
+        attempts = 0
+        sent = mission
+
+        def send() -> Awaitable[Any]:
+            nonlocal attempts, sent
+            attempts += 1
+            if attempts > 1 and refresh is not None:
+                sent = refresh()
+            return mission_raw.upload_mission(mission_items(sent, personality))
+
+        retries = await self._retrying("mission upload", send, self.upload_timeout_s, on_retry)
         retries += await self._retrying("set current item",
                                         lambda: mission_raw.set_current_mission_item(1),
                                         self.command_timeout_s, on_retry)
-        return retries
+        return Uploaded(sent, retries)
 
     async def _retrying(self, what: str, call: Callable[[], Awaitable[Any]], timeout_s: float,
                         on_retry: RetryHook | None) -> int:

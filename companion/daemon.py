@@ -565,28 +565,51 @@ class Daemon:
                     self._need_auto = True
                     self.event("rejoin", current=mission.current_index,
                                late_s=round(self.generator.time_shift_s - self._shift_seen, 1))
+            pending = self._pending
             try:
-                pending = self._pending
                 if pending is not None:
                     t0 = time.monotonic()
-                    retries = await self.autopilot.upload(pending, on_retry=self._upload_retry)
+                    done = await self.autopilot.upload(
+                        pending, on_retry=self._upload_retry,
+                        refresh=lambda p=pending: self._refreshed(p))
                     self.upload_ms.append(1000 * (time.monotonic() - t0))
                     self.uploads += 1
-                    if self._pending is pending:
+                    if self._pending is pending or self._pending is done.mission:
                         self._pending = None
-                    self.event("upload", current=pending.current_index,
-                               lat=round(pending.current.lat, 6),
-                               lon=round(pending.current.lon, 6), retries=retries)
+                    sent = done.mission
+                    self.event("upload", current=sent.current_index,
+                               lat=round(sent.current.lat, 6),
+                               lon=round(sent.current.lon, 6), retries=done.retries)
                 if self._need_auto and self._pending is None:
                     await self.autopilot.set_mode(FlightMode.AUTO)
                     self._need_auto = False
                     self.event("mode", mode="auto")
             except AutopilotError as exc:
                 log.warning("autopilot command failed: %s", exc)
+                if (isinstance(exc, AutopilotTimeout) and pending is not None
+                        and self._pending is pending):
+                    self._pending = self._refreshed(pending)
                 await asyncio.sleep(0.5)
                 self._command_wake.set()
             if self._pending is not None or self._need_auto:
                 self._command_wake.set()
+
+    def _refreshed(self, stale: FourItemMission) -> FourItemMission:
+        """The mission to send after an upload timed out: made again for where the vehicle is
+        now, as after a dropout (`WaypointGenerator.rejoin`). At 20 % loss the attempts took
+        30 s; the aircraft flew the old mission's Next and turned for Home, and the mission
+        it finally got sent it back to a waypoint it had passed, while its target's planned
+        time ran out (it was given up as missed 64 m from it)."""
+        gen, pos = self.generator, self.position_ne()
+        if gen is None or pos is None or not gen.active:
+            return stale
+        mission = gen.rejoin(self.clock.now(), pos)
+        if mission is None:
+            return stale
+        self._pending = mission
+        self.event("upload_refreshed", current=mission.current_index,
+                   was=stale.current_index, late_s=round(gen.time_shift_s - self._shift_seen, 1))
+        return mission
 
     def _upload_retry(self, step: str, attempt: int, error: AutopilotError) -> None:
         self.upload_retries += 1
@@ -900,7 +923,11 @@ class Daemon:
             reroot = VehicleState(cp.ne[0], cp.ne[1], cp.heading_rad, t_cp,
                                   fuel_left(t_cp, self.spec.endurance_s))
         if self.worker is not None:
-            missed = await self.worker.run(planning.valuer.take_back_overdue, now - t0,
+            # Late by the plan's own measure (the waypoint generator re-times the plan only at
+            # a re-commit): a vehicle still on its way is not given up on for being late.
+            here = self.position_ne()
+            lag = max(0.0, gen.lag_s(now, here)) if here is not None and gen.active else 0.0
+            missed = await self.worker.run(planning.valuer.take_back_overdue, now - t0 - lag,
                                            MISSED_VISIT_S, frozenset(self.visited))
             for tid in missed:
                 self.event("visit_missed", target=tid)

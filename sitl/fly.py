@@ -144,6 +144,8 @@ class Fly:
         self.revealed: set[str] = set()
         self.visited: dict[str, str] = {}
         self._home_since: float | None = None  # mission time all were first back, this time
+        self._held: set[tuple[str, str]] = set()  # (vehicle, task) the running daemons hold
+        self._handover_at: float | None = None  # a task last let go of unvisited
         self.pending_events = sorted(mission.events, key=lambda e: e.at_s)
         self.timers: list[tuple[float, str, str]] = []  # (mission t, action, vehicle)
         self.ended = "not started"
@@ -638,7 +640,19 @@ class Fly:
             return []
         return list(v.state.get("tasks") or [])
 
+    def _note_handovers(self, t: float) -> None:
+        """A task a daemon let go of that no daemon visited is on its way to another owner (or
+        back to the market): the other's state can say so a second later, and a run once
+        ended in that second with every target seen visited (a dead daemon's aircraft had
+        flown over this one) and nobody holding it."""
+        held = {(v.id, task) for v in self.vehicles.values() for task in self._tasks(v)}
+        flown = {task for v in self.vehicles.values() for task in v.state.get("visited") or []}
+        if any(task not in flown for _, task in self._held - held):
+            self._handover_at = t
+        self._held = held
+
     def _all_home(self, t: float) -> bool:
+        self._note_handovers(t)
         if any(tgt.is_popup and tgt.id not in self.revealed for tgt in self.mission.targets):
             return False
         if self.pending_events or self.timers:
@@ -658,6 +672,8 @@ class Fly:
         # One that holds a task its plan skips has given up on it, unless the task is new to
         # it and its plan has not caught up yet: done once all have stayed home a while.
         if busy and t - self._home_since < HOME_SETTLE_S:
+            return False
+        if self._handover_at is not None and t - self._handover_at < HOME_SETTLE_S:
             return False
         return any(v.departed for v in self.vehicles.values())
 

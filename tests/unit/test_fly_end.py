@@ -68,7 +68,8 @@ def test_a_daemon_whose_plan_goes_to_a_task_is_not_done_wherever_it_is(tmp_path:
     # ...also once t3 is in the committed part (uploaded), which the evolving order leaves out
     f.vehicles["uav2"].state = {"tasks": ["t3"], "plan": {"order": [], "committed": ["t3"]}}
     assert not f._all_home(300.0 + 6 * HOME_SETTLE_S)
-    f.vehicles["uav2"].state = {"tasks": [], "plan": {"order": [], "J": -1.0}}  # visited
+    f.vehicles["uav2"].state = {"tasks": [], "visited": ["t3"],  # it visited t3
+                                "plan": {"order": [], "J": -1.0}}
     assert f._all_home(600.0)
 
 
@@ -96,5 +97,26 @@ def test_not_done_while_a_target_is_unvisited_and_someone_has_work(tmp_path: Pat
     f.vehicles["uav1"].state = {"tasks": ["t1"]}
     assert not f._all_home(1000.0)
     assert not f._all_home(1000.0 + 2 * HOME_SETTLE_S)
-    f.vehicles["uav1"].state = {"tasks": []}  # nobody has anything left: done (idle)
-    assert f._all_home(1000.0 + 2 * HOME_SETTLE_S)
+    f.vehicles["uav1"].state = {"tasks": []}  # nobody has anything left: done (idle)...
+    t = 1000.0 + 2 * HOME_SETTLE_S
+    assert not f._all_home(t)  # ...once nobody has taken up what uav1 let go of
+    assert f._all_home(t + HOME_SETTLE_S)
+
+
+def test_not_done_while_a_task_goes_from_one_owner_to_another(tmp_path: Path) -> None:
+    """Every target seen visited (a dead daemon's aircraft flew over t3), all home, and uav1
+    sells t3 to uav2: uav1's state drops it a second before uav2's has it. A run ended in that
+    second, and nobody visited t3."""
+    f, relays = fly_at(tmp_path)
+    for vid in f.vehicles:
+        put(f, relays, vid, 100.0)
+    f.vehicles["uav1"].state = {"tasks": ["t3"], "plan": {"order": [], "J": -4.1}}
+    for t in range(400, 400 + int(HOME_SETTLE_S)):
+        assert not f._all_home(float(t))
+    f.vehicles["uav1"].state = {"tasks": [], "visited": ["t1"], "plan": {"order": []}}
+    assert not f._all_home(441.0)  # sold, and uav2's state does not say so yet
+    f.vehicles["uav2"].state = {"tasks": ["t3"], "plan": {"order": ["t3"], "J": 80.0}}
+    for t in range(442, 442 + 3 * int(HOME_SETTLE_S)):
+        assert not f._all_home(float(t))  # its plan goes there
+    f.vehicles["uav2"].state = {"tasks": [], "visited": ["t3"], "plan": {"order": []}}
+    assert f._all_home(600.0)  # visited: nothing handed over
