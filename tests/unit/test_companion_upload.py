@@ -176,7 +176,7 @@ def test_a_committed_target_is_not_given_up_on_while_the_vehicle_is_late_for_it(
         valuer.owned = frozenset({"t1"})
         valuer.committed, valuer.committed_at = {"t1": 100.0}, {"t1": 5.0}
         recommit_s = gen.params.recommit_ticks * gen.params.tick_period_s
-        assert 5.0 + MISSED_VISIT_S < recommit_s - 2.0  # (the old rule fired before it)
+        assert recommit_s - 2.0 > 5.0 + MISSED_VISIT_S  # (the old rule fired before it)
         for t in range(1, int(recommit_s) - 1):
             clock.t = float(t)
             lat, lon = frame.to_geo([200.0, -900.0 + SPEED_MPS * t * 2.0 / 7.0])
