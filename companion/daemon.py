@@ -225,7 +225,8 @@ class Daemon:
             altitude_m=alt, recommit_ticks=t.recommit_ticks, tick_period_s=1.0 / t.waypoint_hz,
             standard_waypoints=t.standard_waypoints, commit_horizon_s=t.commit_horizon_s,
             near_waypoint_m=t.near_waypoint_m,
-            acceptance_radius_m=self.cfg.mavlink.acceptance_radius_m)
+            acceptance_radius_m=self.cfg.mavlink.acceptance_radius_m,
+            visit_span_s=2.0 * mission.visit_radius_m / spec.cruise_speed_mps)
         # Legs keep half the planner's margin: the plan keeps all of it, so splitting a leg
         # a few times always gets there, and the other half is the aircraft's to wander in.
         keep_out = KeepOut.of_mission(mission, 0.5 * mission.no_fly_margin_m)

@@ -357,6 +357,10 @@ class WaypointParams:
     near_waypoint_m: float = 40.0
     acceptance_radius_m: float = 30.0
     retime_min_s: float = 2.0  # re-time the plan when the vehicle is this late (or early)
+    # The longest a plan's visit (first inside the visit radius, what the planner counts) comes
+    # before its mark (the closest approach): 2 x visit radius / speed. The committed part never
+    # ends in between (see `_commit_end`).
+    visit_span_s: float = 0.0
     final_loiter: bool = True  # last item holds at home (NAV_LOITER_UNLIM)
 
     @property
@@ -548,7 +552,7 @@ class WaypointGenerator:
         total = total.clipped(max(total.start_s, now_s - 2.0 * p.spacing_s), total.end_s)
         self.total = total
         prev_end = self.committed.end_s if self.committed is not None else total.start_s
-        commit_end = min(total.end_s, max(prev_end, now_s + p.commit_horizon_s))
+        commit_end = self._commit_end(total, max(prev_end, now_s + p.commit_horizon_s))
         self.committed = total.clipped(total.start_s, commit_end)
         assert self.epoch_s is not None
         self.waypoints = discretise(total, p.spacing_s, epoch_s=self.epoch_s,
@@ -562,6 +566,19 @@ class WaypointGenerator:
         self.last_upload = mission
         return WaypointOutput(upload=upload, display=self.waypoints, recommitted=True,
                               rejected_evolving=rejected)
+
+    def _commit_end(self, total: Trajectory, want_s: float) -> float:
+        """The committed part ends at `want_s`, or at a mark up to `visit_span_s` later. The
+        planner, re-rooted at the commit point, drops the tasks its plan has visited by then
+        (first inside the visit radius); a mark (the closest approach, where the waypoint
+        is) a few seconds after the end would be left to the evolving part, whose plan no
+        longer visits that task: the target's waypoint vanished at the re-commit and the
+        aircraft passed it at 52 m (Fig. 11, two vehicles, a fresh-clone `make test`)."""
+        end = min(total.end_s, want_s)
+        for m in total.marks_s:
+            if end < m <= end + self.params.visit_span_s:
+                end = min(total.end_s, m)
+        return end
 
     def _advance(self, now_s: float, pos: FloatArray, *, force: bool) -> FourItemMission | None:
         assert self.waypoints is not None

@@ -317,6 +317,33 @@ def test_target_visits_become_waypoints() -> None:
     assert marked.clipped(0.0, 20.0).then(marked).marks_s == (visit,)
 
 
+@pytest.mark.parametrize("span_s", [0.0, 6.0])
+def test_the_committed_part_never_ends_between_a_visit_and_its_mark(span_s: float) -> None:
+    """The planner counts a target visited when its path first comes within the visit radius;
+    the target's waypoint (the mark) is at the closest approach, up to 2 radii later. A commit
+    point in between: the re-rooted planner drops the task as done by the committed part, the
+    mark is in the evolving part, and the next evolving path (which no longer visits the
+    target) replaced it, so the target's waypoint vanished at the next re-commit."""
+    plan = route([(0, 0), (1500, 0), (0, 0)])
+    target = (775.0, 0.0)  # its mark at 43 s; the planner's visit at 40.3 s (50 m before)
+    mark_s = 775.0 / SPEED
+    marked = Trajectory.of(plan.times_s, plan.ne, (mark_s,), (target,))
+    gen = WaypointGenerator(params(commit_horizon_s=40.0, visit_span_s=span_s), FRAME, HOME)
+    fly(gen, plan, 41, evolve={0: marked})
+    assert gen.committed is not None
+    kept = span_s > 0.0  # (without the span: what happened)
+    assert gen.committed.end_s == pytest.approx(mark_s if kept else 40.0)
+    assert gen.committed.marks_s == ((mark_s,) if kept else ())
+    cp = gen.commit_point()
+    assert cp is not None
+    # the planner, re-rooted at the commit point, no longer plans the target: no mark
+    rest = plan.clipped(cp.t_s, plan.end_s)
+    o = gen.tick(41.0, plan.position_at(41.0), rest)
+    assert o.recommitted and not o.rejected_evolving and gen.waypoints is not None
+    assert (mark_s in gen.waypoints.marks_s) == kept
+    assert (float(np.min(np.hypot(*(gen.waypoints.ne - target).T))) < 1e-6) == kept
+
+
 class Aircraft:
     """A fixed wing flying the uploaded 4-item missions the way the autopilots do: constant
     speed, turn rate limited by the minimum turn radius, on to the next item once within the
