@@ -46,11 +46,24 @@ log = logging.getLogger(__name__)
 OperatorMessage = LoadMission | Activate | AddTarget
 
 
-def market_config(speedup: float, lease_s: float) -> MarketConfig:
-    """Trading time limits in sim seconds for this speed-up and zenoh lease (wall seconds)."""
+# A trade must raise team J by more than this fraction of the mission's smallest reward. The
+# daemons value tasks with a few population members of a still-evolving planner, and in the
+# fault runs about half the trades were that noise: gains of 0.01-0.6 (rewards 100), the same
+# task sold back a round later for as little, each one re-planning two vehicles.
+TRADE_MIN_GAIN_FRACTION = 0.01
+
+
+def market_config(speedup: float, lease_s: float,
+                  mission: Mission | None = None) -> MarketConfig:
+    """Trading time limits in sim seconds for this speed-up and zenoh lease (wall seconds);
+    with `mission`, the smallest gain a trade must bring (`TRADE_MIN_GAIN_FRACTION`)."""
     presence = max(3.0, lease_s * speedup)  # a silent peer is seen gone after its lease
     heartbeat = max(1.0, 0.1 * speedup)
+    rewards = [t.reward for t in mission.targets] if mission is not None else []
+    min_gain = (TRADE_MIN_GAIN_FRACTION * min(rewards) if rewards
+                else MarketConfig.min_gain)
     return MarketConfig(
+        min_gain=max(MarketConfig.min_gain, min_gain),
         # A phase ends as soon as every vehicle has answered, so a generous limit costs
         # nothing; a short one (0.3 s wall at speed-up 10) lost a loaded peer's bids and the
         # initial auction gave one vehicle everything.

@@ -197,7 +197,7 @@ class Daemon:
             worker = Worker()
             seed = self.cfg.mavlink.system_id * 1000 + self.incarnation
             valuer = await worker.run(make_planner, mission, self.vid, seed)
-            mcfg = market_config(self.cfg.runtime.speedup, self.cfg.zenoh.lease_s)
+            mcfg = market_config(self.cfg.runtime.speedup, self.cfg.zenoh.lease_s, mission)
             market = await worker.run(lambda: MarketCoordination(
                 mission, self.vid, valuer, mcfg, incarnation=self.incarnation))
             await worker.run(market.load_mission)
