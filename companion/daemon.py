@@ -925,11 +925,14 @@ class Daemon:
                                   fuel_left(t_cp, self.spec.endurance_s))
         if self.worker is not None:
             # Late by the plan's own measure (the waypoint generator re-times the plan only at
-            # a re-commit): a vehicle still on its way is not given up on for being late.
+            # a re-commit or a rejoin): a vehicle still on its way is not given up on for being
+            # late. A re-timing the planner has not followed yet (below) counts too: a rejoin
+            # had just shifted the plan by 17 s, and the target was called missed 0.4 s later.
             here = self.position_ne()
             lag = max(0.0, gen.lag_s(now, here)) if here is not None and gen.active else 0.0
-            missed = await self.worker.run(planning.valuer.take_back_overdue, now - t0 - lag,
-                                           MISSED_VISIT_S, frozenset(self.visited))
+            missed = await self.worker.run(planning.valuer.take_back_overdue,
+                                           now - t0 - lag - shift, MISSED_VISIT_S,
+                                           frozenset(self.visited))
             for tid in missed:
                 self.event("visit_missed", target=tid)
         await planning.tick(period, reroot=reroot, retime_s=retime)

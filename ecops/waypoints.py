@@ -410,6 +410,8 @@ class WaypointGenerator:
         self.current_index = 0
         self.last_upload: FourItemMission | None = None
         self.time_shift_s = 0.0  # total re-timing applied so far (the planner must follow)
+        self._last_ne: FloatArray | None = None  # the vehicle at the last tick
+        self._from_ne: FloatArray | None = None  # ...and at the one before (this tick's start)
 
     @property
     def active(self) -> bool:
@@ -434,6 +436,10 @@ class WaypointGenerator:
         """One 1 Hz tick. `evolving` is the planner's latest path beyond the commit point."""
         pos = np.asarray(position_ne, dtype=float).reshape(2)
         p = self.params
+        # Where the vehicle flew since the last tick (a tick may come seconds late on a busy
+        # CPU): a target's waypoint counts as reached if that stretch came near it.
+        self._from_ne = pos if self._last_ne is None else self._last_ne
+        self._last_ne = pos
         if self.waypoints is None:
             # The first time: set the initial flight plan and the Home waypoint.
             if evolving is None:
@@ -464,6 +470,7 @@ class WaypointGenerator:
             return None
         pos = np.asarray(position_ne, dtype=float).reshape(2)
         self._last_tick_s = now_s  # the counter stood still while the link was down
+        self._from_ne = self._last_ne = pos  # (where it flew meanwhile is not known)
         floor = self.current_index
         idx = first_ahead(self.waypoints.ne, pos, from_index=floor, near_m=self._near(),
                           window=2)
@@ -532,12 +539,15 @@ class WaypointGenerator:
                   *, first: bool) -> WaypointOutput:
         p = self.params
         rejected = False
+        on_way_s: float | None = None  # the plan time of Current: marks from here not reached
         if first:
             assert evolving is not None
             total = evolving
         else:
             assert self.committed is not None and self.total is not None
+            assert self.waypoints is not None
             dt = self._retime(now_s, pos)
+            on_way_s = float(self.waypoints.times_s[self.current_index])
             if evolving is not None and dt != 0.0:
                 evolving = evolving.shifted(dt)  # planned from the commit point before the shift
             total = self.total
@@ -557,8 +567,8 @@ class WaypointGenerator:
         assert self.epoch_s is not None
         self.waypoints = discretise(total, p.spacing_s, epoch_s=self.epoch_s,
                                     from_s=now_s - p.spacing_s, keep_out=self.keep_out)
-        self.current_index = first_ahead(self.waypoints.ne, pos, from_index=0,
-                                         near_m=self._near())
+        idx = first_ahead(self.waypoints.ne, pos, from_index=0, near_m=self._near())
+        self.current_index = self._not_past_unreached(idx, pos, on_way_s)
         self.counter = 0
         mission = self._mission(now_s)
         # Bandwidth is scarce: an unchanged route is not sent again.
@@ -566,6 +576,33 @@ class WaypointGenerator:
         self.last_upload = mission
         return WaypointOutput(upload=upload, display=self.waypoints, recommitted=True,
                               rejected_evolving=rejected)
+
+    def _not_past_unreached(self, idx: int, pos: FloatArray, on_way_s: float | None) -> int:
+        """Current on new waypoints is found by where the vehicle is, which can be past a
+        target's waypoint it never reached: a vehicle held up off its path (it turned for home
+        while an upload kept failing) was 236 m from its target, on the path's way back, and
+        the re-commit made a waypoint beyond the target Current. A target's waypoint at or
+        after the old Current is kept as Current until the vehicle has been near it (as
+        `_advance` does)."""
+        if on_way_s is None:
+            return idx
+        assert self.waypoints is not None
+        wp = self.waypoints
+        for i in range(idx):
+            if (self._is_mark(i) and float(wp.times_s[i]) >= on_way_s - 1e-6
+                    and not self._been_near(wp.ne[i], pos)):
+                return i
+        return idx
+
+    def _been_near(self, q: FloatArray, pos: FloatArray) -> bool:
+        """Did the vehicle come within twice the acceptance radius of `q` since the last tick
+        (the straight stretch from where it was then to `pos`)?"""
+        a = pos if self._from_ne is None else self._from_ne
+        ab = pos - a
+        denom = float(ab @ ab)
+        u = 0.0 if denom <= 0.0 else min(1.0, max(0.0, float((q - a) @ ab) / denom))
+        closest = a + u * ab
+        return float(np.hypot(*(q - closest))) <= 2.0 * self.params.acceptance_radius_m
 
     def _commit_end(self, total: Trajectory, want_s: float) -> float:
         """The committed part ends at `want_s`, or at a mark up to `visit_span_s` later. The
@@ -586,9 +623,8 @@ class WaypointGenerator:
                           near_m=self._near())
         # A target's waypoint is only passed once the vehicle has been near it: the leg
         # projection alone may call it passed when the vehicle went wide of it.
-        reach = 2.0 * self.params.acceptance_radius_m
         for i in range(self.current_index, idx):
-            if self._is_mark(i) and float(np.hypot(*(self.waypoints.ne[i] - pos))) > reach:
+            if self._is_mark(i) and not self._been_near(self.waypoints.ne[i], pos):
                 idx = i
                 break
         if idx == self.current_index and not force:

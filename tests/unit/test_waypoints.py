@@ -344,6 +344,49 @@ def test_the_committed_part_never_ends_between_a_visit_and_its_mark(span_s: floa
     assert (float(np.min(np.hypot(*(gen.waypoints.ne - target).T))) < 1e-6) == kept
 
 
+def test_a_recommit_does_not_skip_a_target_the_vehicle_never_reached() -> None:
+    """Held up off its path (an upload kept failing and the aircraft flew its old mission's
+    Next, then turned for Home), the vehicle is on the path's way back at the re-commit, 236 m
+    short of its target: Current is found by where it is, and was a waypoint beyond the
+    target. It stays the target's waypoint until the vehicle has been near it."""
+    target = (800.0, 700.0)
+    plan = route([(800, -400), target, (0, 0)])
+    mark_s = 1100.0 / SPEED
+    marked = Trajectory.of(plan.times_s, plan.ne, (mark_s,), (target,))
+    gen = WaypointGenerator(params(recommit_ticks=60), FRAME, HOME)
+    fly(gen, plan, 58, evolve={0: marked})
+    assert gen.waypoints is not None
+    assert float(np.hypot(*(gen.waypoints.ne[gen.current_index] - target))) < 1.0
+    for t, where in ((58, (765.0, 620.0)), (59, (730.0, 590.0)), (60, (690.0, 560.0))):
+        assert not gen.tick(float(t), where).recommitted  # it turned away short of it
+    o = gen.tick(61.0, (635.0, 535.0), None)  # on the path's way back, past the target
+    assert o.recommitted and gen.waypoints is not None
+    cur = gen.waypoints.ne[gen.current_index]
+    assert float(np.hypot(*(cur - target))) < 1.0, cur  # (the same route: nothing re-sent)
+    # ...and once it has been there, on to the next
+    o = gen.tick(62.0, (790.0, 690.0), None)
+    assert o.upload is not None
+    cur = FRAME.to_local(o.upload.current.lat, o.upload.current.lon)
+    assert float(np.hypot(*(cur - target))) > 1.0, cur
+
+
+def test_a_target_passed_between_two_late_ticks_is_not_flown_again() -> None:
+    """On a busy CPU a 1 Hz tick can come seconds late: the vehicle flew through the target's
+    waypoint and is now more than twice the acceptance radius beyond it."""
+    target = (1000.0, 0.0)
+    plan = route([(0, 0), target, (1000, 1000), (0, 0)])
+    mark_s = 1000.0 / SPEED
+    marked = Trajectory.of(plan.times_s, plan.ne, (mark_s,), (target,))
+    gen = WaypointGenerator(params(), FRAME, HOME)
+    fly(gen, marked, int(mark_s), evolve={0: marked})  # the last tick 28 m short of it
+    assert gen.waypoints is not None
+    t = mark_s + 4.0  # the next tick 4.4 s late: 72 m past it, round the corner
+    o = gen.tick(t, plan.position_at(t))
+    assert o.upload is not None
+    cur = FRAME.to_local(o.upload.current.lat, o.upload.current.lon)
+    assert float(cur[1]) > 1.0, cur  # on the leg east, not back to the corner
+
+
 class Aircraft:
     """A fixed wing flying the uploaded 4-item missions the way the autopilots do: constant
     speed, turn rate limited by the minimum turn radius, on to the next item once within the
