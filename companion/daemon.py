@@ -90,6 +90,7 @@ STATE_SAVE_WALL_S = 5.0  # state.json in the state directory at most this often
 FAILSAFE_GRACE_S = 60.0  # after a link_back, a failsafe RTL/LOITER is taken back (sim s)
 ALLOCATION_WAIT_S = 20.0  # after activation, hold this long (sim) for a first task
 MISSED_VISIT_S = 30.0  # a committed target not visited this long after its plan time: replan
+MISSED_LAG_MAX_S = 120.0  # ...plus how late the vehicle is on its plan, up to this
 MAX_INBOX = 5000  # market messages buffered between two coordination ticks
 
 
@@ -160,6 +161,8 @@ class Daemon:
         self._last_pos: tuple[float, float] | None = None
         self._rooted_cp: CommitPoint | None = None
         self._shift_seen = 0.0
+        # visit times (mission s) of the plan the committed trajectory was last taken from
+        self._plan_visits: dict[str, float] = {}
         self._last_save = -math.inf
         self._loading = False
         self._offline_rooted = False
@@ -916,6 +919,7 @@ class Daemon:
         if shift != 0.0:
             self._shift_seen = gen.time_shift_s
             retime = planning.state_of_root().t_s + shift
+            self._plan_visits = {t: v + shift for t, v in self._plan_visits.items()}
         cp = gen.commit_point()
         reroot = None
         if cp is not None and cp != self._rooted_cp:
@@ -928,14 +932,19 @@ class Daemon:
             # a re-commit or a rejoin): a vehicle still on its way is not given up on for being
             # late. A re-timing the planner has not followed yet (below) counts too: a rejoin
             # had just shifted the plan by 17 s, and the target was called missed 0.4 s later.
+            # Not once its plan is flown (Current is home: the lag would grow for ever) and not
+            # beyond `MISSED_LAG_MAX_S`.
             here = self.position_ne()
-            lag = max(0.0, gen.lag_s(now, here)) if here is not None and gen.active else 0.0
+            lag = 0.0
+            if here is not None and gen.active and gen.current_index < len(gen.waypoints) - 1:
+                lag = min(MISSED_LAG_MAX_S, max(0.0, gen.lag_s(now, here)))
             missed = await self.worker.run(planning.valuer.take_back_overdue,
                                            now - t0 - lag - shift, MISSED_VISIT_S,
                                            frozenset(self.visited))
             for tid in missed:
                 self.event("visit_missed", target=tid)
-        await planning.tick(period, reroot=reroot, retime_s=retime)
+        await planning.tick(period, reroot=reroot, retime_s=retime,
+                            visits=self._plan_visits if reroot is not None else None)
 
     def _failsafe_check(self, now: float) -> None:
         """The autopilot's link-loss failsafe may fire late, after the link is back (it counts
@@ -971,6 +980,11 @@ class Daemon:
     def _apply(self, out: Any, best: PlanResult | None) -> None:
         if out.rejected_evolving:
             log.info("evolving path did not start at the commit point; kept the old plan")
+        elif out.recommitted and best is not None:
+            # The committed part now runs along this plan: at the next re-rooting, the tasks
+            # it visits by the commit point are the committed ones (not those of whatever the
+            # best is by then: a task bought meanwhile counted as committed, never flown).
+            self._plan_visits = dict(best.visit_times_s)
         if out.upload is not None:
             self._send(out.upload)
         if out.display is not None and best is not None:

@@ -22,9 +22,9 @@ import copy
 import logging
 import math
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any, TypeVar
 
 import numpy as np
@@ -132,9 +132,12 @@ class PlannerValuer:
         self.planner.set_tasks(sorted(self.owned - self.committed.keys()))
 
     # --- planning ------------------------------------------------------------------------
-    def reroot(self, state: VehicleState) -> None:
-        visits = self.planner.best().visit_times_s
-        self.planner.reroot(state)
+    def reroot(self, state: VehicleState, visits: Mapping[str, float] | None = None) -> None:
+        """Re-root at the commit point; `visits` are the visit times of the plan the committed
+        trajectory was taken from (default: the planner's best now)."""
+        if visits is None:
+            visits = self.planner.best().visit_times_s
+        self.planner.reroot(state, visits)
         for t in self.planner.committed_tasks:
             self.committed[t] = self.planner.known_target(t).reward
             self.committed_at[t] = visits.get(t, state.t_s)
@@ -189,6 +192,7 @@ class PlanResult:
     feasible: bool
     generations: int
     cpu_s: float
+    visit_times_s: Mapping[str, float] = field(default_factory=dict)  # mission time
 
 
 def to_trajectory(plan: Plan, targets: Callable[[str], Target],
@@ -252,7 +256,8 @@ class PlanningRunner:
 
     async def tick(self, period_sim_s: float, *, reroot: VehicleState | None = None,
                    retime_s: float | None = None, depart: VehicleState | None = None,
-                   depart_generations: int = 20) -> PlanResult | None:
+                   depart_generations: int = 20,
+                   visits: Mapping[str, float] | None = None) -> PlanResult | None:
         """One planning tick; skipped (returns the last result) if the previous one still runs."""
         if self._busy:
             return self.best
@@ -267,7 +272,7 @@ class PlanningRunner:
             if retime_s is not None:
                 await self.worker.run(self.valuer.retime, retime_s)
             if reroot is not None:
-                await self.worker.run(self.valuer.reroot, reroot)
+                await self.worker.run(self.valuer.reroot, reroot, visits)
             budget = self.budget_s(period_sim_s)
             used = 0.0
             gens = 0
@@ -300,7 +305,8 @@ class PlanningRunner:
         plan = planner.best()
         traj = to_trajectory(plan, planner.known_target, planner.mission.visit_radius_m)
         return PlanResult(traj, plan.task_order, tuple(self.valuer.committed), plan.J,
-                          plan.feasible, generations, cpu_s + time.thread_time() - t0)
+                          plan.feasible, generations, cpu_s + time.thread_time() - t0,
+                          dict(plan.visit_times_s))
 
     def state_of_root(self) -> VehicleState:
         return self.valuer.planner.root

@@ -296,13 +296,16 @@ class VehiclePlanner:
         self._known.pop(target_id, None)
         self._changed()
 
-    def reroot(self, state: VehicleState) -> None:
+    def reroot(self, state: VehicleState, visits: Mapping[str, float] | None = None) -> None:
         """Start planning from `state` (the end of the committed trajectory).
 
         Each candidate loses the first `speed * (state.t_s - root.t_s)` metres (the part being
         flown) and keeps the rest, now laid from `state`. Tasks the best plan reaches within the
         dropped part are treated as done by the committed trajectory: they are removed and listed
         in `committed_tasks` (call `set_tasks` to take one back if the flight went otherwise).
+        `visits` (task -> visit time), when given, are those of the plan the committed
+        trajectory was really taken from: the best may have changed since (a task bought in
+        between), and a task the committed path never goes to must not count as done.
         """
         flown = (state.t_s - self._root.t_s) * self.speed_mps
         done: list[str] = []
@@ -317,9 +320,12 @@ class VehiclePlanner:
             genes = np.where(s0 >= flown, self._pop.seg_len, 0.0)
             self._pop.seg_len = np.where(ln > 0, trimmed, genes)
             self._pop.pack()
-            best = int(np.argmax(self._ev.rank_key))
-            visit = self._ev.visit_time_s[best]
-            done = [t for i, t in enumerate(self._tasks) if visit[i] <= state.t_s]
+            if visits is None:
+                best = int(np.argmax(self._ev.rank_key))
+                visit = self._ev.visit_time_s[best]
+                done = [t for i, t in enumerate(self._tasks) if visit[i] <= state.t_s]
+            else:
+                done = [t for t in self._tasks if visits.get(t, math.inf) <= state.t_s]
         self._root = state
         for tid in done:
             self._drop_task(tid)

@@ -188,3 +188,34 @@ def test_a_committed_target_is_not_given_up_on_while_the_vehicle_is_late_for_it(
         assert valuer.take_back_overdue(clock.t, MISSED_VISIT_S, frozenset()) == ["t1"]
     finally:
         d.worker.close()
+
+
+def test_a_committed_target_is_given_up_on_once_the_plan_is_flown(tmp_path: Path) -> None:
+    """Lateness counts only while the vehicle is on its way: with its plan flown (Current is
+    the last waypoint, home) the lag grows for ever, and a task its committed path never went
+    to (counted done from another plan) was held until the time limit."""
+    d, clock, _stall, _net = daemon(tmp_path)
+    assert d.worker is not None and d.generator is not None and d.planning is not None
+    assert d.mission is not None
+    gen, frame, ap = d.generator, d.mission.frame, d.autopilot
+    events: list[str] = []
+    d.event = lambda kind, **kw: events.append(kind)  # type: ignore[method-assign]
+    d.network = None
+    try:
+        gen.tick(0.0, (200.0, -900.0), eastward(0.0))
+        assert gen.waypoints is not None
+        gen.current_index = len(gen.waypoints) - 1  # flown: Current is the end
+        d.active, d.activated_at_s, d.link_up = True, 0.0, True
+        valuer = d.planning.valuer
+        valuer.owned = frozenset({"t1"})
+        # its time 10 s before the plan's end: late by the lag, "now - lag" stood at the end
+        valuer.committed, valuer.committed_at = {"t1": 100.0}, {"t1": 90.0}
+        end = gen.waypoints.ne[-1]
+        lat, lon = frame.to_geo([float(end[0]), float(end[1])])  # circling at the end
+        ap.telemetry = replace(ap.telemetry, lat=float(lat), lon=float(lon),
+                               mode=autopilot.FlightMode.AUTO)
+        clock.t = 200.0
+        asyncio.run(d._waypoints(clock.t))
+        assert "visit_missed" in events and "t1" not in valuer.committed_at
+    finally:
+        d.worker.close()

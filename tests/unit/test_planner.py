@@ -100,6 +100,22 @@ def test_reroot_past_a_target_hands_it_to_the_committed_trajectory() -> None:
     assert sorted(p.best().task_order) == sorted(plan.task_order[1:])
 
 
+def test_reroot_counts_the_visits_of_the_plan_that_was_committed() -> None:
+    """The committed trajectory came from an earlier best; a task bought since may be on the
+    new best's path before the commit point, but the aircraft flies the committed one: it was
+    counted done and never flown (a fault run ended at the time limit that way)."""
+    m = paper_like()
+    p = _planner(m, seed=4)
+    p.set_tasks(["t1", "t2", "t3"])
+    plan = p.step(20)
+    first, second = plan.task_order[0], plan.task_order[1]
+    t_after = plan.visit_times_s[second] + 5.0
+    committed = {first: plan.visit_times_s[first]}  # what the committed path was laid from
+    p.reroot(plan.state_at(t_after), committed)
+    assert p.committed_tasks == (first,)
+    assert second in p.tasks  # still to plan: the committed path does not go there
+
+
 def test_pop_up_target_is_valued_won_and_planned_without_restart() -> None:
     m = paper_like()
     p = _planner(m, seed=5)
