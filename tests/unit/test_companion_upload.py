@@ -16,6 +16,7 @@ the timeouts and the aircraft.
 from __future__ import annotations
 
 import asyncio
+from collections.abc import Callable
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
@@ -25,10 +26,10 @@ import pytest
 
 import companion.autopilot as autopilot
 from companion.autopilot import AutopilotLink, AutopilotTimeout
-from companion.daemon import MISSED_VISIT_S
+from companion.daemon import MISSED_VISIT_S, Daemon
 from ecops.waypoints import FourItemMission, Trajectory
 
-from .daemon_helpers import daemon
+from .daemon_helpers import Clock, daemon
 
 SPEED_MPS = 18.0
 
@@ -157,31 +158,45 @@ def test_the_daemon_resends_a_timed_out_upload_from_where_the_vehicle_is(
     assert gen.time_shift_s > 0.0 and abs(lag_s) < gen.params.retime_min_s
 
 
+def committed_flight(tmp_path: Path, committed_at_s: float
+                     ) -> tuple[Daemon, Clock, list[str], Callable[[float, float], None]]:
+    """An active daemon flying `eastward` with t1 in its committed part, planned for
+    `committed_at_s`; its events' kinds, and a way to place the aircraft."""
+    d, clock, _stall, _net = daemon(tmp_path)
+    assert d.worker is not None and d.generator is not None and d.planning is not None
+    assert d.mission is not None
+    frame, ap = d.mission.frame, d.autopilot
+    events: list[str] = []
+    d.event = lambda kind, **kw: events.append(kind)  # type: ignore[method-assign]
+    d.network = None  # (no state to publish)
+    d.generator.tick(0.0, (200.0, -900.0), eastward(0.0))
+    d.active, d.activated_at_s, d.link_up = True, 0.0, True
+    valuer = d.planning.valuer
+    valuer.owned = frozenset({"t1"})
+    valuer.committed, valuer.committed_at = {"t1": 100.0}, {"t1": committed_at_s}
+
+    def at(north_m: float, east_m: float) -> None:
+        lat, lon = frame.to_geo([north_m, east_m])
+        ap.telemetry = replace(ap.telemetry, lat=float(lat), lon=float(lon),
+                               mode=autopilot.FlightMode.AUTO)
+
+    return d, clock, events, at
+
+
 def test_a_committed_target_is_not_given_up_on_while_the_vehicle_is_late_for_it(
         tmp_path: Path) -> None:
     """Missed means not visited `MISSED_VISIT_S` after the plan's time for it, counting how late
     the vehicle is on its plan now: the plan itself is re-timed only at a re-commit. Here the
     aircraft flies the plan at 2/7 of its speed (held up), and its target's time is 5 s in."""
-    d, clock, _stall, _net = daemon(tmp_path)
-    assert d.worker is not None and d.generator is not None and d.planning is not None
-    assert d.mission is not None
-    gen, frame, ap = d.generator, d.mission.frame, d.autopilot
-    events: list[str] = []
-    d.event = lambda kind, **kw: events.append(kind)  # type: ignore[method-assign]
-    d.network = None  # (no state to publish)
+    d, clock, events, at = committed_flight(tmp_path, 5.0)
+    assert d.generator is not None and d.planning is not None and d.worker is not None
+    gen, valuer = d.generator, d.planning.valuer
     try:
-        gen.tick(0.0, (200.0, -900.0), eastward(0.0))
-        d.active, d.activated_at_s, d.link_up = True, 0.0, True
-        valuer = d.planning.valuer
-        valuer.owned = frozenset({"t1"})
-        valuer.committed, valuer.committed_at = {"t1": 100.0}, {"t1": 5.0}
         recommit_s = gen.params.recommit_ticks * gen.params.tick_period_s
         assert recommit_s - 2.0 > 5.0 + MISSED_VISIT_S  # (the old rule fired before it)
         for t in range(1, int(recommit_s) - 1):
             clock.t = float(t)
-            lat, lon = frame.to_geo([200.0, -900.0 + SPEED_MPS * t * 2.0 / 7.0])
-            ap.telemetry = replace(ap.telemetry, lat=float(lat), lon=float(lon),
-                                   mode=autopilot.FlightMode.AUTO)
+            at(200.0, -900.0 + SPEED_MPS * t * 2.0 / 7.0)
             asyncio.run(d._waypoints(float(t)))
         assert "visit_missed" not in events and "t1" in valuer.committed_at
         # on time, it is given up on as before: the aircraft is where the plan has it
@@ -194,28 +209,17 @@ def test_a_committed_target_is_given_up_on_once_the_plan_is_flown(tmp_path: Path
     """Lateness counts only while the vehicle is on its way: with its plan flown (Current is
     the last waypoint, home) the lag grows for ever, and a task its committed path never went
     to (counted done from another plan) was held until the time limit."""
-    d, clock, _stall, _net = daemon(tmp_path)
-    assert d.worker is not None and d.generator is not None and d.planning is not None
-    assert d.mission is not None
-    gen, frame, ap = d.generator, d.mission.frame, d.autopilot
-    events: list[str] = []
-    d.event = lambda kind, **kw: events.append(kind)  # type: ignore[method-assign]
-    d.network = None
+    # its time 10 s before the plan's end: late by the lag, "now - lag" stood at the end
+    d, clock, events, at = committed_flight(tmp_path, 90.0)
+    assert d.generator is not None and d.planning is not None and d.worker is not None
+    gen = d.generator
     try:
-        gen.tick(0.0, (200.0, -900.0), eastward(0.0))
         assert gen.waypoints is not None
         gen.current_index = len(gen.waypoints) - 1  # flown: Current is the end
-        d.active, d.activated_at_s, d.link_up = True, 0.0, True
-        valuer = d.planning.valuer
-        valuer.owned = frozenset({"t1"})
-        # its time 10 s before the plan's end: late by the lag, "now - lag" stood at the end
-        valuer.committed, valuer.committed_at = {"t1": 100.0}, {"t1": 90.0}
         end = gen.waypoints.ne[-1]
-        lat, lon = frame.to_geo([float(end[0]), float(end[1])])  # circling at the end
-        ap.telemetry = replace(ap.telemetry, lat=float(lat), lon=float(lon),
-                               mode=autopilot.FlightMode.AUTO)
+        at(float(end[0]), float(end[1]))  # circling there
         clock.t = 200.0
         asyncio.run(d._waypoints(clock.t))
-        assert "visit_missed" in events and "t1" not in valuer.committed_at
+        assert "visit_missed" in events and "t1" not in d.planning.valuer.committed_at
     finally:
         d.worker.close()
