@@ -156,20 +156,22 @@ def visits(events: list[Event]) -> dict[str, list[tuple[str, float]]]:
 
 
 _LOG_LINE = re.compile(r" INFO companion: ([a-z_]+) ?(.*?)(?: \(t=(-?[0-9.]+)\))?$")
+_UP_LINE = re.compile(r" INFO companion: ecops-companion \S+ \(team .*\) up;")
 
 
 def log_events(run_dir: Path, vehicle: str, events: list[Event]) -> list[Event]:
     """The daemon's own events from its log (`logs/<vehicle>-companion.log`), `t_fly` from the
-    daemon's `t` by the offset its zenoh events in `events` show (median of `t_fly - t`)."""
-    offsets = [when(e) - float(e["t"]) for e in events if e.get("source") == "companion"
-               and e.get("vehicle") == vehicle and e.get("t") is not None
-               and e.get("t_fly") is not None]
-    offset = statistics.median(offsets) if offsets else 0.0
+    daemon's `t` by the offset its zenoh events in `events` show (median of `t_fly - t`), for
+    each process apart: a restarted daemon's restored clock sits another 0.6 s or so off the
+    orchestrator's, and one median over both put its re-election at the end of a run (after
+    the orchestrator began to stop the daemons) before the stop."""
     path = run_dir / "logs" / f"{vehicle}-companion.log"
-    out: list[Event] = []
     if not path.exists():
-        return out
+        return []
+    runs: list[list[Event]] = []  # one list per process (each begins with an "up" line)
     for line in path.read_text(encoding="utf-8", errors="replace").splitlines():
+        if _UP_LINE.search(line) is not None or not runs:
+            runs.append([])
         m = _LOG_LINE.search(line)
         if m is None:
             continue
@@ -182,8 +184,23 @@ def log_events(run_dir: Path, vehicle: str, events: list[Event]) -> list[Event]:
                 k = "subject"
             if eq and k not in ev:
                 ev[k] = _value(val)
-        ev["t_fly"] = None if t is None else round(t + offset, 2)
-        out.append(ev)
+        runs[-1].append(ev)
+    mine = [e for e in events if e.get("source") == "companion" and e.get("vehicle") == vehicle
+            and e.get("t") is not None and e.get("t_fly") is not None]
+    overall = [when(e) - float(e["t"]) for e in mine]
+    out: list[Event] = []
+    for i, run in enumerate(runs):
+        times = [float(e["t"]) for e in run if e["t"] is not None]
+        # this process's zenoh events: those in its span of daemon time, up to the next's start
+        nxt = [float(e["t"]) for later in runs[i + 1:] for e in later if e["t"] is not None]
+        lo = min(times) if times else math.inf
+        hi = min(nxt) if nxt else math.inf
+        offsets = [when(e) - float(e["t"]) for e in mine if lo <= float(e["t"]) < hi]
+        offset = statistics.median(offsets or overall or [0.0])
+        for ev in run:
+            t = ev["t"]
+            ev["t_fly"] = None if t is None else round(float(t) + offset, 2)
+            out.append(ev)
     return out
 
 

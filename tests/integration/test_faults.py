@@ -64,7 +64,11 @@ class Run:
 
     @property
     def end_t(self) -> float:
-        return float(self.summary["run"]["mission_time_s"])
+        """When the orchestrator began to stop the daemons: its `stopped` event (the summary's
+        figure is rounded to 0.1 s, and a re-election 0.03 s after the stop read before it)."""
+        stops = [float(e["t"]) for e in self.raw if e.get("kind") == "stopped"
+                 and e.get("source") == "fly" and e.get("t") is not None]
+        return min(stops) if stops else float(self.summary["run"]["mission_time_s"])
 
     def before_stop(self, evs: list[dict[str, Any]]) -> list[dict[str, Any]]:
         """Events before the orchestrator began to stop the daemons (they re-elect then)."""
