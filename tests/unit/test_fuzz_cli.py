@@ -171,3 +171,69 @@ def test_companion_names_a_missing_config_and_exits_78(tmp_path: Path, name: str
     code, out, err = _run(comp.main, ["--config", str(path)])
     _one_line_error(code, out, err, "ecops-companion", want=78)
     assert "missing-" in err
+
+
+# --- coordinates typed the natural way (SPEC 5.5): a value starting with a minus is a value ---
+
+_LAT = st.floats(-90.0, 90.0, allow_nan=False)
+_LON = st.floats(-180.0, 180.0, allow_nan=False)
+_FORMATS: list[Callable[[float], str]] = [repr, "{:.7f}".format, "{:g}".format, "{:e}".format]
+
+
+@settings(max_examples=max(200, FUZZ_EXAMPLES), deadline=None)
+@given(lat=_LAT, lon=_LON, fmt=st.sampled_from(_FORMATS),
+       vel=st.tuples(st.floats(-30, 30), st.floats(-30, 30)))
+def test_target_add_takes_any_coordinates_as_separate_words(
+        lat: float, lon: float, fmt: Callable[[float], str], vel: tuple[float, float]) -> None:
+    la, lo = fmt(lat), fmt(lon)
+    ns = gs.build_parser().parse_args(["target", "add", "--id", "p1", "--lat", la, "--lon", lo,
+                                       "--velocity", f"{fmt(vel[0])},{fmt(vel[1])}"])
+    assert (ns.lat, ns.lon) == (float(la), float(lo))
+    assert ns.velocity == (float(fmt(vel[0])), float(fmt(vel[1])))
+
+
+@settings(max_examples=max(200, FUZZ_EXAMPLES), deadline=None)
+@given(lat=_LAT, lon=_LON, fmt=st.sampled_from(_FORMATS), alt=st.floats(-400.0, 5000.0),
+       hdg=st.floats(0.0, 360.0), d=st.tuples(st.floats(-0.01, 0.01), st.floats(-0.01, 0.01)))
+def test_sitl_run_takes_any_home_and_start_as_separate_words(
+        lat: float, lon: float, fmt: Callable[[float], str], alt: float, hdg: float,
+        d: tuple[float, float]) -> None:
+    slat, slon = max(-90.0, min(90.0, lat + d[0])), max(-180.0, min(180.0, lon + d[1]))
+    home = [fmt(lat), fmt(lon), fmt(alt), repr(hdg)]
+    start = [fmt(slat), fmt(slon), "100"]
+    ns = sitl_cli.build_parser().parse_args(["run", "--home", ",".join(home), "--start",
+                                             ",".join(start), "--out", "udpout:127.0.0.1:9"])
+    assert ns.home == tuple(float(x) for x in home)
+    assert ns.start == tuple(float(x) for x in start)
+
+
+_MINUS_WORDS = st.from_regex(r"\A-\.?[0-9][0-9eE.,+x-]{0,14}\Z")
+NATURAL_CASES: list[tuple[Callable[[Sequence[str]], int], str, list[str], str,
+                          Callable[[str], Any]]] = [
+    (gs.main, "groundstation", ["target", "add", "--id", "p1", "--lon", "-70.6"], "--lat",
+     gs._lat),
+    (gs.main, "groundstation", ["target", "add", "--id", "p1", "--lat", "-33.4"], "--lon",
+     gs._lon),
+    (gs.main, "groundstation", ["target", "add", "--id", "p1", "--lat", "-33.4", "--lon",
+                                "-70.6"], "--velocity", gs._pair),
+    (gs.main, "groundstation", ["target", "add", "--id", "p1", "--lat", "-33.4", "--lon",
+                                "-70.6"], "--window", gs._pair),
+    (sitl_cli.main, "ecops-sitl", ["run", "--out", "udpout:127.0.0.1:9"], "--home",
+     sitl_cli.parse_home),
+    (sitl_cli.main, "ecops-sitl", ["run", "--out", "udpout:127.0.0.1:9"], "--start",
+     sitl_cli.parse_start),
+]
+
+
+@settings(max_examples=max(200, FUZZ_EXAMPLES // 10), deadline=None,
+          suppress_health_check=[HealthCheck.filter_too_much, HealthCheck.too_slow])
+@given(case=st.sampled_from(NATURAL_CASES), data=st.data())
+def test_a_bad_value_starting_with_a_minus_is_refused_by_its_own_option(
+        case: tuple[Callable[[Sequence[str]], int], str, list[str], str, Callable[[str], Any]],
+        data: st.DataObject) -> None:
+    main, prog, others, option, parse = case
+    value = data.draw(_MINUS_WORDS.filter(_rejects(parse)))
+    code, out, err = _run(main, [*others, option, value])
+    _one_line_error(code, out, err, prog)
+    # the option's own check speaks, not argparse's "expected one argument"
+    assert f"argument {option}: " in err and "expected one argument" not in err, err
