@@ -267,9 +267,11 @@ class Fly:
         start = v.spec.start
         # Scenario altitudes are AMSL; the SITL takes the start as height above home.
         height = max(10.0, start.alt_m - home.alt_m)
+        # OPTION=VALUE for values that may start with a minus (southern latitudes, western
+        # longitudes): never read as an option, by whatever parser the child has.
         return [sys.executable, "-m", "sitl.cli", "run",
-                "--home", f"{home.lat!r},{home.lon!r},{home.alt_m!r},0",
-                "--start", f"{start.lat!r},{start.lon!r},{height!r}",
+                f"--home={home.lat!r},{home.lon!r},{home.alt_m!r},0",
+                f"--start={start.lat!r},{start.lon!r},{height!r}",
                 "--instance", str(v.spec.system_id), "--speedup", f"{self.speedup:g}",
                 "--autopilot", self.opts.autopilot,
                 "--out", f"udpout:127.0.0.1:{v.relay_port}",

@@ -82,3 +82,25 @@ def test_a_relative_run_dir_still_gives_the_daemons_their_key(
     finally:
         f.events.close()  # type: ignore[union-attr]
         f.plans.close()  # type: ignore[union-attr]
+
+
+def test_children_get_negative_coordinates_in_a_form_no_parser_misreads(tmp_path: Path) -> None:
+    # South and west of (0, 0) every coordinate is negative: `fly` attaches each value that may
+    # start with a minus to its option (`--home=-33.45,...`), and the SITL reads it back.
+    src = ROOT / "tests" / "integration" / "data" / "southwest-santiago.toml"
+    mission = parse_scenario(src.read_bytes(), str(src))
+    f = Fly(mission, src.read_text(), tmp_path / "run", FlyOptions(speedup=10.0))
+    f.prepare()
+    try:
+        home = mission.home
+        for v in f.vehicles.values():
+            args = f._sitl_args(v)
+            assert not [a for a in args if a[:1] == "-" and a[1:2].isdigit()], args
+            ns = build_parser().parse_args(args[3:])
+            assert ns.home == (home.lat, home.lon, home.alt_m, 0.0) and home.lon < 0 > home.lat
+            start = v.spec.start
+            assert ns.start == (start.lat, start.lon, start.alt_m - home.alt_m)
+    finally:
+        f.events.close()  # type: ignore[union-attr]
+        f.plans.close()  # type: ignore[union-attr]
+
