@@ -259,7 +259,9 @@ class Fly:
             "lease_s = 1.0", "gossip = false", "open_timeout_ms = 1000", "connect_retry_ms = 250",
             "", "[security]", *security,
             "", "[runtime]", f"speedup = {self.speedup:g}",
-            'log_level = "info"', f'state_dir = "{self.run_dir / "state" / v.id}"', "",
+            # Absolute: the daemon reads a relative state_dir from its config file's directory.
+            'log_level = "info"', f'state_dir = "{(self.run_dir / "state" / v.id).resolve()}"',
+            "",
         ])
 
     def _sitl_args(self, v: Vehicle) -> list[str]:

@@ -104,3 +104,21 @@ def test_children_get_negative_coordinates_in_a_form_no_parser_misreads(tmp_path
         f.events.close()  # type: ignore[union-attr]
         f.plans.close()  # type: ignore[union-attr]
 
+
+def test_a_relative_run_dir_gives_the_daemons_their_own_state_dir(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    # The daemon reads a relative state_dir from its config file's directory: `make demo`'s
+    # runs/<scenario> once gave it runs/<scenario>/config/runs/<scenario>/state/<vehicle>.
+    src = ROOT / "scenarios" / "paper-fig11.toml"
+    mission = parse_scenario(src.read_bytes(), str(src))
+    monkeypatch.chdir(tmp_path)
+    f = Fly(mission, src.read_text(), Path("runs") / "fig11", FlyOptions(speedup=5.0))
+    f.prepare()
+    try:
+        for vid, v in f.vehicles.items():
+            cfg = load_config(v.config)
+            assert cfg.runtime.state_dir == tmp_path / "runs" / "fig11" / "state" / vid
+            assert cfg.runtime.state_dir.is_dir()
+    finally:
+        f.events.close()  # type: ignore[union-attr]
+        f.plans.close()  # type: ignore[union-attr]
