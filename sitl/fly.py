@@ -52,6 +52,7 @@ from ecops.mission import Mission, Target, VehicleSpec
 from ecops.truth import true_positions, true_state
 from groundstation.argparsing import write_error
 from groundstation.record import HOME_RADIUS_M
+from sitl import rundir
 from sitl.children import RESERVED_PORTS, Child, JsonLines, free_ports
 from sitl.relay import Fix, Relay
 
@@ -122,6 +123,8 @@ class FlyOptions:
     # Random loss on the companion<->autopilot link, percent per packet and direction, given
     # to the vehicle's `ecops-sitl run --loss-pct`; key "*" is every vehicle without its own.
     loss_pct: dict[str, float] = field(default_factory=dict)
+    # RUN_DIR may hold an earlier run record, which is removed first (sitl.rundir).
+    overwrite: bool = False
 
 
 class Fly:
@@ -837,6 +840,14 @@ def fly(mission: Mission, scenario_text: str, run_dir: Path, opts: FlyOptions
     if problem:
         write_error("ecops-sitl fly", f"{mission.source}: {problem}")
         return EXIT_USAGE, None
+    # Last of the checks, as it may remove an earlier record: a new run starts clean.
+    try:
+        rundir.check(run_dir, opts.overwrite)
+        if opts.overwrite:
+            rundir.clear(run_dir)
+    except rundir.RunDirError as exc:
+        write_error("ecops-sitl fly", str(exc))
+        return EXIT_USAGE, None
     f = Fly(mission, scenario_text, run_dir, opts)
     code = EXIT_OK
     error: str | None = None
@@ -927,7 +938,8 @@ def add_fly_arguments(p: Any) -> None:
     p.add_argument("--out", type=Path, required=True, metavar="RUN_DIR",
                    help="run record directory (SPEC 5.4)")
     p.add_argument("--overwrite", action="store_true",
-                   help="reuse RUN_DIR even if it holds a run record")
+                   help="replace the run record RUN_DIR holds (its files are removed first; "
+                        "other files stay); without it RUN_DIR must be new or empty")
     p.add_argument("--autopilot", choices=("ardupilot", "px4"), default="ardupilot")
     p.add_argument("--team", default="fly", help="zenoh team name (default fly)")
     p.add_argument("--hold", type=_positive, default=10.0, metavar="S",
@@ -978,11 +990,7 @@ def fly_main(ns: Any) -> int:
         mission = parse_scenario(raw, str(ns.scenario))
     except ScenarioError as exc:
         return fail(str(exc))
-    run_dir: Path = ns.out
-    if run_dir.exists() and not run_dir.is_dir():
-        return fail(f"--out {run_dir}: exists and is not a directory")
-    if (run_dir / "summary.json").exists() and not ns.overwrite:
-        return fail(f"--out {run_dir}: holds a run record already (use --overwrite)")
+    run_dir: Path = ns.out  # fly() checks it, last
     if ns.speedup > 50:
         return fail(f"--speedup {ns.speedup:g}: at most 50 (the daemons' timers would starve)")
     logging.basicConfig(level=logging.WARNING, stream=sys.stderr,
@@ -995,7 +1003,7 @@ def fly_main(ns: Any) -> int:
     opts = FlyOptions(speedup=ns.speedup, autopilot=ns.autopilot, team=ns.team,
                       loss_pct=dict(ns.loss_pct),
                       hold_s=ns.hold, time_limit_s=ns.time_limit, progress=not ns.quiet,
-                      pictures=not ns.no_pictures, netns=ns.netns,
+                      pictures=not ns.no_pictures, netns=ns.netns, overwrite=ns.overwrite,
                       authenticate=not getattr(ns, "unauthenticated", False))
     t0 = time.monotonic()
     code, summary = fly(mission, raw.decode("utf-8-sig"), run_dir, opts)

@@ -122,3 +122,146 @@ def test_a_relative_run_dir_gives_the_daemons_their_own_state_dir(
     finally:
         f.events.close()  # type: ignore[union-attr]
         f.plans.close()  # type: ignore[union-attr]
+
+
+# --- RUN_DIR: written new or empty; replaced only with --overwrite, only a run record --------
+
+FIG13 = ROOT / "scenarios" / "paper-fig13.toml"
+
+
+def _fly_cli(run_dir: Path, *extra: str) -> tuple[int, str, str]:
+    """`ecops-sitl fly` in this process; every case here is refused before anything starts."""
+    import contextlib
+    import io
+
+    from sitl.cli import main
+
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        code = main(["fly", str(FIG13), "--out", str(run_dir), "--quiet", *extra])
+    return code, out.getvalue(), err.getvalue()
+
+
+def _tree(root: Path) -> dict[str, bytes | None]:
+    return {str(p.relative_to(root)): (p.read_bytes() if p.is_file() else None)
+            for p in sorted(root.rglob("*"))}
+
+
+def _old_record(run_dir: Path) -> None:
+    """What an earlier run of fig13 leaves: its record, its daemon's state, its logs."""
+    from companion.state import Progress, StateDir
+
+    mission = parse_scenario(FIG13.read_bytes(), str(FIG13))
+    f = Fly(mission, FIG13.read_text(), run_dir, FlyOptions(speedup=5.0))
+    f.prepare()
+    f.event("started", vehicles="uav1")
+    f.events.close()  # type: ignore[union-attr]
+    f.plans.close()  # type: ignore[union-attr]
+    state = StateDir(load_config(f.vehicles["uav1"].config).runtime.state_dir)
+    state.save_mission(FIG13.read_text())
+    state.save_progress(Progress(mission=mission.name, activated_mono_s=1.0,
+                                 activated_unix_s=2.0, boot_id="b", visited={"t1": 50.0}))
+    (run_dir / "uav1.tlog").write_bytes(b"\0" * 64)
+    (run_dir / "logs" / "uav1-companion.log").write_text("the first run\n")
+
+
+@pytest.mark.parametrize("content", ["notes.txt", "scenario.toml", "logs/", "state/uav1/"])
+def test_a_non_empty_dir_that_is_no_run_record_is_refused(tmp_path: Path, content: str) -> None:
+    run_dir = tmp_path / "mine"
+    (run_dir / content).parent.mkdir(parents=True, exist_ok=True)
+    if content.endswith("/"):
+        (run_dir / content).mkdir(parents=True, exist_ok=True)
+    else:
+        (run_dir / content).write_text("keep me\n")
+    before = _tree(run_dir)
+    for extra in ((), ("--overwrite",)):
+        code, out, err = _fly_cli(run_dir, *extra)
+        assert code == 2 and out == "", (code, out, err)
+        assert err.count("\n") == 1 and f"--out {run_dir}: not empty" in err, err
+        assert _tree(run_dir) == before  # nothing written, nothing removed
+
+
+def test_a_run_record_is_replaced_only_with_overwrite(tmp_path: Path) -> None:
+    run_dir = tmp_path / "run"
+    _old_record(run_dir)
+    before = _tree(run_dir)
+    code, out, err = _fly_cli(run_dir)
+    assert code == 2 and out == "" and err.count("\n") == 1, err
+    assert f"--out {run_dir}: holds a run record already (use --overwrite" in err
+    assert _tree(run_dir) == before
+
+
+def test_an_interrupted_runs_record_counts_as_a_record(tmp_path: Path) -> None:
+    from sitl import rundir
+
+    run_dir = tmp_path / "run"
+    _old_record(run_dir)  # no summary.json: the run was killed
+    assert not (run_dir / "summary.json").exists()
+    with pytest.raises(rundir.RunDirError, match="holds a run record already"):
+        rundir.check(run_dir, overwrite=False)
+    rundir.check(run_dir, overwrite=True)
+
+
+def test_overwrite_starts_clean_and_keeps_what_is_not_the_records(tmp_path: Path) -> None:
+    from companion.state import StateDir
+    from sitl import rundir
+
+    run_dir = tmp_path / "run"
+    _old_record(run_dir)
+    (run_dir / "summary.json").write_text("{}\n")
+    (run_dir / "uav9.tlog").write_bytes(b"\0")  # a vehicle of an earlier scenario
+    (run_dir / "notes.txt").write_text("mine\n")
+    outside = tmp_path / "elsewhere"
+    outside.mkdir()
+    (outside / "precious").write_text("x\n")
+    (run_dir / "state" / "link").symlink_to(outside)  # never followed
+    rundir.check(run_dir, overwrite=True)
+    removed = rundir.clear(run_dir)
+    assert {"summary.json", "events.jsonl", "scenario.toml", "config", "logs", "state",
+            "uav1.tlog", "uav9.tlog"} <= set(removed)
+    assert sorted(p.name for p in run_dir.iterdir()) == ["notes.txt"]
+    assert (outside / "precious").read_text() == "x\n"
+    # the new run's daemon finds nothing of the former flight to restore
+    mission = parse_scenario(FIG13.read_bytes(), str(FIG13))
+    f = Fly(mission, FIG13.read_text(), run_dir, FlyOptions(speedup=5.0, overwrite=True))
+    f.prepare()
+    try:
+        state = StateDir(load_config(f.vehicles["uav1"].config).runtime.state_dir)
+        assert state.load_progress() is None and state.load_mission() is None
+        assert (run_dir / "events.jsonl").read_text() == ""
+        assert not (run_dir / "logs" / "uav1-companion.log").exists()
+    finally:
+        f.events.close()  # type: ignore[union-attr]
+        f.plans.close()  # type: ignore[union-attr]
+
+
+def test_overwrite_moves_all_of_the_record_or_none(tmp_path: Path,
+                                                   monkeypatch: pytest.MonkeyPatch) -> None:
+    import os
+
+    from sitl import rundir
+
+    run_dir = tmp_path / "run"
+    _old_record(run_dir)
+    before = _tree(run_dir)
+    real = os.rename
+
+    def rename(src: object, dst: object) -> None:
+        if Path(str(src)).name == "state":  # a rename the file system refuses half-way
+            raise PermissionError(13, "Permission denied")
+        real(src, dst)  # type: ignore[arg-type]
+
+    monkeypatch.setattr(os, "rename", rename)
+    with pytest.raises(rundir.RunDirError, match=r"cannot replace the run record: state: "):
+        rundir.clear(run_dir)
+    monkeypatch.undo()
+    assert _tree(run_dir) == before  # put back as it was, no trash left
+
+
+def test_a_file_or_a_dangling_link_is_no_run_dir(tmp_path: Path) -> None:
+    (tmp_path / "f").write_text("x")
+    code, _, err = _fly_cli(tmp_path / "f", "--overwrite")
+    assert code == 2 and "exists and is not a directory" in err
+    (tmp_path / "dangling").symlink_to(tmp_path / "nowhere")
+    code, _, err = _fly_cli(tmp_path / "dangling")
+    assert code == 2 and "dangling symbolic link" in err
