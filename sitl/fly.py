@@ -27,7 +27,8 @@ namespaces (or root).
 
 Exit codes: 0 the run finished and the judge is content (every target visited, no incursion,
 never outside the field, everyone home); 1 the run finished but one of those failed;
-2 bad command line or scenario; 70 the system could not be brought up (a child died, no
+2 bad command line or scenario, or a RUN_DIR it may not write (`sitl.rundir`: new or empty,
+or a run record with --overwrite); 70 the system could not be brought up (a child died, no
 autopilot, the team refused the mission); 130 interrupted (the record is still written).
 """
 
