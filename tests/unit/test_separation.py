@@ -3,6 +3,7 @@ the in-flight resolution rule (`ecops.separation`)."""
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import math
 
@@ -182,3 +183,297 @@ def test_layers_move_the_least_total_metres(req_list: list[int], v: int, floor: 
     ok = np.all(np.diff(combos[:, order], axis=1) >= v, axis=1)
     best = np.abs(combos[ok] - r).sum(axis=1).min()
     assert np.abs(np.array(out.heights_m) - r).sum() == pytest.approx(best, abs=1e-6)
+
+
+# --- closest approach and conflict intervals ------------------------------------------------
+
+from ecops.separation import (  # noqa: E402
+    Failsafe,
+    LastMission,
+    PeerTrack,
+    TimedPath,
+    autopilot_path,
+    closest_approach,
+    path_encounter,
+    plan_separation,
+)
+
+
+def _track(name: str, ne: tuple[float, float], vel: tuple[float, float], alt: float = 100.0,
+           climb: float = 0.0, t: float = 0.0, sysid: int = 1) -> PeerTrack:
+    return PeerTrack(name, sysid, t, ne, alt, vel, climb)
+
+
+def _cpa(own: PeerTrack, other: PeerTrack, lookahead: float = 60.0,
+         now: float = 0.0) -> dict[str, float]:
+    r = closest_approach(own, [other], now, lookahead, STD)
+    return {k: float(getattr(r, k)[0]) for k in
+            ("t_cpa_s", "dh_cpa_m", "dv_cpa_m", "conflict", "start_s", "end_s")}
+
+
+def test_head_on() -> None:
+    r = _cpa(_track("a", (0.0, 0.0), (20.0, 0.0)), _track("b", (2000.0, 0.0), (-20.0, 0.0)))
+    assert r["t_cpa_s"] == pytest.approx(50.0) and r["dh_cpa_m"] == pytest.approx(0.0)
+    assert r["conflict"] and r["start_s"] == pytest.approx(47.5)
+    assert r["end_s"] == pytest.approx(52.5)
+
+
+def test_crossing_at_right_angles() -> None:
+    r = _cpa(_track("a", (-1000.0, 0.0), (20.0, 0.0)), _track("b", (0.0, -1000.0), (0.0, 20.0)))
+    half = 100.0 / math.sqrt(2.0) / 20.0  # |1000 - 20 t| * sqrt(2) < 100
+    assert r["t_cpa_s"] == pytest.approx(50.0)
+    assert (r["start_s"], r["end_s"]) == (pytest.approx(50.0 - half), pytest.approx(50.0 + half))
+
+
+def test_overtaking() -> None:
+    r = _cpa(_track("a", (0.0, 0.0), (15.0, 0.0)), _track("b", (-500.0, 50.0), (25.0, 0.0)))
+    half = math.sqrt(100.0**2 - 50.0**2) / 10.0
+    assert r["t_cpa_s"] == pytest.approx(50.0) and r["dh_cpa_m"] == pytest.approx(50.0)
+    assert (r["start_s"], r["end_s"]) == (pytest.approx(50.0 - half), pytest.approx(50.0 + half))
+
+
+def test_head_on_one_vertical_minimum_apart_is_separated() -> None:
+    r = _cpa(_track("a", (0.0, 0.0), (20.0, 0.0)),
+             _track("b", (2000.0, 0.0), (-20.0, 0.0), alt=130.0))
+    assert r["dh_cpa_m"] == pytest.approx(0.0) and r["dv_cpa_m"] == pytest.approx(30.0)
+    assert not r["conflict"] and math.isnan(r["start_s"])
+
+
+def test_diverging() -> None:
+    r = _cpa(_track("a", (0.0, 0.0), (-20.0, 0.0)), _track("b", (200.0, 0.0), (20.0, 0.0)))
+    assert r["t_cpa_s"] == 0.0 and r["dh_cpa_m"] == pytest.approx(200.0) and not r["conflict"]
+    # diverging out of a conflict: it lasts until 100 m
+    r = _cpa(_track("a", (0.0, 0.0), (-20.0, 0.0)), _track("b", (50.0, 0.0), (20.0, 0.0)))
+    assert r["conflict"] and r["start_s"] == 0.0 and r["end_s"] == pytest.approx(1.25)
+
+
+def test_vertical_closure_only() -> None:
+    # flying in formation 50 m apart, one descending onto the other's height at 2 m/s
+    r = _cpa(_track("a", (0.0, 0.0), (20.0, 0.0)),
+             _track("b", (0.0, 50.0), (20.0, 0.0), alt=200.0, climb=-2.0))
+    assert r["dh_cpa_m"] == pytest.approx(50.0)
+    assert r["conflict"] and r["start_s"] == pytest.approx(35.0) and r["end_s"] == 60.0
+
+
+def test_close_horizontally_and_vertically_at_different_times_is_no_conflict() -> None:
+    # they pass 0 m apart horizontally at t = 10 while 60 m apart vertically; the heights come
+    # within 30 m only from t = 15 on, when they are 200 m apart horizontally and opening
+    own = _track("a", (0.0, 0.0), (20.0, 0.0))
+    other = _track("b", (400.0, 0.0), (-20.0, 0.0), alt=160.0, climb=-2.0)
+    r = _cpa(own, other)
+    assert r["t_cpa_s"] == pytest.approx(10.0) and r["dv_cpa_m"] == pytest.approx(40.0)
+    assert not r["conflict"]
+    r = _cpa(own, replace_climb(other, -4.0))  # closing vertically faster: now they meet
+    assert r["conflict"]
+
+
+def replace_climb(t: PeerTrack, climb: float) -> PeerTrack:
+    return PeerTrack(t.vehicle, t.system_id, t.t_s, t.ne_m, t.alt_m, t.vel_ne_mps, climb)
+
+
+def test_reports_of_different_ages_are_brought_to_now() -> None:
+    own = _track("a", (0.0, 0.0), (20.0, 0.0), t=10.0)
+    other = _track("b", (2400.0, 0.0), (-20.0, 0.0), t=0.0)  # at 2200 m by t = 10
+    r = _cpa(own, other, now=10.0)
+    assert r["t_cpa_s"] == pytest.approx(10.0 + 2200.0 / 40.0)
+
+
+_coord = st.floats(-2000.0, 2000.0)
+_speed = st.floats(-30.0, 30.0)
+
+
+@st.composite
+def _tracks(draw: st.DrawFn, name: str) -> PeerTrack:
+    return PeerTrack(name, 1, draw(st.floats(-5.0, 0.0)), (draw(_coord), draw(_coord)),
+                     draw(st.floats(0.0, 200.0)), (draw(_speed), draw(_speed)),
+                     draw(st.floats(-5.0, 5.0)))
+
+
+def _sampled(own: PeerTrack, other: PeerTrack, now: float, lookahead: float,
+             dt: float = 0.05) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    t = now + np.arange(0.0, lookahead + 1e-9, dt)
+    dh = np.linalg.norm(other.ne_at(t) - own.ne_at(t), axis=-1)
+    dv = (other.alt_m + other.climb_mps * (t - other.t_s)) - (own.alt_m + own.climb_mps
+                                                             * (t - own.t_s))
+    return t, dh, dv
+
+
+@settings(max_examples=300, deadline=None)
+@given(_tracks("a"), _tracks("b"), st.floats(0.0, 90.0))
+def test_cpa_is_symmetric(a: PeerTrack, b: PeerTrack, lookahead: float) -> None:
+    ab = _cpa(a, b, lookahead)
+    ba = _cpa(b, a, lookahead)
+    for k in ("t_cpa_s", "dh_cpa_m", "conflict", "start_s", "end_s"):
+        assert ab[k] == pytest.approx(ba[k], abs=1e-9, nan_ok=True), k
+    assert ab["dv_cpa_m"] == pytest.approx(-ba["dv_cpa_m"], abs=1e-9)
+
+
+@settings(max_examples=300, deadline=None)
+@given(_tracks("a"), _tracks("b"), st.floats(0.0, 90.0))
+def test_conflict_detection_never_misses_what_fine_sampling_finds(
+        a: PeerTrack, b: PeerTrack, lookahead: float) -> None:
+    r = _cpa(a, b, lookahead)
+    t, dh, dv = _sampled(a, b, 0.0, lookahead)
+    hit = (dh < STD.min_horizontal_m - 1e-6) & (np.abs(dv) < STD.min_vertical_m - 1e-6)
+    if hit.any():
+        assert r["conflict"]
+        assert r["start_s"] <= t[hit].min() + 1e-6 and r["end_s"] >= t[hit].max() - 1e-6
+    # and what it reports is real: the middle of the interval is in conflict
+    if r["conflict"]:
+        mid = 0.5 * (r["start_s"] + r["end_s"])
+        _, dh_m, dv_m = _sampled(a, b, mid, 0.0)
+        assert dh_m[0] <= STD.min_horizontal_m + 1e-6
+        assert abs(dv_m[0]) <= STD.min_vertical_m + 1e-6
+    assert r["dh_cpa_m"] <= dh.min() + 1e-6
+
+
+# --- predicted paths: polylines, circles, the autopilot alone --------------------------------
+
+
+def test_path_encounter_of_tracks_is_the_cpa() -> None:
+    a = _track("a", (0.0, 0.0), (20.0, 0.0))
+    b = _track("b", (2000.0, 0.0), (-20.0, 0.0))
+    e = path_encounter(a.predict(0.0, 60.0, 3.0), b.predict(0.0, 60.0, 3.0), 0.0, 60.0, STD)
+    assert e.conflict and e.t_cpa_s == pytest.approx(50.0)
+    assert (e.start_s, e.end_s, e.conflict_s) == (pytest.approx(47.5), pytest.approx(52.5),
+                                                  pytest.approx(5.0))
+    assert e.min_margin < 0.0
+
+
+def test_commanded_height_levels_off() -> None:
+    # b is 60 m above, commanded down to 30 m above at 3 m/s: levels at t = 10, never within 30
+    a = _track("a", (0.0, 0.0), (20.0, 0.0))
+    b = PeerTrack("b", 2, 0.0, (2000.0, 0.0), 160.0, (-20.0, 0.0), -1.0, target_alt_m=130.0)
+    p = b.predict(0.0, 60.0, 3.0)
+    assert p.times_s.tolist() == [0.0, 10.0, 60.0] and p.alt_m.tolist() == [160, 130, 130]
+    e = path_encounter(a.predict(0.0, 60.0, 3.0), p, 0.0, 60.0, STD)
+    assert not e.conflict and e.dv_cpa_m == pytest.approx(30.0)
+    # pure constant velocity would have it descend through a's height
+    assert bool(closest_approach(a, [b], 0.0, 60.0, STD).conflict[0])
+
+
+def test_crossing_a_circling_aircraft_anywhere_on_its_circle() -> None:
+    circling = TimedPath(np.array([0.0, 100.0]), np.zeros((2, 2)), np.array([100.0, 100.0]),
+                         np.array([300.0, 300.0]))
+    flyer = TimedPath.straight([0.0, 100.0], [[-1000.0, 0.0], [1000.0, 0.0]], 100.0)
+    e = path_encounter(flyer, circling, 0.0, 100.0, STD)
+    # within 100 m of the 300 m circle: 200 < |x| < 400, i.e. t in (30, 40) and (60, 70)
+    assert e.conflict and e.start_s == pytest.approx(30.0) and e.end_s == pytest.approx(70.0)
+    assert e.conflict_s == pytest.approx(20.0) and e.dh_cpa_m == pytest.approx(0.0)
+    assert e.t_cpa_s == pytest.approx(35.0)
+
+
+_MISSION = LastMission((1000.0, 0.0), (1000.0, 1000.0), (0.0, 0.0), alt_m=100.0)
+
+
+def test_autopilot_alone_flies_current_next_home_and_circles_home() -> None:
+    last = _track("b", (2000.0, 0.0), (-20.0, 0.0))
+    p = autopilot_path(last, _MISSION, 300.0, climb_mps=3.0)
+    arrive = 100.0 + (math.hypot(1000.0, 1000.0) - 90.0) / 20.0
+    assert p.times_s.tolist() == pytest.approx([0.0, 50.0, 100.0, arrive, arrive, 300.0])
+    assert p.ne_m[1].tolist() == [1000.0, 0.0] and p.ne_m[2].tolist() == [1000.0, 1000.0]
+    assert p.radius_m.tolist() == [0.0, 0.0, 0.0, 0.0, 90.0, 90.0]
+    assert p.hold_after and p.position_at(10_000.0) == ((0.0, 0.0), 100.0, 90.0)
+    # past Current already: Next, then home
+    p2 = autopilot_path(_track("b", (1000.0, 500.0), (0.0, 20.0)),
+                        dataclasses.replace(_MISSION, active_item=2), 300.0, climb_mps=3.0)
+    assert p2.times_s[1] == pytest.approx(25.0) and p2.ne_m[1].tolist() == [1000.0, 1000.0]
+
+
+def test_autopilot_failsafe_turns_for_home_at_the_rtl_altitude() -> None:
+    last = _track("b", (2000.0, 0.0), (-20.0, 0.0))
+    p = autopilot_path(last, _MISSION, 300.0, climb_mps=3.0,
+                       failsafe=Failsafe(after_s=20.0, alt_m=130.0, radius_m=80.0))
+    # straight on until the failsafe at 20 s (1600 m), then home: (1600 - 80) / 20 = 76 s
+    assert p.times_s.tolist() == pytest.approx([0.0, 20.0, 30.0, 96.0, 96.0, 300.0])
+    assert p.alt_m.tolist() == pytest.approx([100.0, 100.0, 130.0, 130.0, 130.0, 130.0])
+    assert p.radius_m[-1] == 80.0 and p.ne_m[3].tolist() == pytest.approx([80.0, 0.0])
+
+
+@st.composite
+def _paths(draw: st.DrawFn) -> TimedPath:
+    n = draw(st.integers(1, 5))
+    steps = [draw(st.floats(0.0, 30.0)) for _ in range(n - 1)]
+    t = np.concatenate([[draw(st.floats(-10.0, 10.0))], np.zeros(n - 1)])
+    t[1:] = t[0] + np.cumsum(steps)
+    ne = np.array([[draw(_coord) / 4.0, draw(_coord) / 4.0] for _ in range(n)])
+    alt = np.array([draw(st.floats(50.0, 150.0)) for _ in range(n)])
+    radius = np.zeros(n)
+    if draw(st.booleans()):  # ends circling its last point
+        t = np.append(t, t[-1])
+        ne = np.vstack([ne, ne[-1]])
+        alt = np.append(alt, alt[-1])
+        radius = np.append(radius, draw(st.floats(20.0, 300.0)))
+        return TimedPath(t, ne, alt, radius, hold_after=draw(st.booleans()))
+    return TimedPath(t, ne, alt, radius, hold_after=draw(st.booleans()))
+
+
+def _dist_sampled(a: TimedPath, b: TimedPath,
+                  t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Horizontal distance (to the circle of a circling one; between the nearest points of
+    two circles), height difference and whether both paths say where they are, at times t."""
+    pa, pb = a.pieces(t, t), b.pieces(t, t)
+    d = np.linalg.norm(pb.ne_lo - pa.ne_lo, axis=-1)
+    ra, rb = pa.radius_m, pb.radius_m
+    both = np.maximum.reduce([np.zeros_like(d), d - ra - rb, np.abs(ra - rb) - d])
+    dh = np.where((ra > 0) & (rb > 0), both, np.where((ra > 0) | (rb > 0),
+                                                        np.abs(d - np.maximum(ra, rb)), d))
+    return dh, pb.alt_lo - pa.alt_lo, pa.known & pb.known
+
+
+@settings(max_examples=300, deadline=None)
+@given(_paths(), _paths(), st.floats(-10.0, 40.0), st.floats(0.0, 80.0))
+def test_path_encounter_never_misses_what_fine_sampling_finds(
+        a: TimedPath, b: TimedPath, t0: float, span: float) -> None:
+    e = path_encounter(a, b, t0, t0 + span, STD)
+    t = np.concatenate([np.arange(t0, t0 + span, 0.05), [t0 + span],
+                        a.times_s, b.times_s])
+    t = t[(t >= t0) & (t <= t0 + span)]
+    dh, dv, known = _dist_sampled(a, b, t)
+    if known.any():
+        assert e.dh_cpa_m <= dh[known].min() + 1e-6
+    hit = known & (dh < STD.min_horizontal_m - 1e-6) & (np.abs(dv) < STD.min_vertical_m - 1e-6)
+    if hit.any():
+        assert e.conflict
+        assert e.start_s <= t[hit].min() + 1e-6 and e.end_s >= t[hit].max() - 1e-6
+    assert path_encounter(b, a, t0, t0 + span, STD).conflict == e.conflict
+
+
+# --- the planner's penalty: peers' committed plans as moving obstacles ------------------------
+
+
+def test_plan_penalty_counts_candidates_meeting_a_committed_plan() -> None:
+    times = np.arange(0.0, 101.0, 5.0)
+    # three candidates flying east at 20 m/s: along y = 0, y = 500, and y = 0 but 30 m higher
+    pos = np.zeros((3, times.size, 2))
+    pos[:, :, 1] = -1000.0 + 20.0 * times
+    pos[1, :, 0] = 500.0
+    alt = np.array([[100.0], [100.0], [130.0]])
+    # a peer committed to fly north through the origin at 20 m/s, arriving at t = 50
+    peer = TimedPath.straight([0.0, 100.0], [[-1000.0, 0.0], [1000.0, 0.0]], 100.0)
+    r = plan_separation(times, pos, alt, [peer], STD)
+    assert r.conflict_peers.tolist() == [1, 0, 0]
+    half = 100.0 / math.sqrt(2.0) / 20.0
+    assert r.conflict_s[0] == pytest.approx(2.0 * half)
+    assert r.min_margin[0] < 0.0 < r.min_margin[1]
+    assert r.min_margin[2] == pytest.approx(0.0)  # exactly the vertical minimum apart
+    # a mask that ends candidate 0 before the crossing clears it
+    valid = np.ones((3, times.size), dtype=bool)
+    valid[0, 9:] = False
+    assert plan_separation(times, pos, alt, [peer], STD, valid).conflict_peers[0] == 0
+
+
+@settings(max_examples=100, deadline=None)
+@given(st.integers(1, 4), st.integers(2, 12), _paths(), st.data())
+def test_plan_penalty_agrees_with_path_encounter(n_p: int, n_q: int, peer: TimedPath,
+                                                  data: st.DataObject) -> None:
+    times = np.cumsum([data.draw(st.floats(0.5, 10.0)) for _ in range(n_q)]) - 5.0
+    pos = np.array([[[data.draw(_coord) / 4.0, data.draw(_coord) / 4.0] for _ in range(n_q)]
+                    for _ in range(n_p)])
+    alt = np.array([[data.draw(st.floats(50.0, 150.0))] for _ in range(n_p)])
+    r = plan_separation(times, pos, alt, [peer], STD)
+    for i in range(n_p):
+        own = TimedPath.straight(times, pos[i], alt[i, 0])
+        e = path_encounter(own, peer, float(times[0]), float(times[-1]), STD)
+        assert bool(r.conflict_peers[i]) == e.conflict
+        assert r.conflict_s[i] == pytest.approx(e.conflict_s, abs=1e-6)
