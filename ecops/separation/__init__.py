@@ -5,6 +5,7 @@
 * `tracks`: predicted paths (`PeerTrack`, `TimedPath`, `LastMission`, `autopilot_path`).
 * `kinematics`, `encounter`: exact conflict intervals and closest approach of two predictions.
 * `penalty`: peers' committed plans as moving obstacles for the planner (`plan_separation`).
+* `monitor`: the in-flight resolution rule (`SeparationMonitor`).
 
 Pure and deterministic like the rest of `ecops`: time comes in as `now`.
 """
@@ -17,6 +18,14 @@ from ecops.separation.encounter import (
     path_encounter,
 )
 from ecops.separation.layers import LayerAssignment, LayerError, assign_layers
+from ecops.separation.monitor import (
+    Action,
+    AltitudeOffset,
+    MonitorConfig,
+    ResumeLayer,
+    SeparationEvent,
+    SeparationMonitor,
+)
 from ecops.separation.penalty import PlanSeparation, plan_separation
 from ecops.separation.standard import (
     DEFAULT_HORIZONTAL_M,
@@ -41,6 +50,8 @@ __all__ = [
     "DEFAULT_VERTICAL_M",
     "HORIZONTAL_KEY",
     "VERTICAL_KEY",
+    "Action",
+    "AltitudeOffset",
     "CpaArrays",
     "Encounter",
     "Failsafe",
@@ -48,8 +59,12 @@ __all__ = [
     "LastMission",
     "LayerAssignment",
     "LayerError",
+    "MonitorConfig",
     "PeerTrack",
     "PlanSeparation",
+    "ResumeLayer",
+    "SeparationEvent",
+    "SeparationMonitor",
     "SeparationStandard",
     "TimedPath",
     "assign_layers",

@@ -477,3 +477,283 @@ def test_plan_penalty_agrees_with_path_encounter(n_p: int, n_q: int, peer: Timed
         e = path_encounter(own, peer, float(times[0]), float(times[-1]), STD)
         assert bool(r.conflict_peers[i]) == e.conflict
         assert r.conflict_s[i] == pytest.approx(e.conflict_s, abs=1e-6)
+
+
+# --- the in-flight rule, closed loop -------------------------------------------------------
+
+from ecops.separation import (  # noqa: E402
+    AltitudeOffset,
+    MonitorConfig,
+    ResumeLayer,
+    SeparationEvent,
+    SeparationMonitor,
+)
+
+CLIMB = 3.0  # m/s, what the simulated aircraft climb at and what the monitors assume
+
+
+@dataclasses.dataclass
+class Craft:
+    """A simulated aircraft: flies straight (or a route of points, at constant speed), its
+    height follows its monitor's commanded height at CLIMB; it publishes its state at 2 Hz
+    (until `silent_after`, when its companion dies)."""
+
+    name: str
+    sysid: int
+    pos: np.ndarray
+    vel: np.ndarray
+    alt: float
+    layer: float
+    monitor: SeparationMonitor | None = None
+    route: list[tuple[float, float]] = dataclasses.field(default_factory=list)
+    silent_after: float = math.inf
+    mission: LastMission | None = None
+    climb_now: float = 0.0
+    actions: list[tuple[float, object]] = dataclasses.field(default_factory=list)
+    events: list[SeparationEvent] = dataclasses.field(default_factory=list)
+
+    @property
+    def commanded(self) -> float:
+        return self.layer if self.monitor is None else self.monitor.commanded_alt_m
+
+    def track(self, t: float) -> PeerTrack:
+        return PeerTrack(self.name, self.sysid, t, (float(self.pos[0]), float(self.pos[1])),
+                         self.alt, (float(self.vel[0]), float(self.vel[1])), self.climb_now,
+                         self.commanded)
+
+
+def _craft(i: int, pos: tuple[float, float], vel: tuple[float, float], alt: float = 100.0,
+           *, monitor: bool = True, lookahead: float = 40.0, floor: float = 0.0,
+           ceiling: float = 1000.0, **cfg: object) -> Craft:
+    name = f"u{i}"
+    mon = None
+    if monitor:
+        mon = SeparationMonitor(name, i, STD, lookahead, layer_alt_m=alt, floor_m=floor,
+                                ceiling_m=ceiling,
+                                config=MonitorConfig(climb_mps=CLIMB, **cfg))  # type: ignore
+    return Craft(name, i, np.array(pos, float), np.array(vel, float), alt, alt, mon)
+
+
+def fly(crafts: list[Craft], duration: float, dt: float = 0.1,
+        tick: float = 0.5) -> float:
+    """Run them; returns the least pair margin max(dh/H, |dv|/V) - 1 seen (>= 0: separated)."""
+    worst = math.inf
+    per_tick = round(tick / dt)
+    for k in range(round(duration / dt) + 1):
+        t = k * dt
+        if k % per_tick == 0:
+            tracks = {c.name: c.track(t) for c in crafts}
+            for c in crafts:
+                if c.monitor is None:
+                    continue
+                c.monitor.own_state(tracks[c.name], t)
+                for o in crafts:
+                    if o is c or t > o.silent_after:
+                        continue
+                    c.monitor.peer_state(tracks[o.name], t)
+                    if o.mission is not None:
+                        c.monitor.peer_mission(o.name, o.mission, t)
+                if t <= c.silent_after:
+                    c.monitor.handle_timer(t)
+                c.actions += [(t, a) for a in c.monitor.actions()]
+                c.events += c.monitor.drain_events()
+        for i, a in enumerate(crafts):
+            for b in crafts[i + 1:]:
+                dh = float(np.hypot(*(a.pos - b.pos)))
+                worst = min(worst, float(STD.margin(dh, a.alt - b.alt)))
+        for c in crafts:
+            if c.route:
+                to = np.array(c.route[0])
+                speed = float(np.hypot(*c.vel))
+                gap = to - c.pos
+                if np.hypot(*gap) <= speed * dt:
+                    c.route.pop(0)
+                    if c.route:
+                        d = np.array(c.route[0]) - to
+                        c.vel = d / np.hypot(*d) * speed
+                else:
+                    c.vel = gap / np.hypot(*gap) * speed
+            c.pos = c.pos + c.vel * dt
+            step = CLIMB * dt
+            d = c.commanded - c.alt
+            new = c.commanded if abs(d) <= step else c.alt + math.copysign(step, d)
+            c.climb_now = (new - c.alt) / dt
+            c.alt = new
+    return worst
+
+
+def _offsets(c: Craft) -> list[tuple[float, float, str]]:
+    return [(t, a.offset_m, a.reason) for t, a in c.actions if isinstance(a, AltitudeOffset)]
+
+
+def test_head_on_the_higher_id_climbs_the_lower_keeps_its_layer() -> None:
+    a = _craft(1, (0.0, 0.0), (20.0, 0.0))
+    b = _craft(2, (3000.0, 0.0), (-20.0, 0.0))
+    worst = fly([a, b], 150.0)
+    assert worst >= -1e-9  # never in conflict (exactly 30 m apart vertically at the pass)
+    assert a.actions == []
+    [(t, off, reason)] = _offsets(b)
+    assert off == 30.0 and reason == "priority"
+    # predicted when the conflict (from 72.5 s) entered the 40 s window
+    assert 32.0 <= t <= 33.0
+    kinds_b = [e.kind for e in b.events]
+    assert kinds_b[:2] == ["conflict_predicted", "resolution_started"]
+    assert [e.data["mover"] for e in a.events if e.kind == "conflict_predicted"] == ["u2"]
+    # back on its layer only after returning has been predicted clear for 10 s
+    [(t_back, back)] = [(t, x) for t, x in b.actions if isinstance(x, ResumeLayer)]
+    assert back.alt_m == 100.0 and back.held_s == pytest.approx(t_back - t)
+    assert t_back > 75.0 + 10.0
+    assert b.alt == 100.0  # home on its layer at the end
+    assert [e.kind for e in b.events][-1] == "resolution_cleared"
+
+
+def test_mover_descends_when_the_ceiling_allows_no_climb() -> None:
+    a = _craft(1, (0.0, 0.0), (20.0, 0.0), ceiling=110.0)
+    b = _craft(2, (3000.0, 0.0), (-20.0, 0.0), ceiling=110.0)
+    assert fly([a, b], 100.0) >= -1e-9
+    assert [o for _, o, _ in _offsets(b)] == [-30.0]
+
+
+def test_move_checked_against_a_third_aircraft_above() -> None:
+    # u3 flies with u2 in formation 30 m above the layer: u2 climbing would meet it
+    a = _craft(1, (0.0, 0.0), (20.0, 0.0))
+    b = _craft(2, (3000.0, 0.0), (-20.0, 0.0))
+    c = _craft(3, (3000.0, 60.0), (-20.0, 0.0), alt=130.0)
+    assert fly([a, b, c], 100.0) >= -1e-9
+    assert [o for _, o, _ in _offsets(b)] == [-30.0]
+    assert _offsets(c) == [] and a.actions == []
+
+
+def test_silent_peer_is_avoided_on_the_path_its_autopilot_flies() -> None:
+    # u2's companion dies at 5 s; its autopilot turns at Current (1000, 0) east for Next, head
+    # on into u1, which flies west along north = 1000. Straight-line extrapolation would not
+    # see it; the last mission does. u1 is the lower id, but a silent peer cannot move.
+    a = _craft(1, (1000.0, 2600.0), (0.0, -20.0))
+    b = _craft(2, (0.0, 0.0), (20.0, 0.0), monitor=False)
+    b.route = [(1000.0, 0.0), (1000.0, 2000.0), (0.0, 0.0)]
+    b.mission = LastMission((1000.0, 0.0), (1000.0, 2000.0), (0.0, 0.0), alt_m=100.0)
+    b.silent_after = 5.0
+    assert fly([a, b], 120.0) >= -1e-9
+    [(_t, off, reason)] = _offsets(a)[:1]
+    assert off == -30.0 and reason == "silent_peer"  # the lower one descends first
+    silent = [e for e in a.events if e.kind == "peer_silent"]
+    assert silent and silent[0].data["mission"] is True and silent[0].t_s <= 8.0
+
+
+def test_silent_peer_on_its_failsafe_rtl_is_avoided_when_the_failsafe_is_configured() -> None:
+    def run(failsafe_after_s: float | None) -> tuple[float, Craft]:
+        # u2 flies north for Current (2000, 0); its companion dies at 5 s and its link-loss
+        # failsafe turns it for home 5 s later, straight down east = 0 through u1's path
+        a = _craft(1, (400.0, -1000.0), (0.0, 20.0), failsafe_after_s=failsafe_after_s)
+        b = _craft(2, (1000.0, 0.0), (20.0, 0.0), monitor=False)
+        b.route = [(1200.0, 0.0), (0.0, 0.0)]
+        b.mission = LastMission((2000.0, 0.0), (2000.0, 1000.0), (0.0, 0.0), alt_m=100.0)
+        b.silent_after = 5.0
+        return fly([a, b], 70.0), a
+
+    worst, a = run(None)
+    assert worst < 0.0  # the mission alone says it flies north: not avoided
+    worst, a = run(5.0)
+    assert worst >= -1e-9
+    assert [(o, r) for _, o, r in _offsets(a)][:1] == [(-30.0, "silent_peer")]
+
+
+def test_last_resort_the_lower_id_moves_when_the_mover_does_not() -> None:
+    a = _craft(1, (0.0, 0.0), (20.0, 0.0))
+    b = _craft(2, (3000.0, 0.0), (-20.0, 0.0), monitor=False)  # not running the rule
+    assert fly([a, b], 100.0) >= -1e-9
+    [(t, off, reason)] = _offsets(a)
+    assert (off, reason) == (-30.0, "last_resort")
+    assert 72.5 - t <= 20.0 + 0.5  # only once the conflict was within last_resort_s
+
+
+def test_silent_peer_without_a_mission_is_forgotten_after_a_while() -> None:
+    a = _craft(1, (0.0, 0.0), (20.0, 0.0), forget_after_s=10.0)
+    b = _craft(2, (0.0, 5000.0), (20.0, 0.0), monitor=False)
+    b.silent_after = 1.0
+    fly([a, b], 15.0)
+    kinds = [e.kind for e in a.events]
+    assert kinds == ["peer_silent", "peer_forgotten"]
+    assert a.monitor is not None and a.monitor.peers() == ("u2",)
+
+
+def test_separation_lost_is_reported() -> None:
+    a = _craft(1, (0.0, 0.0), (20.0, 0.0))
+    b = _craft(2, (50.0, 0.0), (20.0, 0.0), alt=110.0)  # already too close, in formation
+    fly([a, b], 2.0)
+    lost = [e for e in a.events if e.kind == "separation_lost"]
+    assert len(lost) == 1 and lost[0].data["dh_m"] == pytest.approx(50.0)
+
+
+def test_monitor_is_deterministic_and_periodic() -> None:
+    def run() -> list[tuple[float, object]]:
+        a = _craft(1, (0.0, 0.0), (20.0, 0.0))
+        b = _craft(2, (3000.0, 0.0), (-20.0, 0.0))
+        c = _craft(3, (1500.0, -1500.0), (0.0, 20.0))
+        fly([a, b, c], 90.0)
+        return [x for cr in (a, b, c) for x in cr.actions]
+
+    assert run() == run()
+    m = _craft(1, (0.0, 0.0), (20.0, 0.0)).monitor
+    assert m is not None and m.next_deadline() is None
+    m.own_state(_track("u1", (0.0, 0.0), (20.0, 0.0), t=3.0), 3.0)
+    assert m.next_deadline() == 3.0
+    m.handle_timer(3.0)
+    assert m.next_deadline() == 3.5
+
+
+# Random encounters of straight-flying aircraft, first predicted a lookahead ahead.
+
+LOOK = 40.0
+
+
+@st.composite
+def _encounter(draw: st.DrawFn, n: int) -> list[Craft]:
+    t_c = draw(st.floats(LOOK + 2.0, LOOK + 15.0))
+    same_layer = draw(st.booleans())
+    crafts = []
+    for i in range(n):
+        speed = draw(st.floats(12.0, 25.0))
+        heading = draw(st.floats(0.0, 2.0 * math.pi))
+        vel = (speed * math.cos(heading), speed * math.sin(heading))
+        at = (draw(st.floats(-40.0, 40.0)), draw(st.floats(-40.0, 40.0)))
+        t_i = t_c + draw(st.floats(-3.0, 3.0))
+        start = (at[0] - vel[0] * t_i, at[1] - vel[1] * t_i)
+        alt = 100.0 if same_layer else 100.0 + draw(st.floats(-20.0, 20.0))
+        crafts.append(_craft(i + 1, start, vel, alt, lookahead=LOOK))
+    # the conflicts are first predicted (at least) a lookahead ahead: none within it at t = 0
+    for i, a in enumerate(crafts):
+        for b in crafts[i + 1:]:
+            r = closest_approach(a.track(0.0), [b.track(0.0)], 0.0, LOOK + 0.5, STD)
+            assume(not bool(r.conflict[0]))
+    return crafts
+
+
+def _predicted_conflict(crafts: list[Craft], horizon: float) -> bool:
+    return any(
+        bool(closest_approach(a.track(0.0), [b.track(0.0)], 0.0, horizon, STD).conflict[0])
+        for i, a in enumerate(crafts) for b in crafts[i + 1:])
+
+
+@settings(max_examples=25, deadline=None)
+@given(_encounter(2))
+def test_pairs_in_predicted_conflict_stay_separated_and_agree_on_the_mover(
+        crafts: list[Craft]) -> None:
+    conflict = _predicted_conflict(crafts, LOOK + 60.0)
+    worst = fly(crafts, LOOK + 60.0)
+    assert worst >= -1e-6
+    a, b = crafts
+    assert _offsets(a) == []  # the lower id never moves
+    if conflict:
+        assert [r for _, _, r in _offsets(b)][:1] == ["priority"]
+    for c in crafts:
+        movers = {e.data["mover"] for e in c.events if e.kind == "conflict_predicted"}
+        assert movers <= {"u2"}
+
+
+@settings(max_examples=15, deadline=None)
+@given(_encounter(3))
+def test_triples_in_predicted_conflict_stay_separated(crafts: list[Craft]) -> None:
+    worst = fly(crafts, LOOK + 60.0)
+    assert worst >= -1e-6
+    assert _offsets(crafts[0]) == []  # the lowest id keeps its layer
