@@ -237,6 +237,8 @@ class LastMission:
 
     `active_item` is its MISSION_CURRENT: 1 flying to Current, 2 to Next, 3 home (item 0,
     home, is never flown: ArduPilot keeps it for home, the daemon moves PX4 past it).
+    `alt_m` is the height of Current and Next, `home_alt_m` that of the final Home (default
+    the same): a vehicle flying a resolution offset should still return at its layer.
     `loiter_radius_m` is the final item's circle."""
 
     current_ne_m: NE
@@ -245,10 +247,15 @@ class LastMission:
     alt_m: float
     active_item: int = 1
     loiter_radius_m: float = 90.0
+    home_alt_m: float | None = None
+
+    @property
+    def final_alt_m(self) -> float:
+        return self.alt_m if self.home_alt_m is None else self.home_alt_m
 
     def __post_init__(self) -> None:
         nums = (*self.current_ne_m, *self.next_ne_m, *self.home_ne_m, self.alt_m,
-                self.loiter_radius_m)
+                self.loiter_radius_m, self.final_alt_m)
         if not all(math.isfinite(x) for x in nums) or self.loiter_radius_m <= 0.0:
             raise ValueError("LastMission: values must be finite, loiter radius > 0")
 
@@ -268,6 +275,7 @@ class LastMission:
             alt_m=mission.current.alt_m,
             active_item=active_item,
             loiter_radius_m=loiter_radius_m,
+            home_alt_m=mission.final_home.alt_m,
         )
 
     def remaining(self) -> tuple[NE, ...]:
@@ -340,8 +348,11 @@ def autopilot_path(last: PeerTrack, mission: LastMission, until_s: float, *, cli
     home = mission.home_ne_m
     points = mission.remaining()
     reached = True
+    home_leg_s = math.inf  # when it turns for the final Home (and its height)
     for i, p in enumerate(points):
         final = i == len(points) - 1
+        if final:
+            home_leg_s = b.t[-1]
         if not b.fly(p, speed, rtl_s, short_m=mission.loiter_radius_m if final else 0.0):
             reached = False  # the failsafe fired on the way
             break
@@ -362,33 +373,40 @@ def autopilot_path(last: PeerTrack, mission: LastMission, until_s: float, *, cli
     end = max(until_s, b.t[-1])
     b.add(end, home, radius)
     # heights: piecewise linear, breakpoints added to the horizontal samples
-    prof_t = [t0]
-    prof_a = [last.alt_m]
-    _ramp(prof_t, prof_a, mission.alt_m, climb_mps, rtl_s)
+    commands = [(t0, mission.alt_m)]
+    if home_leg_s < rtl_s:
+        commands.append((home_leg_s, mission.final_alt_m))
     if failsafe is not None and math.isfinite(rtl_s):
-        if prof_t[-1] < rtl_s:
-            prof_t.append(rtl_s)
-            prof_a.append(prof_a[-1])
-        _ramp(prof_t, prof_a, failsafe.alt_m, climb_mps, math.inf)
+        commands.append((rtl_s, failsafe.alt_m))
+    prof_t, prof_a = _profile(last.alt_m, commands, climb_mps)
     t, ne, rad = _insert_times(b, [x for x in prof_t if t0 < x < end])
     alt = np.interp(t, prof_t, prof_a)
     return TimedPath(t, ne, alt, rad, hold_after=True, uncertainty_m=uncertainty_m,
                      uncertainty_growth_mps=growth_mps, label=last.vehicle)
 
 
-def _ramp(ts: list[float], alts: list[float], target: float, climb_mps: float,
-          stop_s: float) -> None:
-    """Extend a height profile towards `target` at `climb_mps`, cut at `stop_s`."""
-    t, a = ts[-1], alts[-1]
-    if climb_mps <= 0.0 or a == target:
-        return
-    reach = t + abs(target - a) / climb_mps
-    if reach <= stop_s:
-        ts.append(reach)
-        alts.append(target)
-    else:
-        ts.append(stop_s)
-        alts.append(a + math.copysign(climb_mps * (stop_s - t), target - a))
+def _profile(alt0: float, commands: Sequence[tuple[float, float]],
+             climb_mps: float) -> tuple[list[float], list[float]]:
+    """Heights (breakpoints) of an aircraft told, at each command's time, to go to its height:
+    it climbs or descends there at `climb_mps` and levels off, until the next command."""
+    ts = [commands[0][0]]
+    alts = [alt0]
+    for i, (start, target) in enumerate(commands):
+        stop = commands[i + 1][0] if i + 1 < len(commands) else math.inf
+        if start > ts[-1]:  # level until this command
+            ts.append(start)
+            alts.append(alts[-1])
+        a = alts[-1]
+        if climb_mps <= 0.0 or a == target:
+            continue
+        reach = start + abs(target - a) / climb_mps
+        if reach <= stop:
+            ts.append(reach)
+            alts.append(target)
+        else:
+            ts.append(stop)
+            alts.append(a + math.copysign(climb_mps * (stop - start), target - a))
+    return ts, alts
 
 
 def _insert_times(b: _Builder, extra: Sequence[float]) -> tuple[FloatArray, FloatArray,

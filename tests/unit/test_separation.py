@@ -189,6 +189,7 @@ def test_layers_move_the_least_total_metres(req_list: list[int], v: int, floor: 
 
 from ecops.separation import (  # noqa: E402
     Failsafe,
+    Hold,
     LastMission,
     PeerTrack,
     TimedPath,
@@ -378,6 +379,28 @@ def test_autopilot_alone_flies_current_next_home_and_circles_home() -> None:
     p2 = autopilot_path(_track("b", (1000.0, 500.0), (0.0, 20.0)),
                         dataclasses.replace(_MISSION, active_item=2), 300.0, climb_mps=3.0)
     assert p2.times_s[1] == pytest.approx(25.0) and p2.ne_m[1].tolist() == [1000.0, 1000.0]
+
+
+def test_autopilot_alone_returns_at_the_final_items_height() -> None:
+    # flying a +30 m resolution offset (Current, Next at 130 m), home at its 100 m layer
+    last = _track("b", (2000.0, 0.0), (-20.0, 0.0), alt=130.0)
+    p = autopilot_path(last, dataclasses.replace(_MISSION, alt_m=130.0, home_alt_m=100.0),
+                       300.0, climb_mps=3.0)
+    assert p.times_s.tolist() == pytest.approx([0.0, 50.0, 100.0, 110.0, p.times_s[4],
+                                                p.times_s[4], 300.0])
+    assert p.alt_m.tolist() == pytest.approx([130.0, 130.0, 130.0, 100.0, 100.0, 100.0, 100.0])
+
+
+def test_circling_peer_is_predicted_on_its_circle() -> None:
+    # circling 300 m around the origin; constant velocity would fly it off eastwards
+    circ = PeerTrack("b", 2, 0.0, (300.0, 0.0), 100.0, (0.0, 20.0),
+                     hold=Hold((0.0, 0.0), 300.0))
+    p = circ.predict(0.0, 60.0, 3.0)
+    assert p.radius_m.tolist() == [300.0, 300.0] and p.ne_m.tolist() == [[0, 0], [0, 0]]
+    flyer = _track("a", (-1000.0, 0.0), (20.0, 0.0))
+    e = path_encounter(flyer.predict(0.0, 60.0, 3.0), p, 0.0, 60.0, STD)
+    assert e.conflict and e.start_s == pytest.approx(30.0)
+    assert not bool(closest_approach(flyer, [circ], 0.0, 60.0, STD).conflict[0])
 
 
 def test_autopilot_failsafe_turns_for_home_at_the_rtl_altitude() -> None:
