@@ -69,11 +69,13 @@ class TimedPath:
         rad = np.asarray(self.radius_m, dtype=np.float64).reshape(-1)
         if t.size == 0 or not (t.size == ne.shape[0] == alt.size == rad.size):
             raise ValueError("TimedPath needs as many times, positions, heights and radii, >= 1")
-        if not all(bool(np.all(np.isfinite(x))) for x in (t, ne, alt, rad)):
+        if not (np.isfinite(np.concatenate([t, ne.ravel(), alt, rad])).all()
+                and math.isfinite(self.uncertainty_m)
+                and math.isfinite(self.uncertainty_growth_mps)):
             raise ValueError("TimedPath values must be finite")
-        if np.any(np.diff(t) < 0.0):
+        if (t[1:] < t[:-1]).any():
             raise ValueError("TimedPath times must not decrease")
-        if np.any(rad < 0.0) or self.uncertainty_m < 0.0 or self.uncertainty_growth_mps < 0.0:
+        if (rad < 0.0).any() or self.uncertainty_m < 0.0 or self.uncertainty_growth_mps < 0.0:
             raise ValueError("TimedPath radii and uncertainties must be >= 0")
         for name, arr in (("times_s", t), ("ne_m", ne), ("alt_m", alt), ("radius_m", rad)):
             object.__setattr__(self, name, arr)

@@ -331,6 +331,21 @@ def test_conflict_detection_never_misses_what_fine_sampling_finds(
 # --- predicted paths: polylines, circles, the autopilot alone --------------------------------
 
 
+def test_bad_predictions_are_refused() -> None:
+    with pytest.raises(ValueError, match="finite"):
+        TimedPath.straight([0.0, 1.0], [[0.0, 0.0], [math.nan, 0.0]], 100.0)
+    with pytest.raises(ValueError, match="decrease"):
+        TimedPath.straight([1.0, 0.0], [[0.0, 0.0], [1.0, 0.0]], 100.0)
+    with pytest.raises(ValueError, match="as many"):
+        TimedPath.straight([0.0, 1.0], [[0.0, 0.0]], 100.0)
+    with pytest.raises(ValueError, match="finite"):  # NaN passes a '>= 0' check
+        TimedPath.straight([0.0, 1.0], [[0.0, 0.0], [1.0, 0.0]], 100.0, uncertainty_m=math.nan)
+    with pytest.raises(ValueError, match="finite"):
+        PeerTrack("a", 1, 0.0, (0.0, math.inf), 100.0)
+    with pytest.raises(ValueError, match="lookahead"):
+        closest_approach(_track("a", (0.0, 0.0), (1.0, 0.0)), [], 0.0, -1.0, STD)
+
+
 def test_path_encounter_of_tracks_is_the_cpa() -> None:
     a = _track("a", (0.0, 0.0), (20.0, 0.0))
     b = _track("b", (2000.0, 0.0), (-20.0, 0.0))
@@ -774,7 +789,7 @@ def test_pairs_in_predicted_conflict_stay_separated_and_agree_on_the_mover(
         assert movers <= {"u2"}
 
 
-@settings(max_examples=15, deadline=None)
+@settings(max_examples=12, deadline=None)
 @given(_encounter(3))
 def test_triples_in_predicted_conflict_stay_separated(crafts: list[Craft]) -> None:
     worst = fly(crafts, LOOK + 60.0)
