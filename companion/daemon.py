@@ -37,6 +37,7 @@ import signal
 import threading
 import time
 from collections.abc import Awaitable, Callable
+from dataclasses import replace
 from typing import Any
 
 import numpy as np
@@ -92,6 +93,7 @@ ALLOCATION_WAIT_S = 20.0  # after activation, hold this long (sim) for a first t
 MISSED_VISIT_S = 30.0  # a committed target not visited this long after its plan time: replan
 MISSED_LAG_MAX_S = 120.0  # ...plus how late the vehicle is on its plan, up to this
 MAX_INBOX = 5000  # market messages buffered between two coordination ticks
+RESTORE_CLOCK_SLACK_S = 5.0  # an activation this far "ahead" of the clocks is a clock step
 
 
 class SimClock:
@@ -182,11 +184,15 @@ class Daemon:
         self.sensor_rejected = 0  # malformed or inconsistent, dropped
         self.reported: dict[str, Target] = {}  # latest sensor-updated prediction per target
         self._sensor_last_warn = -math.inf
+        self._problems_told = 0  # state directory problems published as events
 
     # --- mission -----------------------------------------------------------------------------
 
-    async def load_mission(self, mission: Mission, text: str | None = None) -> None:
-        """Take a mission: planner and market node for it, built on the worker thread."""
+    async def load_mission(self, mission: Mission, text: str | None = None, *,
+                           new_flight: bool | None = None) -> None:
+        """Take a mission: planner and market node for it, built on the worker thread.
+        `text` (the scenario) is saved in the state directory; a `new_flight` (by default:
+        whenever `text` is given) sets the former flight's progress aside."""
         if self.active:
             raise ValueError("mission already active; restart the daemon to load another one")
         try:
@@ -234,9 +240,10 @@ class Daemon:
         # a few times always gets there, and the other half is the aircraft's to wander in.
         keep_out = KeepOut.of_mission(mission, 0.5 * mission.no_fly_margin_m)
         self.generator = WaypointGenerator(params, mission.frame, mission.home, keep_out)
-        if text is not None:  # from the ground station: a new flight
+        if new_flight if new_flight is not None else text is not None:
+            self.state_dir.clear_progress()  # first: a crash must not pair it with the new one
+        if text is not None:
             self.state_dir.save_mission(text)
-            self.state_dir.clear_progress()
         self.event("mission_loaded", mission=mission.name, source=mission.source,
                    targets=len(mission.targets), altitude_m=round(alt, 1))
 
@@ -304,6 +311,7 @@ class Daemon:
                 "cpu_s": round(self.planning.cpu_s, 3),
                 "last_tick_ms": round(self.planning.last_tick_ms, 1)},
             "incarnation": self.incarnation,
+            "state_errors": list(self.state_dir.problems),  # what the state dir could not give
             "auth": None if self.key is None else self.key.fingerprint,
             "rejected": self.rejected(),
         }
@@ -337,13 +345,7 @@ class Daemon:
                 log.warning("security.authenticate = false: this team is NOT authenticated; "
                             "anyone on its network can command it")
             self.network.open()
-            mission, text = self._initial_mission
-            if mission is None:
-                mission, text = self._mission_from_state_dir()
-            if mission is not None:
-                await self.load_mission(mission, text)
-                if text is None:
-                    await self._restore()
+            await self.start_mission()
             self.notifier.ready(f"{self.vid}: waiting for autopilot")
             log.info("ecops-companion %s (team %s) up; speed-up %g; incarnation %d", self.vid,
                      self.cfg.vehicle.team, self.cfg.runtime.speedup, self.incarnation)
@@ -384,33 +386,77 @@ class Daemon:
         log.info("ecops-companion %s stopped", self.vid)
         return 0
 
-    def _mission_from_state_dir(self) -> tuple[Mission | None, str | None]:
-        text = self.state_dir.load_mission()
-        if text is None:
-            return None, None
+    async def start_mission(self) -> None:
+        """The mission at start, and the flight's progress if it is the flight in the state
+        directory. A restart carries on whatever the config says: the config's mission, the
+        same as the saved one, is not a new mission (a systemd restart had lost the visits,
+        activation and claims of every flight whose config names its scenario). Only a
+        different mission from the config starts a new flight (the former progress set aside
+        as `progress.json.replaced`, with a warning)."""
+        progress = self.state_dir.load_progress()
+        saved = self.state_dir.load_mission(
+            self._parse_saved,
+            accept_prev=lambda m: progress is not None and m.name == progress.mission)
+        mission, text = self._initial_mission
+        new_flight = False
+        if mission is None:
+            if saved is not None:
+                mission, text = saved[0], None
+                log.info("mission %s from the state directory", mission.name)
+        elif saved is not None and _same_mission(saved[0], mission):
+            log.info("mission %s (config) is the one in the state directory: carrying on",
+                     mission.name)
+            text = None if saved[1] == text else text  # (re-saved if only the text differs)
+        elif saved is None and progress is not None and progress.mission == mission.name:
+            log.warning("no readable mission in the state directory; the config's mission %s "
+                        "is the one of the flight in progress.json: carrying on", mission.name)
+        else:
+            new_flight = True
+            if progress is not None:
+                log.warning("the config's mission %s replaces the flight of mission %s in the "
+                            "state directory (its progress set aside as "
+                            "progress.json.replaced)", mission.name, progress.mission)
+        if mission is not None:
+            await self.load_mission(mission, text, new_flight=new_flight)
+            if not new_flight and progress is not None:
+                await self._restore(progress)
+        self._report_state_problems()
+
+    def _parse_saved(self, text: str, source: str) -> Mission:
         from ecops.scenario import parse_scenario
 
-        try:
-            mission = parse_scenario(text, str(self.state_dir.root / "mission.toml"))
-            mission.vehicle(self.vid)
-        except (ValueError, KeyError) as exc:
-            log.warning("ignoring the saved mission: %s", exc)
-            return None, None
-        log.info("mission %s from the state directory", mission.name)
-        return mission, None
+        mission = parse_scenario(text, source)
+        mission.vehicle(self.vid)  # KeyError: not a mission for this vehicle
+        return mission
 
-    async def _restore(self) -> None:
+    def _report_state_problems(self) -> None:
+        """What the state directory could not be trusted with, as `state_error` events (the
+        ERROR lines are logged where it was found)."""
+        problems = self.state_dir.problems
+        for text in problems[self._problems_told:]:
+            self.event("state_error", problem=text)
+        self._problems_told = len(problems)
+
+    async def _restore(self, progress: Progress) -> None:
         """Carry on a flight after a restart: the mission clock, visits and claims saved in the
-        state directory (the mission itself came from there too)."""
-        progress = self.state_dir.load_progress()
-        if progress is None or self.mission is None or self.market is None or self.worker is None:
+        state directory. Progress that does not fit (another mission, an activation the clocks
+        put in the future) is not used: the daemon starts inactive with no claims, so it can
+        fly nothing stale, and says why."""
+        if self.mission is None or self.market is None or self.worker is None:
             return
+        path = self.state_dir.root / "progress.json"
         if progress.mission != self.mission.name:
-            log.warning("ignoring saved progress of mission %s", progress.mission)
+            self.state_dir.problem(f"{path}: of mission {progress.mission!r}, not "
+                                   f"{self.mission.name!r}: not restored; starting inactive")
+            return
+        ago_s = progress.activated_ago_s()
+        if not math.isfinite(ago_s) or ago_s < -RESTORE_CLOCK_SLACK_S:
+            self.state_dir.problem(f"{path}: activated {-ago_s:.0f} s in the future by this "
+                                   "machine's clocks: not restored; starting inactive")
             return
         now = self.clock.now()
         self.active = True
-        self.activated_at_s = now - progress.activated_ago_s() * self.cfg.runtime.speedup
+        self.activated_at_s = now - max(0.0, ago_s) * self.cfg.runtime.speedup
         self._restored_at = now
         self._activated_mono = (progress.activated_mono_s, progress.activated_unix_s)
         self.visited = dict(progress.visited)
@@ -1023,6 +1069,11 @@ class Daemon:
             else:
                 self.notifier.watchdog()
             await asyncio.sleep(period / 2)
+
+
+def _same_mission(a: Mission, b: Mission) -> bool:
+    """The same mission, wherever each was read from."""
+    return replace(a, source="") == replace(b, source="")
 
 
 def _dist_to_segment(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> float:
