@@ -22,6 +22,7 @@ import pytest
 
 from companion.config import ZenohConfig
 from companion.network import ask, open_client, subscribe
+from companion.state import PLAUSIBLE_UNIX_S
 
 pytestmark = pytest.mark.slow
 
@@ -219,7 +220,9 @@ def test_notify_commands_and_sigterm(tmp_path: Path, free_port: Callable[[], int
         assert state["coordinator"] == "uav1" and state["is_coordinator"] is True
         # the state directory: incarnation bumped at start, the loaded mission kept (atomically:
         # no temporary file left behind)
-        assert (tmp_path / "incarnation").read_text().strip() == "0"
+        # (counted up from the wall clock's seconds, so a wiped directory does not go back)
+        incarnation = int((tmp_path / "incarnation").read_text().strip())
+        assert incarnation == state["incarnation"] >= PLAUSIBLE_UNIX_S
         assert (tmp_path / "mission.toml").read_text() == text
         assert not list(tmp_path.glob(".*.tmp"))
         [r] = ask(session, "test", "uav1", {"cmd": "target_add", "id": "t9", "lat": 37.75,

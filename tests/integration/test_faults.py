@@ -258,7 +258,10 @@ def test_a_restarted_daemon_carries_on_from_its_state_directory(coord: Run) -> N
     assert sorted(progress["visited"]) == sorted(
         t for t, vs in visits(coord.events).items() if any(v == "uav3" for v, _ in vs))
     log = (coord.dir / "logs" / "uav3-companion.log").read_text()
-    assert log.count("ecops-companion uav3 (team") == 2 and "incarnation 1" in log
+    assert log.count("ecops-companion uav3 (team") == 2
+    lives = [int(line.rsplit("incarnation ", 1)[1].split()[0]) for line in log.splitlines()
+             if "ecops-companion uav3 (team" in line]
+    assert lives[1] > lives[0], lives  # the restarted life's frames are newer
     # no target lost (check_mission), none flown for twice: what uav3 had visited before it
     # died never went to anyone else
     never_reassigned(coord, "uav3", tl.visited_before, tl.at)
