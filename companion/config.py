@@ -87,6 +87,7 @@ class SecurityConfig:
     key_file: Path | None = None  # else the systemd credential `key_credential`
     key_credential: str = DEFAULT_KEY_CREDENTIAL  # in $CREDENTIALS_DIRECTORY (LoadCredential=)
     command_max_age_s: float = 60.0  # operator commands older (or newer) than this: refused
+    market_max_age_s: float = 300.0  # market frames this far from this clock: refused (0: off)
 
 
 @dataclass(frozen=True)
@@ -336,7 +337,8 @@ def parse_config(text: str, source: str = "<string>", *, base_dir: Path | None =
                                 check=_check_credential))
     security = SecurityConfig(
         authenticate=authenticate, key_file=key_file, key_credential=credential,
-        command_max_age_s=_f(sec.number("command_max_age_s", 60.0, lo=1.0, hi=86400.0)))
+        command_max_age_s=_f(sec.number("command_max_age_s", 60.0, lo=1.0, hi=86400.0)),
+        market_max_age_s=_f(sec.number("market_max_age_s", 300.0, lo=0.0, hi=86400.0)))
     sec.finish()
 
     r = root.table_of("runtime")

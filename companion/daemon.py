@@ -62,7 +62,7 @@ from companion.network import (
 )
 from companion.notify import Notifier
 from companion.planning import PlanningRunner, PlanResult, Worker, fuel_left, make_planner
-from companion.security import Guard, summarise
+from companion.security import Guard, parse_replay, replay_json, summarise
 from companion.sensor import SensorError, decode_report
 from companion.stall import StallWatch
 from companion.state import Progress, StateDir, boot_id
@@ -93,6 +93,7 @@ ALLOCATION_WAIT_S = 20.0  # after activation, hold this long (sim) for a first t
 MISSED_VISIT_S = 30.0  # a committed target not visited this long after its plan time: replan
 MISSED_LAG_MAX_S = 120.0  # ...plus how late the vehicle is on its plan, up to this
 MAX_INBOX = 5000  # market messages buffered between two coordination ticks
+REPLAY_SAVE_WALL_S = 5.0  # replay.json at most this often (a new sender at once)
 RESTORE_CLOCK_SLACK_S = 5.0  # an activation this far "ahead" of the clocks is a clock step
 
 
@@ -185,6 +186,8 @@ class Daemon:
         self.reported: dict[str, Target] = {}  # latest sensor-updated prediction per target
         self._sensor_last_warn = -math.inf
         self._problems_told = 0  # state directory problems published as events
+        self._replay_saved = (0, 0)  # the guard's replay_changes() at the last save
+        self._replay_saved_mono = -math.inf
 
     # --- mission -----------------------------------------------------------------------------
 
@@ -334,10 +337,7 @@ class Daemon:
             self.state_dir.prepare()
             self.stall.start()
             self.incarnation = self.state_dir.next_incarnation()
-            # The incarnation orders this daemon's signed frames after those of its former
-            # lives (the peers' replay windows).
-            self.network.guard = Guard(self.key, self.vid, self.incarnation,
-                                       command_max_age_s=self.cfg.security.command_max_age_s)
+            self.network.guard = self._make_guard()
             if self.key is not None:
                 log.info("team key loaded (fingerprint %s); every market message and command "
                          "is signed and checked", self.key.fingerprint)
@@ -368,6 +368,7 @@ class Daemon:
                 pass
         finally:
             self.notifier.stopping()
+            self._save_replay(final=True)
             self.stall.close()
             if self.worker is not None:
                 self.worker.close()
@@ -385,6 +386,42 @@ class Daemon:
                 loop.remove_signal_handler(sig)
         log.info("ecops-companion %s stopped", self.vid)
         return 0
+
+    def _make_guard(self) -> Guard:
+        """The signer and verifier of this life. The incarnation orders its signed frames after
+        those of its former lives (the peers' replay windows); the replay windows of its former
+        life come back from the state directory, so frames heard then (or stamped before this
+        start) are not accepted again."""
+        sec = self.cfg.security
+        guard = Guard(self.key, self.vid, self.incarnation,
+                      command_max_age_s=sec.command_max_age_s,
+                      market_max_age_s=sec.market_max_age_s)
+        if self.key is not None:
+            records = self.state_dir.load_replay(parse_replay)
+            if records is not None:
+                guard.restore_replay(records)
+                log.info("replay protection: %d senders restored from the state directory",
+                         len(records))
+        self._replay_saved = guard.replay_changes()
+        self._replay_saved_mono = time.monotonic()
+        return guard
+
+    def _save_replay(self, *, final: bool = False) -> None:
+        """Keep the replay windows in the state directory: soon after a sender is first heard
+        (until saved it has no floor after a restart), else at most every
+        `REPLAY_SAVE_WALL_S` while frames arrive, and at the end."""
+        network = self.network
+        if network is None or not network.guard.authenticated:
+            return
+        changes = network.guard.replay_changes()
+        if changes == self._replay_saved:
+            return
+        new_sender = changes[1] != self._replay_saved[1]
+        if not (final or new_sender
+                or time.monotonic() - self._replay_saved_mono >= REPLAY_SAVE_WALL_S):
+            return
+        self.state_dir.save_replay(replay_json(network.guard.replay_records()))
+        self._replay_saved, self._replay_saved_mono = changes, time.monotonic()
 
     async def start_mission(self) -> None:
         """The mission at start, and the flight's progress if it is the flight in the state
@@ -493,6 +530,7 @@ class Daemon:
         log.info("stopping on signal")
         self.notifier.stopping()  # shutdown has begun (sent again on the way out; harmless)
         self._log_summary()  # now: the hard stop below may end the process before the end
+        self._save_replay(final=True)
         # Cancelling MAVSDK's telemetry streams calls into its C library from the loop, and on
         # a loaded CPU that has been seen to block for good. SIGTERM must still end us within
         # 2 s with the zenoh session closed, so a thread holds the deadline.
@@ -813,6 +851,7 @@ class Daemon:
 
     async def _coordinate(self, now: float) -> None:
         """10 Hz: the trading protocol (SPEC 2.1), and target visits from telemetry."""
+        self._save_replay()
         market, worker, network = self.market, self.worker, self.network
         if market is None or worker is None or network is None:
             return

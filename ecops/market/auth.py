@@ -15,8 +15,11 @@ command for uav1 to uav2); the receiver says which channels it accepts.
 Replay protection (`ReplayGuard`): per sender the highest `(incarnation, counter)` seen and a
 64-frame window below it (reordering of a few frames is not an attack). A vehicle's incarnation
 is its state directory's start counter, so a restarted daemon's frames are newer than any of
-its former life. `time_ms` (the sender's wall clock) is signed; receivers may bound its age
-(the companion does so for operator commands, whose senders are short-lived processes).
+its former life. A restarted *receiver* restores what it saved (`export`/`restore`): the
+counters, and per sender the offset of its clock, so frames stamped before the receiver
+started are refused too (those heard after the last save included). `time_ms` (the sender's
+wall clock) is signed; receivers bound its age (the companion: operator commands to
+`command_max_age_s`, market frames to `market_max_age_s`).
 """
 
 from __future__ import annotations
@@ -126,53 +129,129 @@ def unseal(key: TeamKey, data: bytes) -> Frame:
     return Frame(channel, sender, inc, ctr, t_ms, payload)
 
 
+OFFSET_RENEW_MS = 10_000  # a sender's clock offset: the largest of the last ~10 s of frames
+
+
 @dataclass
 class _Window:
     incarnation: int
     highest: int
     seen: int  # bit i set: counter highest - i was seen
+    # The sender's clock minus the receiver's, as the frames show it (the largest recent value:
+    # transit only ever makes it look smaller); None before a frame with times was checked.
+    offset_ms: int | None = None
+    offset_at_ms: int = 0  # receiver time the offset was last renewed
+    # Frames stamped before this (sender's clock) are refused: set when restored after a
+    # restart, to the receiver's start in the sender's clock.
+    not_before_ms: int | None = None
+
+    def note_clock(self, time_ms: int, now_ms: int) -> None:
+        off = time_ms - now_ms
+        if (self.offset_ms is None or off >= self.offset_ms
+                or now_ms - self.offset_at_ms > OFFSET_RENEW_MS):
+            self.offset_ms, self.offset_at_ms = off, now_ms
+
+
+@dataclass(frozen=True)
+class SenderRecord:
+    """What a receiver must remember of one sender across its own restart."""
+
+    sender: str
+    incarnation: int
+    counter: int  # the highest seen in that incarnation
+    offset_ms: int | None  # sender clock minus receiver clock, None if never measured
+
+
+ALL_SEEN = (1 << WINDOW) - 1
 
 
 class ReplayGuard:
     """Per sender: accept each `(incarnation, counter)` once, newer incarnations always, older
     ones never, and counters up to `WINDOW` below the newest in any order. Only frames whose
-    tag was verified may be shown to it (a stranger must not be able to move the window)."""
+    tag was verified may be shown to it (a stranger must not be able to move the window).
+
+    Across a restart of the receiver (`export`, then `restore` in the new process): every
+    counter up to the saved one is taken as seen, and frames a known sender stamped before the
+    receiver started (in that sender's clock, by the offset its frames showed) are refused, so
+    frames heard after the last save are not accepted again either. A sender's clock needs no
+    agreement with the receiver's for this, only to run steadily."""
 
     def __init__(self, max_senders: int = 4096) -> None:
         self.max_senders = max_senders
         self._w: dict[str, _Window] = {}
+        self.changes = 0  # accepted frames so far (what a saved copy lags behind)
+        self.senders_added = 0  # senders first heard (save those soon: they have no floor)
 
-    def check(self, sender: str, incarnation: int, counter: int) -> bool:
+    def check(self, sender: str, incarnation: int, counter: int,
+              time_ms: int | None = None, now_ms: int | None = None) -> bool:
         """True (and remembered) if fresh, False if a replay."""
+        return self.admit(sender, incarnation, counter, time_ms, now_ms) is None
+
+    def admit(self, sender: str, incarnation: int, counter: int,
+              time_ms: int | None = None, now_ms: int | None = None) -> str | None:
+        """None (and remembered) if fresh, else why it is a replay. `time_ms` (the frame's,
+        sender clock) and `now_ms` (the receiver's clock) let it learn the sender's offset."""
         w = self._w.pop(sender, None)
+        why: str | None = None
         try:
-            if w is None or incarnation > w.incarnation:
+            if (w is not None and w.not_before_ms is not None and time_ms is not None
+                    and time_ms < w.not_before_ms):
+                why = f"stamped {(w.not_before_ms - time_ms) / 1000:.1f} s before this " \
+                      "receiver started"
+            elif w is None:
                 w = _Window(incarnation, counter, 1)
-                return True
-            if incarnation < w.incarnation:
-                return False
-            if counter > w.highest:
+                self.senders_added += 1
+            elif incarnation > w.incarnation:
+                w.incarnation, w.highest, w.seen = incarnation, counter, 1
+            elif incarnation < w.incarnation:
+                why = f"incarnation {incarnation} is older than {w.incarnation}"
+            elif counter > w.highest:
                 shift = counter - w.highest
-                w.seen = ((w.seen << shift) | 1) & ((1 << WINDOW) - 1) if shift < WINDOW else 1
+                w.seen = ((w.seen << shift) | 1) & ALL_SEEN if shift < WINDOW else 1
                 w.highest = counter
-                return True
-            back = w.highest - counter
-            if back >= WINDOW or w.seen >> back & 1:
-                return False
-            w.seen |= 1 << back
-            return True
+            else:
+                back = w.highest - counter
+                if back >= WINDOW or w.seen >> back & 1:
+                    why = "seen before"
+                else:
+                    w.seen |= 1 << back
+            if why is None:
+                self.changes += 1
+                if time_ms is not None and now_ms is not None:
+                    w.note_clock(time_ms, now_ms)
+            return why
         finally:
             if w is not None:
                 self._w[sender] = w  # most recently heard last: the oldest is evicted first
                 while len(self._w) > self.max_senders:
                     del self._w[next(iter(self._w))]
 
+    def export(self, limit: int | None = None) -> list[SenderRecord]:
+        """The senders to remember (the most recently heard `limit`), oldest first."""
+        items = list(self._w.items())
+        if limit is not None:
+            items = items[-limit:] if limit > 0 else []
+        return [SenderRecord(s, w.incarnation, w.highest, w.offset_ms) for s, w in items]
+
+    def restore(self, records: list[SenderRecord], start_ms: int) -> None:
+        """What a former life of this receiver saved (`export`); `start_ms`: this life's start
+        on the receiver's clock. Senders heard since are kept as heard."""
+        for r in records:
+            if r.sender in self._w:
+                continue
+            floor = None if r.offset_ms is None else start_ms + r.offset_ms
+            self._w[r.sender] = _Window(r.incarnation, r.counter, ALL_SEEN, r.offset_ms,
+                                        start_ms, floor)
+        while len(self._w) > self.max_senders:
+            del self._w[next(iter(self._w))]
+
 
 def open_frame(key: TeamKey, guard: ReplayGuard, data: bytes, *, channels: frozenset[str],
                sender: str | None = None, now_ms: int | None = None,
                max_age_ms: int | None = None) -> Frame:
     """`unseal`, then check channel, sender (if the transport names one), age (if bounded) and
-    replay, in that order, so a genuine frame meant for someone else does not consume a slot."""
+    replay, in that order, so a genuine frame meant for someone else does not consume a slot.
+    `now_ms` (the receiver's clock) also lets the replay guard learn the sender's offset."""
     f = unseal(key, data)
     if f.channel not in channels:
         raise AuthError(WRONG_CHANNEL, f"signed for {f.channel[:80]!r}")
@@ -181,7 +260,8 @@ def open_frame(key: TeamKey, guard: ReplayGuard, data: bytes, *, channels: froze
     if max_age_ms is not None and now_ms is not None and abs(now_ms - f.time_ms) > max_age_ms:
         raise AuthError(STALE, f"{(now_ms - f.time_ms) / 1000:.0f} s from this clock "
                         f"(at most {max_age_ms / 1000:g} s)")
-    if not guard.check(f.sender, f.incarnation, f.counter):
+    why = guard.admit(f.sender, f.incarnation, f.counter, f.time_ms, now_ms)
+    if why is not None:
         raise AuthError(REPLAY, f"{f.sender[:64]} incarnation {f.incarnation} counter "
-                        f"{f.counter} seen before")
+                        f"{f.counter}: {why}")
     return f

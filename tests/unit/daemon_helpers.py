@@ -10,6 +10,7 @@ from typing import Any
 
 from companion.config import parse_config
 from companion.daemon import Daemon
+from companion.security import Guard
 from ecops.scenario import parse_scenario
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -50,6 +51,7 @@ class Net:
 
     def __init__(self) -> None:
         self.market: list[bytes] = []
+        self.guard = Guard(None, "uav1", 0)  # an unauthenticated team: nothing to verify
 
     def publish_market(self, payload: bytes) -> None:
         self.market.append(payload)

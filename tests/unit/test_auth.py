@@ -158,10 +158,14 @@ def test_config_security_section(tmp_path: Path) -> None:
 
     cfg = parse_config(BASE + "[security]\nauthenticate = false\n", "u.toml", env={})
     assert load_team_key(cfg.security, "u.toml", env={}) is None
+    assert cfg.security.market_max_age_s == 300.0
+    cfg = parse_config(BASE + "[security]\nmarket_max_age_s = 0\n", "u.toml", env={})
+    assert cfg.security.market_max_age_s == 0.0  # not bounded
     for bad, needle in (("authenticate = 1", "security.authenticate = 1"),
                         ('key_credential = "../x"', "security.key_credential"),
                         ('key_file = ""', "security.key_file"),
                         ("command_max_age_s = 0", "security.command_max_age_s"),
+                        ("market_max_age_s = -1", "security.market_max_age_s"),
                         ("keyfile = 'x'", "security.keyfile: unknown key")):
         with pytest.raises(ConfigError, match=needle):
             parse_config(BASE + f"[security]\n{bad}\n", "u.toml", env={})
@@ -262,3 +266,86 @@ def test_zenoh_tls_keys(tmp_path: Path) -> None:
             (tls.replace("tls/0.0.0.0", "tcp/0.0.0.0"), "every endpoint must be tls/")):
         with pytest.raises(ConfigError, match=needle):
             parse_config(BASE + "[zenoh]\n" + text, "u.toml", base_dir=tmp_path, env={})
+
+
+# --- replays across a restart (issue 13) -----------------------------------------------------
+
+MCH = "ecops/t/market/uav2"
+T0_MS = 1_750_000_000_000
+
+
+def clocked(key: TeamKey | None, sender: str, incarnation: int, clock: list[int],
+            skew_ms: int = 0, **kw: float) -> Guard:
+    return Guard(key, sender, incarnation, clock_ms=lambda: clock[0] + skew_ms, **kw)
+
+
+def test_a_restarted_receiver_refuses_what_its_former_life_heard(tmp_path: Path) -> None:
+    from companion.security import parse_replay, replay_json
+    from companion.state import StateDir
+
+    clock = [T0_MS]
+    chans = frozenset({MCH})
+    rx = clocked(KEY, "uav1", 1, clock)
+    tx = clocked(KEY, "uav2", 7, clock, skew_ms=40_000)  # its clock 40 s ahead: no matter
+    heard = [tx.seal(MCH, b"m%d" % i) for i in range(3)]
+    older = clocked(KEY, "uav2", 6, clock, skew_ms=40_000).seal(MCH, b"a former life")
+    assert rx.verify("market", older, channels=chans, sender="uav2") == b"a former life"
+    for f in heard[:2]:
+        assert rx.verify("market", f, channels=chans, sender="uav2") is not None
+    sd = StateDir(tmp_path)
+    sd.save_replay(replay_json(rx.replay_records()))
+    clock[0] += 1_000
+    assert rx.verify("market", heard[2], channels=chans, sender="uav2")  # after the save
+    clock[0] += 3_000  # SIGKILL; systemd starts it again
+    recorded = [older, *heard]
+
+    # What a restart used to be: a guard that knows nothing takes every recorded frame again.
+    forgetful = clocked(KEY, "uav1", 2, clock)
+    assert all(forgetful.verify("market", f, channels=chans, sender="uav2") for f in recorded)
+
+    rx2 = clocked(KEY, "uav1", 2, clock)
+    records = StateDir(tmp_path).load_replay(parse_replay)
+    assert records is not None
+    rx2.restore_replay(records)
+    for f in recorded:  # heard before the save, heard after it, of a former incarnation
+        assert rx2.check("market", f, channels=chans, sender="uav2") == (None, auth.REPLAY)
+    # The running peer goes on, and its next life (counter from 1 again) is taken at once.
+    assert rx2.verify("market", tx.seal(MCH, b"new"), channels=chans, sender="uav2") == b"new"
+    tx2 = clocked(KEY, "uav2", 8, clock, skew_ms=40_000)
+    assert rx2.verify("market", tx2.seal(MCH, b"next"), channels=chans, sender="uav2")
+    # A peer never heard before the restart (nothing saved for it) is taken as before.
+    ch3 = "ecops/t/market/uav3"
+    tx3 = clocked(KEY, "uav3", 1, clock)
+    assert rx2.verify("market", tx3.seal(ch3, b"hi"), channels=frozenset({ch3}), sender="uav3")
+
+
+def test_market_frames_are_bounded_in_age_with_room_for_clock_skew() -> None:
+    clock = [T0_MS]
+    chans = frozenset({MCH})
+    rx = clocked(KEY, "uav1", 1, clock)
+    for skew_s, ok in ((-299, True), (299, True), (-301, False), (301, False)):
+        tx = clocked(KEY, "uav2", 1000 + skew_s, clock, skew_ms=skew_s * 1000)
+        assert rx.check("market", tx.seal(MCH, b"x"), channels=chans)[1] == (
+            None if ok else auth.STALE), skew_s
+    unbounded = clocked(KEY, "uav1", 1, clock, market_max_age_s=0.0)
+    far = clocked(KEY, "uav2", 1, clock, skew_ms=-10**9)
+    assert unbounded.verify("market", far.seal(MCH, b"x"), channels=chans) == b"x"
+
+
+def test_the_replay_file_is_checked_field_by_field() -> None:
+    from companion.security import parse_replay, replay_json
+    from ecops.market.auth import SenderRecord
+
+    good = [SenderRecord("uav2", 7, 12, -40), SenderRecord("gs-1", 1, 3, None)]
+    assert parse_replay(replay_json(good)) == good
+    for bad in (b"[]", b'{"version": 2, "senders": []}', b'{"version": 1}',
+                b'{"version": 1, "senders": [["a", 1, 2]]}',
+                b'{"version": 1, "senders": [["a", -1, 2, 0]]}',
+                b'{"version": 1, "senders": [["a", 1, true, 0]]}',
+                b'{"version": 1, "senders": [["a", 1, 2, 1.5]]}',
+                b'{"version": 1, "senders": [["a", 1, 2, NaN]]}',
+                b'{"version": 1, "senders": [["", 1, 2, 0]]}',
+                b'{"version": 1, "senders": [["a", 1, 2, 0], ["a", 1, 3, 0]]}',
+                b'{"version": 1, "senders": [["a", 1, 2, 100000000000000000]]}'):
+        with pytest.raises(ValueError):
+            parse_replay(bad)

@@ -19,6 +19,7 @@ from typing import Any
 from companion.config import load_config
 from companion.daemon import Daemon
 from companion.security import Guard
+from ecops.market.auth import TeamKey
 from ecops.scenario import parse_scenario
 
 from .daemon_helpers import LEASE_S, ROOT, SPEEDUP, Clock, Stall
@@ -47,7 +48,8 @@ class Net:
         return [e["kind"] for e in self.events]
 
 
-def start(tmp_path: Path, scenario: Path | None = FIG11) -> tuple[Daemon, Net]:
+def start(tmp_path: Path, scenario: Path | None = FIG11,
+          key: TeamKey | None = None) -> tuple[Daemon, Net]:
     """A daemon started as `ecops-companion --config` starts it (up to its first tick)."""
     cfg_path = tmp_path / "uav1.toml"
     line = "" if scenario is None else f'scenario = "{scenario}"\n'
@@ -60,11 +62,12 @@ authenticate = false\n""")
     if cfg.vehicle.scenario is not None:  # as companion.cli does
         text = cfg.vehicle.scenario.read_text()
         mission = parse_scenario(text, str(cfg.vehicle.scenario))
-    d = Daemon(cfg, mission=mission, mission_text=text)
+    d = Daemon(cfg, mission=mission, mission_text=text, key=key)
     net = Net()
     d.clock, d.stall, d.network = Clock(), Stall(), net  # type: ignore[assignment]
     d.state_dir.prepare()
     d.incarnation = d.state_dir.next_incarnation()
+    net.guard = d._make_guard()
     asyncio.run(d.start_mission())
     return d, net
 
@@ -186,5 +189,27 @@ def test_an_activation_the_clocks_put_in_the_future_is_not_restored(tmp_path: Pa
         assert not again.active and again.mission_time() is None
         problems = [e["problem"] for e in net.events if e["kind"] == "state_error"]
         assert any("in the future" in p for p in problems), problems
+    finally:
+        stop(again)
+
+
+KEY = TeamKey(b"a team key of at least thirty-two bytes")
+
+
+def test_the_replay_windows_survive_a_restart(tmp_path: Path) -> None:
+    first, net = start(tmp_path, key=KEY)
+    ch = "ecops/t/market/uav2"
+    chans = frozenset({ch})
+    frame = Guard(KEY, "uav2", 5).seal(ch, b"a market message")
+    assert net.guard.verify("market", frame, channels=chans, sender="uav2") is not None
+    asyncio.run(first._coordinate(0.0))  # the next tick saves a sender first heard
+    assert (tmp_path / "state" / "replay.json").exists()
+    stop(first)
+    again, net = start(tmp_path, key=KEY)
+    try:
+        assert net.guard.check("market", frame, channels=chans, sender="uav2") == (
+            None, "replay")
+        assert Guard(KEY, "uav1", 9).verify("market", frame, channels=chans) is not None, \
+            "(a guard that knows nothing would take it)"
     finally:
         stop(again)
