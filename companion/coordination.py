@@ -13,6 +13,13 @@ coordinator (SPEC 2.3). A daemon that gets one from the ground station hands it 
 took it (tasks known, table activated), so the command lands wherever the coordinator is and
 survives an election in between. The coordinator's handling is idempotent.
 
+With a team key, a relayed command carries the operator's own signed frame (`proof`) and the
+receiver checks it again (`operator_check`: signature, channel, the operator's 60 s age), so a
+relay is never fresher than the operator's command: a recorded vehicle frame holding a
+`LoadMission` cannot replace the coordinator's task list after the operator's command has
+aged. A command with no such frame (a mission from the config or the state directory) or one
+gone stale is handed to this vehicle's own node only, not relayed.
+
 Market time is the daemon's clock (sim seconds since the daemon started): the agents only
 compare their own deadlines with it. Time limits are sim seconds, but never shorter than a
 fraction of a wall second (`market_config`): on a shared CPU, wall-clock hiccups are
@@ -21,7 +28,9 @@ multiplied by the speed-up.
 
 from __future__ import annotations
 
+import json
 import logging
+import tomllib
 from collections import Counter
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field, replace
@@ -44,6 +53,10 @@ from ecops.mission import Mission
 log = logging.getLogger(__name__)
 
 OperatorMessage = LoadMission | Activate | AddTarget
+# Why a relayed operator command may not be taken (None: it may): `companion.security` reasons,
+# or `wrong_proof` (a genuine, fresh operator frame, but not the command relayed).
+OperatorCheck = Callable[[OperatorMessage], str | None]
+WRONG_PROOF = "wrong_proof"
 
 
 # A trade must raise team J by more than this fraction of the mission's smallest reward. The
@@ -97,6 +110,46 @@ class _Pending:
     msg: OperatorMessage
     done: Callable[[MarketNode], bool]
     next_s: float = float("-inf")
+    relayed: bool = False  # sent on the market at least once
+    expired: bool = False  # its proof went stale before the team took it
+
+
+def operator_check(verify: Callable[[bytes], tuple[bytes | None, str | None]]
+                   ) -> OperatorCheck:
+    """The check of relayed operator commands for `MarketCoordination`: `verify(proof)` is the
+    operator frame's payload if genuine, fresh and for an operator channel
+    (`companion.security.Guard.check_operator`), and that payload must be the command relayed:
+    `activate`; `target_add` of the same id; `mission_load` (or a `mission` put) of a
+    scenario of the same name."""
+    def check(msg: OperatorMessage) -> str | None:
+        if not msg.proof:
+            return "unsigned"
+        payload, why = verify(msg.proof)
+        if payload is None:
+            return why or "bad_signature"
+        return None if _is_command_for(payload, msg) else WRONG_PROOF
+
+    return check
+
+
+def _is_command_for(payload: bytes, msg: OperatorMessage) -> bool:
+    try:
+        body = json.loads(payload)
+    except ValueError:
+        return False
+    if not isinstance(body, dict):
+        return False
+    cmd = body.get("cmd")
+    if isinstance(msg, Activate):
+        return cmd == "activate"
+    if isinstance(msg, AddTarget):
+        return cmd == "target_add" and str(body.get("id")) == msg.task.id
+    if cmd not in ("mission_load", None) or not isinstance(body.get("scenario"), str):
+        return False
+    try:
+        return bool(tomllib.loads(body["scenario"]).get("name") == msg.name)
+    except (tomllib.TOMLDecodeError, RecursionError):
+        return False
 
 
 def _known(node: MarketNode) -> set[str]:
@@ -108,8 +161,11 @@ class MarketCoordination:
     """One vehicle's market node and its plumbing. Every method runs on the worker thread."""
 
     def __init__(self, mission: Mission, vehicle_id: str, valuer: TaskValuer,
-                 config: MarketConfig, *, incarnation: int = 0) -> None:
+                 config: MarketConfig, *, incarnation: int = 0,
+                 operator_check: OperatorCheck | None = None) -> None:
         self.mission = mission
+        # None: an unauthenticated team, where relayed commands are taken as they come.
+        self.operator_check = operator_check
         self.vehicle_id = vehicle_id
         self.roster = tuple(v.id for v in mission.vehicles)
         self.node = MarketNode(vehicle_id, self.roster, valuer, config, incarnation)
@@ -122,17 +178,18 @@ class MarketCoordination:
         self.received = 0
 
     # --- operator commands -------------------------------------------------------------------
-    def load_mission(self) -> None:
+    # `proof`: the operator's signed frame the command came in (relayed with it).
+    def load_mission(self, proof: bytes = b"") -> None:
         specs = tuple(spec_of(t) for t in self.mission.targets if not t.is_popup)
         ids = {s.id for s in specs}
-        self._queue(op(LoadMission, name=self.mission.name, tasks=specs),
+        self._queue(op(LoadMission, name=self.mission.name, tasks=specs, proof=proof),
                     lambda n: ids <= _known(n))
 
-    def activate(self) -> None:
-        self._queue(op(Activate), lambda n: n.activated)
+    def activate(self, proof: bytes = b"") -> None:
+        self._queue(op(Activate, proof=proof), lambda n: n.activated)
 
-    def add_target(self, spec: TaskSpec) -> None:
-        self._queue(op(AddTarget, task=spec), lambda n: spec.id in _known(n))
+    def add_target(self, spec: TaskSpec, proof: bytes = b"") -> None:
+        self._queue(op(AddTarget, task=spec, proof=proof), lambda n: spec.id in _known(n))
 
     def restore(self, claims: dict[str, tuple[int, int]], visited: list[str]) -> None:
         """Claims and visits saved before a restart (`companion.state.Progress`)."""
@@ -172,6 +229,15 @@ class MarketCoordination:
                 self._refuse("wrong_sender", f"{type(msg).__name__} from {msg.sender[:64]!r} "
                              f"heard on market/{heard_from}")
                 continue
+            if (heard_from is not None and msg.sender == OPERATOR
+                    and self.operator_check is not None):
+                # (only operator commands speak for the operator)
+                why = (self.operator_check(msg) if isinstance(msg, LoadMission | Activate
+                                                              | AddTarget) else "wrong_sender")
+                if why is not None:
+                    self._refuse(why, f"{type(msg).__name__} relayed by {heard_from}: not a "
+                                 "fresh operator command signed with the team key")
+                    continue
             self.received += 1
             if msg.sender == self.vehicle_id:
                 continue
@@ -209,8 +275,22 @@ class MarketCoordination:
             if now >= p.next_s:
                 p.next_s = now + self.config.heartbeat_s
                 self.node.operator(p.msg, now)
-                out.append(encode(p.msg))  # for the coordinator, wherever it is
+                if self._relayable(p):
+                    out.append(encode(p.msg))  # for the coordinator, wherever it is
         self._pending = keep
+
+    def _relayable(self, p: _Pending) -> bool:
+        """Whether the team would take this relay: always in an unauthenticated team; with a
+        key only with the operator's fresh frame (a command gone stale is said once)."""
+        if self.operator_check is None:
+            return True
+        why = self.operator_check(p.msg)
+        if why is not None and p.relayed and not p.expired:
+            p.expired = True
+            log.warning("operator command %s not taken by the team while fresh (%s): no longer "
+                        "relayed; send it again", type(p.msg).__name__, why)
+        p.relayed = p.relayed or why is None
+        return why is None
 
     def _view(self, acks: list[OperatorAck]) -> MarketView:
         node = self.node
@@ -225,4 +305,4 @@ class MarketCoordination:
             versions={t: v.rows[t].version for t in tasks if t in v.rows})
 
 
-__all__ = ["MarketCoordination", "MarketView", "Message", "market_config"]
+__all__ = ["MarketCoordination", "MarketView", "Message", "market_config", "operator_check"]

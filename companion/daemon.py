@@ -51,7 +51,13 @@ from companion.autopilot import (
     LinkState,
 )
 from companion.config import CompanionConfig
-from companion.coordination import MarketCoordination, MarketView, market_config
+from companion.coordination import (
+    MarketCoordination,
+    MarketView,
+    OperatorCheck,
+    market_config,
+    operator_check,
+)
 from companion.network import (
     Command,
     MarketBytes,
@@ -60,6 +66,7 @@ from companion.network import (
     PeerPresence,
     SensorBytes,
 )
+from companion.network import key as zkey
 from companion.notify import Notifier
 from companion.planning import PlanningRunner, PlanResult, Worker, fuel_left, make_planner
 from companion.security import Guard, parse_replay, replay_json, summarise
@@ -192,10 +199,11 @@ class Daemon:
     # --- mission -----------------------------------------------------------------------------
 
     async def load_mission(self, mission: Mission, text: str | None = None, *,
-                           new_flight: bool | None = None) -> None:
+                           new_flight: bool | None = None, proof: bytes = b"") -> None:
         """Take a mission: planner and market node for it, built on the worker thread.
         `text` (the scenario) is saved in the state directory; a `new_flight` (by default:
-        whenever `text` is given) sets the former flight's progress aside."""
+        whenever `text` is given) sets the former flight's progress aside. `proof`: the
+        operator's signed frame it came in (relayed to the team with it)."""
         if self.active:
             raise ValueError("mission already active; restart the daemon to load another one")
         try:
@@ -210,9 +218,11 @@ class Daemon:
             seed = self.cfg.mavlink.system_id * 1000 + self.incarnation
             valuer = await worker.run(make_planner, mission, self.vid, seed)
             mcfg = market_config(self.cfg.runtime.speedup, self.cfg.zenoh.lease_s, mission)
+            check = self._operator_check(mission)
             market = await worker.run(lambda: MarketCoordination(
-                mission, self.vid, valuer, mcfg, incarnation=self.incarnation))
-            await worker.run(market.load_mission)
+                mission, self.vid, valuer, mcfg, incarnation=self.incarnation,
+                operator_check=check))
+            await worker.run(market.load_mission, proof)
         finally:
             self._loading = False
         if self.active:  # activated by the team while we were building
@@ -386,6 +396,17 @@ class Daemon:
                 loop.remove_signal_handler(sig)
         log.info("ecops-companion %s stopped", self.vid)
         return 0
+
+    def _operator_check(self, mission: Mission) -> OperatorCheck | None:
+        """With a team key: how operator commands relayed by the other vehicles are checked
+        (the operator's own frame inside, on an operator channel of this team, fresh)."""
+        guard = self.network.guard if self.network is not None else None
+        if guard is None or not guard.authenticated:
+            return None
+        team = self.cfg.vehicle.team
+        channels = frozenset([zkey(team, "cmd", v.id) for v in mission.vehicles]
+                             + [zkey(team, "cmd", "*"), zkey(team, "mission")])
+        return operator_check(lambda proof: guard.check_operator(proof, channels))
 
     def _make_guard(self) -> Guard:
         """The signer and verifier of this life. The incarnation orders its signed frames after
@@ -730,47 +751,49 @@ class Daemon:
                 self._presence_dirty = True
                 self.event("peer", peer=item.vehicle, alive=item.alive)
             elif isinstance(item, MissionText):
-                await self._load_text(item.scenario, f"zenoh:{item.sender}")
+                await self._load_text(item.scenario, f"zenoh:{item.sender}", item.frame)
             elif isinstance(item, SensorBytes):
                 await self._on_sensor(item)
             elif isinstance(item, Command):
                 try:
-                    answer = await self._command(item.body)
+                    answer = await self._command(item.body, item.frame)
                 except Exception as exc:  # the ground station gets an answer whatever happens
                     log.exception("command %s failed", item.name)
                     answer = {"vehicle": self.vid, "cmd": item.name, "ok": False,
                               "error": f"internal error: {exc}"}
                 item.reply(answer)
 
-    async def _load_text(self, text: str, source: str) -> dict[str, Any]:
+    async def _load_text(self, text: str, source: str, proof: bytes = b"") -> dict[str, Any]:
         from ecops.scenario import parse_scenario  # only needed when a mission arrives
 
         try:
             mission = parse_scenario(text, source)
             if self.mission is not None and mission == self.mission:
                 return {"ok": True, "mission": mission.name, "known": True}
-            await self.load_mission(mission, text)
+            await self.load_mission(mission, text, proof=proof)
         except ValueError as exc:
             log.warning("mission rejected: %s", exc)
             return {"ok": False, "error": str(exc)}
         return {"ok": True, "mission": mission.name}
 
-    async def _command(self, body: dict[str, Any]) -> dict[str, Any]:
+    async def _command(self, body: dict[str, Any], frame: bytes = b"") -> dict[str, Any]:
+        """A ground-station command; `frame`: the signed frame it came in, relayed to the team
+        with the market commands it starts (their proof)."""
         name = str(body.get("cmd", ""))
         base = {"vehicle": self.vid, "cmd": name}
         if name == "activate":
             if self.mission is None or self.market is None or self.worker is None:
                 return {**base, "ok": False, "error": "no mission loaded"}
             self._activate("groundstation")
-            await self.worker.run(self.market.activate)
+            await self.worker.run(self.market.activate, frame)
             return {**base, "ok": True, "t": self.mission_time()}
         if name == "mission_load":
             return {**base, **await self._load_text(str(body.get("scenario", "")),
-                                                   "groundstation")}
+                                                   "groundstation", frame)}
         if name == "status":
             return {**base, "ok": True, "state": self.state()}
         if name == "target_add":
-            return {**base, **await self._add_target(body)}
+            return {**base, **await self._add_target(body, frame)}
         if name == "ping":
             return {**base, "ok": True}
         return {**base, "ok": False, "error": f"unknown command {name!r}"}
@@ -785,7 +808,7 @@ class Daemon:
         self.event("activated", mission=self.mission.name, source=source)
         self._save_progress()
 
-    async def _add_target(self, body: dict[str, Any]) -> dict[str, Any]:
+    async def _add_target(self, body: dict[str, Any], proof: bytes = b"") -> dict[str, Any]:
         if self.mission is None or self.market is None or self.worker is None:
             return {"ok": False, "error": "no mission loaded"}
         try:
@@ -813,7 +836,7 @@ class Daemon:
             return {"ok": True, "known": True}
         if await self.worker.run(self.market.knows, tid):
             return {"ok": True, "known": True}
-        await self.worker.run(self.market.add_target, spec)
+        await self.worker.run(self.market.add_target, spec, proof)
         self.event("target_added", target=tid, lat=round(lat, 7), lon=round(lon, 7))
         return {"ok": True}
 

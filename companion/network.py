@@ -65,15 +65,18 @@ class SensorBytes:
 class MissionText:
     sender: str
     scenario: str
+    frame: bytes = b""  # the signed frame it came in (relayed to the team as its proof)
 
 
 class Command:
     """A ground-station command waiting for this vehicle's acknowledgement."""
 
-    def __init__(self, query: Any, reply_key: str, body: dict[str, Any]) -> None:
+    def __init__(self, query: Any, reply_key: str, body: dict[str, Any],
+                 frame: bytes = b"") -> None:
         self._query = query
         self._reply_key = reply_key
         self.body = body
+        self.frame = frame  # the signed frame it came in (relayed to the team as its proof)
         self.name = str(body.get("cmd", ""))
         self._done = False
 
@@ -258,7 +261,8 @@ class Network:
             self._hand_over(SensorBytes(target, data))
 
     def _on_mission(self, sample: Any) -> None:
-        data = self.guard.verify("mission", bytes(sample.payload.to_bytes()),
+        frame = bytes(sample.payload.to_bytes())
+        data = self.guard.verify("mission", frame,
                                  channels=frozenset({key(self.team, "mission")}), operator=True,
                                  origin="mission")
         if data is None:
@@ -270,7 +274,7 @@ class Network:
         except (ValueError, KeyError, TypeError):
             self.guard.reject("mission", "malformed", "not a JSON mission message", "mission")
             return
-        self._hand_over(MissionText(sender, text))
+        self._hand_over(MissionText(sender, text, frame if self.guard.authenticated else b""))
 
     def _on_state_query(self, query: Any) -> None:
         query.reply(key(self.team, "state", self.vehicle_id), self._state_bytes)
@@ -287,6 +291,7 @@ class Network:
         payload = query.payload
         data = bytes(payload.to_bytes()) if payload is not None else b"{}"
         body = _read_only(data)
+        frame = b""
         if body is None:
             # Everything that changes the vehicle must carry the team's signature.
             data_ok, reason = self.guard.check(
@@ -305,7 +310,8 @@ class Network:
                 self.guard.reject("cmd", "malformed", f"bad command: {exc}", "cmd")
                 refuse(f"bad command: {exc}")
                 return
-        self._hand_over(Command(query, reply_key, body))
+            frame = data if self.guard.authenticated else b""
+        self._hand_over(Command(query, reply_key, body, frame))
 
 
 def _read_only(data: bytes) -> dict[str, Any] | None:

@@ -314,6 +314,14 @@ class TaskDone(Header):
 
 # --- ground station -> coordinator ------------------------------------------------------
 
+MAX_PROOF_BYTES = 64 * 1024 + 1024
+"""An operator message relayed by a vehicle carries the operator's own signed frame as its
+`proof` (`ecops.market.auth` format): receivers check that frame's signature and age again,
+so a relay is never fresher than what the operator sent. Empty: not relayed from a signed
+command (an unauthenticated team, or a mission the vehicle loaded itself)."""
+
+Proof = Annotated[bytes, Meta(max_length=MAX_PROOF_BYTES)]
+
 
 @dataclass(frozen=True, kw_only=True)
 class LoadMission(Header):
@@ -322,6 +330,7 @@ class LoadMission(Header):
     name: Id
     tasks: tuple[TaskSpec, ...]
     request: Count = 0  # echoed in the OperatorAck
+    proof: Proof = b""
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -329,6 +338,7 @@ class Activate(Header):
     """Operator: start flying the plan (on-line planning starts, SPEC 2.2)."""
 
     request: Count = 0
+    proof: Proof = b""
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -337,6 +347,7 @@ class AddTarget(Header):
 
     task: TaskSpec
     request: Count = 0
+    proof: Proof = b""
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -78,6 +78,8 @@ def for_type(tp: Any, name: str = "",
         return st.integers(-(2**63), 2**63 - 1)
     if tp is str:
         return st.text(max_size=80)
+    if tp is bytes:
+        return st.binary(max_size=80)
     if dataclasses.is_dataclass(tp):
         return instances(tp, floats)
     raise TypeError(f"no fuzz strategy for {tp!r} ({name})")
