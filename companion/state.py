@@ -331,8 +331,9 @@ class StateDir:
             prev = self.root / "incarnation.prev"
             with contextlib.suppress(OSError, ValueError):
                 before = parse_incarnation(read_bounded(prev, MAX_INCARNATION_BYTES))
-                if before > last:  # rotated from an earlier value: this one went backwards
-                    trouble, last = f"{path}: {last}, below its backup copy ({before})", None
+                if before >= last:  # the backup is the value before: this one went backwards
+                    trouble = f"{path}: {last}, not above its backup copy ({before})"
+                    last = None
                     self._trusted.discard("incarnation")
         if trouble is not None:
             backup = self._incarnation_backup()

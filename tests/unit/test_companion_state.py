@@ -221,7 +221,7 @@ def test_with_no_backup_the_state_file_or_the_clock_keeps_it_above(tmp_path: Pat
     assert StateDir(tmp_path).next_incarnation(NOW) == int(NOW) + 1
     (tmp_path / "incarnation").write_text("3")  # below its backup copy: went backwards
     sd = StateDir(tmp_path)
-    assert sd.next_incarnation(100.0) > int(NOW) and "below its backup" in sd.problems[0]
+    assert sd.next_incarnation(100.0) > int(NOW) and "not above its backup" in sd.problems[0]
 
 
 def test_the_mission_backup_is_used_only_for_the_flight_in_progress(tmp_path: Path) -> None:
