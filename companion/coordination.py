@@ -57,6 +57,7 @@ OperatorMessage = LoadMission | Activate | AddTarget
 # or `wrong_proof` (a genuine, fresh operator frame, but not the command relayed).
 OperatorCheck = Callable[[OperatorMessage], str | None]
 WRONG_PROOF = "wrong_proof"
+MATCHES_KEPT = 64  # relayed commands whose proof was matched, remembered
 
 
 # A trade must raise team J by more than this fraction of the mission's smallest reward. The
@@ -121,13 +122,25 @@ def operator_check(verify: Callable[[bytes], tuple[bytes | None, str | None]]
     (`companion.security.Guard.check_operator`), and that payload must be the command relayed:
     `activate`; `target_add` of the same id; `mission_load` (or a `mission` put) of a
     scenario of the same name."""
+    # Whether a proof is the command relayed does not change: kept, as the same proof comes
+    # again every heartbeat from every relaying vehicle (parsing a mission's TOML took 8 ms).
+    matches: dict[tuple[bytes, str], bool] = {}
+
     def check(msg: OperatorMessage) -> str | None:
         if not msg.proof:
             return "unsigned"
-        payload, why = verify(msg.proof)
+        payload, why = verify(msg.proof)  # signature and age: every time
         if payload is None:
             return why or "bad_signature"
-        return None if _is_command_for(payload, msg) else WRONG_PROOF
+        what = (msg.name if isinstance(msg, LoadMission) else
+                msg.task.id if isinstance(msg, AddTarget) else "")
+        key = (msg.proof, f"{type(msg).__name__}:{what}")
+        ok = matches.get(key)
+        if ok is None:
+            ok = matches[key] = _is_command_for(payload, msg)
+            while len(matches) > MATCHES_KEPT:
+                del matches[next(iter(matches))]
+        return None if ok else WRONG_PROOF
 
     return check
 
