@@ -236,7 +236,8 @@ def test_strangers_are_refused_logged_and_counted(tmp_path: Path, free_port: Cal
 
         # Control: the same claim signed with the team key moves uav1 to term 1001 — the
         # refusals above are the authentication's doing, not the market ignoring the messages.
-        member = Guard(TeamKey(SECRET.encode()), "uav2", 10**6)  # (shadows the real uav2)
+        # (shadows the real uav2: above its incarnation, which counts from the wall clock)
+        member = Guard(TeamKey(SECRET.encode()), "uav2", 2**52)
         claim = forged("hijack")[-1]
         ch = key(TEAM, "market", "uav2")
         rogue.put(ch, member.seal(ch, encode(claim)))
