@@ -512,6 +512,16 @@ class Daemon:
             self.state_dir.problem(f"{path}: activated {-ago_s:.0f} s in the future by this "
                                    "machine's clocks: not restored; starting inactive")
             return
+        flown_s = max(0.0, ago_s) * self.cfg.runtime.speedup
+        if self.spec is not None and flown_s > self.spec.endurance_s:
+            # No aircraft is still flying that flight: carrying on would fly a stale plan.
+            log.warning("%s: the flight of mission %s was activated %.0f s ago (mission "
+                        "time), beyond the vehicle's endurance of %.0f s: over, not restored; "
+                        "load or activate a mission", path, progress.mission, flown_s,
+                        self.spec.endurance_s)
+            self.event("not_restored", mission=progress.mission, reason="over",
+                       mission_time_s=round(flown_s, 1))
+            return
         now = self.clock.now()
         self.active = True
         self.activated_at_s = now - max(0.0, ago_s) * self.cfg.runtime.speedup

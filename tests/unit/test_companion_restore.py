@@ -213,3 +213,23 @@ def test_the_replay_windows_survive_a_restart(tmp_path: Path) -> None:
             "(a guard that knows nothing would take it)"
     finally:
         stop(again)
+
+
+def test_a_flight_older_than_the_vehicles_endurance_is_over_not_restored(
+        tmp_path: Path) -> None:
+    first, _ = start(tmp_path)
+    fly_a_while(first)
+    stop(first)
+    state = tmp_path / "state"
+    doc = json.loads((state / "progress.json").read_text())
+    doc["boot_id"] = "another boot"  # rebooted the next morning
+    doc["activated_unix_s"] -= 12 * 3600.0
+    (state / "progress.json").write_text(json.dumps(doc))
+    again, net = start(tmp_path)
+    try:
+        assert not again.active and again._saved_claims == {}
+        [ev] = [e for e in net.events if e["kind"] == "not_restored"]
+        assert ev["reason"] == "over"
+        assert (state / "progress.json").exists()  # kept, not forgotten
+    finally:
+        stop(again)
