@@ -526,7 +526,11 @@ class Daemon:
         self.active = True
         self.activated_at_s = now - max(0.0, ago_s) * self.cfg.runtime.speedup
         self._restored_at = now
-        self._activated_mono = (progress.activated_mono_s, progress.activated_unix_s)
+        # In this boot's clocks: saved as they were, a reboot's first save paired the former
+        # boot's CLOCK_MONOTONIC reading with this boot's id (the next restart then found the
+        # activation days "in the future" and did not restore).
+        self._activated_mono = (time.monotonic() - max(0.0, ago_s),
+                                time.time() - max(0.0, ago_s))
         self.visited = dict(progress.visited)
         claims = {t: v for t, v in progress.claims.items() if t not in self.visited}
         await self.worker.run(self.market.restore, claims, sorted(self.visited))

@@ -259,7 +259,8 @@ class Progress:
                 raise ValueError(f"claims[{k!r}] = {_show(v)}: not [epoch, seq]")
             claims[k] = (_count(f"claims[{k!r}] epoch", v[0]), _count(f"claims[{k!r}] seq", v[1]))
         return cls(mission=_text("mission", d["mission"], MAX_NAME_CHARS),
-                   activated_mono_s=_number("activated_mono_s", d["activated_mono_s"], 0.0,
+                   # (negative: activated before this boot, carried over a reboot)
+                   activated_mono_s=_number("activated_mono_s", d["activated_mono_s"], -1.0e12,
                                             1.0e12),
                    activated_unix_s=_number("activated_unix_s", d["activated_unix_s"], 0.0,
                                             1.0e12),

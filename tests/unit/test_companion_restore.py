@@ -233,3 +233,26 @@ def test_a_flight_older_than_the_vehicles_endurance_is_over_not_restored(
         assert (state / "progress.json").exists()  # kept, not forgotten
     finally:
         stop(again)
+
+
+def test_after_a_reboot_the_saved_activation_is_in_this_boots_clocks(tmp_path: Path) -> None:
+    first, _ = start(tmp_path)
+    fly_a_while(first)
+    stop(first)
+    state = tmp_path / "state"
+    doc = json.loads((state / "progress.json").read_text())
+    doc["boot_id"] = "the boot before"  # the machine rebooted: its CLOCK_MONOTONIC restarted
+    doc["activated_mono_s"] = 1.0e6
+    doc["activated_unix_s"] -= 30.0
+    (state / "progress.json").write_text(json.dumps(doc))
+    again, _ = start(tmp_path)
+    again.visited["t2"] = 60.0
+    again._save_progress()  # the next visit, saved by this boot
+    stop(again)
+    third, _ = start(tmp_path)  # restarted once more (same boot)
+    try:
+        assert third.active and set(third.visited) == {"t1", "t2"}
+        t = third.mission_time()
+        assert t is not None and 0.0 <= t <= 60.0 * SPEEDUP  # about 30 s (wall) ago
+    finally:
+        stop(third)

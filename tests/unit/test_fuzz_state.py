@@ -72,7 +72,8 @@ def damaged_progress(draw: st.DrawFn) -> bytes:
 def check_progress(p: Progress) -> None:
     """Every value a restored daemon would use is sane."""
     assert isinstance(p.mission, str) and 0 < len(p.mission) <= 256
-    for x in (p.activated_mono_s, p.activated_unix_s, *p.visited.values()):
+    assert isinstance(p.activated_mono_s, float) and math.isfinite(p.activated_mono_s)
+    for x in (p.activated_unix_s, *p.visited.values()):
         assert isinstance(x, float) and math.isfinite(x) and x >= 0.0
     for k, (e, s) in p.claims.items():
         assert isinstance(k, str) and type(e) is int and type(s) is int
