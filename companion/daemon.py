@@ -195,6 +195,7 @@ class Daemon:
         self._problems_told = 0  # state directory problems published as events
         self._replay_saved = (0, 0)  # the guard's replay_changes() at the last save
         self._replay_saved_mono = -math.inf
+        self._replay_writing: threading.Thread | None = None
 
     # --- mission -----------------------------------------------------------------------------
 
@@ -441,8 +442,21 @@ class Daemon:
         if not (final or new_sender
                 or time.monotonic() - self._replay_saved_mono >= REPLAY_SAVE_WALL_S):
             return
-        self.state_dir.save_replay(replay_json(network.guard.replay_records()))
+        writing = self._replay_writing
+        if writing is not None and writing.is_alive():
+            if not final:
+                return  # the one under way is a moment older; the next tick tries again
+            writing.join(1.0)
+        data = replay_json(network.guard.replay_records())
         self._replay_saved, self._replay_saved_mono = changes, time.monotonic()
+        if final:
+            self.state_dir.save_replay(data)
+            return
+        # Off the event loop: an fsync on a busy disk can take a second, and the loop must
+        # keep the market's heartbeats going (a silent term for a presence timeout is lost).
+        self._replay_writing = threading.Thread(target=self.state_dir.save_replay,
+                                                args=(data,), name="replay-save", daemon=True)
+        self._replay_writing.start()
 
     async def start_mission(self) -> None:
         """The mission at start, and the flight's progress if it is the flight in the state

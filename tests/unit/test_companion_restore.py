@@ -203,6 +203,8 @@ def test_the_replay_windows_survive_a_restart(tmp_path: Path) -> None:
     frame = Guard(KEY, "uav2", 5).seal(ch, b"a market message")
     assert net.guard.verify("market", frame, channels=chans, sender="uav2") is not None
     asyncio.run(first._coordinate(0.0))  # the next tick saves a sender first heard
+    assert first._replay_writing is not None
+    first._replay_writing.join(10.0)  # (written off the event loop)
     assert (tmp_path / "state" / "replay.json").exists()
     stop(first)
     again, net = start(tmp_path, key=KEY)
