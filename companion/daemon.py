@@ -37,6 +37,7 @@ import signal
 import threading
 import time
 from collections.abc import Awaitable, Callable
+from dataclasses import replace
 from typing import Any
 
 import numpy as np
@@ -50,7 +51,13 @@ from companion.autopilot import (
     LinkState,
 )
 from companion.config import CompanionConfig
-from companion.coordination import MarketCoordination, MarketView, market_config
+from companion.coordination import (
+    MarketCoordination,
+    MarketView,
+    OperatorCheck,
+    market_config,
+    operator_check,
+)
 from companion.network import (
     Command,
     MarketBytes,
@@ -59,9 +66,10 @@ from companion.network import (
     PeerPresence,
     SensorBytes,
 )
+from companion.network import key as zkey
 from companion.notify import Notifier
 from companion.planning import PlanningRunner, PlanResult, Worker, fuel_left, make_planner
-from companion.security import Guard, summarise
+from companion.security import Guard, parse_replay, replay_json, summarise
 from companion.sensor import SensorError, decode_report
 from companion.stall import StallWatch
 from companion.state import Progress, StateDir, boot_id
@@ -92,6 +100,8 @@ ALLOCATION_WAIT_S = 20.0  # after activation, hold this long (sim) for a first t
 MISSED_VISIT_S = 30.0  # a committed target not visited this long after its plan time: replan
 MISSED_LAG_MAX_S = 120.0  # ...plus how late the vehicle is on its plan, up to this
 MAX_INBOX = 5000  # market messages buffered between two coordination ticks
+REPLAY_SAVE_WALL_S = 5.0  # replay.json at most this often (a new sender at once)
+RESTORE_CLOCK_SLACK_S = 5.0  # an activation this far "ahead" of the clocks is a clock step
 
 
 class SimClock:
@@ -182,11 +192,19 @@ class Daemon:
         self.sensor_rejected = 0  # malformed or inconsistent, dropped
         self.reported: dict[str, Target] = {}  # latest sensor-updated prediction per target
         self._sensor_last_warn = -math.inf
+        self._problems_told = 0  # state directory problems published as events
+        self._replay_saved = (0, 0)  # the guard's replay_changes() at the last save
+        self._replay_saved_mono = -math.inf
+        self._replay_writing: threading.Thread | None = None
 
     # --- mission -----------------------------------------------------------------------------
 
-    async def load_mission(self, mission: Mission, text: str | None = None) -> None:
-        """Take a mission: planner and market node for it, built on the worker thread."""
+    async def load_mission(self, mission: Mission, text: str | None = None, *,
+                           new_flight: bool | None = None, proof: bytes = b"") -> None:
+        """Take a mission: planner and market node for it, built on the worker thread.
+        `text` (the scenario) is saved in the state directory; a `new_flight` (by default:
+        whenever `text` is given) sets the former flight's progress aside. `proof`: the
+        operator's signed frame it came in (relayed to the team with it)."""
         if self.active:
             raise ValueError("mission already active; restart the daemon to load another one")
         try:
@@ -201,9 +219,11 @@ class Daemon:
             seed = self.cfg.mavlink.system_id * 1000 + self.incarnation
             valuer = await worker.run(make_planner, mission, self.vid, seed)
             mcfg = market_config(self.cfg.runtime.speedup, self.cfg.zenoh.lease_s, mission)
+            check = self._operator_check(mission)
             market = await worker.run(lambda: MarketCoordination(
-                mission, self.vid, valuer, mcfg, incarnation=self.incarnation))
-            await worker.run(market.load_mission)
+                mission, self.vid, valuer, mcfg, incarnation=self.incarnation,
+                operator_check=check))
+            await worker.run(market.load_mission, proof)
         finally:
             self._loading = False
         if self.active:  # activated by the team while we were building
@@ -234,9 +254,10 @@ class Daemon:
         # a few times always gets there, and the other half is the aircraft's to wander in.
         keep_out = KeepOut.of_mission(mission, 0.5 * mission.no_fly_margin_m)
         self.generator = WaypointGenerator(params, mission.frame, mission.home, keep_out)
-        if text is not None:  # from the ground station: a new flight
+        if new_flight if new_flight is not None else text is not None:
+            self.state_dir.clear_progress()  # first: a crash must not pair it with the new one
+        if text is not None:
             self.state_dir.save_mission(text)
-            self.state_dir.clear_progress()
         self.event("mission_loaded", mission=mission.name, source=mission.source,
                    targets=len(mission.targets), altitude_m=round(alt, 1))
 
@@ -304,6 +325,7 @@ class Daemon:
                 "cpu_s": round(self.planning.cpu_s, 3),
                 "last_tick_ms": round(self.planning.last_tick_ms, 1)},
             "incarnation": self.incarnation,
+            "state_errors": list(self.state_dir.problems),  # what the state dir could not give
             "auth": None if self.key is None else self.key.fingerprint,
             "rejected": self.rejected(),
         }
@@ -326,10 +348,7 @@ class Daemon:
             self.state_dir.prepare()
             self.stall.start()
             self.incarnation = self.state_dir.next_incarnation()
-            # The incarnation orders this daemon's signed frames after those of its former
-            # lives (the peers' replay windows).
-            self.network.guard = Guard(self.key, self.vid, self.incarnation,
-                                       command_max_age_s=self.cfg.security.command_max_age_s)
+            self.network.guard = self._make_guard()
             if self.key is not None:
                 log.info("team key loaded (fingerprint %s); every market message and command "
                          "is signed and checked", self.key.fingerprint)
@@ -337,13 +356,7 @@ class Daemon:
                 log.warning("security.authenticate = false: this team is NOT authenticated; "
                             "anyone on its network can command it")
             self.network.open()
-            mission, text = self._initial_mission
-            if mission is None:
-                mission, text = self._mission_from_state_dir()
-            if mission is not None:
-                await self.load_mission(mission, text)
-                if text is None:
-                    await self._restore()
+            await self.start_mission()
             self.notifier.ready(f"{self.vid}: waiting for autopilot")
             log.info("ecops-companion %s (team %s) up; speed-up %g; incarnation %d", self.vid,
                      self.cfg.vehicle.team, self.cfg.runtime.speedup, self.incarnation)
@@ -366,6 +379,7 @@ class Daemon:
                 pass
         finally:
             self.notifier.stopping()
+            self._save_replay(final=True)
             self.stall.close()
             if self.worker is not None:
                 self.worker.close()
@@ -384,35 +398,153 @@ class Daemon:
         log.info("ecops-companion %s stopped", self.vid)
         return 0
 
-    def _mission_from_state_dir(self) -> tuple[Mission | None, str | None]:
-        text = self.state_dir.load_mission()
-        if text is None:
-            return None, None
+    def _operator_check(self, mission: Mission) -> OperatorCheck | None:
+        """With a team key: how operator commands relayed by the other vehicles are checked
+        (the operator's own frame inside, on an operator channel of this team, fresh)."""
+        guard = self.network.guard if self.network is not None else None
+        if guard is None or not guard.authenticated:
+            return None
+        team = self.cfg.vehicle.team
+        channels = frozenset([zkey(team, "cmd", v.id) for v in mission.vehicles]
+                             + [zkey(team, "cmd", "*"), zkey(team, "mission")])
+        return operator_check(lambda proof: guard.check_operator(proof, channels))
+
+    def _make_guard(self) -> Guard:
+        """The signer and verifier of this life. The incarnation orders its signed frames after
+        those of its former lives (the peers' replay windows); the replay windows of its former
+        life come back from the state directory, so frames heard then (or stamped before this
+        start) are not accepted again."""
+        sec = self.cfg.security
+        guard = Guard(self.key, self.vid, self.incarnation,
+                      command_max_age_s=sec.command_max_age_s,
+                      market_max_age_s=sec.market_max_age_s)
+        if self.key is not None:
+            records = self.state_dir.load_replay(parse_replay)
+            if records is not None:
+                guard.restore_replay(records)
+                log.info("replay protection: %d senders restored from the state directory",
+                         len(records))
+        self._replay_saved = guard.replay_changes()
+        self._replay_saved_mono = time.monotonic()
+        return guard
+
+    def _save_replay(self, *, final: bool = False) -> None:
+        """Keep the replay windows in the state directory: soon after a sender is first heard
+        (until saved it has no floor after a restart), else at most every
+        `REPLAY_SAVE_WALL_S` while frames arrive, and at the end."""
+        network = self.network
+        if network is None or not network.guard.authenticated:
+            return
+        changes = network.guard.replay_changes()
+        if changes == self._replay_saved:
+            return
+        new_sender = changes[1] != self._replay_saved[1]
+        if not (final or new_sender
+                or time.monotonic() - self._replay_saved_mono >= REPLAY_SAVE_WALL_S):
+            return
+        writing = self._replay_writing
+        if writing is not None and writing.is_alive():
+            if not final:
+                return  # the one under way is a moment older; the next tick tries again
+            writing.join(1.0)
+        data = replay_json(network.guard.replay_records())
+        self._replay_saved, self._replay_saved_mono = changes, time.monotonic()
+        if final:
+            self.state_dir.save_replay(data)
+            return
+        # Off the event loop: an fsync on a busy disk can take a second, and the loop must
+        # keep the market's heartbeats going (a silent term for a presence timeout is lost).
+        self._replay_writing = threading.Thread(target=self.state_dir.save_replay,
+                                                args=(data,), name="replay-save", daemon=True)
+        self._replay_writing.start()
+
+    async def start_mission(self) -> None:
+        """The mission at start, and the flight's progress if it is the flight in the state
+        directory. A restart carries on whatever the config says: the config's mission, the
+        same as the saved one, is not a new mission (a systemd restart had lost the visits,
+        activation and claims of every flight whose config names its scenario). Only a
+        different mission from the config starts a new flight (the former progress set aside
+        as `progress.json.replaced`, with a warning)."""
+        progress = self.state_dir.load_progress()
+        saved = self.state_dir.load_mission(
+            self._parse_saved,
+            accept_prev=lambda m: progress is not None and m.name == progress.mission)
+        mission, text = self._initial_mission
+        new_flight = False
+        if mission is None:
+            if saved is not None:
+                mission, text = saved[0], None
+                log.info("mission %s from the state directory", mission.name)
+        elif saved is not None and _same_mission(saved[0], mission):
+            log.info("mission %s (config) is the one in the state directory: carrying on",
+                     mission.name)
+            text = None if saved[1] == text else text  # (re-saved if only the text differs)
+        elif saved is None and progress is not None and progress.mission == mission.name:
+            log.warning("no readable mission in the state directory; the config's mission %s "
+                        "is the one of the flight in progress.json: carrying on", mission.name)
+        else:
+            new_flight = True
+            if progress is not None:
+                log.warning("the config's mission %s replaces the flight of mission %s in the "
+                            "state directory (its progress set aside as "
+                            "progress.json.replaced)", mission.name, progress.mission)
+        if mission is not None:
+            await self.load_mission(mission, text, new_flight=new_flight)
+            if not new_flight and progress is not None:
+                await self._restore(progress)
+        self._report_state_problems()
+
+    def _parse_saved(self, text: str, source: str) -> Mission:
         from ecops.scenario import parse_scenario
 
-        try:
-            mission = parse_scenario(text, str(self.state_dir.root / "mission.toml"))
-            mission.vehicle(self.vid)
-        except (ValueError, KeyError) as exc:
-            log.warning("ignoring the saved mission: %s", exc)
-            return None, None
-        log.info("mission %s from the state directory", mission.name)
-        return mission, None
+        mission = parse_scenario(text, source)
+        mission.vehicle(self.vid)  # KeyError: not a mission for this vehicle
+        return mission
 
-    async def _restore(self) -> None:
+    def _report_state_problems(self) -> None:
+        """What the state directory could not be trusted with, as `state_error` events (the
+        ERROR lines are logged where it was found)."""
+        problems = self.state_dir.problems
+        for text in problems[self._problems_told:]:
+            self.event("state_error", problem=text)
+        self._problems_told = len(problems)
+
+    async def _restore(self, progress: Progress) -> None:
         """Carry on a flight after a restart: the mission clock, visits and claims saved in the
-        state directory (the mission itself came from there too)."""
-        progress = self.state_dir.load_progress()
-        if progress is None or self.mission is None or self.market is None or self.worker is None:
+        state directory. Progress that does not fit (another mission, an activation the clocks
+        put in the future) is not used: the daemon starts inactive with no claims, so it can
+        fly nothing stale, and says why."""
+        if self.mission is None or self.market is None or self.worker is None:
             return
+        path = self.state_dir.root / "progress.json"
         if progress.mission != self.mission.name:
-            log.warning("ignoring saved progress of mission %s", progress.mission)
+            self.state_dir.problem(f"{path}: of mission {progress.mission!r}, not "
+                                   f"{self.mission.name!r}: not restored; starting inactive")
+            return
+        ago_s = progress.activated_ago_s()
+        if not math.isfinite(ago_s) or ago_s < -RESTORE_CLOCK_SLACK_S:
+            self.state_dir.problem(f"{path}: activated {-ago_s:.0f} s in the future by this "
+                                   "machine's clocks: not restored; starting inactive")
+            return
+        flown_s = max(0.0, ago_s) * self.cfg.runtime.speedup
+        if self.spec is not None and flown_s > self.spec.endurance_s:
+            # No aircraft is still flying that flight: carrying on would fly a stale plan.
+            log.warning("%s: the flight of mission %s was activated %.0f s ago (mission "
+                        "time), beyond the vehicle's endurance of %.0f s: over, not restored; "
+                        "load or activate a mission", path, progress.mission, flown_s,
+                        self.spec.endurance_s)
+            self.event("not_restored", mission=progress.mission, reason="over",
+                       mission_time_s=round(flown_s, 1))
             return
         now = self.clock.now()
         self.active = True
-        self.activated_at_s = now - progress.activated_ago_s() * self.cfg.runtime.speedup
+        self.activated_at_s = now - max(0.0, ago_s) * self.cfg.runtime.speedup
         self._restored_at = now
-        self._activated_mono = (progress.activated_mono_s, progress.activated_unix_s)
+        # In this boot's clocks: saved as they were, a reboot's first save paired the former
+        # boot's CLOCK_MONOTONIC reading with this boot's id (the next restart then found the
+        # activation days "in the future" and did not restore).
+        self._activated_mono = (time.monotonic() - max(0.0, ago_s),
+                                time.time() - max(0.0, ago_s))
         self.visited = dict(progress.visited)
         claims = {t: v for t, v in progress.claims.items() if t not in self.visited}
         await self.worker.run(self.market.restore, claims, sorted(self.visited))
@@ -447,6 +579,7 @@ class Daemon:
         log.info("stopping on signal")
         self.notifier.stopping()  # shutdown has begun (sent again on the way out; harmless)
         self._log_summary()  # now: the hard stop below may end the process before the end
+        self._save_replay(final=True)
         # Cancelling MAVSDK's telemetry streams calls into its C library from the loop, and on
         # a loaded CPU that has been seen to block for good. SIGTERM must still end us within
         # 2 s with the zenoh session closed, so a thread holds the deadline.
@@ -646,47 +779,49 @@ class Daemon:
                 self._presence_dirty = True
                 self.event("peer", peer=item.vehicle, alive=item.alive)
             elif isinstance(item, MissionText):
-                await self._load_text(item.scenario, f"zenoh:{item.sender}")
+                await self._load_text(item.scenario, f"zenoh:{item.sender}", item.frame)
             elif isinstance(item, SensorBytes):
                 await self._on_sensor(item)
             elif isinstance(item, Command):
                 try:
-                    answer = await self._command(item.body)
+                    answer = await self._command(item.body, item.frame)
                 except Exception as exc:  # the ground station gets an answer whatever happens
                     log.exception("command %s failed", item.name)
                     answer = {"vehicle": self.vid, "cmd": item.name, "ok": False,
                               "error": f"internal error: {exc}"}
                 item.reply(answer)
 
-    async def _load_text(self, text: str, source: str) -> dict[str, Any]:
+    async def _load_text(self, text: str, source: str, proof: bytes = b"") -> dict[str, Any]:
         from ecops.scenario import parse_scenario  # only needed when a mission arrives
 
         try:
             mission = parse_scenario(text, source)
             if self.mission is not None and mission == self.mission:
                 return {"ok": True, "mission": mission.name, "known": True}
-            await self.load_mission(mission, text)
+            await self.load_mission(mission, text, proof=proof)
         except ValueError as exc:
             log.warning("mission rejected: %s", exc)
             return {"ok": False, "error": str(exc)}
         return {"ok": True, "mission": mission.name}
 
-    async def _command(self, body: dict[str, Any]) -> dict[str, Any]:
+    async def _command(self, body: dict[str, Any], frame: bytes = b"") -> dict[str, Any]:
+        """A ground-station command; `frame`: the signed frame it came in, relayed to the team
+        with the market commands it starts (their proof)."""
         name = str(body.get("cmd", ""))
         base = {"vehicle": self.vid, "cmd": name}
         if name == "activate":
             if self.mission is None or self.market is None or self.worker is None:
                 return {**base, "ok": False, "error": "no mission loaded"}
             self._activate("groundstation")
-            await self.worker.run(self.market.activate)
+            await self.worker.run(self.market.activate, frame)
             return {**base, "ok": True, "t": self.mission_time()}
         if name == "mission_load":
             return {**base, **await self._load_text(str(body.get("scenario", "")),
-                                                   "groundstation")}
+                                                   "groundstation", frame)}
         if name == "status":
             return {**base, "ok": True, "state": self.state()}
         if name == "target_add":
-            return {**base, **await self._add_target(body)}
+            return {**base, **await self._add_target(body, frame)}
         if name == "ping":
             return {**base, "ok": True}
         return {**base, "ok": False, "error": f"unknown command {name!r}"}
@@ -701,7 +836,7 @@ class Daemon:
         self.event("activated", mission=self.mission.name, source=source)
         self._save_progress()
 
-    async def _add_target(self, body: dict[str, Any]) -> dict[str, Any]:
+    async def _add_target(self, body: dict[str, Any], proof: bytes = b"") -> dict[str, Any]:
         if self.mission is None or self.market is None or self.worker is None:
             return {"ok": False, "error": "no mission loaded"}
         try:
@@ -729,7 +864,7 @@ class Daemon:
             return {"ok": True, "known": True}
         if await self.worker.run(self.market.knows, tid):
             return {"ok": True, "known": True}
-        await self.worker.run(self.market.add_target, spec)
+        await self.worker.run(self.market.add_target, spec, proof)
         self.event("target_added", target=tid, lat=round(lat, 7), lon=round(lon, 7))
         return {"ok": True}
 
@@ -767,6 +902,7 @@ class Daemon:
 
     async def _coordinate(self, now: float) -> None:
         """10 Hz: the trading protocol (SPEC 2.1), and target visits from telemetry."""
+        self._save_replay()
         market, worker, network = self.market, self.worker, self.network
         if market is None or worker is None or network is None:
             return
@@ -1023,6 +1159,11 @@ class Daemon:
             else:
                 self.notifier.watchdog()
             await asyncio.sleep(period / 2)
+
+
+def _same_mission(a: Mission, b: Mission) -> bool:
+    """The same mission, wherever each was read from."""
+    return replace(a, source="") == replace(b, source="")
 
 
 def _dist_to_segment(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> float:
