@@ -57,6 +57,8 @@ def decode_report(payload: bytes, key_target: str | None = None) -> SensorReport
         w = _decoder.decode(payload)
     except msgspec.DecodeError as exc:
         raise SensorError(f"malformed report: {exc}") from None
+    except RecursionError:  # msgspec's depth bound (an unknown key's value is skipped)
+        raise SensorError("malformed report: nested too deep") from None
     vn, ve = w.velocity_mps
     if not all(math.isfinite(x) for x in (w.t, w.lat, w.lon, vn, ve)):
         raise SensorError("non-finite number in report")

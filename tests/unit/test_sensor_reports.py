@@ -203,3 +203,11 @@ def test_structured_junk_is_refused_or_gives_a_sane_report(body: dict[str, objec
     assert all(math.isfinite(x) for x in (r.t_s, r.lat, r.lon, *r.velocity_mps))
     assert -90 <= r.lat <= 90 and -180 <= r.lon <= 180 and r.t_s >= 0
     assert key is None or r.target == key
+
+
+def test_a_deep_report_is_refused_not_raised() -> None:
+    # An unknown key's value is skipped by msgspec, recursively: 1 000 levels (2 kB) were a
+    # RecursionError out of `decode_report`, in the daemon's zenoh pump (which it would end).
+    for n in (1_000, 2_000):
+        with pytest.raises(SensorError):
+            decode_report(b'{"x": ' + b"[" * n + b"]" * n + b"}")
