@@ -1,0 +1,320 @@
+"""The JSON payloads of the team's key space, typed and bounded (msgspec), as the market codec
+does for market bytes (`ecops.market.codec`).
+
+Everything read from the network as JSON goes through here: at the daemon the ground
+station's commands and mission puts; at the ground station the vehicles' command answers,
+states, plans and events. Each decoder checks the size first (a 50 MB payload is refused by
+its length, never parsed), then decodes against a schema: a wrong type is refused at its field
+(`current_waypoint: "x"`), and nesting deeper than Python's recursion limit is refused as
+malformed (msgspec raises `RecursionError`, caught here). A decoder raises `WireError` and
+nothing else; its `reason` (`oversized`, `malformed`) is what receivers count by.
+
+Unknown keys are ignored (a newer sender may add some); known keys must have their types.
+What a daemon sends is encoded here too (`encode`), so it always decodes: msgspec writes
+non-finite floats as null (Python's json writes `NaN`, which is not JSON), numpy scalars as
+numbers.
+
+Pure: no I/O, no clock. The zenoh side (`companion.network`) calls these.
+"""
+
+from __future__ import annotations
+
+from typing import Annotated, Any, Literal, TypeVar
+
+import msgspec
+import numpy as np
+from msgspec import Meta
+
+from ecops.market import auth
+
+# Size limits, checked before a byte is parsed.
+MAX_COMMAND_BYTES = auth.MAX_FRAME_BYTES  # a signed command (a mission's TOML inside) at most
+MAX_READ_ONLY_BYTES = 1024  # an unsigned `status` / `ping`
+MAX_ANSWER_BYTES = auth.MAX_FRAME_BYTES  # a signed answer (a status answer carries the state)
+MAX_STATE_BYTES = 64 * 1024
+MAX_PLAN_BYTES = 1024 * 1024  # ~30 000 waypoints
+MAX_EVENT_BYTES = 64 * 1024
+MAX_ERROR_CHARS = 2000  # an answer's `error`; the daemon cuts longer ones (`answer_bytes`)
+
+OVERSIZED = auth.OVERSIZED
+MALFORMED = auth.MALFORMED
+
+Id = Annotated[str, Meta(min_length=1, max_length=128)]
+Name = Annotated[str, Meta(max_length=256)]  # a mission's name, a mode, a link state
+Ids = Annotated[tuple[Id, ...], Meta(max_length=4096)]
+Count = Annotated[int, Meta(ge=0)]
+Lat = Annotated[float, Meta(ge=-90.0, le=90.0)]
+Lon = Annotated[float, Meta(ge=-180.0, le=180.0)]
+Nonce = Annotated[str, Meta(min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_-]+$")]
+
+
+class WireError(ValueError):
+    """A payload that is not a well-formed message of its kind; `reason` says why."""
+
+    def __init__(self, detail: str, reason: str = MALFORMED) -> None:
+        super().__init__(detail)
+        self.reason = reason
+
+
+# --- what the vehicles publish (state, plan, events) and answer ------------------------------
+
+
+class Rejected(msgspec.Struct, frozen=True):
+    total: Count = 0
+    by_reason: Annotated[dict[Id, Count], Meta(max_length=256)] = {}
+    by_channel: Annotated[dict[Id, Count], Meta(max_length=256)] = {}
+
+
+class SensorCounts(msgspec.Struct, frozen=True):
+    reports: Count = 0
+    rejected: Count = 0
+
+
+class PlanSummary(msgspec.Struct, frozen=True):
+    order: Ids = ()
+    J: float | None = None
+    feasible: bool = False
+    committed: Ids = ()
+
+
+class PlanningCounts(msgspec.Struct, frozen=True):
+    ticks: Count = 0
+    generations: Count = 0
+    cpu_s: float = 0.0
+    last_tick_ms: float = 0.0
+
+
+class State(msgspec.Struct, frozen=True):
+    """A vehicle's state (docs/companion.md, "State"): the `status` answer and `state/*`."""
+
+    vehicle: Id
+    team: Name | None = None
+    t: float | None = None
+    clock_s: float | None = None
+    mission: Name | None = None
+    active: bool = False
+    link: Name | None = None
+    autopilot: Name | None = None
+    lat: Lat | None = None
+    lon: Lon | None = None
+    alt_m: float | None = None
+    ground_speed_mps: float | None = None
+    heading_deg: float | None = None
+    mode: Name | None = None
+    armed: bool | None = None
+    mission_item: int | None = None
+    battery_percent: float | None = None
+    tasks: Ids = ()
+    visited: Ids = ()
+    coordinator: Id | None = None
+    is_coordinator: bool = False
+    epoch: int | None = None
+    peers: Ids = ()
+    roster: Ids | None = None  # the loaded mission's vehicles (None: no mission)
+    current_waypoint: Annotated[int, Meta(ge=0)] | None = None
+    uploads: Count = 0
+    sensor: SensorCounts | None = None
+    upload_retries: Count = 0
+    plan: PlanSummary | None = None
+    planning: PlanningCounts | None = None
+    incarnation: int | None = None
+    auth: Name | None = None
+    rejected: Rejected | None = None
+
+
+class Answer(msgspec.Struct, frozen=True, omit_defaults=True):
+    """A vehicle's answer to a command; `nonce` is the one of the request it answers."""
+
+    vehicle: Id
+    ok: bool
+    cmd: Name = ""
+    error: Annotated[str, Meta(max_length=MAX_ERROR_CHARS)] | None = None
+    nonce: Nonce | None = None
+    state: State | None = None
+    mission: Name | None = None
+    known: bool | None = None
+    t: float | None = None
+
+
+class Plan(msgspec.Struct, frozen=True):
+    """`plan/<vehicle>`: the plan for display."""
+
+    vehicle: Id
+    t: float | None = None
+    phase: Name = ""
+    waypoints: tuple[tuple[Lat, Lon], ...] = ()
+    times_s: tuple[float | None, ...] = ()
+    current: int | None = None
+    marks_s: tuple[float | None, ...] = ()
+    order: Ids = ()
+    J: float | None = None
+    feasible: bool = False
+
+
+class Event(msgspec.Struct, frozen=True):
+    """`events/<vehicle>`: what the ground station reads of an event (its other keys are the
+    event's own and are skipped)."""
+
+    kind: Name
+    vehicle: Id
+    t: float | None = None
+
+
+class Visit(msgspec.Struct, frozen=True):
+    """A `visited` event."""
+
+    kind: Literal["visited"]
+    vehicle: Id
+    target: Id
+    t: float | None = None
+
+
+# --- what the ground station sends ---------------------------------------------------------
+
+
+class CommandBody(msgspec.Struct, frozen=True, omit_defaults=True):
+    """A command to a vehicle (docs/companion.md, "Commands"). The daemon checks each command's
+    own rules (a target's range, a mission's TOML); this checks the types."""
+
+    cmd: Name
+    scenario: str | None = None  # mission_load: the TOML text (bounded by the frame's size)
+    id: Id | None = None  # target_add ...
+    lat: float | None = None
+    lon: float | None = None
+    reward: float | None = None
+    window_s: tuple[float, float] | None = None
+    velocity_mps: tuple[float, float] | None = None
+
+
+class ReadOnlyRequest(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
+    """What an authenticated daemon takes unsigned: `status` or `ping`, nothing more."""
+
+    cmd: Literal["status", "ping"]
+
+
+class MissionPut(msgspec.Struct, frozen=True):
+    """`ecops/<team>/mission`: a mission load without acknowledgement."""
+
+    scenario: str
+    sender: Name = "groundstation"
+
+
+class _Frame(msgspec.Struct, array_like=True, frozen=True):
+    channel: str
+    sender: str
+    incarnation: int
+    counter: int
+    time_ms: int
+    payload: bytes
+
+
+T = TypeVar("T")
+
+_decoders: dict[type, msgspec.json.Decoder[Any]] = {
+    cls: msgspec.json.Decoder(cls)
+    for cls in (State, Answer, Plan, Event, Visit, CommandBody, ReadOnlyRequest, MissionPut)
+}
+_frame_decoder = msgspec.msgpack.Decoder(_Frame)
+
+
+def _enc_hook(obj: Any) -> Any:
+    if isinstance(obj, np.generic):
+        return obj.item()
+    raise TypeError(f"cannot encode {type(obj).__name__} as JSON")
+
+
+_encoder = msgspec.json.Encoder(enc_hook=_enc_hook)
+
+
+def encode(obj: Any) -> bytes:
+    """JSON bytes any decoder here reads back: non-finite floats as null."""
+    return _encoder.encode(obj)
+
+
+def decode(cls: type[T], data: bytes, limit: int) -> T:
+    """`data` as a `cls`: size first, then the typed decode. Raises `WireError` only."""
+    if not isinstance(data, bytes | bytearray | memoryview):
+        raise WireError(f"payload must be bytes, not {type(data).__name__}")
+    if len(data) > limit:
+        raise WireError(f"{len(data)} bytes, over the {limit}-byte limit", OVERSIZED)
+    try:
+        out: T = _decoders[cls].decode(data)
+    except (msgspec.DecodeError, RecursionError, ValueError, TypeError, OverflowError) as exc:
+        text = "nested too deep" if isinstance(exc, RecursionError) else str(exc)
+        raise WireError(f"not a {cls.__name__.lower()}: {text[:200]}") from None
+    return out
+
+
+def plain(obj: msgspec.Struct) -> dict[str, Any]:
+    """A decoded message as the JSON object it stands for (lists, not tuples): what the tables,
+    `--json` and the callers of `companion.network.ask` read."""
+    out: dict[str, Any] = msgspec.json.decode(_encoder.encode(obj))
+    return out
+
+
+# --- the daemon's side ---------------------------------------------------------------------
+
+
+def read_only_request(data: bytes) -> dict[str, Any] | None:
+    """An unsigned `status`/`ping` (small, and exactly that), else None. Never raises."""
+    if len(data) > MAX_READ_ONLY_BYTES:
+        return None
+    try:
+        return {"cmd": decode(ReadOnlyRequest, data, MAX_READ_ONLY_BYTES).cmd}
+    except WireError:
+        return None
+
+
+def command(data: bytes) -> dict[str, Any]:
+    """A command body (after its signature was checked) as a dict of the fields it has."""
+    return plain(decode(CommandBody, data, MAX_COMMAND_BYTES))
+
+
+def mission_put(data: bytes) -> MissionPut:
+    return decode(MissionPut, data, MAX_COMMAND_BYTES)
+
+
+def answer_bytes(result: dict[str, Any]) -> bytes:
+    """An answer as sent: the error cut to what receivers accept."""
+    error = result.get("error")
+    if isinstance(error, str) and len(error) > MAX_ERROR_CHARS:
+        result = {**result, "error": error[: MAX_ERROR_CHARS - 3] + "..."}
+    return encode(result)
+
+
+# --- the ground station's side -------------------------------------------------------------
+
+
+def answer(data: bytes) -> Answer:
+    return decode(Answer, data, MAX_ANSWER_BYTES)
+
+
+def state(data: bytes) -> State:
+    return decode(State, data, MAX_STATE_BYTES)
+
+
+def plan(data: bytes) -> Plan:
+    return decode(Plan, data, MAX_PLAN_BYTES)
+
+
+def event(data: bytes) -> Event:
+    return decode(Event, data, MAX_EVENT_BYTES)
+
+
+def visit(data: bytes) -> Visit:
+    return decode(Visit, data, MAX_EVENT_BYTES)
+
+
+def frame_unverified(data: bytes) -> tuple[str, str, bytes]:
+    """(channel, sender, payload) of a signed frame, **without** checking its tag: for a reader
+    that has no key (it can trust nothing it hears anyway). Raises `WireError`."""
+    if len(data) > auth.MAX_FRAME_BYTES:
+        raise WireError(f"frame of {len(data)} bytes is over {auth.MAX_FRAME_BYTES}",
+                        OVERSIZED)
+    if not auth.is_sealed(data) or len(data) < len(auth.MAGIC) + auth.TAG_BYTES + 1:
+        raise WireError("not a signed frame")
+    try:
+        f = _frame_decoder.decode(bytes(data[len(auth.MAGIC):-auth.TAG_BYTES]))
+    except (msgspec.DecodeError, RecursionError, ValueError, TypeError, OverflowError) as exc:
+        raise WireError(f"signed frame unreadable: {str(exc)[:200]}") from None
+    return f.channel, f.sender, f.payload
