@@ -24,6 +24,8 @@ from __future__ import annotations
 import asyncio
 import json
 import logging
+import re
+import secrets
 import threading
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -31,8 +33,10 @@ from typing import Any
 
 import zenoh
 
+from companion import wire
 from companion.config import ZenohConfig
 from companion.security import READ_ONLY_COMMANDS, Guard
+from ecops.market import auth
 
 log = logging.getLogger(__name__)
 
@@ -67,12 +71,31 @@ class MissionText:
     scenario: str
 
 
-class Command:
-    """A ground-station command waiting for this vehicle's acknowledgement."""
+_NONCE = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
 
-    def __init__(self, query: Any, reply_key: str, body: dict[str, Any]) -> None:
+
+def request_nonce(query: Any) -> str | None:
+    """The `nonce` the asking side put in the query's selector (`cmd/uav1?nonce=...`), if it is
+    a plausible one. Read from the selector, not the payload, so that even a command refused
+    before its payload is parsed is answered with it."""
+    value = query.parameters.get("nonce")
+    return value if isinstance(value, str) and _NONCE.match(value) else None
+
+
+class Command:
+    """A ground-station command waiting for this vehicle's answer.
+
+    The answer names this vehicle, carries the request's nonce and is signed with the team key
+    for the reply key expression (`ecops/<team>/cmd/<vehicle>`): the ground station can tell it
+    from a stranger's, from another vehicle's and from an answer to another request."""
+
+    def __init__(self, query: Any, reply_key: str, body: dict[str, Any], *, vehicle: str,
+                 nonce: str | None, seal: Callable[[str, bytes], bytes]) -> None:
         self._query = query
         self._reply_key = reply_key
+        self._vehicle = vehicle
+        self._nonce = nonce
+        self._seal = seal
         self.body = body
         self.name = str(body.get("cmd", ""))
         self._done = False
@@ -81,8 +104,20 @@ class Command:
         if self._done:
             return
         self._done = True
+        answer = {**result, "vehicle": self._vehicle}
+        if self._nonce is not None:
+            answer["nonce"] = self._nonce
         try:
-            self._query.reply(self._reply_key, json.dumps(result).encode())
+            data = wire.answer_bytes(answer)
+        except (TypeError, ValueError, OverflowError) as exc:  # a daemon bug: still answer
+            log.error("answer to %s not encodable: %s", self.name or "?", exc)
+            data = wire.answer_bytes({"vehicle": self._vehicle, "cmd": self.name, "ok": False,
+                                      "error": "internal error: answer not encodable",
+                                      **({} if self._nonce is None else {"nonce": self._nonce})})
+        try:
+            self._query.reply(self._reply_key, self._seal(self._reply_key, data))
+        except zenoh.ZError as exc:  # the asking side may be gone: nothing to answer
+            log.debug("answer to %s not sent: %s", self.name or "?", exc)
         finally:
             self._query.drop()  # finalise now, so the asking side gets its answer at once
 
@@ -200,16 +235,19 @@ class Network:
     def publish_market(self, payload: bytes) -> None:
         self._put("market", self.guard.seal(key(self.team, "market", self.vehicle_id), payload))
 
+    # JSON through `companion.wire`: what the ground station decodes with its schemas
+    # (non-finite numbers as null, never Python's `NaN`).
+
     def publish_state(self, state: dict[str, Any]) -> None:
-        data = json.dumps(state, separators=(",", ":")).encode()
+        data = wire.encode(state)
         self._state_bytes = data  # what a `get` on state/<me> is answered with
         self._put("state", data)
 
     def publish_plan(self, plan: dict[str, Any]) -> None:
-        self._put("plan", json.dumps(plan, separators=(",", ":")).encode())
+        self._put("plan", wire.encode(plan))
 
     def publish_event(self, event: dict[str, Any]) -> None:
-        self._put("events", json.dumps(event, separators=(",", ":")).encode())
+        self._put("events", wire.encode(event))
 
     def _put(self, name: str, payload: bytes) -> None:
         pub = self._pubs.get(name)
@@ -230,10 +268,21 @@ class Network:
             if isinstance(item, Command):
                 item.reply({"ok": False, "vehicle": self.vehicle_id, "error": "busy"})
 
+    def _too_big(self, kind: str, sample: Any, limit: int, origin: str) -> bool:
+        """Size first: a payload over `limit` is refused by its length, not copied or read."""
+        size = len(sample.payload)
+        if size <= limit:
+            return False
+        self.guard.reject(kind, auth.OVERSIZED, f"{size} bytes, over the {limit}-byte limit",
+                          origin)
+        return True
+
     def _on_market(self, sample: Any) -> None:
         channel = str(sample.key_expr)
         sender = channel.rsplit("/", 1)[-1]
         if sender == self.vehicle_id:
+            return
+        if self._too_big("market", sample, auth.MAX_FRAME_BYTES, f"market/{sender[:64]}"):
             return
         payload = self.guard.verify("market", bytes(sample.payload.to_bytes()),
                                     channels=frozenset({channel}), sender=sender,
@@ -251,6 +300,8 @@ class Network:
         # team: reports are signed like commands (and must be as recent as a command).
         channel = str(sample.key_expr)
         target = channel.rsplit("/", 1)[-1]
+        if self._too_big("sensor", sample, auth.MAX_FRAME_BYTES, f"sensor/{target[:64]}"):
+            return
         data = self.guard.verify("sensor", bytes(sample.payload.to_bytes()),
                                  channels=frozenset({channel}), operator=True,
                                  origin=f"sensor/{target}")
@@ -258,19 +309,20 @@ class Network:
             self._hand_over(SensorBytes(target, data))
 
     def _on_mission(self, sample: Any) -> None:
+        # Size, signature, then the typed parse (as for commands).
+        if self._too_big("mission", sample, wire.MAX_COMMAND_BYTES, "mission"):
+            return
         data = self.guard.verify("mission", bytes(sample.payload.to_bytes()),
                                  channels=frozenset({key(self.team, "mission")}), operator=True,
                                  origin="mission")
         if data is None:
             return
         try:
-            body = json.loads(data)
-            text = str(body["scenario"])
-            sender = str(body.get("sender", "groundstation"))
-        except (ValueError, KeyError, TypeError):
-            self.guard.reject("mission", "malformed", "not a JSON mission message", "mission")
+            put = wire.mission_put(data)
+        except wire.WireError as exc:
+            self.guard.reject("mission", exc.reason, f"not a mission message: {exc}", "mission")
             return
-        self._hand_over(MissionText(sender, text))
+        self._hand_over(MissionText(put.sender, put.scenario))
 
     def _on_state_query(self, query: Any) -> None:
         query.reply(key(self.team, "state", self.vehicle_id), self._state_bytes)
@@ -278,46 +330,54 @@ class Network:
 
     def _on_command(self, query: Any) -> None:
         reply_key = key(self.team, "cmd", self.vehicle_id)
-
-        def refuse(error: str) -> None:
-            query.reply(reply_key, json.dumps(
-                {"ok": False, "vehicle": self.vehicle_id, "error": error}).encode())
-            query.drop()
-
-        payload = query.payload
-        data = bytes(payload.to_bytes()) if payload is not None else b"{}"
-        body = _read_only(data)
+        channels = frozenset({reply_key, key(self.team, "cmd", "*")})
+        try:
+            body, error = judge_command(self.guard, query.payload, channels=channels)
+        except Exception as exc:  # a bug here must still answer, and not unwind into zenoh
+            log.debug("judging a command failed", exc_info=True)
+            self.guard.reject("cmd", "internal", f"{type(exc).__name__}: {exc}", "cmd")
+            body, error = None, f"internal error: {type(exc).__name__}"
+        cmd = Command(query, reply_key, body or {}, vehicle=self.vehicle_id,
+                      nonce=request_nonce(query), seal=self.guard.seal)
         if body is None:
-            # Everything that changes the vehicle must carry the team's signature.
-            data_ok, reason = self.guard.check(
-                "cmd", data, channels=frozenset({reply_key, key(self.team, "cmd", "*")}),
-                operator=True, origin="cmd")
-            if data_ok is None:
-                refuse(f"refused: {reason}: "
-                       + ("not a fresh command signed with this team's key"
-                          if self.guard.authenticated else "this vehicle has no team key"))
-                return
-            try:
-                body = json.loads(data_ok)
-                if not isinstance(body, dict):
-                    raise ValueError("not an object")
-            except ValueError as exc:
-                self.guard.reject("cmd", "malformed", f"bad command: {exc}", "cmd")
-                refuse(f"bad command: {exc}")
-                return
-        self._hand_over(Command(query, reply_key, body))
+            cmd.reply({"ok": False, "error": error})
+            return
+        self._hand_over(cmd)
 
 
-def _read_only(data: bytes) -> dict[str, Any] | None:
-    """An unsigned JSON `status` or `ping`: answered without the key (it changes nothing, and
-    the same state is published in the clear on state/<vehicle>)."""
+def judge_command(guard: Guard, payload: Any, *, channels: frozenset[str]
+                  ) -> tuple[dict[str, Any] | None, str | None]:
+    """A command payload (zenoh bytes or bytes, None for none) as (body, None), or (None, the
+    error to answer with), every refusal counted by `guard` under `cmd`.
+
+    Size first (a 50 MB payload is refused by its length, never copied whole or parsed), the
+    signature second (a stranger's bytes are never parsed: only a small unsigned `status` or
+    `ping`, exactly that, is read without one), the typed, depth-bounded parse last. Never
+    raises."""
+    size = 0 if payload is None else len(payload)
+    if size > wire.MAX_COMMAND_BYTES:
+        detail = f"a command of {size} bytes is over the {wire.MAX_COMMAND_BYTES}-byte limit"
+        guard.reject("cmd", auth.OVERSIZED, detail, "cmd")
+        return None, f"refused: {auth.OVERSIZED}: {detail}"
+    if payload is None:
+        data = b""
+    else:
+        data = bytes(payload) if isinstance(payload, bytes | bytearray) else bytes(
+            payload.to_bytes())
+    if not auth.is_sealed(data):
+        body = wire.read_only_request(data)  # answered without the key: it changes nothing
+        if body is not None:
+            return body, None
+    opened, reason = guard.check("cmd", data, channels=channels, operator=True, origin="cmd")
+    if opened is None:
+        return None, (f"refused: {reason}: "
+                      + ("not a fresh command signed with this team's key"
+                         if guard.authenticated else "this vehicle has no team key"))
     try:
-        body = json.loads(data)
-    except ValueError:
-        return None
-    if isinstance(body, dict) and body.get("cmd") in READ_ONLY_COMMANDS:
-        return body
-    return None
+        return wire.command(opened), None
+    except wire.WireError as exc:
+        guard.reject("cmd", exc.reason, f"bad command: {exc}", "cmd")
+        return None, f"bad command: {exc}"
 
 
 # --- client side, for the ground station and tests -----------------------------------------
@@ -328,26 +388,125 @@ def open_client(cfg: ZenohConfig) -> Any:
     return zenoh.open(zenoh_config(cfg))
 
 
-def ask(session: Any, team: str, vehicle: str, body: dict[str, Any], *,
-        timeout_s: float = 5.0, guard: Guard | None = None) -> list[dict[str, Any]]:
-    """Send a command to `vehicle` (or '*' for the team) and collect each vehicle's answer.
-    With a keyed `guard` the command is signed (read-only ones are sent as they are)."""
+MAX_REPLIES = 4096  # replies to one query kept; more are counted and dropped
+
+
+@dataclass(frozen=True)
+class Reply:
+    """One reply to a command: a genuine answer, or a refused one and why."""
+
+    vehicle: str  # the vehicle its key expression names
+    answer: dict[str, Any] | None = None  # genuine: the decoded answer (without the nonce)
+    refused: str | None = None  # otherwise the reason (counted by the guard)
+    detail: str = ""
+
+
+def read_answer(guard: Guard, team: str, reply_key: str, data: bytes, *, nonce: str,
+                cmd: str) -> Reply:
+    """Judge one reply to a request sent with `nonce`: genuine only if it comes on a vehicle's
+    key, is signed with the team key by that vehicle for that key (when `guard` has the key;
+    a keyless reader can check nothing but the shape), decodes as an answer, names that vehicle
+    and carries `nonce`. Every refusal is counted by `guard` under `answer`. Never raises."""
+    prefix = key(team, "cmd", "")
+    vehicle = reply_key[len(prefix):] if reply_key.startswith(prefix) else ""
+    origin = f"cmd/{vehicle[:64]}"
+
+    def refuse(reason: str, detail: str) -> Reply:
+        guard.reject("answer", reason, detail, origin)
+        return Reply(vehicle, refused=reason, detail=detail)
+
+    if not vehicle or "/" in vehicle or len(vehicle) > 128 or "*" in vehicle:
+        return refuse(auth.WRONG_CHANNEL, f"a reply on {reply_key[:120]!r}")
+    if len(data) > wire.MAX_ANSWER_BYTES:
+        return refuse(auth.OVERSIZED, f"{len(data)} bytes, over {wire.MAX_ANSWER_BYTES}")
+    if guard.authenticated:
+        payload, reason = guard.check("answer", data, channels=frozenset({reply_key}),
+                                      sender=vehicle, origin=origin)
+        if payload is None:
+            return Reply(vehicle, refused=reason, detail="not signed by it with the team key")
+    elif auth.is_sealed(data):
+        try:
+            channel, sender, payload = wire.frame_unverified(data)
+        except wire.WireError as exc:
+            return refuse(exc.reason, str(exc))
+        if channel != reply_key:
+            return refuse(auth.WRONG_CHANNEL, f"signed for {channel[:120]!r}")
+        if sender != vehicle:
+            return refuse(auth.WRONG_SENDER, f"signed by {sender[:64]!r}")
+    else:
+        payload = data
+    try:
+        answer = wire.answer(payload)
+    except wire.WireError as exc:
+        return refuse(exc.reason, str(exc))
+    if answer.vehicle != vehicle:
+        return refuse(auth.WRONG_SENDER, f"an answer of {answer.vehicle[:64]!r}")
+    if answer.nonce != nonce or (answer.cmd and answer.cmd != cmd):
+        return refuse(auth.REPLAY, "an answer to another request")
+    body = wire.plain(answer)
+    body.pop("nonce", None)
+    return Reply(vehicle, answer=body)
+
+
+def query(session: Any, team: str, vehicle: str, body: dict[str, Any], *,
+          timeout_s: float = 5.0, guard: Guard | None = None) -> list[Reply]:
+    """Send a command to `vehicle` (or '*' for the team) and judge every reply
+    (`read_answer`). A keyed `guard` signs the command (read-only ones go as they are) and
+    checks the answers' signatures; it counts what it refuses."""
+    guard = guard if guard is not None else Guard(None, "client", 0)
     channel = key(team, "cmd", vehicle)
-    payload = json.dumps(body).encode()
-    if guard is not None and body.get("cmd") not in READ_ONLY_COMMANDS:
+    name = str(body.get("cmd", ""))
+    payload = wire.encode(body)
+    if name not in READ_ONLY_COMMANDS:
         payload = guard.seal(channel, payload)
-    replies = session.get(channel, payload=payload, timeout=timeout_s)
-    out = []
+    nonce = secrets.token_hex(8)
+    out: list[Reply] = []
+    # Every reply, not zenoh's default (the latest one per key expression): a stranger's reply
+    # on a vehicle's key expression would hide the vehicle's own.
+    replies = session.get(f"{channel}?nonce={nonce}", payload=payload, timeout=timeout_s,
+                          consolidation=zenoh.ConsolidationMode.NONE)
     for reply in replies:
-        if reply.ok is not None:
-            out.append(json.loads(bytes(reply.ok.payload.to_bytes())))
+        if len(out) >= MAX_REPLIES:
+            guard.reject("answer", "overflow", f"more than {MAX_REPLIES} replies", "cmd")
+            continue
+        sample = reply.ok
+        if sample is None:
+            guard.reject("answer", auth.MALFORMED, "an error reply", "cmd")
+            continue
+        rkey = str(sample.key_expr)
+        if len(sample.payload) > wire.MAX_ANSWER_BYTES:  # (not copied)
+            guard.reject("answer", auth.OVERSIZED, f"{len(sample.payload)} bytes", rkey[-64:])
+            out.append(Reply(rkey.rsplit("/", 1)[-1], refused=auth.OVERSIZED))
+            continue
+        out.append(read_answer(guard, team, rkey, bytes(sample.payload.to_bytes()),
+                               nonce=nonce, cmd=name))
     return out
 
 
+def ask(session: Any, team: str, vehicle: str, body: dict[str, Any], *,
+        timeout_s: float = 5.0, guard: Guard | None = None) -> list[dict[str, Any]]:
+    """Send a command to `vehicle` (or '*' for the team) and collect each vehicle's genuine
+    answer (`query` for the refused ones too). With a keyed `guard` the command is signed
+    (read-only ones are sent as they are) and only answers signed by their vehicle count."""
+    return [r.answer for r in query(session, team, vehicle, body, timeout_s=timeout_s,
+                                    guard=guard) if r.answer is not None]
+
+
 def subscribe(session: Any, team: str, what: str, callback: Callable[[str, bytes], None]) -> Any:
-    """Subscribe to `ecops/<team>/<what>/*`; callback(vehicle, payload) on zenoh's thread."""
+    """Subscribe to `ecops/<team>/<what>/*`; callback(vehicle, payload) on zenoh's thread.
+    What the callback raises (a payload it chokes on) is logged, at most at powers of two, and
+    goes no further: an exception must not unwind into zenoh's thread."""
+    failures = [0]
 
     def on_sample(sample: Any) -> None:
-        callback(str(sample.key_expr).rsplit("/", 1)[-1], bytes(sample.payload.to_bytes()))
+        try:
+            callback(str(sample.key_expr).rsplit("/", 1)[-1], bytes(sample.payload.to_bytes()))
+        except Exception as exc:
+            failures[0] += 1
+            n = failures[0]
+            if n & (n - 1) == 0:
+                log.warning("subscriber of %s/* failed on a sample from %s: %s: %s (%d so far)",
+                            what, str(sample.key_expr)[-64:], type(exc).__name__,
+                            str(exc)[:120], n)
 
     return session.declare_subscriber(key(team, what, "*"), on_sample)

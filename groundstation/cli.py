@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
 import math
 import os
 import re
@@ -259,12 +260,20 @@ def without_popups(mission: Any) -> str:
 
 
 def _settle(answers: Answers, what: str) -> int:
-    """Report each vehicle's answer; exit 0 only if everyone acknowledged."""
+    """Report each vehicle's answer; exit 0 only if everyone acknowledged genuinely (a refused
+    answer — unsigned, forged, another vehicle's, a replay — is no acknowledgement)."""
+    from groundstation.team import reasons_text
+
     refused = answers.refused()
     for vid, why in sorted(refused.items()):
         _err(f"{vid} refused {what}: {why}")
-    if answers.missing:
-        _err(f"no answer to {what} from {', '.join(answers.missing)}")
+    silent = [v for v in answers.missing if v not in answers.forged]
+    for vid in sorted(set(answers.missing) - set(silent)):
+        reasons = answers.forged[vid]
+        _err(f"no genuine answer to {what} from {vid}: refused {sum(reasons.values())} "
+             f"answers claiming to be it ({reasons_text(reasons)})")
+    if silent:
+        _err(f"no answer to {what} from {', '.join(silent)}")
     if refused or answers.missing:
         return EXIT_PARTIAL
     return EXIT_OK
@@ -349,14 +358,18 @@ def cmd_target_add(ns: argparse.Namespace) -> int:
 
 
 def cmd_status(ns: argparse.Namespace) -> int:
-    from groundstation.status import status_document, status_table
+    from groundstation.status import groundstation_note, status_document, status_table
 
     with _team(ns) as team:
         states, missing = team.states(ns.vehicles or ())
+        here = {"sender": team.guard.sender, "authenticated": team.guard.authenticated,
+                "rejected": team.rejected()}
     if ns.json:
-        _out(json.dumps(status_document(ns.team, states, missing), sort_keys=False))
+        _out(json.dumps(status_document(ns.team, states, missing, groundstation=here),
+                        sort_keys=False))
     else:
-        _console().print(status_table(ns.team, states, missing))
+        _console().print(status_table(ns.team, states, missing,
+                                      note=groundstation_note(here)))
     if missing:
         _err(f"no answer from {', '.join(missing)}")
         return EXIT_PARTIAL
@@ -407,6 +420,12 @@ def cmd_report(ns: argparse.Namespace) -> int:
 
 def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
+    # What the ground station refuses (answers, states) it counts and reports in its own
+    # output (stderr lines, the status caption); the library's per-refusal log lines would
+    # garble that output (and the live table of `watch`).
+    quiet = logging.getLogger("companion")
+    if not quiet.handlers:
+        quiet.addHandler(logging.NullHandler())
     if argv[:1] == ["plan"]:  # its options belong to groundstation.plan, passed through as is
         return cmd_plan(argparse.Namespace(args=argv[1:]))
     ns = build_parser().parse_args(argv)

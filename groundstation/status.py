@@ -1,8 +1,10 @@
 """The team's status as one table (rich) or one JSON object, from the vehicles' states.
 
-A state is what a daemon answers to `status` (docs/companion.md). The coordinator column shows
-which vehicle the team names as its active coordinator (the most common answer; a vehicle that
-disagrees is flagged, as happens for a moment during an election).
+A state is what a daemon answers to `status` (docs/companion.md), decoded typed
+(`companion.wire.State`) before it gets here. The coordinator column shows which vehicle the
+team names as its active coordinator (the most common answer; a vehicle that disagrees is
+flagged, as happens for a moment during an election). Under the table: what this ground station
+itself refused (answers that were not genuine, states it could not decode).
 """
 
 from __future__ import annotations
@@ -25,9 +27,11 @@ def team_coordinator(states: Mapping[str, Mapping[str, Any]]) -> str | None:
 
 
 def status_document(team: str, states: Mapping[str, Mapping[str, Any]],
-                    missing: Sequence[str]) -> dict[str, Any]:
-    """What `groundstation status --json` prints."""
-    return {
+                    missing: Sequence[str], *,
+                    groundstation: Mapping[str, Any] | None = None) -> dict[str, Any]:
+    """What `groundstation status --json` prints; `groundstation`: this ground station's
+    sender id, whether it checks signatures, and what it refused (`rejected`)."""
+    doc = {
         "team": team,
         "coordinator": team_coordinator(states),
         "vehicles": {vid: dict(states[vid]) for vid in sorted(states)},
@@ -35,6 +39,25 @@ def status_document(team: str, states: Mapping[str, Mapping[str, Any]],
         "rejected": {vid: (states[vid].get("rejected") or {}).get("total")
                      for vid in sorted(states)},
     }
+    if groundstation is not None:
+        doc["groundstation"] = dict(groundstation)
+    return doc
+
+
+def groundstation_note(here: Mapping[str, Any]) -> str | None:
+    """`ground station refused 9 (unsigned 3, bad_signature 3, ...)`, and whether it could
+    check the answers at all; None when there is nothing to say."""
+    parts = []
+    rejected = here.get("rejected")
+    if isinstance(rejected, Mapping) and rejected.get("total"):
+        reasons = rejected.get("by_reason") or {}
+        parts.append(f"ground station refused {rejected['total']} ("
+                     + ", ".join(f"{r} {n}" for r, n in sorted(
+                         reasons.items(), key=lambda kv: (-int(kv[1]), str(kv[0]))))
+                     + ")")
+    if not here.get("authenticated"):
+        parts.append("answers not verified (no team key)")
+    return "; ".join(parts) or None
 
 
 def _num(x: Any, fmt: str) -> str:
@@ -76,9 +99,11 @@ def rejected_cell(rejected: Any) -> str:
 
 
 def status_table(team: str, states: Mapping[str, Mapping[str, Any]],
-                 missing: Sequence[str], *, title: str | None = None) -> Table:
+                 missing: Sequence[str], *, title: str | None = None,
+                 note: str | None = None) -> Table:
     coordinator = team_coordinator(states)
-    table = Table(title=title or f"team {team}", title_justify="left")
+    table = Table(title=title or f"team {team}", title_justify="left", caption=note,
+                  caption_justify="left")
     for name in COLUMNS:
         table.add_column(name, justify="right" if name in ("lat", "lon", "alt_m", "speed_mps",
                                                             "fuel_%") else "left")

@@ -6,7 +6,12 @@ add a pop-up target, read each vehicle's state. Every operation that changes the
 first that every expected vehicle answers and can take it, so a command is either applied to the
 whole team or to none of it (`TeamError` names who is missing and why).
 
-Answers are JSON objects from `ecops/<team>/cmd/<vehicle>`; states from `state/<vehicle>`.
+Answers come from `ecops/<team>/cmd/<vehicle>` (`companion.network.query`): with the team key
+only an answer signed by the vehicle its key names, for this very request (its nonce), counts;
+anything else is refused, counted (`Team.rejected`) and never taken for an acknowledgement.
+Who the team is: the vehicles named (`--vehicles`, the scenario), else the vehicles that
+answered genuinely and the rosters of the missions they fly. Presence tokens are not asked:
+they cannot be signed, so anyone can declare hundreds.
 """
 
 from __future__ import annotations
@@ -14,19 +19,21 @@ from __future__ import annotations
 import json
 import secrets
 import time
-from collections.abc import Iterable, Sequence
+from collections import Counter
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
 from companion.config import ZenohConfig
-from companion.network import ask, key, open_client
+from companion.network import Reply, key, open_client, query
 from companion.security import Guard, wall_ms
-from ecops.market.auth import TeamKey
+from ecops.market.auth import BAD_SIGNATURE, TeamKey
 
 EXIT_OK = 0
 EXIT_PARTIAL = 1  # some vehicles did not answer or refused
 EXIT_USAGE = 2  # bad input, unknown id, unreachable team
 SETTLE_S = 1.0  # wall seconds a fresh session waits for peers when nobody is named
+MAX_NAMED = 64  # vehicle names whose refused answers are told apart; the rest are lumped
 
 
 class TeamError(Exception):
@@ -39,10 +46,12 @@ class TeamError(Exception):
 
 @dataclass
 class Answers:
-    """Each vehicle's answer to one command, and who did not answer."""
+    """Each vehicle's genuine answer to one command, who gave none (`missing`, also those
+    whose only answers were refused), and the reasons of the refused answers per vehicle."""
 
     replies: dict[str, dict[str, Any]] = field(default_factory=dict)
     missing: list[str] = field(default_factory=list)
+    forged: dict[str, Counter[str]] = field(default_factory=dict)
 
     def refused(self) -> dict[str, str]:
         return {v: str(r.get("error", "refused")) for v, r in self.replies.items()
@@ -51,6 +60,20 @@ class Answers:
 
 def _names(ids: Iterable[str]) -> str:
     return ", ".join(sorted(ids))
+
+
+def reasons_text(reasons: Mapping[str, int]) -> str:
+    """`unsigned 3, bad_signature 1`: commonest first."""
+    return ", ".join(f"{r} {n}" for r, n in sorted(reasons.items(), key=lambda kv: (-kv[1],
+                                                                                  kv[0])))
+
+
+def rosters(states: Mapping[str, Mapping[str, Any]]) -> set[str]:
+    """The vehicles of the missions the (genuinely answering) vehicles fly."""
+    out: set[str] = set()
+    for st in states.values():
+        out |= {str(v) for v in st.get("roster") or ()}
+    return out
 
 
 class Team:
@@ -66,6 +89,7 @@ class Team:
         # Commands are signed with the team key (if given) as a sender of their own: one per
         # ground-station process, so two of them never share a replay window.
         self.guard = Guard(key, f"gs-{secrets.token_hex(4)}", wall_ms())
+        self.refused_by: dict[str, Counter[str]] = {}  # claimed vehicle -> refused answers
         self.session: Any = None
         self.activate_sent_at: float | None = None  # time.monotonic() of the last activation
         self._opened_at = 0.0
@@ -93,7 +117,7 @@ class Team:
     # --- discovery ---------------------------------------------------------------------------
 
     def alive(self) -> set[str]:
-        """Vehicles whose presence token is seen (their daemon is up and heard)."""
+        """Names whose presence token is seen. Not who the team is: anyone can declare one."""
         out = set()
         for reply in self.session.liveliness().get(key(self.team, "presence", "*"),
                                                    timeout=min(self.timeout_s, 2.0)):
@@ -101,38 +125,68 @@ class Team:
                 out.add(str(reply.ok.key_expr).rsplit("/", 1)[-1])
         return out
 
+    def _query(self, vehicle: str, body: dict[str, Any], timeout_s: float) -> list[Reply]:
+        replies = query(self.session, self.team, vehicle, body, guard=self.guard,
+                        timeout_s=timeout_s)
+        for r in replies:
+            if r.refused is not None:
+                name = r.vehicle if (r.vehicle in self.refused_by
+                                     or len(self.refused_by) < MAX_NAMED) else "..."
+                self.refused_by.setdefault(name, Counter())[r.refused] += 1
+        return replies
+
     def ask_all(self, body: dict[str, Any], *, timeout_s: float | None = None
                 ) -> dict[str, dict[str, Any]]:
-        """One `get` on cmd/*: vehicle id -> its answer."""
+        """One `get` on cmd/*: vehicle id -> its genuine answer."""
         out: dict[str, dict[str, Any]] = {}
-        for r in ask(self.session, self.team, "*", body, guard=self.guard,
-                     timeout_s=self.timeout_s if timeout_s is None else timeout_s):
-            vid = r.get("vehicle")
-            if isinstance(vid, str):
-                out[vid] = r
+        for r in self._query("*", body, self.timeout_s if timeout_s is None else timeout_s):
+            if r.answer is not None:
+                out.setdefault(r.vehicle, r.answer)
         return out
 
     def ask_each(self, vehicles: Iterable[str], body: dict[str, Any], *,
                  timeout_s: float | None = None) -> Answers:
-        """Send `body` to each vehicle in turn; collect answers, note who is silent."""
+        """Send `body` to each vehicle in turn; collect the genuine answers, note who gave none
+        and what was refused."""
         result = Answers()
         wait = self.timeout_s if timeout_s is None else timeout_s
         for vid in sorted(set(vehicles)):
-            replies = ask(self.session, self.team, vid, body, timeout_s=wait, guard=self.guard)
-            if replies:
-                result.replies[vid] = replies[0]
+            replies = self._query(vid, body, wait)
+            genuine = [r.answer for r in replies if r.answer is not None and r.vehicle == vid]
+            refused = Counter(r.refused for r in replies if r.refused is not None)
+            if refused:
+                result.forged[vid] = refused
+            if genuine:
+                result.replies[vid] = genuine[0]
             else:
                 result.missing.append(vid)
         return result
 
+    def rejected(self) -> dict[str, Any]:
+        """What this ground station refused (answers, and what `watch` reads), by reason."""
+        return self.guard.counts()
+
+    def refusal_note(self, vehicles: Iterable[str]) -> str:
+        """` (refused 3 answers claiming to be uav2: unsigned 3)`, or '' if none were."""
+        parts = []
+        for vid in sorted(set(vehicles)):
+            reasons = self.refused_by.get(vid)
+            if reasons:
+                parts.append(f"refused {sum(reasons.values())} answers claiming to be {vid}: "
+                             f"{reasons_text(reasons)}")
+        return f" ({'; '.join(parts)})" if parts else ""
+
     def discover(self, expected: Iterable[str] = ()) -> dict[str, dict[str, Any]]:
         """Ask every vehicle for its state until the expected ones have answered or time is up.
 
-        Returns vehicle id -> state. Raises `TeamError` (exit 2) when nobody answers at all.
-        A freshly opened session needs a moment to meet its peers, hence the retries.
+        Returns vehicle id -> state, from genuine answers only. With nobody named, the team is
+        whoever answers and the rosters of the missions they fly. Raises `TeamError` when no
+        vehicle answered genuinely: exit 2 when nobody answered at all, 1 when answers came
+        and were refused (named, with the reasons). A freshly opened session needs a moment to
+        meet its peers, hence the retries.
         """
         want = set(expected)
-        guess = not want  # nobody named: wait for whoever shows a presence token
+        guess = not want
         states: dict[str, dict[str, Any]] = {}
         start = time.monotonic()
         deadline = start + self.timeout_s
@@ -145,7 +199,7 @@ class Team:
             if guess:
                 # Peers are dialled one by one after the session opens (gossip); give them a
                 # moment to show up before deciding who the team is.
-                want |= self.alive()
+                want |= rosters(states)
                 settled = time.monotonic() - start >= min(SETTLE_S, self.timeout_s / 2)
             else:
                 settled = True
@@ -155,28 +209,40 @@ class Team:
                 break
             time.sleep(0.2)
         if not states:
+            if self.refused_by:
+                total = sum(sum(c.values()) for c in self.refused_by.values())
+                reasons: Counter[str] = Counter()
+                for c in self.refused_by.values():
+                    reasons.update(c)
+                hint = ""
+                if self.guard.authenticated and reasons.get(BAD_SIGNATURE):
+                    assert self.guard.key is not None
+                    hint = ("; is --key-file the team's key (fingerprint "
+                            f"{self.guard.key.fingerprint})?")
+                raise TeamError(f"team {self.team!r}: no genuine answer within "
+                                f"{self.timeout_s:g} s; refused {total} answers claiming to be "
+                                f"{_names(self.refused_by)} ({reasons_text(reasons)}){hint}",
+                                EXIT_PARTIAL)
             raise TeamError(f"team {self.team!r} unreachable: no vehicle answered within "
                             f"{self.timeout_s:g} s via {', '.join(self.connect)}")
         return states
 
     def expected(self, given: Iterable[str] = ()) -> set[str]:
-        """Who should answer: the given ids, else every vehicle seen or mentioned as a peer."""
+        """Who should answer: the given ids, else every vehicle that answered genuinely and
+        the rosters of the missions they fly."""
         want = set(given)
         if want:
             return want
         states = self.discover()
-        want = set(states) | self.alive()
-        for st in states.values():
-            want |= {str(p) for p in st.get("peers", []) or []}
-        return want
+        return set(states) | rosters(states)
 
     # --- operations --------------------------------------------------------------------------
 
     def _require(self, states: dict[str, dict[str, Any]], want: set[str]) -> None:
         missing = want - set(states)
         if missing:
-            raise TeamError(f"no answer from {_names(missing)} within {self.timeout_s:g} s; "
-                            "nothing was changed", EXIT_PARTIAL)
+            raise TeamError(f"no answer from {_names(missing)} within {self.timeout_s:g} s"
+                            f"{self.refusal_note(missing)}; nothing was changed", EXIT_PARTIAL)
 
     def load_mission(self, text: str, vehicles: Sequence[str]) -> Answers:
         """Send the scenario to every vehicle of it; refuse before sending if one is
@@ -188,11 +254,13 @@ class Team:
         if active:
             raise TeamError(f"{_names(active)} already flying a mission (restart the daemon "
                             "to load another); nothing was changed", EXIT_PARTIAL)
-        # discover() stops once the scenario's vehicles answered; presence tokens show the rest
-        # (once the session has had a moment to meet every peer).
+        # discover() stops once the scenario's vehicles answered; once the session has had a
+        # moment to meet every peer, ask who else answers (genuinely: a stranger's presence
+        # token or forged answer must not block a mission).
         time.sleep(max(0.0, self._opened_at + min(SETTLE_S, self.timeout_s / 2)
                        - time.monotonic()))
-        strangers = sorted((set(states) | self.alive()) - want)
+        others = self.ask_all({"cmd": "status"}, timeout_s=min(1.5, self.timeout_s))
+        strangers = sorted((set(states) | set(others)) - want)
         if strangers:
             raise TeamError(f"{_names(strangers)} answered but are not vehicles of this "
                             "scenario; nothing was changed")
@@ -231,9 +299,7 @@ class Team:
         want = set(vehicles)
         states = self.discover(want)
         if not want:
-            want = set(states) | self.alive()
-            for st in states.values():
-                want |= {str(p) for p in st.get("peers", []) or []}
+            want = set(states) | rosters(states)
         missing = sorted(want - set(states))
         return states, missing
 

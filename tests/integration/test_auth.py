@@ -21,7 +21,7 @@ from typing import Any
 import pytest
 
 from companion.config import ZenohConfig
-from companion.network import key, open_client
+from companion.network import key, open_client, query
 from companion.security import Guard
 from ecops.market.auth import TeamKey
 from ecops.market.codec import encode
@@ -134,16 +134,26 @@ def test_strangers_are_refused_logged_and_counted(tmp_path: Path, free_port: Cal
         d.wait_for("team key loaded")
         d.wait_for(f"peer peer={other} alive=True")
 
-    # Ground station without the key / with a wrong key: every change refused, by every vehicle.
-    for args, k in ((("mission", "load", str(FIG11)), None),
-                    (("mission", "load", str(FIG11)), wrong_key)):
-        p = gs(z1, *args, key_path=k)
-        assert p.returncode == 1, p.stderr
-        assert "uav1 refused" in p.stderr and "uav2 refused" in p.stderr, p.stderr
-        assert ("unsigned" if k is None else "bad_signature") in p.stderr, p.stderr
+    # Ground station without the key: every change refused, by every vehicle.
+    p = gs(z1, "mission", "load", str(FIG11))
+    assert p.returncode == 1, p.stderr
+    assert "uav1 refused" in p.stderr and "uav2 refused" in p.stderr, p.stderr
+    assert "unsigned" in p.stderr, p.stderr
+    # With a wrong key it cannot verify a single answer (the vehicles sign theirs), so it
+    # sends nothing, and says so.
+    p = gs(z1, "mission", "load", str(FIG11), key_path=wrong_key)
+    assert p.returncode == 1, p.stderr
+    assert "uav1" in p.stderr and "uav2" in p.stderr and "bad_signature" in p.stderr, p.stderr
+    assert "is --key-file the team's key" in p.stderr, p.stderr
     doc = states(z1)  # reading the state needs no key: it is published in the clear anyway
     assert all(s["mission"] is None for s in doc["vehicles"].values()), doc
     d1.wait_for("refused cmd message from cmd: unsigned")
+    client = open_client(ZenohConfig(connect=(f"tcp/127.0.0.1:{z2}",), lease_s=1.0))
+    try:  # a command signed with a wrong key, sent anyway
+        query(client, TEAM, "*", {"cmd": "mission_load", "scenario": FIG11.read_text()},
+              guard=Guard(TeamKey(b"0" * 64), "gs-wrong", 1), timeout_s=3.0)
+    finally:
+        client.close()
     d2.wait_for("refused cmd message from cmd: bad_signature")
 
     # With the key the mission loads; then the team elects a coordinator and allocates.

@@ -201,3 +201,99 @@ def mutated_document(draw: st.DrawFn, docs: Sequence[dict[str, Any]]) -> dict[st
         else:
             parent.append(draw(toml_values))
     return doc
+
+
+# --- JSON payloads of the team's key space (commands, answers, states, plans, events) ------
+
+json_values: st.SearchStrategy[Any] = st.recursive(
+    st.none() | st.booleans() | st.integers(-(2**70), 2**70)
+    | st.floats(allow_nan=False, allow_infinity=False) | st.text(max_size=20)
+    | st.sampled_from(["x", "", "uav1", "t1", "status", "activate", -1, 1e308, 2**64]),
+    lambda inner: st.lists(inner, max_size=5)
+    | st.dictionaries(st.text(max_size=10), inner, max_size=5),
+    max_leaves=20,
+)
+
+# What a daemon answers and publishes (docs/companion.md), one of each, for mutation.
+SAMPLE_STATE: dict[str, Any] = {
+    "vehicle": "uav1", "team": "alpha", "t": 12.5, "clock_s": 40.2, "mission": "paper-fig11",
+    "active": True, "link": "up", "autopilot": "ardupilot", "lat": 37.741, "lon": -92.139,
+    "alt_m": 100.0, "ground_speed_mps": 18.0, "heading_deg": 90.0, "mode": "auto",
+    "armed": True, "mission_item": 1, "battery_percent": 97.0, "tasks": ["t1", "t2"],
+    "visited": [], "coordinator": "uav1", "is_coordinator": True, "epoch": 1,
+    "peers": ["uav2"], "roster": ["uav1", "uav2"], "current_waypoint": 3, "uploads": 4,
+    "sensor": {"reports": 0, "rejected": 0}, "upload_retries": 0,
+    "plan": {"order": ["t1", "t2"], "J": 180.2, "feasible": True, "committed": ["t1"]},
+    "planning": {"ticks": 10, "generations": 40, "cpu_s": 0.5, "last_tick_ms": 30.0},
+    "incarnation": 2, "auth": "0123456789ab",
+    "rejected": {"total": 1, "by_reason": {"unsigned": 1}, "by_channel": {"cmd": 1}},
+}
+SAMPLE_PLAN: dict[str, Any] = {
+    "vehicle": "uav1", "t": 12.5, "phase": "online",
+    "waypoints": [[37.741, -92.139], [37.742, -92.138]], "times_s": [12.0, 20.0],
+    "current": 1, "marks_s": [20.0], "order": ["t1"], "J": 100.0, "feasible": True}
+SAMPLE_EVENT: dict[str, Any] = {"t": 30.0, "kind": "visited", "vehicle": "uav1",
+                                "target": "t1"}
+SAMPLE_ANSWERS: list[dict[str, Any]] = [
+    {"vehicle": "uav1", "cmd": "status", "ok": True, "state": SAMPLE_STATE},
+    {"vehicle": "uav1", "cmd": "activate", "ok": True, "t": 0.0},
+    {"vehicle": "uav1", "ok": False, "error": "refused: unsigned: ..."},
+]
+SAMPLE_COMMANDS: list[dict[str, Any]] = [
+    {"cmd": "status"}, {"cmd": "ping"}, {"cmd": "activate"},
+    {"cmd": "mission_load", "scenario": 'name = "x"\n'},
+    {"cmd": "target_add", "id": "t9", "lat": 37.75, "lon": -92.14, "reward": 50.0,
+     "window_s": [0.0, 100.0], "velocity_mps": [0.0, 1.0]},
+]
+
+DEPTHS = [10, 999, 1_000, 1_001, 5_000, 60_000]
+
+
+def _mutated(draw: st.DrawFn, doc: dict[str, Any]) -> Any:
+    doc = copy.deepcopy(doc)
+    for _ in range(draw(st.integers(1, 3))):
+        paths = _paths(doc)
+        path = draw(st.sampled_from(paths)) if paths else ()
+        parent: Any = doc
+        for step in path[:-1]:
+            parent = parent[step]
+        op = draw(st.sampled_from(["replace", "delete", "add"]))
+        if not path or op == "add":
+            target = parent if isinstance(parent, dict) else doc
+            target[draw(st.text(max_size=10))] = draw(json_values)
+        elif op == "replace":
+            parent[path[-1]] = draw(json_values)
+        else:
+            del parent[path[-1]]
+    return doc
+
+
+@st.composite
+def hostile_json(draw: st.DrawFn, samples: Sequence[dict[str, Any]]) -> bytes:
+    """Bytes a stranger (or a member's bug) may send where one of `samples` is expected: one
+    of them mutated (a field of the wrong type, missing, added), any JSON value, nesting at
+    and past the decoders' depth bound (bare or under an unknown key), a sample cut short or
+    spliced with junk, padding around the size limits, random bytes."""
+    import json
+
+    kind = draw(st.sampled_from(["mutated", "mutated", "value", "deep", "cut", "junk",
+                                 "padded"]))
+    sample = draw(st.sampled_from(list(samples)))
+    if kind == "mutated":
+        return json.dumps(_mutated(draw, sample)).encode()
+    if kind == "value":
+        return json.dumps(draw(json_values)).encode()
+    if kind == "deep":
+        n = draw(st.sampled_from(DEPTHS))
+        opener = draw(st.sampled_from([b"[", b'{"a":', b'{"vehicle":"uav1","x":']))
+        closer = {b"[": b"]", b'{"a":': b"}"}.get(opener, b"}")
+        body = opener * n if opener != b'{"vehicle":"uav1","x":' else opener + b"[" * n
+        return body + (draw(st.sampled_from([b"", closer * n])))
+    good = json.dumps(sample).encode()
+    if kind == "cut":
+        cut = draw(st.integers(0, len(good)))
+        return good[:cut] + draw(st.binary(max_size=8))
+    if kind == "padded":
+        size = draw(st.sampled_from([1_000, 65_000, 66_560, 70_000, 1_100_000]))
+        return good[:-1] + b', "pad": "' + b"x" * size + b'"}'
+    return draw(st.binary(max_size=200))

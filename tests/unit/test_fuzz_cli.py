@@ -6,6 +6,10 @@ and nothing applied: they fail before they open a network session or start a sim
 Each argv is bad by construction (the bad value is checked against the option's own parser,
 so a generated value that happens to be valid is never used), so no example ever gets as far
 as talking to a team or flying; the commands run in this process.
+
+And what `status` and `watch` print from what the network brings: any state payload either is
+refused by its decoder or renders as a table row and a `--json` document, never an exception
+(`current_waypoint: "x"` was a `ValueError` in the table, issue 13).
 """
 
 from __future__ import annotations
@@ -13,6 +17,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import io
+import json
 import math
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -21,9 +26,11 @@ from typing import Any
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from companion import wire
 from groundstation import cli as gs
+from groundstation.status import groundstation_note, status_document, status_table
 from sitl import cli as sitl_cli
-from tests.unit.fuzz_strategies import FUZZ_EXAMPLES
+from tests.unit.fuzz_strategies import FUZZ_EXAMPLES, SAMPLE_STATE, hostile_json
 
 ROOT = Path(__file__).resolve().parents[2]
 SCENARIO = str(ROOT / "scenarios" / "paper-fig13.toml")
@@ -171,3 +178,26 @@ def test_companion_names_a_missing_config_and_exits_78(tmp_path: Path, name: str
     code, out, err = _run(comp.main, ["--config", str(path)])
     _one_line_error(code, out, err, "ecops-companion", want=78)
     assert "missing-" in err
+
+
+@settings(max_examples=max(100, FUZZ_EXAMPLES), deadline=None,
+          suppress_health_check=[HealthCheck.too_slow, HealthCheck.filter_too_much])
+@given(payloads=st.lists(hostile_json([SAMPLE_STATE]), min_size=1, max_size=3))
+def test_status_renders_or_refuses_any_state(payloads: list[bytes]) -> None:
+    from rich.console import Console
+
+    states: dict[str, dict[str, Any]] = {}
+    refused = 0
+    for i, data in enumerate(payloads):
+        try:
+            st_ = wire.state(data)
+        except wire.WireError:
+            refused += 1
+            continue
+        states[f"{st_.vehicle}-{i}"] = wire.plain(st_)
+    here = {"sender": "gs-x", "authenticated": False,
+            "rejected": {"total": refused, "by_reason": {"malformed": refused},
+                         "by_channel": {"answer": refused}}}
+    console = Console(file=io.StringIO(), width=200)
+    console.print(status_table("t", states, ["uav9"], note=groundstation_note(here)))
+    json.dumps(status_document("t", states, ["uav9"], groundstation=here))
