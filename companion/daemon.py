@@ -36,6 +36,7 @@ import os
 import signal
 import threading
 import time
+from collections import Counter
 from collections.abc import Awaitable, Callable
 from typing import Any
 
@@ -92,6 +93,10 @@ ALLOCATION_WAIT_S = 20.0  # after activation, hold this long (sim) for a first t
 MISSED_VISIT_S = 30.0  # a committed target not visited this long after its plan time: replan
 MISSED_LAG_MAX_S = 120.0  # ...plus how late the vehicle is on its plan, up to this
 MAX_INBOX = 5000  # market messages buffered between two coordination ticks
+# Presence tokens cannot be signed: anyone on the network can declare any number of them.
+MAX_PEERS = 64  # names kept as peers before a mission names the team's members
+PEER_LOG_MAX = 20  # `peer` lines (and events) at most per window; the rest are counted
+PEER_LOG_WINDOW_S = 10.0  # wall seconds
 
 
 class SimClock:
@@ -177,7 +182,12 @@ class Daemon:
         self.uploads = 0
         self.upload_retries = 0  # call-site retries of a timed-out upload step, all told
         self.upload_ms: list[float] = []
-        self.peers: set[str] = set()
+        self.peers: set[str] = set()  # members present (at most MAX_PEERS before a mission)
+        self.roster: frozenset[str] | None = None  # the mission's vehicles, once there is one
+        self._presence_refused: Counter[str] = Counter()  # reason -> ignored presence changes
+        self._peer_lines = 0  # `peer` lines in this window ...
+        self._peer_unlogged = 0  # ... and those left out
+        self._peer_window_t0 = -math.inf
         self.sensor_reports = 0  # used to update a target
         self.sensor_rejected = 0  # malformed or inconsistent, dropped
         self.reported: dict[str, Target] = {}  # latest sensor-updated prediction per target
@@ -217,6 +227,12 @@ class Daemon:
         self.mission, self.spec = mission, spec
         self.view = MarketView()
         self.reported = {}
+        # The team's members are the mission's vehicles: strangers' presence tokens are no
+        # peers. Ask again who is present: before, only MAX_PEERS names were kept.
+        self.roster = frozenset(v.id for v in mission.vehicles)
+        self.peers &= self.roster
+        if self.network is not None and self.network.is_open:
+            self.network.query_presence()
         self._presence_dirty = True
         self._offline_rooted = False
         t = self.cfg.timing
@@ -291,6 +307,7 @@ class Daemon:
             "is_coordinator": self.view.is_coordinator,
             "epoch": self.view.epoch,
             "peers": sorted(self.peers),
+            "roster": None if self.roster is None else sorted(self.roster),
             "current_waypoint": gen.current_index if gen and gen.active else None,
             "uploads": self.uploads,
             "sensor": {"reports": self.sensor_reports, "rejected": self.sensor_rejected},
@@ -313,6 +330,7 @@ class Daemon:
         replay, age, queue) and the market's (codec: malformed, oversized, wrong version)."""
         items = self.network.guard.items() if self.network is not None else []
         items += [(("market", reason), n) for reason, n in self.view.rejected.items()]
+        items += [(("presence", reason), n) for reason, n in self._presence_refused.items()]
         return summarise(items)
 
     # --- main --------------------------------------------------------------------------------
@@ -638,13 +656,7 @@ class Daemon:
                 else:
                     self.network.guard.reject("market", "overflow", "inbox full", item.sender)
             elif isinstance(item, PeerPresence):
-                if item.vehicle == self.vid:
-                    continue
-                if item.alive == (item.vehicle in self.peers):
-                    continue
-                (self.peers.add if item.alive else self.peers.discard)(item.vehicle)
-                self._presence_dirty = True
-                self.event("peer", peer=item.vehicle, alive=item.alive)
+                self._on_presence(item)
             elif isinstance(item, MissionText):
                 await self._load_text(item.scenario, f"zenoh:{item.sender}")
             elif isinstance(item, SensorBytes):
@@ -657,6 +669,52 @@ class Daemon:
                     answer = {"vehicle": self.vid, "cmd": item.name, "ok": False,
                               "error": f"internal error: {exc}"}
                 item.reply(answer)
+
+    def _on_presence(self, item: PeerPresence) -> None:
+        """A presence token came or went. Tokens cannot be signed, so a stranger can declare
+        hundreds: with a mission only its vehicles are peers (the others are counted as
+        `presence: stranger`); before one, at most MAX_PEERS names are kept (`overflow`);
+        `peer` lines are rate-limited either way, and the ignored ones logged at powers of
+        two."""
+        v = item.vehicle
+        if v == self.vid or item.alive == (v in self.peers):
+            return
+        if self.roster is not None and v not in self.roster:
+            self._refuse_presence("stranger", v, f"not a vehicle of mission "
+                                  f"{self.mission.name if self.mission else '?'}")
+            return
+        if item.alive and self.roster is None and len(self.peers) >= MAX_PEERS:
+            self._refuse_presence("overflow", v, f"{MAX_PEERS} peers already, and no mission "
+                                  "to say who the team is")
+            return
+        (self.peers.add if item.alive else self.peers.discard)(v)
+        self._presence_dirty = True
+        self._peer_line(v, item.alive)
+
+    def _refuse_presence(self, reason: str, vehicle: str, why: str) -> None:
+        self._presence_refused[reason] += 1
+        n = self._presence_refused[reason]
+        if n & (n - 1) == 0:
+            log.warning("ignored the presence token of %r: %s (%d %s so far)", vehicle[:64],
+                        why, n, reason)
+
+    def _peer_line(self, vehicle: str, alive: bool) -> None:
+        now = time.monotonic()
+        if now - self._peer_window_t0 >= PEER_LOG_WINDOW_S:
+            self._flush_peer_lines()
+            self._peer_window_t0, self._peer_lines = now, 0
+        if self._peer_lines < PEER_LOG_MAX:
+            self._peer_lines += 1
+            self.event("peer", peer=vehicle, alive=alive)
+        else:
+            self._peer_unlogged += 1
+
+    def _flush_peer_lines(self) -> None:
+        if self._peer_unlogged:
+            log.warning("%d more presence changes not logged (at most %d per %.0f s); peers "
+                        "now %d", self._peer_unlogged, PEER_LOG_MAX, PEER_LOG_WINDOW_S,
+                        len(self.peers))
+            self._peer_unlogged = 0
 
     async def _load_text(self, text: str, source: str) -> dict[str, Any]:
         from ecops.scenario import parse_scenario  # only needed when a mission arrives
@@ -874,6 +932,8 @@ class Daemon:
 
     async def _waypoints(self, now: float) -> None:
         """1 Hz: the waypoint behaviour (SPEC 2.2), then on-line planning from the commit point."""
+        if time.monotonic() - self._peer_window_t0 >= PEER_LOG_WINDOW_S:
+            self._flush_peer_lines()
         if self.network is not None:
             state = self.state()
             self.network.publish_state(state)

@@ -295,6 +295,18 @@ class Network:
         alive = sample.kind == zenoh.SampleKind.PUT
         self._hand_over(PeerPresence(vehicle, alive))
 
+    def query_presence(self) -> None:
+        """Ask again who holds a presence token now; each holder arrives as a `PeerPresence`
+        (alive). The daemon does this when a mission names its team: before, it kept only a
+        bounded number of the names it heard, and strangers may have crowded members out."""
+        if self._session is None:
+            return
+        self._session.liveliness().get(key(self.team, "presence", "*"), self._on_presence_reply)
+
+    def _on_presence_reply(self, reply: Any) -> None:
+        if reply.ok is not None:
+            self._hand_over(PeerPresence(str(reply.ok.key_expr).rsplit("/", 1)[-1], True))
+
     def _on_sensor(self, sample: Any) -> None:
         # A forged report moves where the planners think a target is, so it would steer the
         # team: reports are signed like commands (and must be as recent as a command).

@@ -219,6 +219,61 @@ def test_ill_typed_payloads_do_not_crash_status_or_watch(
     assert d1.stop() == 0
 
 
+GHOSTS = 300
+LOG_LINES = 50  # of a daemon, about the ghosts, in all (before the fix: two per ghost)
+
+
+def test_strangers_presence_tokens_are_no_members(
+        tmp_path: Path, free_port: Callable[[], int], procs: Callable[..., Proc]) -> None:
+    team_key = key_file(tmp_path / "team.key", SECRET)
+    z1, z2 = free_port(), free_port()
+    rogue = rogue_session(free_port(), z1, z2)
+    try:
+        tokens = [rogue.liveliness().declare_token(key(TEAM, "presence", f"ghost{i:03d}"))
+                  for i in range(GHOSTS)]
+        d1 = daemon(tmp_path, "uav1", procs, listen=z1, mav=free_port(), scenario=FIG11,
+                    team_key=team_key)
+        d2 = daemon(tmp_path, "uav2", procs, listen=z2, mav=free_port(), connect=[z1],
+                    system_id=2, team_key=team_key)  # no mission yet
+        d1.wait_for("peer peer=uav2 alive=True")
+        meet(rogue, 2)
+        time.sleep(2.0)  # every token has reached both daemons
+        doc = states(z1, key_path=team_key)
+        v = doc["vehicles"]
+        assert set(v) == {"uav1", "uav2"} and doc["missing"] == [], doc["missing"]
+        # The mission's roster are uav1's only peers; the strangers are counted, not logged.
+        assert v["uav1"]["peers"] == ["uav2"], len(v["uav1"]["peers"])
+        assert v["uav1"]["rejected"]["by_channel"]["presence"] >= GHOSTS
+        # Before a mission the set is bounded, and so is the log.
+        assert len(v["uav2"]["peers"]) <= 64, len(v["uav2"]["peers"])
+        # (At most 20 `peer` lines per 10 s, and the ignored tokens at powers of two.)
+        for d in (d1, d2):
+            lines = [x for x in d.lines if "ghost" in x]
+            assert len(lines) <= LOG_LINES, (len(lines), lines[-5:])
+
+        p = gs(z1, "status", key_path=team_key)
+        assert p.returncode == 0, p.stderr
+        assert "ghost" not in p.stdout and "no answer" not in p.stdout
+        p = gs(z1, "mission", "load", str(FIG11), key_path=team_key)
+        assert p.returncode == 0, p.stderr
+        end = time.monotonic() + 20
+        while states(z1, key_path=team_key)["vehicles"]["uav2"]["peers"] != ["uav1"]:
+            assert time.monotonic() < end, "uav2 did not find uav1 among the strangers"
+            time.sleep(0.5)
+        p = gs(z1, "activate", key_path=team_key)
+        assert p.returncode == 0, p.stderr
+        assert "uav1, uav2 acknowledged" in p.stdout
+        for t in tokens:
+            t.undeclare()
+        time.sleep(2.0)
+    finally:
+        rogue.close()
+    for d in (d1, d2):
+        lines = [x for x in d.lines if "ghost" in x]
+        assert len(lines) <= LOG_LINES, (len(lines), lines[-5:])
+        assert d.stop() == 0
+
+
 def test_commands_are_sized_then_verified_then_parsed(
         tmp_path: Path, free_port: Callable[[], int], procs: Callable[..., Proc]) -> None:
     team_key = key_file(tmp_path / "team.key", SECRET)

@@ -54,7 +54,7 @@ def test_a_daemons_state_decodes_with_every_field_it_sends(tmp_path: Path) -> No
     # Every key the daemon sends is in the schema (so `status --json` drops nothing) ...
     assert set(state) <= set(decoded), set(state) - set(decoded)
     # ... and comes back as sent (no mission time yet, no telemetry: nulls; NaN -> null).
-    assert decoded["vehicle"] == "uav1"
+    assert decoded["vehicle"] == "uav1" and decoded["roster"] == ["uav1", "uav2"]
     assert decoded["battery_percent"] is None  # the daemon's `fin` of a NaN
     for k, v in state.items():
         assert decoded[k] == json.loads(json.dumps(v)), k
