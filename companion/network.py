@@ -332,7 +332,7 @@ class Network:
         try:
             put = wire.mission_put(data)
         except wire.WireError as exc:
-            self.guard.reject("mission", exc.reason, f"not a mission message: {exc}", "mission")
+            self.guard.reject("mission", exc.reason, str(exc), "mission")
             return
         self._hand_over(MissionText(put.sender, put.scenario))
 

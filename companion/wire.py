@@ -32,7 +32,7 @@ MAX_COMMAND_BYTES = auth.MAX_FRAME_BYTES  # a signed command (a mission's TOML i
 MAX_READ_ONLY_BYTES = 1024  # an unsigned `status` / `ping`
 MAX_ANSWER_BYTES = auth.MAX_FRAME_BYTES  # a signed answer (a status answer carries the state)
 MAX_STATE_BYTES = 64 * 1024
-MAX_PLAN_BYTES = 1024 * 1024  # ~30 000 waypoints
+MAX_PLAN_BYTES = 256 * 1024  # ~7 000 waypoints (the paper scenarios: ~30, 1 kB)
 MAX_EVENT_BYTES = 64 * 1024
 MAX_ERROR_CHARS = 2000  # an answer's `error`; the daemon cuts longer ones (`answer_bytes`)
 
@@ -215,6 +215,9 @@ _decoders: dict[type, msgspec.json.Decoder[Any]] = {
     for cls in (State, Answer, Plan, Event, Visit, CommandBody, ReadOnlyRequest, MissionPut)
 }
 _frame_decoder = msgspec.msgpack.Decoder(_Frame)
+_NAMES = {State: "state", Answer: "answer", Plan: "plan", Event: "event", Visit: "visit",
+          CommandBody: "command", ReadOnlyRequest: "status or ping request",
+          MissionPut: "mission message"}
 
 
 def _enc_hook(obj: Any) -> Any:
@@ -241,7 +244,7 @@ def decode(cls: type[T], data: bytes, limit: int) -> T:
         out: T = _decoders[cls].decode(data)
     except (msgspec.DecodeError, RecursionError, ValueError, TypeError, OverflowError) as exc:
         text = "nested too deep" if isinstance(exc, RecursionError) else str(exc)
-        raise WireError(f"not a {cls.__name__.lower()}: {text[:200]}") from None
+        raise WireError(f"not a {_NAMES[cls]}: {text[:200]}") from None
     return out
 
 
