@@ -53,6 +53,7 @@ from companion.autopilot import (
 from companion.config import CompanionConfig
 from companion.coordination import MarketCoordination, MarketView, market_config
 from companion.network import (
+    VEHICLE_ID,
     Command,
     MarketBytes,
     MissionText,
@@ -678,6 +679,9 @@ class Daemon:
         two."""
         v = item.vehicle
         if v == self.vid or item.alive == (v in self.peers):
+            return
+        if not VEHICLE_ID.fullmatch(v):  # never a vehicle's id (and not to be logged raw)
+            self._refuse_presence("malformed", v, "not a vehicle id")
             return
         if self.roster is not None and v not in self.roster:
             self._refuse_presence("stranger", v, f"not a vehicle of mission "

@@ -72,6 +72,7 @@ class MissionText:
 
 
 _NONCE = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
+VEHICLE_ID = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,63}")  # as a scenario's ids
 
 
 def request_nonce(query: Any) -> str | None:
@@ -421,13 +422,15 @@ def read_answer(guard: Guard, team: str, reply_key: str, data: bytes, *, nonce: 
     and carries `nonce`. Every refusal is counted by `guard` under `answer`. Never raises."""
     prefix = key(team, "cmd", "")
     vehicle = reply_key[len(prefix):] if reply_key.startswith(prefix) else ""
-    origin = f"cmd/{vehicle[:64]}"
+    if not VEHICLE_ID.fullmatch(vehicle):
+        vehicle = "?"  # (no vehicle's key: a name that is printed must be a plain id)
+    origin = f"cmd/{vehicle}"
 
     def refuse(reason: str, detail: str) -> Reply:
         guard.reject("answer", reason, detail, origin)
         return Reply(vehicle, refused=reason, detail=detail)
 
-    if not vehicle or "/" in vehicle or len(vehicle) > 128 or "*" in vehicle:
+    if vehicle == "?":
         return refuse(auth.WRONG_CHANNEL, f"a reply on {reply_key[:120]!r}")
     if len(data) > wire.MAX_ANSWER_BYTES:
         return refuse(auth.OVERSIZED, f"{len(data)} bytes, over {wire.MAX_ANSWER_BYTES}")
@@ -488,7 +491,9 @@ def query(session: Any, team: str, vehicle: str, body: dict[str, Any], *,
         rkey = str(sample.key_expr)
         if len(sample.payload) > wire.MAX_ANSWER_BYTES:  # (not copied)
             guard.reject("answer", auth.OVERSIZED, f"{len(sample.payload)} bytes", rkey[-64:])
-            out.append(Reply(rkey.rsplit("/", 1)[-1], refused=auth.OVERSIZED))
+            name = rkey.rsplit("/", 1)[-1]
+            out.append(Reply(name if VEHICLE_ID.fullmatch(name) else "?",
+                             refused=auth.OVERSIZED))
             continue
         out.append(read_answer(guard, team, rkey, bytes(sample.payload.to_bytes()),
                                nonce=nonce, cmd=name))

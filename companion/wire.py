@@ -215,9 +215,10 @@ _decoders: dict[type, msgspec.json.Decoder[Any]] = {
     for cls in (State, Answer, Plan, Event, Visit, CommandBody, ReadOnlyRequest, MissionPut)
 }
 _frame_decoder = msgspec.msgpack.Decoder(_Frame)
-_NAMES = {State: "state", Answer: "answer", Plan: "plan", Event: "event", Visit: "visit",
-          CommandBody: "command", ReadOnlyRequest: "status or ping request",
-          MissionPut: "mission message"}
+_NAMES: dict[type, str] = {
+    State: "state", Answer: "answer", Plan: "plan", Event: "event", Visit: "visit",
+    CommandBody: "command", ReadOnlyRequest: "status or ping request",
+    MissionPut: "mission message"}
 
 
 def _enc_hook(obj: Any) -> Any:

@@ -130,6 +130,7 @@ class Team:
                         timeout_s=timeout_s)
         for r in replies:
             if r.refused is not None:
+                # (`r.vehicle` is a plain id or "?": see `read_answer`)
                 name = r.vehicle if (r.vehicle in self.refused_by
                                      or len(self.refused_by) < MAX_NAMED) else "..."
                 self.refused_by.setdefault(name, Counter())[r.refused] += 1

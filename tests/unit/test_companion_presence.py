@@ -70,6 +70,10 @@ def test_with_a_mission_only_its_vehicles_are_peers(tmp_path: Path,
     logged = lines(caplog, "ghost")
     assert 1 <= len(logged) <= 10, logged  # 1, 2, 4, ... 256
     assert lines(caplog, "peer peer=uav2 alive=True")
+    # A name that is no vehicle id (here one that would forge a log line) is never a peer.
+    d._on_presence(PeerPresence("uav3\npeer peer=uav9 alive=True", True))
+    assert d.peers == {"uav2"} and d.rejected()["by_reason"]["malformed"] == 1
+    assert not lines(caplog, "peer peer=uav3")
 
 
 def test_before_a_mission_the_set_and_the_log_are_bounded(

@@ -229,6 +229,10 @@ def test_only_the_vehicles_own_answer_to_this_request_is_genuine() -> None:
     assert judge(answer_frame({**ok, "vehicle": "uav2"})) == "wrong_sender"
     assert judge(answer_frame(ok), on="ecops/t/cmd/*") == "wrong_channel"
     assert judge(answer_frame(ok), on="ecops/other/cmd/uav1") == "wrong_channel"
+    odd = "ecops/t/cmd/uav1\nuav2"  # a key to be printed: the name shown is "?"
+    r = read_answer(Guard(KEY, GS_KEY_GUARD, 1), "t", odd, answer_frame(ok, on=odd),
+                    nonce=NONCE, cmd="activate")
+    assert (r.vehicle, r.refused) == ("?", "wrong_channel")
     # Without a key the shape is all a reader can check: a signed answer is read, unverified.
     keyless = Guard(None, GS_KEY_GUARD, 1)
     assert judge(answer_frame(ok, key=WRONG), keyless) == "genuine"
