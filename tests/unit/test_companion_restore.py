@@ -44,6 +44,9 @@ class Net:
     def publish_market(self, payload: bytes) -> None:
         self.market.append(payload)
 
+    def query_presence(self) -> None:
+        pass  # nobody else is present
+
     def kinds(self) -> list[str]:
         return [e["kind"] for e in self.events]
 
