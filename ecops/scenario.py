@@ -29,6 +29,13 @@ from shapely.geometry.base import BaseGeometry
 from shapely.ops import unary_union
 
 from ecops.geo import GeoPoint, LocalFrame
+from ecops.limits import (
+    INT64,
+    MAX_FIELD_EXTENT_M,
+    MAX_HEIGHT_M,
+    SCENARIO_RANGES,
+    target_speed_problem,
+)
 from ecops.mission import (
     DEFAULT_NO_FLY_MARGIN_M,
     NE,
@@ -58,9 +65,6 @@ __all__ = [
     "scenario_warnings",
     "target_from_document",
 ]
-
-MAX_FIELD_EXTENT_M: Final = 100_000.0
-"""Field vertices farther than this from home are refused: the local frame is for a field."""
 
 MAX_BANK_DEG: Final = 70.0
 """A turn radius needing more bank than this at cruise speed is not flyable by a fixed-wing."""
@@ -108,7 +112,10 @@ def _printable(text: str) -> str:
 
 
 def _short_repr(value: object, limit: int = 80) -> str:
-    text = repr(value)
+    try:
+        text = repr(value)
+    except (ValueError, RecursionError):  # an int of > 4300 digits, a too deeply nested list
+        return f"<{_type_name(value)}>"
     text = " ".join(text.split())  # one line, whatever the value holds
     return text if len(text) <= limit else text[: limit - 3] + "..."
 
@@ -178,7 +185,7 @@ EVENT_KINDS: dict[str, EventKind] = {
         "team is not told (it learns it from sensor reports); the run is judged against it",
         vehicle="forbidden", duration="forbidden",
         params={"target": lambda v, k, r: r.ident(v, k),
-                "velocity_mps": lambda v, k, r: r.vec2(v, k)},
+                "velocity_mps": lambda v, k, r: r.velocity(v, k)},
         required_params=("target", "velocity_mps"),
     ),
 }
@@ -223,9 +230,19 @@ class _Reader:
     def number(self, value: object, key: str) -> float:
         if isinstance(value, bool) or not isinstance(value, int | float):
             self.fail(key, value, f"expected a number, got {_type_name(value)}")
+        if isinstance(value, int) and not INT64[0] <= value <= INT64[1]:
+            self.fail(key, value, "integer outside TOML's 64-bit range")
         x = float(value)
         if not math.isfinite(x):
             self.fail(key, value, "must be a finite number")
+        return x
+
+    def bounded(self, value: object, key: str, rule: str) -> float:
+        """A number within `SCENARIO_RANGES[rule]` (docs/scenario-format.md, Bounds)."""
+        x = self.number(value, key)
+        problem = SCENARIO_RANGES[rule].problem(x)
+        if problem:
+            self.fail(key, value, problem)
         return x
 
     def positive(self, value: object, key: str) -> float:
@@ -281,6 +298,14 @@ class _Reader:
         if len(items) != 2:
             self.fail(key, value, f"expected 2 numbers, got {len(items)} entries")
         return (self.number(items[0], f"{key}[0]"), self.number(items[1], f"{key}[1]"))
+
+    def velocity(self, value: object, key: str) -> tuple[float, float]:
+        """A target velocity [north, east], m/s, no faster than the market takes."""
+        v = self.vec2(value, key)
+        problem = target_speed_problem(v)
+        if problem:
+            self.fail(key, value, problem)
+        return v
 
     def known_vehicle(self, vid: str, key: str) -> None:
         if vid not in self.vehicle_ids:
@@ -382,11 +407,12 @@ def mission_from_document(
     description = ""
     if "description" in doc:
         description = r.string(doc["description"], "description")
-    time_limit_s = r.positive(r.get(doc, "", "time_limit_s"), "time_limit_s")
-    visit_radius_m = r.positive(r.get(doc, "", "visit_radius_m"), "visit_radius_m")
+    time_limit_s = r.bounded(r.get(doc, "", "time_limit_s"), "time_limit_s", "time_limit_s")
+    visit_radius_m = r.bounded(r.get(doc, "", "visit_radius_m"), "visit_radius_m",
+                               "visit_radius_m")
     no_fly_margin_m = DEFAULT_NO_FLY_MARGIN_M
     if "no_fly_margin_m" in doc:
-        no_fly_margin_m = r.nonneg(doc["no_fly_margin_m"], "no_fly_margin_m")
+        no_fly_margin_m = r.bounded(doc["no_fly_margin_m"], "no_fly_margin_m", "no_fly_margin_m")
 
     # Home first: it is the origin of the frame every other check runs in.
     home_t = r.table(r.get(doc, "", "home"), "home")
@@ -394,7 +420,7 @@ def mission_from_document(
     home = GeoPoint(
         r.lat(r.get(home_t, "home", "lat"), "home.lat"),
         r.lon(r.get(home_t, "home", "lon"), "home.lon"),
-        r.number(home_t["alt_m"], "home.alt_m") if "alt_m" in home_t else 0.0,
+        r.bounded(home_t["alt_m"], "home.alt_m", "home.alt_m") if "alt_m" in home_t else 0.0,
     )
     if abs(home.lat) > 85.0:
         r.fail("home.lat", home.lat, "polar fields (|lat| > 85) are not supported")
@@ -441,14 +467,21 @@ def mission_from_document(
                 r.fail(f"{path}.start.alt_m", st["alt_m"],
                        f"start is not above home's ground (home.alt_m = {home.alt_m:g}); "
                        "alt_m is metres AMSL")
+            if alt - home.alt_m > MAX_HEIGHT_M:
+                r.fail(f"{path}.start.alt_m", st["alt_m"],
+                       f"start is more than {MAX_HEIGHT_M:g} m above home (home.alt_m = "
+                       f"{home.alt_m:g}); alt_m is metres AMSL")
         start = GeoPoint(
             r.lat(r.get(st, f"{path}.start", "lat"), f"{path}.start.lat"),
             r.lon(r.get(st, f"{path}.start", "lon"), f"{path}.start.lon"),
             alt,
         )
-        speed = r.positive(r.get(vt, path, "cruise_speed_mps"), f"{path}.cruise_speed_mps")
-        radius = r.positive(r.get(vt, path, "min_turn_radius_m"), f"{path}.min_turn_radius_m")
-        endurance = r.positive(r.get(vt, path, "endurance_s"), f"{path}.endurance_s")
+        speed = r.bounded(r.get(vt, path, "cruise_speed_mps"), f"{path}.cruise_speed_mps",
+                          "vehicles.cruise_speed_mps")
+        radius = r.bounded(r.get(vt, path, "min_turn_radius_m"), f"{path}.min_turn_radius_m",
+                           "vehicles.min_turn_radius_m")
+        endurance = r.bounded(r.get(vt, path, "endurance_s"), f"{path}.endurance_s",
+                              "vehicles.endurance_s")
         bank_deg = math.degrees(math.atan(speed * speed / (_G_MPS2 * radius)))
         if bank_deg > MAX_BANK_DEG:
             r.fail(
@@ -496,11 +529,13 @@ def mission_from_document(
             center_ne = _ne(frame, center)
             if math.hypot(*center_ne) > MAX_FIELD_EXTENT_M:
                 r.fail(f"{path}.center", dict(ct), "threat is too far from home")
-            radius_m = r.positive(r.get(ot, path, "radius_m"), f"{path}.radius_m")
-            sigma_m = r.nonneg(ot["sigma_m"], f"{path}.sigma_m") if "sigma_m" in ot else 0.0
-            leth = r.number(r.get(ot, path, "lethality"), f"{path}.lethality")
-            if not 0.0 <= leth <= 1.0:
-                r.fail(f"{path}.lethality", ot["lethality"], "must be within [0, 1]")
+            radius_m = r.bounded(r.get(ot, path, "radius_m"), f"{path}.radius_m",
+                                 "obstacles.radius_m")
+            sigma_m = 0.0
+            if "sigma_m" in ot:
+                sigma_m = r.bounded(ot["sigma_m"], f"{path}.sigma_m", "obstacles.sigma_m")
+            leth = r.bounded(r.get(ot, path, "lethality"), f"{path}.lethality",
+                             "obstacles.lethality")
             threats.append(Threat(oid, center, center_ne, radius_m, sigma_m, leth))
 
     # Home and starts: inside the field, outside no-fly areas, room to circle there.
@@ -604,17 +639,10 @@ def _objective(r: _Reader, doc: Mapping[str, Any]) -> ObjectiveWeights:
         return ObjectiveWeights()
     ot = r.table(doc["objective"], "objective")
     r.keys(ot, "objective", _OBJECTIVE_KEYS)
-    defaults = ObjectiveWeights()
     values: dict[str, float] = {}
     for k in _OBJECTIVE_KEYS:
         if k in ot:
-            values[k] = r.nonneg(ot[k], f"objective.{k}")
-    if "loss_scale" in values and values["loss_scale"] <= 0.0:
-        r.fail("objective.loss_scale", ot["loss_scale"], "must be > 0")
-    frac = values.get("out_of_window_fraction", defaults.out_of_window_fraction)
-    if frac > 1.0:
-        r.fail("objective.out_of_window_fraction", ot["out_of_window_fraction"],
-               "must be within [0, 1]")
+            values[k] = r.bounded(ot[k], f"objective.{k}", f"objective.{k}")
     return ObjectiveWeights(**values)
 
 
@@ -661,7 +689,7 @@ def _target(
         r.lat(r.get(tt, path, "lat"), f"{path}.lat"),
         r.lon(r.get(tt, path, "lon"), f"{path}.lon"),
     )
-    reward = r.nonneg(r.get(tt, path, "reward"), f"{path}.reward")
+    reward = r.bounded(r.get(tt, path, "reward"), f"{path}.reward", "targets.reward")
     window: tuple[float, float] | None = None
     if "window_s" in tt:
         w0, w1 = r.vec2(tt["window_s"], f"{path}.window_s")
@@ -669,13 +697,15 @@ def _target(
             r.fail(f"{path}.window_s", tt["window_s"], "window cannot open before t = 0")
         if w0 > w1:
             r.fail(f"{path}.window_s", tt["window_s"], "window opens after it closes")
+        for j, w in enumerate((w0, w1)):
+            r.bounded(w, f"{path}.window_s[{j}]", "targets.window_s[]")
         window = (w0, w1)
     velocity = (0.0, 0.0)
     if "velocity_mps" in tt:
-        velocity = r.vec2(tt["velocity_mps"], f"{path}.velocity_mps")
+        velocity = r.velocity(tt["velocity_mps"], f"{path}.velocity_mps")
     appears = 0.0
     if "appears_at_s" in tt:
-        appears = r.nonneg(tt["appears_at_s"], f"{path}.appears_at_s")
+        appears = r.bounded(tt["appears_at_s"], f"{path}.appears_at_s", "targets.appears_at_s")
         if appears > world.time_limit_s:
             r.fail(f"{path}.appears_at_s", tt["appears_at_s"],
                    f"pop-up after the time limit ({world.time_limit_s:g} s)")
@@ -751,6 +781,7 @@ def _events(
         if spec.duration == "forbidden":
             allowed.remove("duration_s")
         r.keys(et, path, allowed)
+        # events.at_s's range is [0, time_limit_s], inside SCENARIO_RANGES["events.at_s"].
         at_s = r.number(r.get(et, path, "at_s"), f"{path}.at_s")
         if not 0.0 <= at_s <= time_limit_s:
             r.fail(f"{path}.at_s", et["at_s"],
@@ -763,7 +794,7 @@ def _events(
             r.fail(f"{path}.vehicle", MISSING, f"a {kind!r} event needs a vehicle")
         duration: float | None = None
         if "duration_s" in et:
-            duration = r.positive(et["duration_s"], f"{path}.duration_s")
+            duration = r.bounded(et["duration_s"], f"{path}.duration_s", "events.duration_s")
         elif spec.duration == "required":
             r.fail(f"{path}.duration_s", MISSING, f"a {kind!r} event needs a duration")
         params: dict[str, object] = {}

@@ -14,6 +14,8 @@ from typing import Annotated, Literal
 
 from msgspec import Meta
 
+from ecops import limits
+
 PROTOCOL_VERSION = 1
 
 Id = Annotated[str, Meta(min_length=1, max_length=64)]
@@ -28,10 +30,11 @@ OPERATOR = "groundstation"
 """Sender id of ground-station messages."""
 
 
-MAX_OFFSET_M = 1.0e6
-"""Largest local-frame coordinate a task may have: a mission field is kilometres, not megametres."""
-MAX_REWARD = 1.0e9
-MAX_TARGET_SPEED_MPS = 1.0e3
+# One set of bounds for the wire and the scenario parser (ecops.limits), so a mission the
+# parser accepts is one every peer takes. Re-exported here for the codec's users.
+MAX_OFFSET_M = limits.MAX_OFFSET_M
+MAX_REWARD = limits.MAX_REWARD
+MAX_TARGET_SPEED_MPS = limits.MAX_TARGET_SPEED_MPS
 
 
 def _finite(*values: float) -> None:
@@ -65,8 +68,9 @@ class TaskSpec:
             raise ValueError(f"task more than {MAX_OFFSET_M:.0f} m from the origin")
         if not 0.0 <= self.reward <= MAX_REWARD:
             raise ValueError(f"reward outside [0, {MAX_REWARD:g}]")
-        if math.hypot(*self.velocity_mps) > MAX_TARGET_SPEED_MPS:
-            raise ValueError(f"target speed over {MAX_TARGET_SPEED_MPS:g} m/s")
+        speed_problem = limits.target_speed_problem(self.velocity_mps)
+        if speed_problem:
+            raise ValueError(speed_problem)
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -125,3 +125,23 @@ def test_route_spacing_constant_matches_the_spec() -> None:
     assert ROUTE_STEP_M <= 20.0
     # chord error of a ROUTE_STEP_M chord on the tightest turn of the paper's aircraft
     assert 60.0 - math.sqrt(60.0**2 - (ROUTE_STEP_M / 2) ** 2) < 2.0
+
+
+def test_a_mission_at_the_edges_of_the_bounds_plans_to_finite_numbers() -> None:
+    """Every numeric key at its largest allowed value (ecops.limits) still plans: no overflow
+    in the planner's sample counts (endurance 1e308 used to raise OverflowError there)."""
+    text = FIG11.read_text()
+    for old, new in (("endurance_s = 3600.0", "endurance_s = 86400.0"),
+                     ("reward = 100.0", "reward = 1e9"), ("vehicle_value = 500.0",
+                                                          "vehicle_value = 1e9"),
+                     ("fuel_value = 50.0", "fuel_value = 1e9"),
+                     ("time_limit_s = 900.0", "time_limit_s = 86400.0"),
+                     ("radius_m = 180.0", "radius_m = 50000.0"),
+                     ("sigma_m = 50.0", "sigma_m = 50000.0"),
+                     ("visit_radius_m = 50.0", "visit_radius_m = 5000.0")):
+        assert old in text
+        text = text.replace(old, new)
+    mission = parse_scenario(text, "edges.toml")
+    obj = plan_mission(mission, 1, config=LIGHT).to_json()
+    assert math.isfinite(obj["objective"]["J"])
+    assert sorted(t for ts in obj["assignments"].values() for t in ts) == ["t1", "t2", "t3"]

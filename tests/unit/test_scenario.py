@@ -160,11 +160,11 @@ ERROR_CASES: list[tuple[str, dict[str, Any], str, object, str]] = [
         [37.7440, -92.1600], [37.7440, -92.1200], [37.7450, -92.1200], [37.7450, -92.1600]]}]),
      "targets[0]", {"lat": 37.747, "lon": -92.145}, "walled off from home"),
     ("negative speed", edit(vehicles_0_cruise_speed_mps=-18.0), "vehicles[0].cruise_speed_mps",
-     -18.0, "must be > 0"),
+     -18.0, "must be >= 1"),
     ("zero speed", edit(vehicles_1_cruise_speed_mps=0), "vehicles[1].cruise_speed_mps", 0,
-     "must be > 0"),
+     "must be >= 1"),
     ("zero turn radius", edit(vehicles_0_min_turn_radius_m=0.0), "vehicles[0].min_turn_radius_m",
-     0.0, "must be > 0"),
+     0.0, "must be >= 1"),
     ("turn too tight", edit(vehicles_0_min_turn_radius_m=10.0), "vehicles[0].min_turn_radius_m",
      10.0, "deg of bank"),
     ("zero endurance", edit(vehicles_0_endurance_s=0.0), "vehicles[0].endurance_s", 0.0,
@@ -191,7 +191,7 @@ ERROR_CASES: list[tuple[str, dict[str, Any], str, object, str]] = [
      "within [0, 1]"),
     ("lethality < 0", edit(obstacles_1_lethality=-0.1), "obstacles[1].lethality", -0.1,
      "within [0, 1]"),
-    ("zero radius", edit(obstacles_1_radius_m=0.0), "obstacles[1].radius_m", 0.0, "must be > 0"),
+    ("zero radius", edit(obstacles_1_radius_m=0.0), "obstacles[1].radius_m", 0.0, "must be >= 1"),
     ("threat without radius", edit(obstacles_1_radius_m=DEL), "obstacles[1].radius_m", MISSING,
      "missing"),
     ("obstacle with both", edit(obstacles_1_polygon=NOFLY), "obstacles[1]",
@@ -226,6 +226,43 @@ ERROR_CASES: list[tuple[str, dict[str, Any], str, object, str]] = [
     ("partition twice", edit(events_0_kind="partition", events_0_vehicle=DEL,
                              events_0_groups=[["uav1"], ["uav1", "uav2"]]),
      "events[0].groups[1][0]", "uav1", "already in events[0].groups[0]"),
+    # Bounds (ecops.limits): values the market, the planner or the daemon cannot take.
+    ("reward over the market's bound", edit(targets_1_reward=2e9), "targets[1].reward", 2e9,
+     "must be <= 1e+09"),
+    ("target faster than the market takes",
+     edit(targets_1_velocity_mps=[1e5, 0.0], targets_1_window_s=[0.0, 0.0]),
+     "targets[1].velocity_mps", [1e5, 0.0], "is over 1000 m/s"),
+    ("endless endurance", edit(vehicles_0_endurance_s=1e308), "vehicles[0].endurance_s", 1e308,
+     "must be <= 86400 s"),
+    ("huge visit radius", edit(visit_radius_m=1e308), "visit_radius_m", 1e308,
+     "must be <= 5000 m"),
+    ("tiny visit radius", edit(visit_radius_m=1e-300), "visit_radius_m", 1e-300,
+     "must be >= 1"),
+    ("huge threat", edit(obstacles_1_radius_m=1e308), "obstacles[1].radius_m", 1e308,
+     "must be <= 50000 m"),
+    ("huge threat sigma", edit(obstacles_1_sigma_m=1e308), "obstacles[1].sigma_m", 1e308,
+     "must be <= 50000 m"),
+    ("huge time limit", edit(time_limit_s=1e9), "time_limit_s", 1e9, "must be <= 86400 s"),
+    ("huge margin", edit(no_fly_margin_m=1e308), "no_fly_margin_m", 1e308, "must be <= 5000 m"),
+    ("supersonic UAV", edit(vehicles_0_cruise_speed_mps=1e4, vehicles_0_min_turn_radius_m=1e7),
+     "vehicles[0].cruise_speed_mps", 1e4, "must be <= 100 m/s"),
+    ("huge turn radius", edit(vehicles_0_min_turn_radius_m=1e308), "vehicles[0].min_turn_radius_m",
+     1e308, "must be <= 5000 m"),
+    ("home in orbit", edit(home__alt_m=1e7), "home.alt_m", 1e7, "must be <= 9000 m"),
+    ("start in orbit", edit(vehicles_0_start__alt_m=1e7), "vehicles[0].start.alt_m", 1e7,
+     "more than 5000 m above home"),
+    ("huge weight", edit(objective__vehicle_value=1e308), "objective.vehicle_value", 1e308,
+     "must be <= 1e+09"),
+    ("huge loss scale", edit(objective__loss_scale=1e308), "objective.loss_scale", 1e308,
+     "must be <= 1000"),
+    ("window to the end of time", edit(targets_1_window_s=[0.0, 1e308]),
+     "targets[1].window_s[1]", 1e308, "must be <= 86400 s"),
+    ("endless fault", edit(events_0_duration_s=1e308), "events[0].duration_s", 1e308,
+     "must be <= 86400 s"),
+    ("turn target faster than the market takes",
+     edit(events=[{"at_s": 10.0, "kind": "target_turn", "target": "t2",
+                   "velocity_mps": [0.0, 2000.0]}]),
+     "events[0].velocity_mps", [0.0, 2000.0], "is over 1000 m/s"),
 ]
 
 
@@ -573,6 +610,53 @@ def test_frame_round_trip_is_better_than_a_centimetre(seed: int, lat: float, lon
 
 # ---------------------------------------------------------------------------------------------
 # Other entry points
+
+
+def test_every_numeric_key_has_a_documented_range() -> None:
+    """docs/scenario-format.md's Bounds table is ecops.limits.SCENARIO_RANGES, row for row."""
+    from ecops.limits import SCENARIO_RANGES
+
+    doc = (ROOT / "docs" / "scenario-format.md").read_text()
+    bounds = doc.split("## Bounds", 1)[1].split("\n## ", 1)[0]
+    rows = {}
+    for line in bounds.splitlines():
+        cells = [c.strip() for c in line.strip().strip("|").split("|")]
+        if len(cells) >= 2 and cells[0].startswith("`"):
+            rows[cells[0].strip("`")] = cells[1].strip("`")
+    assert rows == {k: r.text() for k, r in SCENARIO_RANGES.items()}
+
+
+@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(reward=st.floats(0.0, 1e12), speed=st.floats(0.0, 1e6), angle=st.floats(0.0, 6.3),
+       w0=st.floats(0.0, 1e6), w1=st.floats(0.0, 1e6))
+def test_a_target_the_parser_accepts_is_a_task_the_market_accepts(
+    reward: float, speed: float, angle: float, w0: float, w1: float
+) -> None:
+    """The scenario's bounds are the wire's: `spec_of` never refuses a target the parser took
+    (a reward of 2e9 used to pass the parser and crash `groundstation plan` in `TaskSpec`)."""
+    from ecops.market.tasks import spec_of
+
+    m = _load("paper-fig11")
+    table = {"id": "t9", "lat": m.targets[2].position.lat, "lon": m.targets[2].position.lon,
+             "reward": reward, "window_s": [min(w0, w1), max(w0, w1)],
+             "velocity_mps": [speed * math.cos(angle), speed * math.sin(angle)]}
+    try:
+        target = target_from_document(m, table)
+    except ScenarioError:
+        return  # refused by the parser: nothing reaches the market
+    spec = spec_of(target)
+    assert spec.reward == reward
+
+
+def test_integers_beyond_64_bits_are_refused_not_overflowed() -> None:
+    """TOML integers are 64-bit: 10^400 (Python takes it, float() overflows) is an error."""
+    text = SPEC_EXAMPLE.read_text().replace("reward = 100.0", "reward = 1" + "0" * 400)
+    with pytest.raises(ScenarioError, match=r"targets\[0\]\.reward = .*64-bit"):
+        parse_scenario(text, "big.toml")
+    doc = base_doc()
+    doc["targets"][0]["reward"] = 10**400
+    with pytest.raises(ScenarioError, match="64-bit"):
+        mission_from_document(doc, "big.toml")
 
 
 def test_bytes_input_utf8_bom_and_bad_encoding() -> None:
