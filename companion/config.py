@@ -11,13 +11,15 @@ from __future__ import annotations
 import math
 import os
 import re
-import tomllib
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TypeVar
 
+from ecops.toml_input import TomlInputError, loads
+
 EX_CONFIG = 78
+MAX_CONFIG_BYTES = 256 * 1024  # a full config is ~1 kB
 
 LOG_LEVELS = ("debug", "info", "warning", "error")
 ONBOARD_COMPONENT_IDS = range(191, 195)  # MAV_COMP_ID_ONBOARD_COMPUTER .. 4
@@ -33,7 +35,11 @@ _BAUDS = {9600, 19200, 38400, 57600, 115200, 230400, 460800, 500000, 921600, 100
 
 
 class ConfigError(ValueError):
-    """A configuration problem, already formatted as one line for the operator."""
+    """A configuration problem, already formatted as one line for the operator (control
+    characters of a hostile key or value are escaped, so it stays one line)."""
+
+    def __init__(self, message: str) -> None:
+        super().__init__("".join(c if c.isprintable() else repr(c)[1:-1] for c in message))
 
 
 @dataclass(frozen=True)
@@ -224,7 +230,10 @@ class _Section:
 
 
 def _show(value: object) -> str:
-    text = repr(value)
+    try:
+        text = repr(value)
+    except (ValueError, RecursionError):  # a huge int, a deeply nested list
+        return f"<{type(value).__name__}>"
     return text if len(text) <= 60 else text[:57] + "..."
 
 
@@ -275,9 +284,11 @@ def parse_config(text: str, source: str = "<string>", *, base_dir: Path | None =
                  env: Mapping[str, str] | None = None) -> CompanionConfig:
     """Parse and validate the daemon config text. Raises `ConfigError` (one line)."""
     try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{source}: not valid TOML: {exc}") from None
+        data = loads(text, max_chars=MAX_CONFIG_BYTES)
+    except TomlInputError as exc:
+        if exc.value is None:
+            raise ConfigError(f"{source}: {exc}") from None
+        raise ConfigError(f"{source}: {exc.key} = {_show(exc.value)}: {exc.problem}") from None
     env = os.environ if env is None else env
     root = _Section(source, "", data)
 

@@ -16,7 +16,6 @@ import difflib
 import json
 import math
 import re
-import tomllib
 from collections.abc import Callable, Mapping, Sequence, Set
 from dataclasses import dataclass
 from functools import cached_property
@@ -33,6 +32,7 @@ from ecops.limits import (
     INT64,
     MAX_FIELD_EXTENT_M,
     MAX_HEIGHT_M,
+    MAX_SCENARIO_BYTES,
     SCENARIO_RANGES,
     target_speed_problem,
 )
@@ -47,6 +47,7 @@ from ecops.mission import (
     Threat,
     VehicleSpec,
 )
+from ecops.toml_input import TomlInputError, check_document, loads
 
 __all__ = [
     "DEFAULT_START_ALT_M",
@@ -373,10 +374,14 @@ def parse_scenario(
 ) -> Mission:
     """Parse and validate scenario TOML text; `source` names it in error messages.
 
-    `text` may also be the file's raw bytes (UTF-8, a leading BOM is tolerated). Raises
+    `text` may also be the file's raw bytes (UTF-8, a leading BOM is tolerated); either is at
+    most `MAX_SCENARIO_BYTES` (a mission put over zenoh is bounded like a file). Raises
     `ScenarioError` (a `ValueError`) on the first problem found.
     """
     if isinstance(text, bytes):
+        if len(text) > MAX_SCENARIO_BYTES:
+            raise ScenarioError(source, "", MISSING, f"{len(text)} bytes: a scenario is at "
+                                f"most {MAX_SCENARIO_BYTES} bytes (1 MiB)")
         try:
             text = text.decode("utf-8-sig")
         except UnicodeDecodeError as exc:
@@ -385,10 +390,16 @@ def parse_scenario(
                                 ) from None
     text = text.removeprefix("\ufeff")
     try:
-        doc = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise ScenarioError(source, "", MISSING, f"not valid TOML: {exc}") from None
+        doc = loads(text, max_chars=MAX_SCENARIO_BYTES)
+    except TomlInputError as exc:
+        raise _scenario_error(source, exc) from None
     return mission_from_document(doc, source, event_kinds=event_kinds)
+
+
+def _scenario_error(source: str, exc: TomlInputError) -> ScenarioError:
+    if exc.value is None:  # the text as a whole, or nesting too deep to show as a value
+        return ScenarioError(source, "", MISSING, str(exc))
+    return ScenarioError(source, exc.key, exc.value, exc.problem)
 
 
 def mission_from_document(
@@ -401,6 +412,10 @@ def mission_from_document(
     kinds = EVENT_KINDS if event_kinds is None else event_kinds
     r = _Reader(source)
     r.table(doc, "")
+    try:
+        check_document(doc)  # a decoded dict from elsewhere gets the file's bounds too
+    except TomlInputError as exc:
+        raise _scenario_error(source, exc) from None
     r.keys(doc, "", _TOP_KEYS)
 
     name = r.ident(r.get(doc, "", "name"), "name")
@@ -757,6 +772,11 @@ def target_from_document(
     checks as in a scenario file, and its id must not be taken. Raises `ScenarioError`.
     """
     world = _World.of(mission)
+    if isinstance(table, Mapping):
+        try:
+            check_document(table)
+        except TomlInputError as exc:
+            raise _scenario_error(source, exc) from None
     return _target(_Reader(source), world, table, key, {t.id for t in mission.targets})
 
 

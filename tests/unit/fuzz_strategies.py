@@ -118,11 +118,21 @@ msgpack_values: st.SearchStrategy[Any] = st.recursive(
 
 # --- TOML files (scenario, companion config) ---------------------------------------------
 
+# Values that escaped tomllib's own errors, or the loaders' checks after it (issue 13):
+# nesting deep enough for a RecursionError, an integer too long for int(), integers beyond
+# TOML's 64 bits (float() overflows), numbers past every bound of ecops.limits.
+HOSTILE_TOML_VALUES = [
+    "[" * 3000 + "]" * 3000, "{a = " * 3000 + "1" + " }" * 3000, "[" * 40 + "]" * 40,
+    "1" * 4301, "0x" + "f" * 4000, "1" + "0" * 400, "-1" + "0" * 400, "0b1" + "0" * 1100,
+    "9223372036854775808", "1" + "0" * 400 + ".0", "1e308", "-1e308", "2e9", "1e-300",
+    "[1e5, 0]", "[0, 1e308]", "1979-02-30",
+]
+
 # TOML fragments a hand edit or a hostile file might put in place of a value.
 TOKENS = ["0", "-1", "1e400", "-1e400", "nan", "inf", "-inf", "1e-320", "9" * 40, "true",
           '""', '"x"', "[]", "[[]]", "{}", "[1, 2]", '["a", "a"]', "{ lat = 1 }", "1979-05-27",
           "07:32:00", "0x10", '"\\u0000"', '"' + "y" * 300 + '"', "[[0, 0], [0, 0], [0, 0]]",
-          "-0.0", "+90.0000001", "180.0000001", "[37.74, -92.14]"]
+          "-0.0", "+90.0000001", "180.0000001", "[37.74, -92.14]", *HOSTILE_TOML_VALUES]
 
 
 @st.composite
@@ -156,9 +166,19 @@ def mutated_toml(draw: st.DrawFn, texts: Sequence[str]) -> str:
 # Keys without control characters (the scenario loader echoes them; see its strict xfail).
 keys = st.text(alphabet=st.characters(blacklist_categories=("Cc", "Cs")), min_size=1, max_size=8)
 
+def deep_list(n: int) -> list[Any]:
+    """`[[[...]]]`, `n` deep (built without recursion)."""
+    out: list[Any] = []
+    for _ in range(n):
+        out = [out]
+    return out
+
+
 toml_values: st.SearchStrategy[Any] = st.recursive(
     st.booleans() | st.integers(-(2**63), 2**63 - 1) | st.floats() | st.text(max_size=20)
-    | st.sampled_from([0, -1, 1.0, -90.0, 200.0, math.nan, math.inf, "", "uav1", "t1"]),
+    | st.integers() | st.integers(2**63, 2**1100)
+    | st.sampled_from([0, -1, 1.0, -90.0, 200.0, math.nan, math.inf, "", "uav1", "t1", 2e9,
+                       1e308, -1e308, 1e-300, 10**400, [1e5, 0.0], [0.0, 1e308], deep_list(40)]),
     lambda inner: st.lists(inner, max_size=5)
     | st.dictionaries(st.sampled_from(["lat", "lon", "alt_m", "id", "x", "polygon",
                                        "radius_m", "at_s", "kind"]) | keys,

@@ -7,12 +7,18 @@ from __future__ import annotations
 import tomllib
 from typing import Any
 
+import pytest
 import tomli_w
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from companion.config import CompanionConfig, ConfigError, parse_config
-from tests.unit.fuzz_strategies import FUZZ_EXAMPLES, mutated_document, mutated_toml
+from tests.unit.fuzz_strategies import (
+    FUZZ_EXAMPLES,
+    HOSTILE_TOML_VALUES,
+    mutated_document,
+    mutated_toml,
+)
 
 FULL = """\
 [vehicle]
@@ -104,3 +110,21 @@ def test_mutated_config_documents(doc: dict[str, Any]) -> None:
 @given(st.text(max_size=300))
 def test_random_text(text: str) -> None:
     assert loads_or_config_error(text) == "rejected"
+
+
+@pytest.mark.parametrize("value", HOSTILE_TOML_VALUES, ids=range(len(HOSTILE_TOML_VALUES)))
+def test_hostile_values_in_every_key(value: str) -> None:
+    """Each hostile value in place of every key of the full config: one line naming the file,
+    never RecursionError (nesting >= 3000), ValueError (> 4300 digits) or OverflowError."""
+    lines = FULL.splitlines()
+    for i, line in enumerate(lines):
+        if "=" in line:
+            key = line.split("=", 1)[0]
+            loads_or_config_error("\n".join([*lines[:i], f"{key}= {value}", *lines[i + 1:]]))
+
+
+def test_control_characters_in_keys_and_values_stay_on_one_line() -> None:
+    for text in (FULL.replace("[vehicle]", '[vehicle]\n"a\\nb" = 1', 1),
+                 FULL.replace('team = "alpha"', 'team = "al\\npha"', 1),
+                 FULL + "\n" + "x" * 300_000):
+        assert loads_or_config_error(text) == "rejected"

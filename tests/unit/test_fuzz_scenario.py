@@ -7,17 +7,25 @@ lines of the real scenario files and mutated documents either load or raise `Sce
 
 from __future__ import annotations
 
+import copy
 import tomllib
 from pathlib import Path
 from typing import Any
 
+import pytest
 import tomli_w
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from ecops.mission import Mission
 from ecops.scenario import ScenarioError, mission_from_document, parse_scenario
-from tests.unit.fuzz_strategies import FUZZ_EXAMPLES, mutated_document, mutated_toml
+from tests.unit.fuzz_strategies import (
+    FUZZ_EXAMPLES,
+    HOSTILE_TOML_VALUES,
+    deep_list,
+    mutated_document,
+    mutated_toml,
+)
 
 ROOT = Path(__file__).resolve().parents[2]
 FILES = sorted([*ROOT.glob("scenarios/*.toml"), ROOT / "tests/unit/data/spec-5.2-example.toml"])
@@ -89,3 +97,38 @@ def test_control_characters_in_keys_still_give_a_one_line_error() -> None:
         assert "\n" not in str(exc), str(exc)
     else:
         raise AssertionError("an unknown key was accepted")
+
+
+@pytest.mark.parametrize("value", HOSTILE_TOML_VALUES, ids=range(len(HOSTILE_TOML_VALUES)))
+def test_hostile_values_in_every_key_of_a_seed_file(value: str) -> None:
+    """Each hostile value in place of every `key = value` line of a seed file: one-line
+    errors, never RecursionError, ValueError or OverflowError (each did escape before)."""
+    lines = TEXTS[0].splitlines()
+    for i, line in enumerate(lines):
+        if "=" in line and not line.lstrip().startswith("#"):
+            key = line.split("=", 1)[0]
+            text = "\n".join([*lines[:i], f"{key}= {value}", *lines[i + 1:]])
+            loads_or_scenario_error(parse_scenario, text, "fuzz.toml")
+            loads_or_scenario_error(parse_scenario, text.encode(), "fuzz.toml")
+
+
+def test_deep_documents_and_huge_integers_from_callers() -> None:
+    """A decoded document from elsewhere (not from a file) gets the file's bounds too."""
+    for value in (deep_list(3000), deep_list(40), 10**400, -(2**63) - 1, 2**5000):
+        for key in ("description", "reward"):
+            doc = copy.deepcopy(DOCS[0]) if key == "description" else tomllib.loads(TEXTS[0])
+            if key == "description":
+                doc["description"] = value
+            else:
+                doc["targets"][0]["reward"] = value
+            assert loads_or_scenario_error(mission_from_document, doc, "doc") == "rejected"
+
+
+def test_oversized_text_is_refused_before_decoding() -> None:
+    from ecops.limits import MAX_SCENARIO_BYTES
+
+    pad = "#" * MAX_SCENARIO_BYTES + "\n"
+    for text in (TEXTS[0] + pad, (TEXTS[0] + pad).encode()):
+        with pytest.raises(ScenarioError, match=r"^big\.toml: .*1 MiB"):
+            parse_scenario(text, "big.toml")
+    assert loads_or_scenario_error(parse_scenario, TEXTS[0] + "#" * 1000, "ok.toml") == "ok"
