@@ -50,19 +50,17 @@ def main(argv: list[str] | None = None) -> int:
     mission = None
     text = None
     if cfg.vehicle.scenario is not None:
-        from ecops.scenario import parse_scenario
+        from companion.files import read_scenario
+        from ecops.scenario import ScenarioError
 
         try:
-            text = cfg.vehicle.scenario.read_text(encoding="utf-8")
-            mission = parse_scenario(text, str(cfg.vehicle.scenario))
+            mission, text = read_scenario(cfg.vehicle.scenario)
             mission.vehicle(cfg.vehicle.id)
-        except (OSError, UnicodeDecodeError) as exc:
-            return _fail(f"{cfg.source}: vehicle.scenario: cannot read: {exc}")
+        except ScenarioError as exc:
+            return _fail(str(exc))
         except KeyError:
             return _fail(f"{cfg.source}: vehicle.id = {cfg.vehicle.id!r}: not a vehicle of "
                          f"{cfg.vehicle.scenario}")
-        except ValueError as exc:
-            return _fail(str(exc))
     from companion.security import load_team_key
 
     try:

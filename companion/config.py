@@ -8,6 +8,7 @@ a default on an aircraft. See docs/companion.md for the reference.
 
 from __future__ import annotations
 
+import errno
 import math
 import os
 import re
@@ -16,6 +17,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TypeVar
 
+from companion.files import InputFileError, read_input_file, regular_file_problem
 from ecops.toml_input import TomlInputError, loads
 
 EX_CONFIG = 78
@@ -234,7 +236,7 @@ def _show(value: object) -> str:
         text = repr(value)
     except (ValueError, RecursionError):  # a huge int, a deeply nested list
         return f"<{type(value).__name__}>"
-    return text if len(text) <= 60 else text[:57] + "..."
+    return text if len(text) <= 160 else text[:157] + "..."  # room for a file path
 
 
 def _kind_name(kinds: tuple[type, ...]) -> str:
@@ -301,8 +303,10 @@ def parse_config(text: str, source: str = "<string>", *, base_dir: Path | None =
         scenario = Path(scenario_text)
         if not scenario.is_absolute() and base_dir is not None:
             scenario = base_dir / scenario
-        if not scenario.is_file():
-            raise v.fail("scenario", scenario_text, "no such file")
+        problem = regular_file_problem(scenario)
+        if problem:
+            raise v.fail("scenario", scenario_text,
+                         "no such file" if not os.path.lexists(scenario) else problem)
     altitude_m = v.number("altitude_m", None, lo=10.0, hi=5000.0)
     v.finish()
     assert vid is not None and team is not None
@@ -397,8 +401,9 @@ def _tls_files(z: _Section, base_dir: Path | None) -> dict[str, Path | None]:
         path = Path(text)
         if not path.is_absolute() and base_dir is not None:
             path = base_dir / path
-        if not path.is_file():
-            raise z.fail(name, text, "no such file")
+        problem = regular_file_problem(path)
+        if problem:
+            raise z.fail(name, text, "no such file" if not os.path.lexists(path) else problem)
         out[name] = path
     given = [n for n in names if out[n] is not None]
     if given and len(given) != len(names):
@@ -422,9 +427,14 @@ def load_config(path: str | Path, env: Mapping[str, str] | None = None) -> Compa
     """Read and validate a config file. Raises `ConfigError` (one line, names the file)."""
     p = Path(path)
     try:
-        text = p.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise ConfigError(f"{p}: no such config file") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise ConfigError(f"{p}: cannot read config: {exc}") from None
+        raw = read_input_file(p, limit=MAX_CONFIG_BYTES)
+    except InputFileError as exc:
+        if exc.errno == errno.ENOENT:
+            raise ConfigError(f"{p}: no such config file") from None
+        raise ConfigError(f"{p}: cannot read config: {exc.strerror}") from None
+    try:
+        text = raw.decode("utf-8-sig")
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"{p}: not UTF-8 text (byte {exc.start}): a TOML file must be "
+                          "UTF-8") from None
     return parse_config(text, str(p), base_dir=p.parent, env=env)

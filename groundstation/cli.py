@@ -233,17 +233,13 @@ def _team(ns: argparse.Namespace) -> Team:
 
 
 def _read_mission(path: Path) -> tuple[Any, str]:
-    from ecops.scenario import ScenarioError, parse_scenario
+    from companion.files import read_scenario
+    from ecops.scenario import ScenarioError
 
     try:
-        raw = path.read_bytes()
-    except OSError as exc:
-        raise UsageError(f"{path}: cannot read: {exc.strerror or exc}") from None
-    try:
-        mission = parse_scenario(raw, str(path))
+        return read_scenario(path)
     except ScenarioError as exc:
         raise UsageError(str(exc)) from None
-    return mission, raw.decode("utf-8-sig")
 
 
 def without_popups(mission: Any) -> str:

@@ -78,15 +78,12 @@ def _write_atomic(path: Path, text: str) -> None:
 
 def main(argv: Sequence[str] | None = None) -> int:
     ns = build_parser().parse_args(list(sys.argv[1:] if argv is None else argv))
+    from companion.files import read_scenario
     from ecops.preview import plan_mission
-    from ecops.scenario import ScenarioError, parse_scenario
+    from ecops.scenario import ScenarioError
 
     try:
-        data = Path(ns.scenario).read_bytes()
-    except OSError as exc:
-        return _fail(f"{ns.scenario}: {exc.strerror or exc}")
-    try:
-        mission = parse_scenario(data, ns.scenario)
+        mission, _ = read_scenario(ns.scenario)
     except ScenarioError as exc:
         return _fail(str(exc))
     for opt, target in (("--out", ns.out), ("--png", ns.png)):

@@ -313,7 +313,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     import json
     import sys
 
-    from ecops.scenario import ScenarioError, parse_scenario
+    from companion.files import read_scenario
+    from ecops.scenario import ScenarioError
 
     parser = argparse.ArgumentParser(prog="python -m groundstation.plot",
                                      description="Draw a scenario (and a plan preview) to a file.")
@@ -324,12 +325,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--t-s", type=float, default=None, help="mission time to show")
     args = parser.parse_args(argv)
     try:
-        mission = parse_scenario(Path(args.scenario).read_bytes(), args.scenario)
+        mission, _ = read_scenario(args.scenario)
     except ScenarioError as exc:
         print(exc, file=sys.stderr)
-        return 2
-    except OSError as exc:
-        print(f"{args.scenario}: {exc.strerror or exc}", file=sys.stderr)
         return 2
     routes: dict[str, LatLonArray] = {}
     title = None

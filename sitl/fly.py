@@ -960,18 +960,15 @@ def _loss(text: str) -> tuple[str, float]:
 
 
 def fly_main(ns: Any) -> int:
-    from ecops.scenario import ScenarioError, parse_scenario
+    from companion.files import read_scenario
+    from ecops.scenario import ScenarioError
 
     def fail(message: str) -> int:
         write_error("ecops-sitl fly", message)
         return EXIT_USAGE
 
     try:
-        raw = ns.scenario.read_bytes()
-    except OSError as exc:
-        return fail(f"{ns.scenario}: cannot read: {exc.strerror or exc}")
-    try:
-        mission = parse_scenario(raw, str(ns.scenario))
+        mission, scenario_text = read_scenario(ns.scenario)
     except ScenarioError as exc:
         return fail(str(exc))
     run_dir: Path = ns.out
@@ -994,7 +991,7 @@ def fly_main(ns: Any) -> int:
                       pictures=not ns.no_pictures, netns=ns.netns,
                       authenticate=not getattr(ns, "unauthenticated", False))
     t0 = time.monotonic()
-    code, summary = fly(mission, raw.decode("utf-8-sig"), run_dir, opts)
+    code, summary = fly(mission, scenario_text, run_dir, opts)
     if summary is not None:
         print_summary(summary, run_dir, time.monotonic() - t0)
     return code
