@@ -9,6 +9,7 @@ a default on an aircraft. See docs/companion.md for the reference.
 from __future__ import annotations
 
 import errno
+import ipaddress
 import math
 import os
 import re
@@ -26,12 +27,26 @@ MAX_CONFIG_BYTES = 256 * 1024  # a full config is ~1 kB
 LOG_LEVELS = ("debug", "info", "warning", "error")
 ONBOARD_COMPONENT_IDS = range(191, 195)  # MAV_COMP_ID_ONBOARD_COMPUTER .. 4
 
-_ID_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_-]{0,31}$")
+# Every pattern here is used with fullmatch: `^...$` with match() let "adv\n" through ($ also
+# matches before a final newline), and \d would take non-ASCII digits.
+_ID_RE = re.compile(r"[A-Za-z0-9][A-Za-z0-9_-]{0,31}")
 _MAVLINK_URL_RE = re.compile(
-    r"^(?:(?P<udp>udpin|udpout|tcpin|tcpout)://(?P<host>[^:/\s]+):(?P<port>\d+)"
-    r"|serial://(?P<dev>/[^:\s]+)(?::(?P<baud>\d+))?)$"
+    r"(?P<udp>udpin|udpout|tcpin|tcpout)://(?P<host>[^:/\s]+):(?P<port>[0-9]{1,5})"
+    r"|serial://(?P<dev>/[^:\s\x00-\x1f\x7f]+)(?::(?P<baud>[0-9]{1,7}))?"
 )
-_ZENOH_ENDPOINT_RE = re.compile(r"^(?:tcp|udp|tls|quic|ws|unixsock-stream)/\S+$")
+_CREDENTIAL_RE = re.compile(r"[A-Za-z0-9_.-]{1,255}")
+# zenoh endpoints: <protocol>/<address>[?<metadata>][#<config>], metadata and config being
+# `key=value` pairs joined by ';'. The address is HOST:PORT for the IP protocols, a path for
+# unix sockets.
+ZENOH_IP_PROTOCOLS = ("tcp", "udp", "tls", "quic", "ws")
+ZENOH_PROTOCOLS = (*ZENOH_IP_PROTOCOLS, "unixsock-stream")
+_ZENOH_ENDPOINT_RE = re.compile(
+    r"(?P<proto>[a-z-]+)/(?P<address>[^?#\s]+)"
+    r"(?:\?(?P<meta>[A-Za-z0-9_]+=[^;?#\s]*(?:;[A-Za-z0-9_]+=[^;?#\s]*)*))?"
+    r"(?:#(?P<config>[A-Za-z0-9_]+=[^;?#\s]*(?:;[A-Za-z0-9_]+=[^;?#\s]*)*))?"
+)
+_HOST_PORT_RE = re.compile(r"(?:\[(?P<v6>[^\[\]]+)\]|(?P<host>[^:\[\]]+)):(?P<port>[0-9]{1,5})")
+_HOST_LABEL_RE = re.compile(r"[A-Za-z0-9](?:[A-Za-z0-9-]{0,61}[A-Za-z0-9])?")
 _BAUDS = {9600, 19200, 38400, 57600, 115200, 230400, 460800, 500000, 921600, 1000000,
           1500000, 2000000, 3000000}
 
@@ -248,32 +263,84 @@ def _kind_name(kinds: tuple[type, ...]) -> str:
 
 
 def _check_id(value: str) -> str | None:
-    if _ID_RE.match(value):
+    if _ID_RE.fullmatch(value):
         return None
     return "expected 1-32 letters, digits, '-' or '_' (it is used in zenoh keys and unit names)"
 
 
+def host_problem(host: str) -> str | None:
+    """Why `host` is neither an IPv4 address nor a DNS name (RFC 1123), or None."""
+    if re.fullmatch(r"[0-9.]+", host):  # looks like an address: must be one
+        try:
+            ipaddress.IPv4Address(host)
+        except ValueError:
+            return f"{host!r} is not an IPv4 address"
+        return None
+    labels = host.removesuffix(".").split(".")
+    if len(host) > 253 or not all(_HOST_LABEL_RE.fullmatch(x) for x in labels):
+        return f"{host!r} is not a host name or IPv4 address"
+    return None
+
+
 def check_mavlink_url(value: str) -> str | None:
-    m = _MAVLINK_URL_RE.match(value)
+    m = _MAVLINK_URL_RE.fullmatch(value)
     if not m:
         return ("expected udpin://HOST:PORT, udpout://HOST:PORT, tcpin://HOST:PORT, "
                 "tcpout://HOST:PORT or serial:///dev/DEVICE:BAUD")
     if m.group("port") is not None and not 0 < int(m.group("port")) < 65536:
         return "port must be in 1..65535"
+    if m.group("host") is not None:
+        problem = host_problem(m.group("host"))
+        if problem:
+            return problem
     if m.group("baud") is not None and int(m.group("baud")) not in _BAUDS:
         return f"unsupported baud rate {m.group('baud')}"
     return None
 
 
-def _check_endpoint(value: str) -> str | None:
-    if _ZENOH_ENDPOINT_RE.match(value):
+def check_zenoh_endpoint(value: str, *, listen: bool = False) -> str | None:
+    """Why `value` is not a zenoh endpoint we use (None: it is one). What zenoh would refuse
+    only when the session opens (a bad address or port; `listen` fails the daemon's start)
+    is found here, for `--check`; port 0 means "any free port" and only a listener has one."""
+    example = "such as tcp/0.0.0.0:7447 or tcp/192.168.1.10:7447"
+    m = _ZENOH_ENDPOINT_RE.fullmatch(value)
+    if not m:
+        return f"expected a zenoh endpoint {example}"
+    proto, address = m.group("proto"), m.group("address")
+    if proto not in ZENOH_PROTOCOLS:
+        return f"unknown zenoh protocol {proto!r} (one of {', '.join(ZENOH_PROTOCOLS)})"
+    if proto == "unixsock-stream":
+        if not address.startswith("/") or any(not c.isprintable() for c in address):
+            return "expected unixsock-stream/ABSOLUTE_PATH"
         return None
-    return "expected a zenoh endpoint such as tcp/0.0.0.0:7447 or tcp/192.168.1.10:7447"
+    hp = _HOST_PORT_RE.fullmatch(address)
+    if not hp:
+        return f"expected {proto}/HOST:PORT (IPv6 in brackets: {proto}/[::1]:7447), {example}"
+    port = int(hp.group("port"))
+    lo = 0 if listen else 1
+    if not lo <= port <= 65535:
+        return f"port must be in {lo}..65535"
+    if hp.group("v6") is not None:
+        try:
+            ipaddress.IPv6Address(hp.group("v6"))
+        except ValueError:
+            return f"{hp.group('v6')!r} is not an IPv6 address"
+        return None
+    return host_problem(hp.group("host"))
+
+
+def _check_endpoint(value: str) -> str | None:
+    """A zenoh endpoint to connect to (the ground station's --connect too)."""
+    return check_zenoh_endpoint(value, listen=False)
+
+
+def _check_listen_endpoint(value: str) -> str | None:
+    return check_zenoh_endpoint(value, listen=True)
 
 
 def _check_credential(value: str) -> str | None:
     # systemd credential names are file names in $CREDENTIALS_DIRECTORY
-    if re.match(r"^[A-Za-z0-9_.-]{1,255}$", value) and value not in (".", ".."):
+    if _CREDENTIAL_RE.fullmatch(value) and value not in (".", ".."):
         return None
     return "expected a systemd credential name (letters, digits, '_', '-', '.')"
 
@@ -327,7 +394,7 @@ def parse_config(text: str, source: str = "<string>", *, base_dir: Path | None =
 
     z = root.table_of("zenoh")
     zen = ZenohConfig(
-        listen=z.strings("listen", _check_endpoint),
+        listen=z.strings("listen", _check_listen_endpoint),
         connect=z.strings("connect", _check_endpoint),
         lease_s=_f(z.number("lease_s", 3.0, lo=0.5, hi=60.0)),
         gossip=bool(z.get("gossip", bool, True)),
@@ -415,6 +482,13 @@ def _tls_files(z: _Section, base_dir: Path | None) -> dict[str, Path | None]:
             for ep in z.table.get(name, []):
                 if isinstance(ep, str) and not ep.startswith("tls/"):
                     raise z.fail(name, ep, "with zenoh.tls_* every endpoint must be tls/...")
+    else:
+        # zenoh opens no TLS or QUIC listener without a certificate and key (the session
+        # would fail at start, after a passing --check).
+        for ep in z.table.get("listen", []):
+            if isinstance(ep, str) and ep.startswith(("tls/", "quic/")):
+                raise z.fail("listen", ep, "a tls/ or quic/ listener needs zenoh.tls_root_ca, "
+                             "tls_certificate and tls_private_key")
     return out
 
 

@@ -26,7 +26,7 @@ from groundstation.team import EXIT_OK, EXIT_PARTIAL, EXIT_USAGE, Answers, Team,
 
 DEFAULT_CONNECT = "tcp/127.0.0.1:7447"
 DEFAULT_TEAM = "ecops"
-_ID_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
+_ID_RE = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,63}")  # fullmatch: no "t1\n"
 
 
 class UsageError(Exception):
@@ -66,7 +66,7 @@ def _pair(text: str) -> tuple[float, float]:
 
 
 def _ident(text: str) -> str:
-    if not _ID_RE.match(text):
+    if not _ID_RE.fullmatch(text):
         raise argparse.ArgumentTypeError(
             f"bad id {text!r}: 1-64 letters, digits, '_', '-' or '.', starting with a letter or "
             "digit")

@@ -155,7 +155,7 @@ def visits(events: list[Event]) -> dict[str, list[tuple[str, float]]]:
     return out
 
 
-_LOG_LINE = re.compile(r" INFO companion: ([a-z_]+) ?(.*?)(?: \(t=(-?[0-9.]+)\))?$")
+_LOG_LINE = re.compile(r" INFO companion: ([a-z_]+) ?(.*?)(?: \(t=(-?[0-9.]+)\))?\Z")
 _UP_LINE = re.compile(r" INFO companion: ecops-companion \S+ \(team .*\) up;")
 
 

@@ -91,6 +91,41 @@ def test_full_config() -> None:
         (("system_id = 1", "system_id = 1\n[timing]\nrecommit_ticks = 0"), "timing.recommit_ticks"),
         (("url = \"udpin://0.0.0.0:14601\"",
           "url = \"serial:///dev/ttyAMA0:12345\""), "unsupported baud rate"),
+        # Full matches: `^...$` with re.match took a trailing newline (issue 13).
+        (("team = \"alpha\"", "team = \"adv\\n\""), "vehicle.team = 'adv\\n'"),
+        (("id = \"uav1\"", "id = \"uav1\\n\""), "vehicle.id = 'uav1\\n'"),
+        (("url = \"udpin://0.0.0.0:14601\"", "url = \"udpin://0.0.0.0:14601\\n\""),
+         "mavlink.url"),
+        (("url = \"udpin://0.0.0.0:14601\"", "url = \"udpin://0.0.0.0:\u0661\u0664\""),
+         "mavlink.url"),
+        (("url = \"udpin://0.0.0.0:14601\"", "url = \"udpin://no_such%host:14601\""),
+         "not a host name"),
+        (("url = \"udpin://0.0.0.0:14601\"", "url = \"udpout://999.0.0.1:14601\""),
+         "not an IPv4 address"),
+        (("system_id = 1", "system_id = 1\n[security]\nkey_credential = \"k\\n\""),
+         "security.key_credential"),
+        # zenoh endpoints: what zenoh refuses only when the session opens (issue 13).
+        (("system_id = 1", "system_id = 1\n[zenoh]\nlisten = ['tcp/nonsense']"),
+         "zenoh.listen = 'tcp/nonsense': expected tcp/HOST:PORT"),
+        (("system_id = 1", "system_id = 1\n[zenoh]\nlisten = ['tcp/127.0.0.1:99999']"),
+         "zenoh.listen = 'tcp/127.0.0.1:99999': port must be in 0..65535"),
+        (("system_id = 1", "system_id = 1\n[zenoh]\nconnect = ['tcp/127.0.0.1:0']"),
+         "zenoh.connect = 'tcp/127.0.0.1:0': port must be in 1..65535"),
+        (("system_id = 1", "system_id = 1\n[zenoh]\nconnect = ['tcp/nonsense']"),
+         "zenoh.connect = 'tcp/nonsense'"),
+        (("system_id = 1", "system_id = 1\n[zenoh]\nlisten = ['tcp/999.1.1.1:7447']"),
+         "not an IPv4 address"),
+        (("system_id = 1", "system_id = 1\n[zenoh]\nlisten = ['tcp/:7447']"), "zenoh.listen"),
+        (("system_id = 1", "system_id = 1\n[zenoh]\nlisten = ['tcp/[::zz]:7447']"),
+         "not an IPv6 address"),
+        (("system_id = 1", "system_id = 1\n[zenoh]\nlisten = ['tcp/0.0.0.0:7447\\n']"),
+         "zenoh.listen"),
+        (("system_id = 1", "system_id = 1\n[zenoh]\nlisten = ['serial//dev/ttyS0']"),
+         "unknown zenoh protocol 'serial'"),
+        (("system_id = 1", "system_id = 1\n[zenoh]\nlisten = ['tls/0.0.0.0:7447']"),
+         "needs zenoh.tls_root_ca"),
+        (("system_id = 1", "system_id = 1\n[zenoh]\nlisten = ['unixsock-stream/rel/path']"),
+         "ABSOLUTE_PATH"),
     ],
 )
 def test_bad_values_name_file_key_and_value(edit: tuple[str, str], needle: str) -> None:
@@ -124,3 +159,14 @@ def test_scenario_path_relative_to_config(tmp_path: Path) -> None:
     cfg_file.write_text(MINIMAL.replace(team, team + '\nscenario = "gone.toml"'))
     with pytest.raises(ConfigError, match=r"vehicle\.scenario = 'gone\.toml': no such file"):
         load_config(cfg_file, env={})
+
+
+@pytest.mark.parametrize("endpoint", [
+    "tcp/0.0.0.0:7447", "tcp/127.0.0.1:0", "tcp/localhost:7447", "tcp/[::1]:7447",
+    "tcp/[::]:0", "udp/10.0.0.2:7447", "ws/127.0.0.1:8000", "tcp/uav2.local:7447",
+    "tcp/0.0.0.0:7447?iface=eth0", "tcp/127.0.0.1:7447#so_sndbuf=65000;so_rcvbuf=65000",
+    "unixsock-stream//run/ecops/z.sock",
+])
+def test_good_listen_endpoints_pass(endpoint: str) -> None:
+    cfg = parse_config(MINIMAL + f"\n[zenoh]\nlisten = ['{endpoint}']\n", "x.toml", env={})
+    assert cfg.zenoh.listen == (endpoint,)

@@ -41,7 +41,16 @@ def _rejects(parse: Callable[[str], Any]) -> Callable[[str], bool]:
 
 # A value the option's own type refuses: known traps, or any text it refuses.
 _TRAPS = ["", "--", "nan", "inf", "-inf", "1e999", "abc", "1,2,3", ",", "0x10", " ", "-1",
-          "1,", ",1", "1;2", "∞", "\x00", "1e-400,5"]
+          "1,", ",1", "1;2", "∞", "\x00", "1e-400,5", "adv\n", "p1\n"]
+
+
+def test_ids_are_matched_whole() -> None:
+    """`^...$` with re.match took "adv\n" ($ matches before a final newline)."""
+    for text in ("adv\n", "p1\n", "t1\r", "\nt1"):
+        assert _rejects(gs._ident)(text), repr(text)
+    assert gs._ident("t1.b-2_c") == "t1.b-2_c"
+    code, out, err = _run(gs.main, ["status", "--team", "adv\n"])
+    _one_line_error(code, out, err, "groundstation")
 
 
 def bad_values(parse: Callable[[str], Any]) -> st.SearchStrategy[str]:
