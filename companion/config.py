@@ -13,6 +13,7 @@ import ipaddress
 import math
 import os
 import re
+import tempfile
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -495,6 +496,30 @@ def _tls_files(z: _Section, base_dir: Path | None) -> dict[str, Path | None]:
 def _f(x: float | None) -> float:
     assert x is not None
     return x
+
+
+def check_state_dir(cfg: CompanionConfig) -> None:
+    """Raise `ConfigError` unless the daemon can use `runtime.state_dir`: create it if it is
+    missing (as the daemon does at start; systemd's StateDirectory= usually has) and write a
+    file in it. What `--check` can know before a start; a full disk can still come later."""
+    path = cfg.runtime.state_dir
+    where = f"{cfg.source}: runtime.state_dir = {_show(str(path))}"
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except FileExistsError:
+        raise ConfigError(f"{where}: exists and is not a directory") from None
+    except OSError as exc:
+        raise ConfigError(f"{where}: cannot create it: {exc.strerror or exc}") from None
+    try:
+        fd, probe = tempfile.mkstemp(prefix=".ecops-check.", dir=path)
+        try:
+            os.write(fd, b"ok\n")
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+            os.unlink(probe)
+    except OSError as exc:
+        raise ConfigError(f"{where}: cannot write in it: {exc.strerror or exc}") from None
 
 
 def load_config(path: str | Path, env: Mapping[str, str] | None = None) -> CompanionConfig:
