@@ -18,11 +18,12 @@ Both `ecops-sitl fly` (at the end of a run) and `groundstation report RUN_DIR` u
 from __future__ import annotations
 
 import json
+import math
 import os
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeGuard
 
 os.environ.setdefault("MAVLINK20", "1")
 import numpy as np
@@ -69,8 +70,13 @@ class Track:
 
 
 def read_tlog(path: str | os.PathLike[str], vehicle: str) -> Track:
-    """Positions, uploads and status texts from one SITL tlog (SPEC 5.4 format)."""
-    conn = mavutil.mavlink_connection(str(path), dialect="common")
+    """Positions, uploads and status texts from one SITL tlog (SPEC 5.4 format).
+
+    The tlog reader is built directly: `mavlink_connection` picks a reader by looking at the
+    path (one containing "/bin/" is executed, a non-file opened as a serial port) and its
+    indexing reader raised AttributeError on some garbage. Garbage is skipped here."""
+    mavutil.set_dialect("common")
+    conn = mavutil.mavlogfile(str(path), robust_parsing=True)
     ts: list[float] = []
     lat: list[float] = []
     lon: list[float] = []
@@ -243,10 +249,40 @@ def judge(mission: Mission, flights: Mapping[str, Flight], tracks: Mapping[str, 
         "distance_flown_m": round(sum(v["distance_flown_m"] for v in vehicles.values()), 1),
         "mission_time_s": round(max((v["flight_time_s"] for v in vehicles.values()),
                                     default=0.0), 1),
-        "all_uploads_four_item": all(v["uploads"] == v["uploads_four_item"]
-                                     for v in vehicles.values()),
+        # No upload is no evidence, not a pass: 0 == 0 made an empty tlog "all four-item".
+        "all_uploads_four_item": bool(vehicles) and all(
+            v["uploads"] > 0 and v["uploads"] == v["uploads_four_item"]
+            for v in vehicles.values()),
     }
+    team["problems"] = verdict_problems(mission, targets, vehicles)
+    team["verdict"] = "ok" if not team["problems"] else "fail: " + "; ".join(team["problems"])
     return {"scenario": mission.name, "targets": targets, "vehicles": vehicles, "team": team}
+
+
+def verdict_problems(mission: Mission, targets: Mapping[str, Any],
+                     vehicles: Mapping[str, Any]) -> list[str]:
+    """Why a judged run is not a pass, one phrase each (docs/run-record.md, "Verdict").
+
+    A pass needs evidence: every vehicle of the scenario has a track after activation and at
+    least one accepted upload, so an empty or unreadable tlog fails, never passes vacuously."""
+    def ids(pred: Any) -> list[str]:
+        return [vid for vid in vehicles if pred(vehicles[vid])]
+
+    problems: list[str] = []
+    for what, missing in (
+        ("no tlog", [v.id for v in mission.vehicles if v.id not in vehicles]),
+        ("no track after activation", ids(lambda v: v["max_alt_m"] is None)),
+        ("no uploads", ids(lambda v: v["uploads"] == 0)),
+        ("uploads not Home, Current, Next, Home",
+         ids(lambda v: v["uploads_four_item"] != v["uploads"])),
+        ("targets missed", [tid for tid, t in targets.items() if not t["visited"]]),
+        ("no-fly area entered", ids(lambda v: any(v["points_inside_no_fly"].values()))),
+        ("left the field", ids(lambda v: v["left_field"])),
+        ("not home", ids(lambda v: v["max_alt_m"] is not None and not v["ended_home"])),
+    ):
+        if missing:
+            problems.append(f"{what} ({', '.join(missing)})")
+    return problems
 
 
 @dataclass(frozen=True)
@@ -295,32 +331,125 @@ EVENTS_FILE = "events.jsonl"
 PLANS_FILE = "plans.jsonl"
 
 
+MAX_JSON_BYTES = 64 << 20  # summary.json: a few kB per vehicle
+MAX_JSONL_BYTES = 512 << 20  # events.jsonl, plans.jsonl: long runs log a lot
+MAX_JSON_NESTING = 64  # the record's own files nest 4 deep
+
+
 class RecordError(Exception):
     """A run directory that cannot be read; one line naming the file."""
 
 
+def _read(path: Path, limit: int) -> bytes:
+    from companion.files import InputFileError, read_input_file
+
+    try:
+        return read_input_file(path, limit=limit)
+    except InputFileError as exc:
+        raise RecordError(f"{path}: cannot read: {exc.strerror}") from None
+
+
+def _json(text: str, where: str) -> Any:
+    """`json.loads` whose every failure is a RecordError naming `where`; nesting bounded."""
+    try:
+        obj = json.loads(text)
+    except RecursionError:
+        raise RecordError(f"{where}: JSON nested more than {MAX_JSON_NESTING} deep") from None
+    except ValueError as exc:  # JSONDecodeError, or an integer of more than 4300 digits
+        raise RecordError(f"{where}: not JSON: {exc}") from None
+    stack: list[tuple[Any, int]] = [(obj, 0)]
+    while stack:
+        node, depth = stack.pop()
+        if isinstance(node, dict | list):
+            if depth >= MAX_JSON_NESTING:
+                raise RecordError(f"{where}: JSON nested more than {MAX_JSON_NESTING} deep")
+            stack.extend((v, depth + 1) for v in (node.values() if isinstance(node, dict)
+                                                  else node))
+    return obj
+
+
+def read_json(path: Path) -> Any:
+    """One JSON document (summary.json); RecordError for anything but a small regular file
+    of UTF-8 JSON."""
+    try:
+        text = _read(path, MAX_JSON_BYTES).decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise RecordError(f"{path}: not UTF-8 (byte {exc.start})") from None
+    return _json(text, str(path))
+
+
 def read_jsonl(path: Path) -> list[dict[str, Any]]:
-    if not path.exists():
+    """The objects of a JSON-lines file (absent: none); lines that are not objects are left
+    out, a line that is not UTF-8 JSON is a RecordError naming the file and line."""
+    if not os.path.lexists(path):
         return []
     out = []
-    for n, line in enumerate(path.read_text(encoding="utf-8").splitlines(), 1):
+    for n, raw in enumerate(_read(path, MAX_JSONL_BYTES).splitlines(), 1):
+        try:
+            line = raw.decode("utf-8")
+        except UnicodeDecodeError as exc:
+            raise RecordError(f"{path}:{n}: not UTF-8 (byte {exc.start})") from None
         if not line.strip():
             continue
-        try:
-            obj = json.loads(line)
-        except ValueError as exc:
-            raise RecordError(f"{path}:{n}: not JSON: {exc}") from None
+        obj = _json(line, f"{path}:{n}")
         if isinstance(obj, dict):
             out.append(obj)
     return out
 
 
+def finite_number(x: object, limit: float = 1e15) -> TypeGuard[int | float]:
+    """A JSON number fit for float(): finite, not a boolean, not beyond +-`limit` (json takes
+    `NaN` and integers float() overflows on)."""
+    if isinstance(x, bool) or not isinstance(x, int | float):
+        return False
+    return -limit <= x <= limit if isinstance(x, int) else math.isfinite(x) and abs(x) <= limit
+
+
+def plan_problem(plan: Mapping[str, Any]) -> str | None:
+    """Why a plans.jsonl entry is not `{"vehicle", "t", "waypoints": [[lat, lon], ...]}`."""
+    if not isinstance(plan.get("vehicle"), str):
+        return "vehicle: expected a vehicle id"
+    if not finite_number(plan.get("t")):
+        return "t: expected a number"
+    wps = plan.get("waypoints")
+    if not isinstance(wps, list):
+        return "waypoints: expected a list of [lat, lon]"
+    for i, wp in enumerate(wps):
+        ok = (isinstance(wp, list) and len(wp) == 2
+              and all(isinstance(x, int | float) and not isinstance(x, bool) for x in wp)
+              and -90.0 <= wp[0] <= 90.0 and -180.0 <= wp[1] <= 180.0)
+        if not ok:
+            return f"waypoints[{i}] = {json.dumps(wp)[:40]}: expected [lat, lon] in degrees"
+    return None
+
+
+def read_plans(path: Path) -> list[dict[str, Any]]:
+    """plans.jsonl, every entry checked (`plan_problem`); RecordError names the line."""
+    plans = read_jsonl(path)
+    for n, plan in enumerate(plans, 1):
+        problem = plan_problem(plan)
+        if problem:
+            raise RecordError(f"{path}: plan {n} ({plan.get('vehicle')!r:.30}): {problem}")
+    return plans
+
+
 def load_tracks(run_dir: Path, mission: Mission) -> dict[str, Track]:
+    """The tlog of each scenario vehicle that has one; a tlog that is not a regular file (a
+    directory, a FIFO that would block the reader) is a RecordError."""
+    from companion.files import regular_file_problem
+
     tracks = {}
     for v in mission.vehicles:
         p = run_dir / f"{v.id}.tlog"
-        if p.exists():
+        if not os.path.lexists(p):
+            continue
+        problem = regular_file_problem(p)
+        if problem:
+            raise RecordError(f"{p}: cannot read: {problem}")
+        try:
             tracks[v.id] = read_tlog(p, v.id)
+        except OSError as exc:
+            raise RecordError(f"{p}: cannot read: {exc.strerror or exc}") from None
     return tracks
 
 
@@ -358,9 +487,8 @@ def snapshot_times(mission: Mission, events: Sequence[Mapping[str, Any]], end_s:
 def _latest_plans(plans: Sequence[Mapping[str, Any]], t: float) -> dict[str, FloatArray]:
     out: dict[str, FloatArray] = {}
     for p in plans:
-        pt = p.get("t")
-        if isinstance(pt, int | float) and pt <= t and p.get("waypoints"):
-            out[str(p["vehicle"])] = np.asarray(p["waypoints"], float)
+        if plan_problem(p) is None and p["t"] <= t and p["waypoints"]:
+            out[str(p["vehicle"])] = np.asarray(p["waypoints"], float).reshape(-1, 2)
     return out
 
 

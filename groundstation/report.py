@@ -7,7 +7,7 @@ the same answer. See docs/run-record.md.
 
 from __future__ import annotations
 
-import json
+import os
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -15,7 +15,7 @@ from typing import Any
 from rich.table import Table
 
 from ecops.mission import Mission
-from ecops.scenario import ScenarioError, parse_scenario
+from ecops.scenario import ScenarioError
 from groundstation.record import (
     EVENTS_FILE,
     PLANS_FILE,
@@ -23,42 +23,75 @@ from groundstation.record import (
     SUMMARY_FILE,
     RecordError,
     analyse,
+    finite_number,
+    read_json,
     read_jsonl,
+    read_plans,
     write_pictures,
 )
 
+# run metadata the report computes with; each is a number or null when present
+_RUN_NUMBERS = ("mission_time_s", "wall_s", "speedup", "time_limit_s")
+
 
 def load_run(run_dir: Path) -> tuple[Mission, dict[str, Any]]:
-    """The scenario and the run metadata (`summary.json` `run`, may be empty)."""
+    """The scenario and the run metadata (`summary.json` `run`, may be empty). Every file is
+    checked before it is used: RecordError names the file and the key."""
+    from companion.files import read_scenario
+
     if not run_dir.is_dir():
         raise RecordError(f"{run_dir}: no such run directory")
     scen = run_dir / SCENARIO_FILE
-    if not scen.is_file():
+    if not os.path.lexists(scen):
         raise RecordError(f"{scen}: missing (not a run record of `ecops-sitl fly`?)")
     try:
-        mission = parse_scenario(scen.read_bytes(), str(scen))
+        mission, _ = read_scenario(scen)
     except ScenarioError as exc:
         raise RecordError(str(exc)) from None
     run: dict[str, Any] = {}
     summ = run_dir / SUMMARY_FILE
-    if summ.is_file():
-        try:
-            doc = json.loads(summ.read_text(encoding="utf-8"))
-        except ValueError as exc:
-            raise RecordError(f"{summ}: not JSON: {exc}") from None
-        if isinstance(doc, dict) and isinstance(doc.get("run"), dict):
-            run = doc["run"]
-    if not any((run_dir / f"{v.id}.tlog").is_file() for v in mission.vehicles):
+    if os.path.lexists(summ):
+        doc = read_json(summ)
+        if not isinstance(doc, dict):
+            raise RecordError(f"{summ}: expected a JSON object")
+        run = _checked_run(summ, doc.get("run", {}))
+    if not any((run_dir / f"{v.id}.tlog").exists() for v in mission.vehicles):
         raise RecordError(f"{run_dir}: no tlog of any vehicle ("
                           + ", ".join(f"{v.id}.tlog" for v in mission.vehicles) + ")")
     return mission, run
+
+
+def _checked_run(path: Path, run: Any) -> dict[str, Any]:
+    """summary.json's `run`, with the shape of every entry the report uses checked."""
+    def bad(key: str, value: Any, want: str) -> RecordError:
+        shown = repr(value)
+        shown = shown if len(shown) <= 60 else shown[:57] + "..."
+        return RecordError(f"{path}: {key} = {shown}: expected {want}")
+
+    if not isinstance(run, dict):
+        raise bad("run", run, "an object")
+    for key in _RUN_NUMBERS:
+        if run.get(key) is not None and not finite_number(run[key]):
+            raise bad(f"run.{key}", run[key], "a number")
+    vehicles = run.get("vehicles", {})
+    if vehicles is None:
+        vehicles = {}
+    if not isinstance(vehicles, dict):
+        raise bad("run.vehicles", vehicles, "an object of vehicle ids")
+    for vid, v in vehicles.items():
+        if not isinstance(v, dict):
+            raise bad(f"run.vehicles.{vid}", v, "an object")
+        a = v.get("activation_sim_s")
+        if a is not None and not finite_number(a):
+            raise bad(f"run.vehicles.{vid}.activation_sim_s", a, "a number of seconds")
+    return run
 
 
 def activation_offsets(run: Mapping[str, Any]) -> dict[str, float | None]:
     out: dict[str, float | None] = {}
     for vid, v in (run.get("vehicles") or {}).items():
         a = v.get("activation_sim_s") if isinstance(v, dict) else None
-        out[str(vid)] = float(a) if isinstance(a, int | float) else None
+        out[str(vid)] = float(a) if finite_number(a) else None
     return out
 
 
@@ -67,16 +100,25 @@ def report(run_dir: Path, out_dir: Path | None = None, *, pictures: bool = True
     mission, run = load_run(run_dir)
     end = run.get("mission_time_s")
     summary, flights = analyse(run_dir, mission, activation_offsets(run),
-                               float(end) if isinstance(end, int | float) else None)
+                               float(end) if finite_number(end) else None)
     if run:
         summary["run"] = run
     paths: list[Path] = []
     if pictures:
         out = out_dir or run_dir
-        out.mkdir(parents=True, exist_ok=True)
-        paths = write_pictures(run_dir, mission, flights, summary,
-                               read_jsonl(run_dir / PLANS_FILE), read_jsonl(run_dir / EVENTS_FILE),
-                               out)
+        plans = read_plans(run_dir / PLANS_FILE)
+        events = read_jsonl(run_dir / EVENTS_FILE)
+        try:
+            out.mkdir(parents=True, exist_ok=True)
+        except FileExistsError:
+            raise RecordError(f"--out {out}: exists and is not a directory") from None
+        except OSError as exc:
+            raise RecordError(f"--out {out}: cannot create: {exc.strerror or exc}") from None
+        try:
+            paths = write_pictures(run_dir, mission, flights, summary, plans, events, out)
+        except OSError as exc:
+            raise RecordError(f"{exc.filename or out}: cannot write the pictures: "
+                              f"{exc.strerror or exc}") from None
     return summary, paths
 
 

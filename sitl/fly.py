@@ -909,9 +909,10 @@ def check_partitions(mission: Mission) -> str | None:
 
 
 def mission_ok(summary: dict[str, Any]) -> bool:
-    t = summary["team"]
-    return bool(t["targets_visited"] == t["targets_total"] and t["incursions"] == 0
-                and not t["left_field"] and t["all_home"])
+    """The judge's verdict (groundstation.record.verdict_problems, docs/run-record.md): every
+    target visited, no incursion, inside the field, all home, and evidence of it: a track
+    and only 4-item uploads (at least one) from every vehicle."""
+    return bool(summary["team"]["verdict"] == "ok")
 
 
 def add_fly_arguments(p: Any) -> None:

@@ -260,3 +260,108 @@ def test_report_cli_json_and_one_line_errors(tmp_path: Path) -> None:
                          timeout=120)
     assert bad.returncode == 2 and bad.stderr.count("\n") == 1 and "Traceback" not in bad.stderr
     assert "missing" in bad.stderr
+
+
+# --- malformed records (issue 13): one-line RecordError, never a traceback -------------------
+
+
+def _report_error(run: Path, out: Path | None = None, pictures: bool = True) -> str:
+    with pytest.raises(RecordError) as info:
+        report(run, out, pictures=pictures)
+    message = str(info.value)
+    assert "\n" not in message and message, message
+    return message
+
+
+def test_clean_flight_has_an_ok_verdict(tmp_path: Path) -> None:
+    m, run = fig11_run(tmp_path)
+    summary, _ = analyse(run, m, {"uav1": 30.0, "uav2": 50.0})
+    assert summary["team"]["verdict"] == "ok" and summary["team"]["problems"] == []
+
+
+def test_empty_or_garbage_tlogs_are_no_evidence_not_a_pass(tmp_path: Path) -> None:
+    _, run = fig11_run(tmp_path)
+    (run / "uav1.tlog").write_bytes(b"")
+    (run / "uav2.tlog").write_bytes(os.urandom(4096))
+    summary, _ = report(run, pictures=False)
+    team = summary["team"]
+    assert team["all_uploads_four_item"] is False
+    assert team["verdict"].startswith("fail: ")
+    assert "no track after activation (uav1, uav2)" in team["problems"]
+    assert "no uploads (uav1, uav2)" in team["problems"]
+    # one good vehicle does not make the run pass either
+    (tmp_path / "b").mkdir()
+    _, run2 = fig11_run(tmp_path / "b")
+    (run2 / "uav2.tlog").unlink()
+    summary2, _ = report(run2, pictures=False)
+    assert summary2["team"]["problems"] == ["no tlog (uav2)", "targets missed (t2, t3)"]
+
+
+def test_summary_with_the_wrong_shapes_names_the_key(tmp_path: Path) -> None:
+    _, run = fig11_run(tmp_path)
+    summ = run / "summary.json"
+    for doc, needle in (({"run": {"vehicles": ["uav1", "uav2"]}}, "run.vehicles = ["),
+                        ({"run": {"vehicles": {"uav1": 3}}}, "run.vehicles.uav1 = 3"),
+                        ({"run": {"vehicles": {"uav1": {"activation_sim_s": "x"}}}},
+                         "activation_sim_s = 'x'"),
+                        ({"run": {"mission_time_s": 10**400}}, "run.mission_time_s"),
+                        ({"run": {"wall_s": [1]}}, "run.wall_s"),
+                        ({"run": 5}, "run = 5"), ([1, 2], "expected a JSON object")):
+        summ.write_text(json.dumps(doc))
+        assert needle in _report_error(run, pictures=False)
+    summ.write_text("[" * 100_000 + "]" * 100_000)
+    assert "nested more than" in _report_error(run, pictures=False)
+    summ.write_bytes(b'{"run": "\xff"}')
+    assert "not UTF-8" in _report_error(run, pictures=False)
+
+
+def test_bad_event_and_plan_lines_name_file_and_line(tmp_path: Path) -> None:
+    _, run = fig11_run(tmp_path)
+    events = run / "events.jsonl"
+    events.write_bytes(b'{"t": 0, "kind": "activated"}\n{"kind": "\xff\xfe"}\n')
+    assert "events.jsonl:2: not UTF-8" in _report_error(run)
+    events.write_text('{"t": 0}\n' + "[" * 5000 + "]" * 5000 + "\n")
+    assert "events.jsonl:2: JSON nested more than" in _report_error(run)
+    events.write_text('{"t": 0, "kind": "activated"}\n')
+    plans = run / "plans.jsonl"
+    for plan, needle in (({"vehicle": "uav1", "t": 0.0, "waypoints": [[37.74, "x"]]},
+                          "waypoints[0]"),
+                         ({"vehicle": "uav1", "t": 0.0, "waypoints": [[37.74, -92.1, 5.0]]},
+                          "waypoints[0]"),
+                         ({"vehicle": "uav1", "t": 0.0, "waypoints": "junk"}, "waypoints"),
+                         ({"vehicle": "uav1", "t": "soon", "waypoints": []}, "t: expected"),
+                         ({"t": 0.0, "waypoints": []}, "vehicle: expected"),
+                         ({"vehicle": "uav1", "t": 0.0, "waypoints": [[1e400, 0.0]]},
+                          "waypoints[0]")):
+        plans.write_text(json.dumps(plan) + "\n")
+        message = _report_error(run)
+        assert "plans.jsonl: plan 1" in message and needle in message, message
+    plans.write_text('{"vehicle": "uav1", "t": NaN, "waypoints": []}\n')
+    assert "t: expected a number" in _report_error(run)
+
+
+@pytest.mark.timeout(60)
+def test_a_tlog_or_out_dir_of_the_wrong_kind_is_one_line(tmp_path: Path) -> None:
+    _, run = fig11_run(tmp_path)
+    (run / "uav1.tlog").unlink()
+    (run / "uav1.tlog").mkdir()
+    assert "uav1.tlog: cannot read: not a regular file (a directory)" in _report_error(
+        run, pictures=False)
+    (run / "uav1.tlog").rmdir()
+    os.mkfifo(run / "uav1.tlog")  # would block the tlog reader forever
+    assert "not a regular file (a FIFO)" in _report_error(run, pictures=False)
+    (run / "uav1.tlog").unlink()
+    out = tmp_path / "out.png"
+    out.write_text("a file, not a directory\n")
+    assert f"--out {out}: exists and is not a directory" in _report_error(run, out)
+    assert "--out" in _report_error(run, out / "sub")
+
+
+def test_report_cli_on_a_malformed_record_is_one_line(tmp_path: Path) -> None:
+    _, run = fig11_run(tmp_path)
+    (run / "summary.json").write_text(json.dumps({"run": {"vehicles": ["uav1"]}}))
+    gs = [sys.executable, "-m", "groundstation.cli", "report"]
+    bad = subprocess.run([*gs, str(run), "--json"], capture_output=True, text=True,
+                         timeout=120)
+    assert bad.returncode == 2 and bad.stderr.count("\n") == 1, bad.stderr
+    assert "Traceback" not in bad.stderr and "run.vehicles" in bad.stderr
