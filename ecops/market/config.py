@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, replace
 
 
@@ -20,13 +21,23 @@ class MarketConfig:
     alloc_awards_per_round: int = 1
 
     def __post_init__(self) -> None:
+        # Every knob finite: a NaN compares false everywhere and would silently disable the
+        # deadline or the gain threshold it sets.
+        for name in ("phase_limit_s", "round_gap_s", "heartbeat_s", "presence_timeout_s",
+                     "claim_lease_s", "min_gain"):
+            if not math.isfinite(getattr(self, name)):
+                raise ValueError(f"{name} must be a finite number")
         if self.claim_lease_s > self.presence_timeout_s:
             raise ValueError("claim_lease_s must not exceed presence_timeout_s")
         for name in ("phase_limit_s", "heartbeat_s", "presence_timeout_s", "claim_lease_s"):
             if not getattr(self, name) > 0.0:
                 raise ValueError(f"{name} must be positive")
-        if self.max_bundle < 1 or self.quiet_rounds < 1 or self.alloc_awards_per_round < 0:
+        if self.round_gap_s < 0.0 or self.min_gain < 0.0:
+            raise ValueError("round_gap_s and min_gain must be >= 0")
+        if self.max_bundle < 1 or self.quiet_rounds < 1:
             raise ValueError("max_bundle and quiet_rounds must be >= 1")
+        if self.alloc_awards_per_round < 0:
+            raise ValueError("alloc_awards_per_round must be >= 0")
 
     def scaled(self, factor: float) -> MarketConfig:
         """Every time constant divided by `factor` (a simulation speed-up)."""

@@ -343,3 +343,15 @@ def test_task_done_is_repeated_until_a_table_lists_it() -> None:
     assert agent.messages_to_send() == []
     agent.receive(beat(4, ("t1",)), 4.0)
     assert agent.messages_to_send() == []
+
+
+@pytest.mark.parametrize("bad", [
+    {"round_gap_s": float("nan")}, {"min_gain": float("nan")}, {"round_gap_s": -1.0},
+    {"min_gain": -1e-3}, {"phase_limit_s": float("inf")}, {"heartbeat_s": 0.0},
+    {"alloc_awards_per_round": -1}, {"max_bundle": 0},
+])
+def test_market_config_refuses_knobs_that_would_disable_a_rule(bad: dict[str, float]) -> None:
+    """A NaN deadline or gain threshold compares false everywhere: refused when made."""
+    with pytest.raises(ValueError, match="|".join(bad)):
+        MarketConfig(**bad)  # type: ignore[arg-type]
+    assert MarketConfig().scaled(10.0).phase_limit_s == pytest.approx(0.1)
