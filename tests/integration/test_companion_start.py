@@ -94,6 +94,20 @@ def test_a_state_file_the_daemon_cannot_replace_fails_the_start_in_one_line(
              f"{state / 'incarnation'}: Is a directory")
 
 
+def test_check_refuses_a_scenario_the_market_would_refuse_at_start(
+        tmp_path: Path, free_port: Callable[[], int]) -> None:
+    """reward = 2e9 passed --check, then TaskSpec refused it at start: exit 1, a restart loop."""
+    scen = tmp_path / "mission.toml"
+    fig11 = Path(__file__).resolve().parents[2] / "scenarios" / "paper-fig11.toml"
+    scen.write_text(fig11.read_text().replace("reward = 100.0", "reward = 2e9", 1))
+    cfg = config(tmp_path, free_port(), listen=f"tcp/127.0.0.1:{free_port()}",
+                 state_dir=tmp_path / "state")
+    team = 'team = "start"'
+    cfg.write_text(cfg.read_text().replace(team, f'{team}\nscenario = "{scen}"'))
+    for args in (("--check",), ()):
+        one_line(companion("--config", str(cfg), *args), 78, "targets[0].reward", "1e+09")
+
+
 def _can_mount_tmpfs() -> bool:
     if os.geteuid() != 0 or shutil.which("unshare") is None:
         return False

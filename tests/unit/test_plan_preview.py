@@ -145,3 +145,19 @@ def test_a_mission_at_the_edges_of_the_bounds_plans_to_finite_numbers() -> None:
     obj = plan_mission(mission, 1, config=LIGHT).to_json()
     assert math.isfinite(obj["objective"]["J"])
     assert sorted(t for ts in obj["assignments"].values() for t in ts) == ["t1", "t2", "t3"]
+
+
+@pytest.mark.parametrize(("old", "new", "needle"), [
+    ("reward = 100.0", "reward = 2e9", "targets[0].reward = 2000000000.0: must be <= 1e+09"),
+    ("endurance_s = 3600.0", "endurance_s = 1e308", "vehicles[0].endurance_s = 1e+308"),
+    ("visit_radius_m = 50.0", "visit_radius_m = 1e308", "visit_radius_m = 1e+308"),
+])
+def test_values_the_market_or_planner_cannot_take_are_one_line(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], old: str, new: str, needle: str
+) -> None:
+    """These passed the parser and ended in a traceback (TaskSpec, planner OverflowError)."""
+    bad = tmp_path / "bad.toml"
+    bad.write_text(FIG11.read_text().replace(old, new, 1))
+    assert plan_main([str(bad), "--json", "--budget-s", "5"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and needle in err and "Traceback" not in err, err
