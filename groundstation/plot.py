@@ -313,7 +313,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     import json
     import sys
 
-    from companion.files import read_scenario
+    from companion.files import InputFileError, read_input_file, read_scenario
     from ecops.scenario import ScenarioError
 
     parser = argparse.ArgumentParser(prog="python -m groundstation.plot",
@@ -333,14 +333,21 @@ def main(argv: Sequence[str] | None = None) -> int:
     title = None
     if args.plan:
         try:
-            plan = json.loads(Path(args.plan).read_text(encoding="utf-8"))
-            routes = {str(k): np.asarray(v, float) for k, v in plan.get("routes", {}).items()}
+            plan = json.loads(read_input_file(args.plan, limit=64 << 20).decode("utf-8"))
+            arrays = {str(k): np.asarray(v, float) for k, v in plan.get("routes", {}).items()}
+            if not all(r.ndim == 2 and r.shape[1] == 2 and np.isfinite(r).all()
+                       for r in arrays.values()):
+                raise ValueError("routes must be [[lat, lon], ...] of finite numbers")
+            routes = dict(arrays)
             j = plan.get("objective", {}).get("J")
-        except (OSError, ValueError, AttributeError, TypeError) as exc:
+        except InputFileError as exc:
+            print(f"{args.plan}: cannot read: {exc.strerror}", file=sys.stderr)
+            return 2
+        except (ValueError, AttributeError, TypeError, OverflowError, RecursionError) as exc:
             print(f"{args.plan}: not a plan preview: {exc}", file=sys.stderr)
             return 2
         title = f"{mission.name}: plan"
-        if isinstance(j, int | float):
+        if isinstance(j, float | int) and not isinstance(j, bool) and abs(j) < 1e300:
             title += f", J = {j:.1f}"
     out = Path(args.out) if args.out else Path(args.scenario).with_suffix(".png")
     try:

@@ -154,3 +154,26 @@ def test_command_line(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> Non
     err = capsys.readouterr().err
     assert err == f"{bad}: time_limit_s = <missing>: required key is missing\n"
     assert not (tmp_path / "x.png").exists()
+
+
+@pytest.mark.timeout(60)
+def test_command_line_refuses_a_bad_plan_in_one_line(tmp_path: Path,
+                                                     capsys: pytest.CaptureFixture[str]) -> None:
+    """A FIFO as --plan hung, deep JSON raised RecursionError, a route of the wrong shape
+    failed inside matplotlib."""
+    import os
+
+    fifo = tmp_path / "fifo.json"
+    os.mkfifo(fifo)
+    deep = tmp_path / "deep.json"
+    deep.write_text('{"routes": ' + "[" * 100_000 + "]" * 100_000 + "}")
+    shape = tmp_path / "shape.json"
+    shape.write_text('{"routes": {"uav1": [37.74, -92.14, 5.0]}}')
+    for plan, needle in ((fifo, "not a regular file"), (deep, "not a plan preview"),
+                         (shape, "not a plan preview")):
+        out = tmp_path / "x.png"
+        assert main([str(SCENARIOS / "paper-fig11.toml"), "-o", str(out), "--plan",
+                     str(plan)]) == 2
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and err.startswith(f"{plan}: ") and needle in err, err
+        assert not out.exists()
