@@ -178,7 +178,10 @@ toml_values: st.SearchStrategy[Any] = st.recursive(
     st.booleans() | st.integers(-(2**63), 2**63 - 1) | st.floats() | st.text(max_size=20)
     | st.integers() | st.integers(2**63, 2**1100)
     | st.sampled_from([0, -1, 1.0, -90.0, 200.0, math.nan, math.inf, "", "uav1", "t1", 2e9,
-                       1e308, -1e308, 1e-300, 10**400, [1e5, 0.0], [0.0, 1e308], deep_list(40)]),
+                       1e308, -1e308, 1e-300, 10**400, [1e5, 0.0], [0.0, 1e308], deep_list(40)])
+    # a fresh copy each draw: mutated_document edits values in place, and a shared list
+    # grew across examples (even into itself) until _paths hit the recursion limit
+    .map(copy.deepcopy),
     lambda inner: st.lists(inner, max_size=5)
     | st.dictionaries(st.sampled_from(["lat", "lon", "alt_m", "id", "x", "polygon",
                                        "radius_m", "at_s", "kind"]) | keys,
