@@ -20,6 +20,7 @@ from pathlib import Path
 from typing import Any, TypeVar
 
 from companion.files import InputFileError, read_input_file, regular_file_problem
+from ecops.limits import MAX_HEIGHT_M
 from ecops.toml_input import TomlInputError, loads
 
 EX_CONFIG = 78
@@ -375,7 +376,7 @@ def parse_config(text: str, source: str = "<string>", *, base_dir: Path | None =
         if problem:
             raise v.fail("scenario", scenario_text,
                          "no such file" if not os.path.lexists(scenario) else problem)
-    altitude_m = v.number("altitude_m", None, lo=10.0, hi=5000.0)
+    altitude_m = v.number("altitude_m", None, lo=10.0, hi=MAX_HEIGHT_M)  # as a scenario start
     v.finish()
     assert vid is not None and team is not None
     vehicle = VehicleConfig(id=vid, team=team, scenario=scenario, altitude_m=altitude_m)
