@@ -27,7 +27,7 @@ from groundstation.team import EXIT_OK, EXIT_PARTIAL, EXIT_USAGE, Answers, Team,
 
 DEFAULT_CONNECT = "tcp/127.0.0.1:7447"
 DEFAULT_TEAM = "ecops"
-_ID_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
+_ID_RE = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,63}")  # fullmatch: no "t1\n"
 
 
 class UsageError(Exception):
@@ -67,7 +67,7 @@ def _pair(text: str) -> tuple[float, float]:
 
 
 def _ident(text: str) -> str:
-    if not _ID_RE.match(text):
+    if not _ID_RE.fullmatch(text):
         raise argparse.ArgumentTypeError(
             f"bad id {text!r}: 1-64 letters, digits, '_', '-' or '.', starting with a letter or "
             "digit")
@@ -234,17 +234,13 @@ def _team(ns: argparse.Namespace) -> Team:
 
 
 def _read_mission(path: Path) -> tuple[Any, str]:
-    from ecops.scenario import ScenarioError, parse_scenario
+    from companion.files import read_scenario
+    from ecops.scenario import ScenarioError
 
     try:
-        raw = path.read_bytes()
-    except OSError as exc:
-        raise UsageError(f"{path}: cannot read: {exc.strerror or exc}") from None
-    try:
-        mission = parse_scenario(raw, str(path))
+        return read_scenario(path)
     except ScenarioError as exc:
         raise UsageError(str(exc)) from None
-    return mission, raw.decode("utf-8-sig")
 
 
 def without_popups(mission: Any) -> str:

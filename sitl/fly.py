@@ -925,9 +925,10 @@ def check_partitions(mission: Mission) -> str | None:
 
 
 def mission_ok(summary: dict[str, Any]) -> bool:
-    t = summary["team"]
-    return bool(t["targets_visited"] == t["targets_total"] and t["incursions"] == 0
-                and not t["left_field"] and t["all_home"])
+    """The judge's verdict (groundstation.record.verdict_problems, docs/run-record.md): every
+    target visited, no incursion, inside the field, all home, and evidence of it: a track
+    and only 4-item uploads (at least one) from every vehicle."""
+    return bool(summary["team"]["verdict"] == "ok")
 
 
 def add_fly_arguments(p: Any) -> None:
@@ -977,18 +978,15 @@ def _loss(text: str) -> tuple[str, float]:
 
 
 def fly_main(ns: Any) -> int:
-    from ecops.scenario import ScenarioError, parse_scenario
+    from companion.files import read_scenario
+    from ecops.scenario import ScenarioError
 
     def fail(message: str) -> int:
         write_error("ecops-sitl fly", message)
         return EXIT_USAGE
 
     try:
-        raw = ns.scenario.read_bytes()
-    except OSError as exc:
-        return fail(f"{ns.scenario}: cannot read: {exc.strerror or exc}")
-    try:
-        mission = parse_scenario(raw, str(ns.scenario))
+        mission, scenario_text = read_scenario(ns.scenario)
     except ScenarioError as exc:
         return fail(str(exc))
     run_dir: Path = ns.out  # fly() checks it, last
@@ -1007,7 +1005,7 @@ def fly_main(ns: Any) -> int:
                       pictures=not ns.no_pictures, netns=ns.netns, overwrite=ns.overwrite,
                       authenticate=not getattr(ns, "unauthenticated", False))
     t0 = time.monotonic()
-    code, summary = fly(mission, raw.decode("utf-8-sig"), run_dir, opts)
+    code, summary = fly(mission, scenario_text, run_dir, opts)
     if summary is not None:
         print_summary(summary, run_dir, time.monotonic() - t0)
     return code
