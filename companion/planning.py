@@ -75,6 +75,13 @@ class PlannerValuer:
         self.owned: frozenset[str] = frozenset()
         # target -> (t_s, position_ne, velocity_mps) of its latest sensor report
         self.reports: dict[str, tuple[float, tuple[float, float], tuple[float, float]]] = {}
+        # The two copies a departure evolves (`depart_begin` .. `depart_end`): the market runs
+        # between their batches and what it changes (tasks, targets) reaches them too.
+        self._departing: tuple[VehiclePlanner, ...] = ()
+
+    def _planners(self) -> tuple[VehiclePlanner, ...]:
+        """Every planner a change of tasks or targets must reach."""
+        return (self.planner, *self._departing)
 
     # --- TaskValuer ----------------------------------------------------------------------
     def value_of(self, task_ids: frozenset[str]) -> float:
@@ -87,7 +94,8 @@ class PlannerValuer:
         if seen is not None:  # the market's spec is the old prediction; the report is newer
             t_s, ne, vel = seen
             target = target.observed(t_s, ne, vel, self.planner.mission.frame)
-        self.planner.update_target(target)
+        for p in self._planners():
+            p.update_target(target)
 
     def report_target(self, target_id: str, t_s: float, position_ne: tuple[float, float],
                       velocity_mps: tuple[float, float]) -> str:
@@ -107,21 +115,24 @@ class PlannerValuer:
             return "unknown"
         self.reports[target_id] = (t_s, position_ne, velocity_mps)
         new = old.observed(t_s, position_ne, velocity_mps, self.planner.mission.frame)
-        self.planner.update_target(new)
+        for p in self._planners():
+            p.update_target(new)
         tv = self.committed_at.get(target_id)
         if tv is not None:
             a, b = old.position_at(tv), new.position_at(tv)
             if math.hypot(a[0] - b[0], a[1] - b[1]) > 0.5 * self.planner.mission.visit_radius_m:
                 self.committed.pop(target_id, None)
                 self.committed_at.pop(target_id, None)
-                self.planner.set_tasks(sorted(self.owned - self.committed.keys()))
+                for p in self._planners():
+                    p.set_tasks(sorted(self.owned - self.committed.keys()))
         return "updated"
 
     def remove_target(self, target_id: str) -> None:
         self.committed.pop(target_id, None)
         self.committed_at.pop(target_id, None)
         self.owned = self.owned - {target_id}
-        self.planner.remove_target(target_id)
+        for p in self._planners():
+            p.remove_target(target_id)
 
     def set_tasks(self, task_ids: frozenset[str]) -> None:
         self.owned = frozenset(task_ids)
@@ -129,7 +140,8 @@ class PlannerValuer:
         for t in [t for t in self.committed if t not in self.owned]:
             del self.committed[t]
             self.committed_at.pop(t, None)
-        self.planner.set_tasks(sorted(self.owned - self.committed.keys()))
+        for p in self._planners():
+            p.set_tasks(sorted(self.owned - self.committed.keys()))
 
     # --- planning ------------------------------------------------------------------------
     def reroot(self, state: VehicleState, visits: Mapping[str, float] | None = None) -> None:
@@ -157,26 +169,43 @@ class PlannerValuer:
             for t in late:
                 self.committed.pop(t, None)
                 self.committed_at.pop(t, None)
-            self.planner.set_tasks(sorted(self.owned - self.committed.keys()))
+            for p in self._planners():
+                p.set_tasks(sorted(self.owned - self.committed.keys()))
         return late
 
     def depart(self, state: VehicleState, generations: int) -> float:
+        """The whole departure in one call (`depart_begin`, `depart_step`, `depart_end`)."""
+        self.depart_begin(state)
+        self.depart_step(generations)
+        return self.depart_end()
+
+    def depart_begin(self, state: VehicleState) -> None:
         """Activation: plan from where the holding vehicle really is. Re-laying the off-line
         population from another point of the holding circle (another heading) can strand it
         in a poor task order, so a re-seeded copy is evolved too and the better one kept.
         The holding vehicle flew none of the off-line plan, however long it held (a vehicle
         given its first task well after activation): the plans are re-timed to the departure
         before they are re-laid, or the re-rooting would trim the holding time off them as
-        flown and drop every task they reached by then as done."""
+        flown and drop every task they reached by then as done. The copies are evolved in
+        batches (`depart_step`, one worker call each), so the market's step — and with it a
+        coordinator's heartbeat — never waits for the whole departure."""
         kept = copy.deepcopy(self.planner)
         kept.retime(state.t_s)
         kept.reroot(state)
-        kept.step(generations)
         fresh = copy.deepcopy(self.planner)
         fresh.retime(state.t_s)
         fresh.reroot(state)
         fresh.reseed(fresh.config.mu)  # every heuristic seed, detours included, from `state`
-        fresh.step(generations)
+        self._departing = (kept, fresh)
+
+    def depart_step(self, generations: int) -> None:
+        for p in self._departing:
+            p.step(generations)
+
+    def depart_end(self) -> float:
+        """Keep the better of the two copies; its J."""
+        kept, fresh = self._departing
+        self._departing = ()
         self.planner = fresh if fresh.best().J > kept.best().J else kept
         return self.planner.best().J
 
@@ -265,7 +294,12 @@ class PlanningRunner:
         try:
             if depart is not None:
                 t0 = time.monotonic()
-                j = await self.worker.run(self.valuer.depart, depart, depart_generations)
+                await self.worker.run(self.valuer.depart_begin, depart)
+                step = max(1, self.batch_generations // 2)  # (two copies evolve)
+                for done in range(0, depart_generations, step):
+                    await self.worker.run(self.valuer.depart_step,
+                                          min(step, depart_generations - done))
+                j = await self.worker.run(self.valuer.depart_end)
                 log.info("departure plan: J %.1f after %d generations from two starts "
                          "(%.0f ms wall)", j, 2 * depart_generations,
                          1000 * (time.monotonic() - t0))

@@ -2,13 +2,15 @@
 
 from __future__ import annotations
 
+import asyncio
 import math
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
 
-from companion.planning import make_planner, to_trajectory
+from companion.planning import PlanningRunner, Worker, make_planner, to_trajectory
 from ecops.planner import VehicleState
 from ecops.scenario import parse_scenario
 from tests.integration.companion_harness import SCENARIOS
@@ -82,3 +84,48 @@ def test_a_committed_target_not_visited_is_planned_again() -> None:
     assert v.take_back_overdue(visit + 15.0 + 31.0, 30.0, frozenset({"t1"})) == []  # visited
     assert v.take_back_overdue(visit + 15.0 + 31.0, 30.0, frozenset()) == ["t1"]
     assert "t1" in v.planner.tasks and "t1" not in v.committed
+
+
+def test_the_departure_leaves_the_worker_to_the_market_between_its_batches() -> None:
+    """The departure evolves two copies of the population for 20 generations each. Done in one
+    worker call, it held the worker — and with it the market's step, so a coordinator's
+    heartbeat — for 1-2.4 s wall on a loaded machine, longer than the team's presence timeout:
+    the coordinator's term went silent and another vehicle claimed one. In batches, a market
+    step asked for meanwhile runs before the departure is over, and a task it sells or buys
+    reaches the plan the departure keeps."""
+    v = make_planner(FIG13, "uav1", 1000)
+    v.reroot(VehicleState(150.0, 0.0, 0.0, 0.0, 1.0))
+    v.planner.step(2)
+    v.set_tasks(frozenset({"t1", "t2", "t3"}))
+    worker = Worker("test-brain")
+    runner = PlanningRunner(v, worker, speedup=5.0, cpu_fraction=0.5)
+    order: list[str] = []
+    run = worker.run
+
+    async def logged(fn: Any, *args: Any) -> Any:
+        order.append(getattr(fn, "__name__", "?"))
+        return await run(fn, *args)
+
+    worker.run = logged  # type: ignore[method-assign]
+
+    def market_step() -> None:  # what the market may do mid-departure: sell t3
+        v.set_tasks(frozenset({"t1", "t2"}))
+
+    async def both() -> None:
+        departing = asyncio.ensure_future(runner.tick(
+            1.0, depart=VehicleState(150.0, 30.0, math.radians(90.0), 3.0, 1.0),
+            depart_generations=20))
+        while not order:  # the departure has begun
+            await asyncio.sleep(0)
+        await worker.run(market_step)
+        await departing
+
+    try:
+        asyncio.run(both())
+    finally:
+        worker.close()
+    departing = [i for i, name in enumerate(order) if name.startswith("depart")]
+    assert order.index("market_step") < departing[-1]  # not after the whole departure
+    assert order.count("depart_step") >= 10  # never more than a batch per call
+    assert v.planner.tasks == ("t1", "t2")  # the market's sale reached the plan kept
+    assert set(v.planner.best().task_order) <= {"t1", "t2"}
