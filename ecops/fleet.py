@@ -101,6 +101,7 @@ class Fleet:
         self.crashed: set[str] = set()
         self.frozen: set[str] = set()  # SIGSTOPped: alive, holding state, running nothing
         self._frozen_at: dict[str, float] = {}
+        self._busy_until: dict[str, float] = {}  # node not running; present (see `busy`)
         self.groups: list[frozenset[str]] | None = None
         self.views: dict[str, set[str]] = {v: set() for v in self.roster}
         self.stats = Stats()
@@ -141,6 +142,16 @@ class Fleet:
             self.frozen.add(vehicle)
             self._frozen_at[vehicle] = self.now
             self._refresh_presence()
+
+        self.at(t, go)
+
+    def busy(self, t: float, vehicle: str, busy_s: float) -> None:
+        """From `t` for `busy_s` the vehicle's market node does not run (its daemon's worker is
+        busy with a long step: planning, its own valuations) while its process and transport
+        run on: the others keep seeing it present, and what is sent to it waits for the end."""
+
+        def go() -> None:
+            self._busy_until[vehicle] = self.now + busy_s
 
         self.at(t, go)
 
@@ -355,6 +366,8 @@ class Fleet:
                 return
             if to in self.crashed or to in self.frozen:
                 return
+            if self._held(to, item):
+                return
             msg = decode(data)
             for tap in self._taps:
                 tap(to, msg, self.now)
@@ -363,7 +376,7 @@ class Fleet:
         elif item.kind == "timer":
             (v,) = item.args
             assert isinstance(v, str)
-            if v in self.crashed or v in self.frozen:
+            if v in self.crashed or v in self.frozen or self._held(v, item):
                 return
             node = self.nodes[v]
             d = node.next_deadline()
@@ -402,6 +415,14 @@ class Fleet:
                 step = getattr(self.valuers[v], "step", None)
                 if step is not None:
                     step(gens)
+
+    def _held(self, v: str, item: _Item) -> bool:
+        """Whether `item` for a busy node (`busy`) waits: then it is queued for the end."""
+        until = self._busy_until.get(v)
+        if until is None or self.now >= until:
+            return False
+        self._push(until, item.kind, item.args)
+        return True
 
     def _after(self, v: str) -> None:
         node = self.nodes[v]

@@ -28,6 +28,16 @@ class MarketConfig:
         if self.max_bundle < 1 or self.quiet_rounds < 1 or self.alloc_awards_per_round < 0:
             raise ValueError("max_bundle and quiet_rounds must be >= 1")
 
+    @property
+    def term_silence_s(self) -> float:
+        """How long a follower hears nothing of its coordinator's term before it counts the
+        term as lost (a coordinator restarted faster than the presence feed noticed, or hung
+        with its transport alive). A silent process is the presence feed's to see, within
+        `presence_timeout_s`; the term's own broadcasts come out of the coordinator's market
+        steps, and a step may take up to a phase limit (the time every member is given to
+        answer), so the term is silent only after both."""
+        return self.presence_timeout_s + self.phase_limit_s
+
     def scaled(self, factor: float) -> MarketConfig:
         """Every time constant divided by `factor` (a simulation speed-up)."""
         if not factor > 0.0:

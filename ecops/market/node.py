@@ -158,7 +158,7 @@ class MarketNode:
             ds.append(self._listen_until)
         c = self.vehicle.coordinator
         if c is not None and c != self.id and not self.coordinator.active:
-            ds.append(self.vehicle.last_heard + self.config.presence_timeout_s)
+            ds.append(self.vehicle.last_heard + self.config.term_silence_s)
         return min(ds) if ds else None
 
     def drain_events(self) -> list[MarketEvent]:
@@ -173,12 +173,13 @@ class MarketNode:
             self.coordinator.receive(msg, now)
 
     def _followed(self, now: float) -> str | None:
-        """The coordinator this node follows, unless its term has been silent for a presence
-        timeout (it restarted faster than the presence feed noticed, or hangs): then none."""
+        """The coordinator this node follows, unless its term has been silent for
+        `MarketConfig.term_silence_s` (it restarted faster than the presence feed noticed, or
+        hangs): then none."""
         c = self.vehicle.coordinator
         if c is None or c == self.id:
             return c
-        if now >= self.vehicle.last_heard + self.config.presence_timeout_s:
+        if now >= self.vehicle.last_heard + self.config.term_silence_s:
             return None
         return c
 

@@ -297,3 +297,63 @@ def test_a_coordinator_restarted_faster_than_presence_noticed_is_replaced() -> N
     assert [n.id for n in fleet.coordinators()] == ["uav1"]
     assert fleet.nodes["uav1"].coordinator.epoch > epoch
     assert single_owner_everywhere(fleet) == []
+
+
+# A term is lost after a presence timeout and a phase limit without a word from it
+# (`MarketConfig.term_silence_s`).
+SILENCE_S = CFG.presence_timeout_s + CFG.phase_limit_s
+
+
+def _uav2_coordinating() -> Fleet:
+    """A converged team of three whose coordinator is uav2 and whose lowest index, uav1,
+    follows it (the election would have uav1 claim the moment it counts uav2's term lost)."""
+    fleet, _ = make_fleet(17, 3, 6, CFG)
+    assert fleet.run_until_quiet(120.0)
+    fleet.crash(fleet.now, "uav1")
+    fleet.run_until(fleet.now + 10.0)
+    fleet.restart(fleet.now, "uav1")
+    fleet.run_until(fleet.now + 5.0)
+    assert fleet.run_until_quiet(fleet.now + 60.0)
+    assert fleet.coordinator() is fleet.nodes["uav2"]
+    assert fleet.nodes["uav1"].vehicle.coordinator == "uav2"
+    return fleet
+
+
+def test_a_coordinator_busy_for_longer_than_the_presence_timeout_keeps_its_term() -> None:
+    """A coordinator whose daemon's worker is busy (a long planning or valuation step) sends
+    nothing, but its process and transport run: the team keeps seeing it present. Its term's
+    broadcasts come out of its market steps, and a step may take a phase limit, so the term
+    is not lost until a presence timeout and a phase limit have passed without a word (under
+    load the daemons' steps took 1.2-1.4 s wall, longer than the 1 s presence timeout, and
+    the lowest index claimed a second term)."""
+    fleet = _uav2_coordinating()
+    coord = fleet.nodes["uav2"]
+    epoch = coord.coordinator.epoch
+    elections = sum(1 for _, ev in fleet.events if ev.kind == "coordinator_elected")
+    busy_s = CFG.presence_timeout_s + 0.5 * CFG.phase_limit_s  # (< SILENCE_S)
+    fleet.busy(fleet.now, "uav2", busy_s)
+    fleet.run_until(fleet.now + busy_s + 3 * CFG.heartbeat_s)
+    assert [n.id for n in fleet.coordinators()] == ["uav2"]
+    assert coord.coordinator.epoch == epoch
+    assert all(fleet.nodes[v].vehicle.coordinator == "uav2" for v in fleet.live())
+    assert sum(1 for _, ev in fleet.events if ev.kind == "coordinator_elected") == elections
+    assert fleet.run_until_quiet(fleet.now + 60.0)
+    assert single_owner_everywhere(fleet) == []
+
+
+def test_a_coordinator_hung_with_its_transport_alive_is_replaced() -> None:
+    """...but one that says nothing for longer than that is counted lost although present:
+    the lowest index claims a newer term and the team follows it."""
+    fleet = _uav2_coordinating()
+    epoch = fleet.nodes["uav2"].coordinator.epoch
+    t0 = fleet.now
+    fleet.busy(t0, "uav2", 4 * SILENCE_S)
+    fleet.run_until(t0 + SILENCE_S + CFG.heartbeat_s + CFG.phase_limit_s)
+    uav1 = fleet.nodes["uav1"]
+    assert uav1.is_coordinator and uav1.coordinator.epoch > epoch
+    assert fleet.nodes["uav3"].vehicle.coordinator == "uav1"
+    fleet.run_until(t0 + 4 * SILENCE_S + CFG.phase_limit_s)  # back: it hears the newer term
+    assert fleet.run_until_quiet(fleet.now + 60.0)
+    assert [n.id for n in fleet.coordinators()] == ["uav1"]
+    assert fleet.nodes["uav2"].vehicle.coordinator == "uav1"
+    assert single_owner_everywhere(fleet) == []
