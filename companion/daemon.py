@@ -657,15 +657,20 @@ class Daemon:
         nothing and neither rejoins nor uploads its old plan until the market has spoken."""
         if self._resume_pending:
             return True
-        if self.stall.peek() <= self.cfg.zenoh.lease_s:
+        stopped_wall_s = self.stall.peek()
+        if stopped_wall_s <= self.cfg.zenoh.lease_s:
             return False
-        self._mark_stopped()
+        self._mark_stopped(stopped_wall_s)
         return True
 
-    def _mark_stopped(self) -> None:
+    def _mark_stopped(self, stopped_wall_s: float) -> None:
+        """The stop is said (`resumed`) by whichever loop measures it first: the market hears
+        of it only at its next step, which may wait for the worker to finish what it was doing
+        when the process stopped."""
         if self._resume_pending:
             return
         self._resume_pending = True
+        self.event("resumed", stopped_s=round(stopped_wall_s * self.cfg.runtime.speedup, 2))
         self._rejoin = False
         self._pending = None
         if self.view.tasks:
@@ -912,8 +917,7 @@ class Daemon:
         stopped_wall_s = self.stall.take()
         now = self.clock.now()
         if stopped_wall_s > self.cfg.zenoh.lease_s:
-            self._mark_stopped()  # what this vehicle flew for is stale
-            self.event("resumed", stopped_s=round(stopped_wall_s * self.cfg.runtime.speedup, 2))
+            self._mark_stopped(stopped_wall_s)  # what this vehicle flew for is stale
         self._check_visits()
         inbox, self._inbox = self._inbox, []
         alive = frozenset(self.peers | {self.vid}) if self._presence_dirty else None

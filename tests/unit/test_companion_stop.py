@@ -85,6 +85,37 @@ def test_a_stop_during_the_market_step_is_not_published_nor_flown(tmp_path: Path
         d.worker.close()
 
 
+def test_a_stop_is_said_by_the_first_loop_that_measures_it_not_after_the_worker(
+        tmp_path: Path) -> None:
+    """The worker may be busy when the process runs again (the market step or the planner
+    call it was in when stopped; under load 1-2 s wall): the daemon says it was stopped
+    (`resumed`) and flies for nothing from the first loop that measures it — the autopilot
+    link's, 10 Hz — not once the coordination tick gets the worker back (6-8 s of mission
+    time after SIGCONT in loaded runs). The market is told at its next step, once."""
+    d, clock, stall, _net = lone_coordinator(tmp_path)
+    assert d.market is not None and d.worker is not None
+    node = d.market.node
+    said: list[tuple[str, dict[str, Any]]] = []
+    event = d.event
+
+    def record(kind: str, **fields: Any) -> None:
+        said.append((kind, fields))
+        event(kind, **fields)
+
+    d.event = record  # type: ignore[method-assign]
+    try:
+        stall.stop_wall_s = 3.0  # 15 s of mission time
+        clock.t += 3.0 * SPEEDUP
+        d._set_link(d.link_up, reason="telemetry")  # the autopilot link's loop, first
+        assert [f for k, f in said if k == "resumed"] == [{"stopped_s": 15.0}]
+        assert d._resume_pending and node.is_coordinator  # the market is not told yet
+        tick(d, clock)  # the worker is free again
+        assert not node.is_coordinator and not d._resume_pending  # resigned
+        assert [k for k, _ in said].count("resumed") == 1
+    finally:
+        d.worker.close()
+
+
 # --- the autopilot's failsafe RTL on a lossy link -----------------------------------------------
 
 def test_a_failsafe_rtl_held_up_by_an_upload_is_taken_back_after_the_grace(tmp_path: Path) -> None:
