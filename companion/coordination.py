@@ -30,7 +30,6 @@ from __future__ import annotations
 
 import json
 import logging
-import time
 import tomllib
 from collections import Counter
 from collections.abc import Callable, Mapping, Sequence
@@ -59,7 +58,6 @@ OperatorMessage = LoadMission | Activate | AddTarget
 OperatorCheck = Callable[[OperatorMessage], str | None]
 WRONG_PROOF = "wrong_proof"
 MATCHES_KEPT = 64  # relayed commands whose proof was matched, remembered
-BACKLOG_MAX = 5000  # market messages heard and not read yet (as the daemon's MAX_INBOX)
 
 
 # A trade must raise team J by more than this fraction of the mission's smallest reward. The
@@ -177,8 +175,7 @@ class MarketCoordination:
 
     def __init__(self, mission: Mission, vehicle_id: str, valuer: TaskValuer,
                  config: MarketConfig, *, incarnation: int = 0,
-                 operator_check: OperatorCheck | None = None,
-                 clock: Callable[[], float] = time.monotonic) -> None:
+                 operator_check: OperatorCheck | None = None) -> None:
         self.mission = mission
         # None: an unauthenticated team, where relayed commands are taken as they come.
         self.operator_check = operator_check
@@ -192,9 +189,6 @@ class MarketCoordination:
         self.rejected: Counter[str] = Counter()  # by CodecError.reason
         self.sent = 0
         self.received = 0
-        self._clock = clock  # wall time, for the step's budget
-        self._backlog: list[bytes | tuple[str, bytes]] = []
-        self._backlog_since: float | None = None  # market time a backlog was first left
 
     # --- operator commands -------------------------------------------------------------------
     # `proof`: the operator's signed frame the command came in (relayed with it).
@@ -226,49 +220,48 @@ class MarketCoordination:
 
     # --- the 10 Hz step ----------------------------------------------------------------------
     def step(self, inbox: Sequence[bytes | tuple[str, bytes]], alive: frozenset[str] | None,
-             visited: list[str], now: float, stopped_s: float = 0.0,
-             budget_s: float | None = None) -> tuple[list[bytes], MarketView]:
+             visited: list[str], now: float, stopped_s: float = 0.0
+             ) -> tuple[list[bytes], MarketView]:
         """`inbox`: market payloads heard since the last step, each with the vehicle it was
         heard from (the key expression market/<vehicle>, authenticated by its signature);
-        `stopped_s`: how long this process was stopped (SIGSTOP) since the last step;
-        `budget_s`: wall seconds the step may spend reading what it heard. What is left when
-        the budget is spent is read first at the next step, and meanwhile only the heartbeat
-        goes out (`MarketNode.keep_alive`): a coordinator's term is heard while it works
-        through a long inbox (valuations took 1-2 s wall per step on a loaded machine). The
-        timers wait for the rest of the inbox (answers to a phase may be in it), at most a
-        phase limit."""
+        `stopped_s`: how long this process was stopped (SIGSTOP) since the last step."""
         node = self.node
         if stopped_s > 0.0:  # first: what was heard or decided before the stop is stale
             node.resumed(now, stopped_s)
         if alive is not None:
             node.presence_changed(frozenset(a for a in alive if a in self.roster), now)
-        items = [*self._backlog, *inbox]
-        self._backlog = []
-        if len(items) > BACKLOG_MAX:
-            for _ in range(len(items) - BACKLOG_MAX):
-                self._refuse("overflow", "market backlog full: oldest message dropped")
-            items = items[-BACKLOG_MAX:]
-        end = None if budget_s is None else self._clock() + budget_s
-        for i, item in enumerate(items):
-            if end is not None and i > 0 and self._clock() >= end:
-                self._backlog = items[i:]
-                break
-            self._read(item, now)
+        for item in inbox:
+            heard_from, data = item if isinstance(item, tuple) else (None, item)
+            try:
+                msg = decode(data)
+            except CodecError as exc:
+                self._refuse(exc.reason, str(exc))
+                continue
+            if heard_from is not None and msg.sender not in (heard_from, OPERATOR):
+                # A member speaks for itself; only operator commands are relayed for others.
+                self._refuse("wrong_sender", f"{type(msg).__name__} from {msg.sender[:64]!r} "
+                             f"heard on market/{heard_from}")
+                continue
+            if (heard_from is not None and msg.sender == OPERATOR
+                    and self.operator_check is not None):
+                # (only operator commands speak for the operator)
+                why = (self.operator_check(msg) if isinstance(msg, LoadMission | Activate
+                                                              | AddTarget) else "wrong_sender")
+                if why is not None:
+                    self._refuse(why, f"{type(msg).__name__} relayed by {heard_from}: not a "
+                                 "fresh operator command signed with the team key")
+                    continue
+            self.received += 1
+            if msg.sender == self.vehicle_id:
+                continue
+            node.receive(msg, now)
         for t in visited:
             node.task_completed(t, now)
         out: list[bytes] = []
         self._operator(now, out)
-        if not self._backlog:
-            self._backlog_since = None
-        elif self._backlog_since is None:
-            self._backlog_since = now
-        if (self._backlog_since is not None
-                and now < self._backlog_since + self.config.phase_limit_s):
-            node.keep_alive(now)
-        else:
-            d = node.next_deadline()
-            if d is not None and d <= now:
-                node.handle_timer(now)
+        d = node.next_deadline()
+        if d is not None and d <= now:
+            node.handle_timer(now)
         acks: list[OperatorAck] = []
         for o in node.messages_to_send():
             if o.to == OPERATOR:
@@ -278,37 +271,6 @@ class MarketCoordination:
             out.append(encode(o.msg))
         self.sent += len(out)
         return out, self._view(acks)
-
-    @property
-    def backlog(self) -> int:
-        """Messages heard and not read yet (left by a step whose budget ran out)."""
-        return len(self._backlog)
-
-    def _read(self, item: bytes | tuple[str, bytes], now: float) -> None:
-        heard_from, data = item if isinstance(item, tuple) else (None, item)
-        try:
-            msg = decode(data)
-        except CodecError as exc:
-            self._refuse(exc.reason, str(exc))
-            return
-        if heard_from is not None and msg.sender not in (heard_from, OPERATOR):
-            # A member speaks for itself; only operator commands are relayed for others.
-            self._refuse("wrong_sender", f"{type(msg).__name__} from {msg.sender[:64]!r} "
-                         f"heard on market/{heard_from}")
-            return
-        if (heard_from is not None and msg.sender == OPERATOR
-                and self.operator_check is not None):
-            # (only operator commands speak for the operator)
-            why = (self.operator_check(msg) if isinstance(msg, LoadMission | Activate
-                                                          | AddTarget) else "wrong_sender")
-            if why is not None:
-                self._refuse(why, f"{type(msg).__name__} relayed by {heard_from}: not a "
-                             "fresh operator command signed with the team key")
-                return
-        self.received += 1
-        if msg.sender == self.vehicle_id:
-            return
-        self.node.receive(msg, now)
 
     def _refuse(self, reason: str, detail: str) -> None:
         self.bad_messages += 1

@@ -924,11 +924,7 @@ class Daemon:
         self._presence_dirty = False
         visited, self._visited_q = self._visited_q, []
         stopped_s = stopped_wall_s * self.cfg.runtime.speedup
-        # A heartbeat's worth of wall time for reading the inbox: the rest waits for the next
-        # tick, and the coordinator's term is heard meanwhile (MarketCoordination.step).
-        budget_s = self.clock.wall(market.config.heartbeat_s)
-        out, view = await worker.run(market.step, inbox, alive, visited, now, stopped_s,
-                                     budget_s)
+        out, view = await worker.run(market.step, inbox, alive, visited, now, stopped_s)
         if self.stall.peek() > self.cfg.zenoh.lease_s:
             # Stopped while the step ran: what it decided predates the stop, so it is neither
             # sent nor flown (a lost burst to the team); the next step tells the market.

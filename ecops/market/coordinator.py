@@ -254,11 +254,6 @@ class CoordinatorAgent:
             if self.deadline is None or now < self.deadline:
                 break
             self._close(now)
-        self.keep_alive(now)
-
-    def keep_alive(self, now: float) -> None:
-        """The heartbeat, if due, and nothing else: no phase is closed (for a step that has
-        not read all it heard yet, where answers to the phase may wait)."""
         if self.active and now >= self._last_sent + self.config.heartbeat_s:
             self._broadcast(now, Heartbeat, **self._table())
 

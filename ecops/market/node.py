@@ -114,13 +114,6 @@ class MarketNode:
         self.coordinator.handle_timer(now)
         self._settle(now)
 
-    def keep_alive(self, now: float) -> None:
-        """Only the coordinator's heartbeat, if due (`CoordinatorAgent.keep_alive`): for an
-        adapter that stops a long step part-way and hands in the rest of what it heard at the
-        next one; the timers wait for that."""
-        self.coordinator.keep_alive(now)
-        self._settle(now)
-
     def task_completed(self, task_id: str, now: float) -> None:
         self.vehicle.task_completed(task_id, now)
         self._settle(now)
