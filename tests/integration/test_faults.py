@@ -204,10 +204,17 @@ def test_a_silent_coordinator_is_replaced_and_rejoins_without_two_owners(coord: 
     mid = (tl.at + tl.ended) / 2.0
     first = [e for e in companion(coord.events, "allocation", "uav1") if when(e) >= mid]
     assert first and first[0]["tasks"] == "-", first[:2]
-    # the orphaned tasks: re-owned by the others, each visited once
+    # the orphaned tasks: re-owned by the others, each visited once. The protocol re-owns a
+    # vanished vehicle's tasks within a presence timeout and two trading rounds (46 s here):
+    # if the next fault (the new coordinator killed, 35 s after this stop) comes sooner, the
+    # term after it may give one back to uav1, running again by then: owned, not lost.
     orphans = sorted(set(tl.tasks) - set(tl.visited_before))
+    due = tl.at + coord.cfg.presence_timeout_s + 2 * coord.trading_round_s()
+    own = ownership(coord.events)
     for task in orphans:
-        assert task in tl.reowned and task in tl.visited, (task, tl)
+        back = [t for t, tasks in own.get("uav1", []) if t >= killed and task in tasks]
+        assert task in tl.reowned or (killed < due and back), (task, tl)
+        assert task in tl.visited, (task, tl)
     # ...and before the market had spoken, it neither rejoined its old plan nor kept flying
     # for its old tasks (beyond the moment it takes a continued process to run)
     stale = [e for e in companion(coord.events, "rejoin", "uav1")
