@@ -38,6 +38,9 @@ log = logging.getLogger(__name__)
 T = TypeVar("T")
 
 
+DEPART_CALLS = 4  # worker calls a departure's evolution is cut into (see PlanningRunner.tick)
+
+
 class Worker:
     """The one thread that owns the planner and the market node (neither is thread-safe)."""
 
@@ -295,7 +298,9 @@ class PlanningRunner:
             if depart is not None:
                 t0 = time.monotonic()
                 await self.worker.run(self.valuer.depart_begin, depart)
-                step = max(1, self.batch_generations // 2)  # (two copies evolve)
+                # In DEPART_CALLS calls: the market's step runs between two (it is queued at
+                # nearly every boundary), so more calls make the departure itself late.
+                step = max(1, -(-depart_generations // DEPART_CALLS))
                 for done in range(0, depart_generations, step):
                     await self.worker.run(self.valuer.depart_step,
                                           min(step, depart_generations - done))

@@ -10,7 +10,13 @@ from typing import Any
 import numpy as np
 import pytest
 
-from companion.planning import PlanningRunner, Worker, make_planner, to_trajectory
+from companion.planning import (
+    DEPART_CALLS,
+    PlanningRunner,
+    Worker,
+    make_planner,
+    to_trajectory,
+)
 from ecops.planner import VehicleState
 from ecops.scenario import parse_scenario
 from tests.integration.companion_harness import SCENARIOS
@@ -126,6 +132,6 @@ def test_the_departure_leaves_the_worker_to_the_market_between_its_batches() -> 
         worker.close()
     departing = [i for i, name in enumerate(order) if name.startswith("depart")]
     assert order.index("market_step") < departing[-1]  # not after the whole departure
-    assert order.count("depart_step") >= 10  # never more than a batch per call
+    assert order.count("depart_step") == DEPART_CALLS  # a quarter of the generations each
     assert v.planner.tasks == ("t1", "t2")  # the market's sale reached the plan kept
     assert set(v.planner.best().task_order) <= {"t1", "t2"}
