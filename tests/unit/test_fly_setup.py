@@ -227,7 +227,8 @@ def test_overwrite_starts_clean_and_keeps_what_is_not_the_records(tmp_path: Path
     f.prepare()
     try:
         state = StateDir(load_config(f.vehicles["uav1"].config).runtime.state_dir)
-        assert state.load_progress() is None and state.load_mission() is None
+        assert state.load_progress() is None
+        assert state.load_mission(lambda text, source: text) is None
         assert (run_dir / "events.jsonl").read_text() == ""
         assert not (run_dir / "logs" / "uav1-companion.log").exists()
     finally:
