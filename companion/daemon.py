@@ -880,7 +880,14 @@ class Daemon:
             if self.mission is None or self.market is None or self.worker is None:
                 return {**base, "ok": False, "error": "no mission loaded"}
             self._activate("groundstation")
-            await self.worker.run(self.market.activate, frame)
+            # The answer does not wait for the worker: it may be in a market step or a
+            # departure batch for seconds on a loaded machine, past the ground station's
+            # timeout. The vehicle is active (and its progress saved) already; the team's
+            # activation goes out on the worker's next turn.
+            if self._tg is not None:
+                self._spawn("market-activate", self._market_activate(frame))
+            else:
+                await self._market_activate(frame)
             return {**base, "ok": True, "t": self.mission_time()}
         if name == "mission_load":
             return {**base, **await self._load_text(str(body.get("scenario", "")),
@@ -892,6 +899,15 @@ class Daemon:
         if name == "ping":
             return {**base, "ok": True}
         return {**base, "ok": False, "error": f"unknown command {name!r}"}
+
+    async def _market_activate(self, frame: bytes) -> None:
+        """Tell the market node the operator activated the mission (relayed with `frame`)."""
+        if self.market is None or self.worker is None:
+            return
+        try:
+            await self.worker.run(self.market.activate, frame)
+        except Exception:  # the vehicle flies on; the coordinator's activation reaches the rest
+            log.exception("the market did not take the activation")
 
     def _activate(self, source: str) -> None:
         if self.active:

@@ -161,19 +161,33 @@ def _check_groups(value: object, key: str, reader: _Reader) -> object:
     return tuple(out)
 
 
+def _check_flag(value: object, key: str, reader: _Reader) -> bool:
+    if not isinstance(value, bool):
+        reader.fail(key, value, "must be true or false")
+    return value
+
+
+# A fault on a vehicle may wait, past `at_s`, for that vehicle's first mission upload: a fault
+# meant to hit a vehicle flying for its tasks must not hit one still planning its departure
+# (which a loaded machine can delay by many seconds of simulation time).
+_FAULT_PARAMS: Mapping[str, Callable[[object, str, _Reader], object]] = {
+    "after_first_upload": _check_flag}
+
 EVENT_KINDS: dict[str, EventKind] = {
     "link_dropout": EventKind(
-        "companion<->autopilot MAVLink link of `vehicle` down for `duration_s`"
+        "companion<->autopilot MAVLink link of `vehicle` down for `duration_s`",
+        params=_FAULT_PARAMS,
     ),
-    "kill_companion": EventKind("SIGKILL the daemon of `vehicle`", duration="forbidden"),
+    "kill_companion": EventKind("SIGKILL the daemon of `vehicle`", duration="forbidden",
+                                params=_FAULT_PARAMS),
     "restart_companion": EventKind(
         "stop the daemon of `vehicle` cleanly and start it again after `duration_s` (default 0)",
-        duration="optional",
+        duration="optional", params=_FAULT_PARAMS,
     ),
     "stop_companion": EventKind(
         "SIGSTOP the daemon of `vehicle` (silent, not closed); SIGCONT after `duration_s` "
         "(absent: stopped for the rest of the run)",
-        duration="optional",
+        duration="optional", params=_FAULT_PARAMS,
     ),
     "partition": EventKind(
         "split the companions' network for `duration_s`: `vehicle` alone against the rest, "

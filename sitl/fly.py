@@ -49,7 +49,7 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
-from ecops.mission import Mission, Target, VehicleSpec
+from ecops.mission import Event, Mission, Target, VehicleSpec
 from ecops.truth import true_positions, true_state
 from groundstation.argparsing import write_error
 from groundstation.record import HOME_RADIUS_M
@@ -514,8 +514,21 @@ class Fly:
             self.team.publish("sensor", tgt.id, {"t": round(t, 2), "target": tgt.id,
                                                  **body})
 
+    def _waits_for_upload(self, ev: Event) -> bool:
+        """A fault with `after_first_upload` holds (and every event after it) until its
+        vehicle's daemon has uploaded a mission (its state's `uploads`)."""
+        if not ev.params.get("after_first_upload"):
+            return False
+        v = self.vehicles.get(ev.vehicle or "")
+        if v is None or v.companion is None:
+            return False
+        uploads = v.state.get("uploads") if isinstance(v.state, dict) else None
+        return not (isinstance(uploads, int) and uploads > 0)
+
     def _play_events(self, t: float) -> None:
         while self.pending_events and self.pending_events[0].at_s <= t:
+            if self._waits_for_upload(self.pending_events[0]):
+                break
             ev = self.pending_events.pop(0)
             if ev.kind == "target_turn":  # the truth changes; the team hears of it by sensor
                 self.event("target_turn", target=ev.params["target"],
