@@ -11,11 +11,21 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 from dataclasses import dataclass, field, replace
+from typing import TYPE_CHECKING
 
 from ecops.geo import GeoPoint, LocalFrame
 
+if TYPE_CHECKING:  # ecops.separation imports this module (tracks -> waypoints -> mission)
+    from ecops.separation.standard import SeparationStandard
+
 NE = tuple[float, float]
 """A local position or vector: (north_m, east_m)."""
+
+DEFAULT_MIN_HEIGHT_M = 30.0
+"""`[safety] min_height_m` default: the lowest layer a vehicle is given, metres above home."""
+DEFAULT_MAX_HEIGHT_M = 400.0
+"""`[safety] max_height_m` default (raised to the highest requested start height above home
+when one is higher): the highest layer, metres above home."""
 
 DEFAULT_NO_FLY_MARGIN_M = 40.0
 """Clearance the planner keeps from no-fly areas and the field edge when a scenario names none.
@@ -136,10 +146,34 @@ class Mission:
     description: str = ""  # free text from the scenario's optional `description`
     no_fly_margin_m: float = DEFAULT_NO_FLY_MARGIN_M  # planned paths keep this far from no-fly
     # areas and inside the field edge by as much
+    # `[safety]`: the separation standard (`safety`, the defaults of ecops.separation.standard)
+    min_horizontal_separation_m: float = 100.0
+    min_vertical_separation_m: float = 30.0
+    min_height_m: float = DEFAULT_MIN_HEIGHT_M  # altitude limits of the layers, above home
+    max_height_m: float = DEFAULT_MAX_HEIGHT_M
+    layers_m: tuple[float, ...] = ()  # per vehicle (scenario order): the height above home it
+    # holds, flies, returns and circles home at (`ecops.separation.assign_layers` at parse time;
+    # empty for a Mission built by hand: then each vehicle's start height)
 
     @property
     def home_ne(self) -> NE:
         return (0.0, 0.0)
+
+    @property
+    def safety(self) -> SeparationStandard:
+        """Two aircraft of this mission are in conflict when closer than both minima at once."""
+        from ecops.separation.standard import SeparationStandard
+
+        return SeparationStandard(self.min_horizontal_separation_m,
+                                  self.min_vertical_separation_m)
+
+    def layer_height_m(self, vehicle_id: str) -> float:
+        """The vehicle's altitude layer: metres above home it holds, flies its missions,
+        returns and circles home at (also its autopilot's RTL altitude)."""
+        v = self.vehicle(vehicle_id)
+        if len(self.layers_m) == len(self.vehicles):
+            return self.layers_m[v.index]
+        return max(self.min_height_m, v.start.alt_m - self.home.alt_m)
 
     def vehicle(self, vehicle_id: str) -> VehicleSpec:
         for v in self.vehicles:

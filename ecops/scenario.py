@@ -30,6 +30,8 @@ from shapely.ops import unary_union
 
 from ecops.geo import GeoPoint, LocalFrame
 from ecops.mission import (
+    DEFAULT_MAX_HEIGHT_M,
+    DEFAULT_MIN_HEIGHT_M,
     DEFAULT_NO_FLY_MARGIN_M,
     NE,
     Event,
@@ -39,6 +41,14 @@ from ecops.mission import (
     Target,
     Threat,
     VehicleSpec,
+)
+from ecops.separation.layers import LayerAssignment, LayerError, assign_layers
+from ecops.separation.standard import (
+    DEFAULT_HORIZONTAL_M,
+    DEFAULT_VERTICAL_M,
+    SeparationStandard,
+    horizontal_problem,
+    vertical_problem,
 )
 
 __all__ = [
@@ -52,6 +62,7 @@ __all__ = [
     "EventKind",
     "ScenarioError",
     "dump_scenario",
+    "layer_notes",
     "mission_from_document",
     "mission_to_document",
     "parse_scenario",
@@ -312,13 +323,17 @@ MAX_VEHICLES: Final = 250
 
 _TOP_KEYS: Final = (
     "name", "description", "time_limit_s", "visit_radius_m", "no_fly_margin_m", "home", "field",
-    "objective", "vehicles", "targets", "obstacles", "events",
+    "objective", "vehicles", "targets", "obstacles", "events", "safety",
 )
 _HOME_KEYS: Final = ("lat", "lon", "alt_m")
 _FIELD_KEYS: Final = ("polygon",)
 _OBJECTIVE_KEYS: Final = ("vehicle_value", "fuel_value", "loss_scale", "out_of_window_fraction")
 _VEHICLE_KEYS: Final = ("id", "start", "cruise_speed_mps", "min_turn_radius_m", "endurance_s")
 _START_KEYS: Final = ("lat", "lon", "alt_m")
+_SAFETY_KEYS: Final = ("min_horizontal_separation_m", "min_vertical_separation_m",
+                       "min_height_m", "max_height_m")
+MAX_HEIGHT_LIMIT_M: Final = 10_000.0
+"""`[safety] max_height_m` above this is a unit mistake (feet, or an AMSL altitude)."""
 _TARGET_KEYS: Final = (
     "id", "lat", "lon", "reward", "window_s", "velocity_mps", "appears_at_s",
 )
@@ -548,6 +563,8 @@ def mission_from_document(
         if e.kind == "target_turn" and e.params.get("target") not in target_ids:
             r.fail(f"events[{i}].target", e.params.get("target"), "no target has this id")
 
+    safety, min_h, max_h, layers = _safety(r, doc, home, vehicles)
+
     return Mission(
         name=name,
         time_limit_s=time_limit_s,
@@ -565,6 +582,11 @@ def mission_from_document(
         source=source,
         description=description,
         no_fly_margin_m=no_fly_margin_m,
+        min_horizontal_separation_m=safety.min_horizontal_m,
+        min_vertical_separation_m=safety.min_vertical_m,
+        min_height_m=min_h,
+        max_height_m=max_h,
+        layers_m=layers.heights_m,
     )
 
 
@@ -597,6 +619,67 @@ def _polygon(r: _Reader, frame: LocalFrame, value: object, key: str) -> _Poly:
     if not shape.is_valid:
         r.fail(key, value, f"invalid polygon: {shapely.is_valid_reason(shape)}")
     return _Poly(tuple(pts), ne, shape)
+
+
+def _safety(r: _Reader, doc: Mapping[str, Any], home: GeoPoint,
+            vehicles: Sequence[VehicleSpec]
+            ) -> tuple[SeparationStandard, float, float, LayerAssignment]:
+    """`[safety]`: the separation standard, the layers' altitude limits (heights above home)
+    and the layers themselves, one per vehicle (scenario order = index breaks ties), so every
+    consumer of the scenario (each daemon, fly, plan) computes the same ones."""
+    st: Mapping[str, Any] = {}
+    if "safety" in doc:
+        st = r.table(doc["safety"], "safety")
+        r.keys(st, "safety", _SAFETY_KEYS)
+
+    def metres(key: str, default: float, check: Callable[[float], str | None]) -> float:
+        if key not in st:
+            return default
+        value = st[key]
+        problem = check(value)
+        if problem is not None:
+            r.fail(f"safety.{key}", value, problem)
+        return float(value)
+
+    def height(value: float) -> str | None:
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            return f"expected a number of metres above home, got {_type_name(value)}"
+        if not math.isfinite(value):
+            return "must be a finite number of metres above home"
+        if value <= 0.0:
+            return "must be > 0 m above home"
+        if value > MAX_HEIGHT_LIMIT_M:
+            return f"must be at most {MAX_HEIGHT_LIMIT_M:g} m above home (not AMSL, not feet)"
+        return None
+
+    standard = SeparationStandard(
+        metres("min_horizontal_separation_m", DEFAULT_HORIZONTAL_M, horizontal_problem),
+        metres("min_vertical_separation_m", DEFAULT_VERTICAL_M, vertical_problem))
+    requested = {v.id: v.start.alt_m - home.alt_m for v in vehicles}
+    floor_m = metres("min_height_m", DEFAULT_MIN_HEIGHT_M, height)
+    # Left out, the ceiling is no tighter than the highest start the author asked for.
+    ceiling_m = metres("max_height_m",
+                       max([DEFAULT_MAX_HEIGHT_M, floor_m, *requested.values()]), height)
+    if ceiling_m < floor_m:
+        r.fail("safety.max_height_m", st["max_height_m"],
+               f"is below safety.min_height_m = {floor_m:g} m")
+    layers = assign_layers(requested, standard, floor_m, ceiling_m)
+    if isinstance(layers, LayerError):
+        key = "safety.max_height_m" if "max_height_m" in st else "vehicles"
+        value = st.get("max_height_m", f"<{len(vehicles)} vehicles>")
+        r.fail(key, value, layers.message)
+    return standard, floor_m, ceiling_m, layers
+
+
+def layer_notes(mission: Mission) -> tuple[str, ...]:
+    """One line per vehicle whose altitude layer is not its requested start height, for the
+    operator at mission load (`groundstation plan`, `mission load`, `ecops-sitl fly`)."""
+    if len(mission.layers_m) != len(mission.vehicles):
+        return ()
+    requested = tuple(v.start.alt_m - mission.home.alt_m for v in mission.vehicles)
+    la = LayerAssignment(tuple(v.id for v in mission.vehicles), requested, mission.layers_m,
+                         mission.safety.min_vertical_m)
+    return tuple(f"{mission.source}: {n}" for n in la.notes())
 
 
 def _objective(r: _Reader, doc: Mapping[str, Any]) -> ObjectiveWeights:
@@ -807,9 +890,12 @@ def scenario_warnings(mission: Mission) -> tuple[str, ...]:
         for b in mission.vehicles[i + 1 :]:
             gap = math.dist(a.start_ne, b.start_ne)
             room = a.min_turn_radius_m + b.min_turn_radius_m
-            if gap < room and abs(a.start.alt_m - b.start.alt_m) < 20.0:
+            v_m = mission.safety.min_vertical_m
+            if gap < room and abs(a.start.alt_m - b.start.alt_m) < v_m:
                 out.append(f"{src}: vehicles {a.id!r} and {b.id!r} hold {gap:.0f} m apart "
-                           f"within 20 m of height: their holding circles overlap")
+                           f"within {v_m:g} m of height: their holding circles overlap "
+                           f"(they hold at {mission.layer_height_m(a.id):g} m and "
+                           f"{mission.layer_height_m(b.id):g} m above home instead)")
     for t in mission.targets:
         p = Point(*t.position_ne)
         for z, shape in nofly:
@@ -883,6 +969,12 @@ def mission_to_document(mission: Mission) -> dict[str, Any]:
         ],
         "targets": [],
         "obstacles": [],
+        "safety": {
+            "min_horizontal_separation_m": mission.safety.min_horizontal_m,
+            "min_vertical_separation_m": mission.safety.min_vertical_m,
+            "min_height_m": mission.min_height_m,
+            "max_height_m": mission.max_height_m,
+        },
     }
     for t in mission.targets:
         td: dict[str, Any] = {

@@ -89,3 +89,36 @@ def test_control_characters_in_keys_still_give_a_one_line_error() -> None:
         assert "\n" not in str(exc), str(exc)
     else:
         raise AssertionError("an unknown key was accepted")
+
+
+_SAFETY_VALUES = st.one_of(
+    st.floats(allow_nan=True, allow_infinity=True), st.integers(-10**6, 10**6),
+    st.booleans(), st.text(max_size=5), st.lists(st.floats(0, 100), max_size=2),
+    st.sampled_from([1e-9, 0.5, 30.0, 100.0, 399.0, 400.0, 1000.0, 10_000.0, 10_001.0]),
+)
+
+
+@FUZZ
+@given(st.sampled_from(DOCS),
+       st.dictionaries(st.sampled_from(["min_horizontal_separation_m",
+                                        "min_vertical_separation_m", "min_height_m",
+                                        "max_height_m", "min_horizontal_separation"]),
+                       _SAFETY_VALUES, max_size=5),
+       st.lists(st.floats(0.5, 5000.0), max_size=6))
+def test_safety_tables_and_vehicle_heights(doc: dict[str, Any], safety: dict[str, Any],
+                                           heights: list[float]) -> None:
+    """`[safety]` with any values, over vehicles at any heights: loads, with layers pairwise
+    `min_vertical_separation_m` apart inside the limits, or one line."""
+    doc = {**doc, "safety": safety, "vehicles": [dict(v) for v in doc["vehicles"]]}
+    for v, h in zip(doc["vehicles"], heights, strict=False):
+        v["start"] = {**v["start"], "alt_m": doc["home"].get("alt_m", 0.0) + h}
+    try:
+        mission = mission_from_document(doc, "fuzz.toml")
+    except ScenarioError as exc:
+        assert "\n" not in str(exc) and str(exc).startswith("fuzz.toml: "), str(exc)
+        return
+    hs = sorted(mission.layers_m)
+    assert len(hs) == len(mission.vehicles)
+    v_m = mission.safety.min_vertical_m
+    assert all(b - a >= v_m * (1 - 1e-9) for a, b in zip(hs, hs[1:], strict=False)), hs
+    assert all(mission.min_height_m - 1e-6 <= h <= mission.max_height_m + 1e-6 for h in hs)
