@@ -7,6 +7,7 @@ lines of the real scenario files and mutated documents either load or raise `Sce
 
 from __future__ import annotations
 
+import itertools
 import tomllib
 from pathlib import Path
 from typing import Any
@@ -120,5 +121,5 @@ def test_safety_tables_and_vehicle_heights(doc: dict[str, Any], safety: dict[str
     hs = sorted(mission.layers_m)
     assert len(hs) == len(mission.vehicles)
     v_m = mission.safety.min_vertical_m
-    assert all(b - a >= v_m * (1 - 1e-9) for a, b in zip(hs, hs[1:], strict=False)), hs
+    assert all(b - a >= v_m * (1 - 1e-9) for a, b in itertools.pairwise(hs)), hs
     assert all(mission.min_height_m - 1e-6 <= h <= mission.max_height_m + 1e-6 for h in hs)

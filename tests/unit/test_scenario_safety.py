@@ -4,6 +4,7 @@ altitude layers every consumer of the file computes identically."""
 from __future__ import annotations
 
 import copy
+import itertools
 import math
 import pickle
 from typing import Any
@@ -20,7 +21,7 @@ from ecops.scenario import (
     parse_scenario,
     scenario_warnings,
 )
-from ecops.separation import SeparationStandard, assign_layers
+from ecops.separation import LayerAssignment, SeparationStandard, assign_layers
 from tests.unit.test_scenario import base_doc
 
 
@@ -150,7 +151,7 @@ def test_layers_deterministic_separated_and_the_same_for_every_consumer(
     again = parse_scenario(dump_scenario(mission_to_document(a)), "a.toml")
     assert again == a and again.layers_m == a.layers_m
     la = assign_layers({v.id: v.start.alt_m for v in a.vehicles}, a.safety, 30.0, 400.0)
-    assert not isinstance(la, Exception) and la.heights_m == a.layers_m  # type: ignore[comparison-overlap]
+    assert isinstance(la, LayerAssignment) and la.heights_m == a.layers_m
     hs = sorted(a.layers_m)
-    assert all(y - x >= v_m - 1e-9 for x, y in zip(hs, hs[1:], strict=False))
+    assert all(y - x >= v_m - 1e-9 for x, y in itertools.pairwise(hs))
     assert all(30.0 <= h <= 400.0 for h in hs)
