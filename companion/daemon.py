@@ -257,9 +257,15 @@ class Daemon:
         self._presence_dirty = True
         self._offline_rooted = False
         t = self.cfg.timing
-        alt = self.cfg.vehicle.altitude_m
-        if alt is None:
-            alt = max(30.0, spec.start.alt_m - mission.home.alt_m)
+        # Every vehicle flies, holds, returns and circles home at its own altitude layer (the
+        # scenario's, the same on every daemon); a configured altitude overrides it.
+        alt = mission.layer_height_m(self.vid)
+        if self.cfg.vehicle.altitude_m is not None:
+            if abs(self.cfg.vehicle.altitude_m - alt) > 0.5:
+                log.warning("[vehicle] altitude_m = %g overrides the altitude layer %g m above "
+                            "home: separation from the other vehicles' layers is not assured",
+                            self.cfg.vehicle.altitude_m, alt)
+            alt = self.cfg.vehicle.altitude_m
         params = WaypointParams(
             field_size_m=field_size_m(mission.field_ne), cruise_speed_mps=spec.cruise_speed_mps,
             altitude_m=alt, recommit_ticks=t.recommit_ticks, tick_period_s=1.0 / t.waypoint_hz,

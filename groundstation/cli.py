@@ -287,12 +287,22 @@ def cmd_mission_load(ns: argparse.Namespace) -> int:
     if ns.without_popups:
         text = without_popups(mission)
     vehicles = [v.id for v in mission.vehicles]
+    _print_notes(mission)
     with _team(ns) as team:
         answers = team.load_mission(text, vehicles)
     rc = _settle(answers, f"mission {mission.name}")
     if rc == EXIT_OK:
         _out(f"mission {mission.name} loaded on {', '.join(sorted(answers.replies))}")
     return rc
+
+
+def _print_notes(mission: Any) -> None:
+    """What the operator should know about a valid scenario: the soft warnings and which
+    vehicles were given another altitude layer than they asked for (stderr, one line each)."""
+    from ecops.scenario import layer_notes, scenario_warnings
+
+    for line in (*layer_notes(mission), *scenario_warnings(mission)):
+        sys.stderr.write(f"groundstation: note: {line}\n")
 
 
 def _expected(ns: argparse.Namespace) -> list[str]:

@@ -92,8 +92,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     for opt, target in (("--out", ns.out), ("--png", ns.png)):
         if target is not None and not Path(target).resolve().parent.is_dir():
             return _fail(f"{opt} {target}: no such directory")
+    from ecops.scenario import layer_notes, scenario_warnings
+
+    for line in (*layer_notes(mission), *scenario_warnings(mission)):
+        sys.stderr.write(f"groundstation plan: note: {line}\n")
     preview = plan_mission(mission, ns.seed, budget_s=ns.budget_s, clock=time.monotonic)
     obj = preview.to_json()
+    # Where each vehicle holds, flies and returns (heights above home; `[safety]` layers).
+    obj["layers_m"] = {v.id: mission.layer_height_m(v.id) for v in mission.vehicles}
     text = json.dumps(obj, separators=(",", ":"))
     if ns.out is not None:
         try:

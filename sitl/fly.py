@@ -271,8 +271,9 @@ class Fly:
     def _sitl_args(self, v: Vehicle) -> list[str]:
         home = self.mission.home
         start = v.spec.start
-        # Scenario altitudes are AMSL; the SITL takes the start as height above home.
-        height = max(10.0, start.alt_m - home.alt_m)
+        # Each SITL holds at its vehicle's altitude layer (height above home, which the SITL
+        # takes) and its own RTL/failsafe returns and circles home there too.
+        height = self.mission.layer_height_m(v.id)
         # OPTION=VALUE for values that may start with a minus (southern latitudes, western
         # longitudes): never read as an option, by whatever parser the child has.
         return [sys.executable, "-m", "sitl.cli", "run",
@@ -283,7 +284,8 @@ class Fly:
                 "--out", f"udpout:127.0.0.1:{v.relay_port}",
                 "--tlog", str(self.run_dir / f"{v.id}.tlog"),
                 "--cruise-speed", f"{v.spec.cruise_speed_mps:g}",
-                "--endurance", f"{v.spec.endurance_s:g}", *self._loss_args(v),
+                "--endurance", f"{v.spec.endurance_s:g}", f"--rtl-alt={height!r}",
+                *self._loss_args(v),
                 # The failsafe watches the companion from its first heartbeat (ArduPilot's
                 # SYSID_MYGCS), not only once it commanded something: a daemon that dies before
                 # its first upload still sends its aircraft home.
@@ -428,7 +430,9 @@ class Fly:
         if answers.missing or answers.refused():
             raise FlyError(f"mission load: refused {answers.refused()} missing "
                            f"{answers.missing}")
-        self.event("mission_load", mission=self.mission.name, popups_held_back=popups)
+        self.event("mission_load", mission=self.mission.name, popups_held_back=popups,
+                   layers_m={v.id: self.mission.layer_height_m(v.id)
+                             for v in self.mission.vehicles})
         hold_end = time.monotonic() + self.opts.hold_s / self.speedup
         while time.monotonic() < hold_end:
             self._check_children()
@@ -1006,6 +1010,10 @@ def fly_main(ns: Any) -> int:
                       hold_s=ns.hold, time_limit_s=ns.time_limit, progress=not ns.quiet,
                       pictures=not ns.no_pictures, netns=ns.netns, overwrite=ns.overwrite,
                       authenticate=not getattr(ns, "unauthenticated", False))
+    from ecops.scenario import layer_notes
+
+    for note in layer_notes(mission):
+        sys.stderr.write(f"ecops-sitl fly: note: {note}\n")
     t0 = time.monotonic()
     code, summary = fly(mission, raw.decode("utf-8-sig"), run_dir, opts)
     if summary is not None:
