@@ -418,14 +418,28 @@ def cmd_report(ns: argparse.Namespace) -> int:
         raise UsageError(str(exc)) from None
     if ns.json:
         _out(json.dumps(summary, indent=2))
-        return EXIT_OK
+        return _separation_rc(summary)
     con = _console()
     con.print(summary_table([summary], title=f"run {ns.run_dir}"))
     con.print(detail_table(summary))
     con.print(vehicle_table(summary))
     for p in paths:
         _out(f"picture: {p}")
-    return EXIT_OK
+    return _separation_rc(summary)
+
+
+EXIT_SEPARATION_LOST = 1  # the run failed: two aircraft lost separation (as ecops-sitl fly)
+
+
+def _separation_rc(summary: dict[str, Any]) -> int:
+    """A run in which two aircraft lost separation fails: one line naming the worst pair."""
+    from groundstation.record import separation_text
+
+    line = separation_text(summary["team"])
+    if line is None:
+        return EXIT_OK
+    _err(line)
+    return EXIT_SEPARATION_LOST
 
 
 def main(argv: Sequence[str] | None = None) -> int:

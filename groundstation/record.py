@@ -18,6 +18,7 @@ Both `ecops-sitl fly` (at the end of a run) and `groundstation report RUN_DIR` u
 from __future__ import annotations
 
 import json
+import math
 import os
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
@@ -32,6 +33,8 @@ from pymavlink import mavutil
 from shapely.geometry import Polygon
 
 from ecops.mission import Mission
+from ecops.separation import SeparationStandard, TimedPath, merged_pieces
+from ecops.separation.encounter import relative_pieces
 from ecops.truth import true_positions
 
 ONBOARD_COMPONENTS = range(191, 195)
@@ -246,7 +249,138 @@ def judge(mission: Mission, flights: Mapping[str, Flight], tracks: Mapping[str, 
         "all_uploads_four_item": all(v["uploads"] == v["uploads_four_item"]
                                      for v in vehicles.values()),
     }
+    team |= separation_verdict(mission, flights, end_s)
     return {"scenario": mission.name, "targets": targets, "vehicles": vehicles, "team": team}
+
+
+# --- loss of separation ----------------------------------------------------------------------
+
+MAX_CONFLICTS_LISTED = 20
+
+
+@dataclass(frozen=True)
+class Conflict:
+    """One interval in which a pair was in conflict (both minima violated at once)."""
+
+    pair: tuple[str, str]
+    start_s: float  # mission time
+    end_s: float
+    min_h_m: float  # least horizontal distance in the interval
+    min_v_m: float  # least vertical distance in the interval
+    min_3d_m: float
+
+    def as_json(self) -> dict[str, Any]:
+        return {"pair": list(self.pair), "start_s": round(self.start_s, 1),
+                "end_s": round(self.end_s, 1), "min_h_m": round(self.min_h_m, 1),
+                "min_v_m": round(self.min_v_m, 1), "min_3d_m": round(self.min_3d_m, 1)}
+
+
+def _track_path(f: Flight) -> TimedPath | None:
+    """The flown track as straight pieces between its position reports (time-ordered, one
+    position per instant)."""
+    if len(f.t_s) < 2:
+        return None
+    t, idx = np.unique(f.t_s, return_index=True)
+    if len(t) < 2:
+        return None
+    return TimedPath.straight(t, f.ne[idx], f.alt_m[idx], label=f.vehicle)
+
+
+def separation_conflicts(standard: SeparationStandard, flights: Mapping[str, Flight],
+                         end_s: float | None = None, start_s: float | None = None
+                         ) -> list[Conflict]:
+    """Every interval in which two flown tracks were in conflict by `standard`, exact for the
+    tracks as straight lines between position reports. Judged wherever both tracks exist
+    (from `start_s` if given: by default the holding before activation counts too) up to
+    `end_s`; in time order."""
+    paths = [p for p in (_track_path(f) for f in flights.values()) if p is not None]
+    out: list[Conflict] = []
+    for i, a in enumerate(paths):
+        for b in paths[i + 1:]:
+            t0 = max(a.start_s, b.start_s, -math.inf if start_s is None else start_s)
+            t1 = min(a.end_s, b.end_s, math.inf if end_s is None else end_s)
+            if not t1 > t0:
+                continue
+            out += _pair_conflicts(standard, a, b, t0, t1)
+    out.sort(key=lambda c: (c.start_s, c.pair))
+    return out
+
+
+def _pair_conflicts(standard: SeparationStandard, a: TimedPath, b: TimedPath, t0: float,
+                    t1: float) -> list[Conflict]:
+    t_lo, t_hi = merged_pieces((a, b), t0, t1)
+    keep = t_hi > t_lo  # the instants merged_pieces appends are inside the intervals too
+    t_lo, t_hi = t_lo[keep], t_hi[keep]
+    pa, pb = a.pieces(t_lo, t_hi), b.pieces(t_lo, t_hi)
+    r = relative_pieces(t_lo, t_hi, pa, pb, standard)
+    hit = np.flatnonzero(r.in_conflict)
+    if hit.size == 0:
+        return []
+    # Relative motion on each piece (linear): horizontal and vertical ends.
+    p0, p1 = pb.ne_lo - pa.ne_lo, pb.ne_hi - pa.ne_hi
+    z0, z1 = pb.alt_lo - pa.alt_lo, pb.alt_hi - pa.alt_hi
+    groups: list[list[int]] = []
+    for k in hit.tolist():
+        # Adjacent pieces whose conflict intervals touch are one conflict.
+        if groups and k == groups[-1][-1] + 1 and np.isclose(
+                r.hi_s[groups[-1][-1]][r.found[groups[-1][-1]]].max(),
+                r.lo_s[k][r.found[k]].min()):
+            groups[-1].append(k)
+        else:
+            groups.append([k])
+    out = []
+    for g in groups:
+        ks = np.asarray(g)
+        lo = float(np.min(np.where(r.found[ks], r.lo_s[ks], np.inf)))
+        hi = float(np.max(np.where(r.found[ks], r.hi_s[ks], -np.inf)))
+        min_h = float(r.dh_cpa_m[ks].min())
+        crosses = np.sign(z0[ks]) != np.sign(z1[ks])
+        min_v = 0.0 if bool(crosses.any()) else float(np.minimum(np.abs(z0[ks]),
+                                                                 np.abs(z1[ks])).min())
+        min_3d = min(_min_distance_3d(p0[k], p1[k], float(z0[k]), float(z1[k])) for k in g)
+        out.append(Conflict((a.label, b.label), lo, hi, min_h, min_v, min_3d))
+    return out
+
+
+def _min_distance_3d(p0: FloatArray, p1: FloatArray, z0: float, z1: float) -> float:
+    """Least |x0 + s (x1 - x0)| over s in [0, 1] for 3-vectors x = (north, east, up)."""
+    x0 = np.array([p0[0], p0[1], z0])
+    d = np.array([p1[0], p1[1], z1]) - x0
+    dd = float(d @ d)
+    s = 0.0 if dd == 0.0 else min(1.0, max(0.0, -float(x0 @ d) / dd))
+    return float(np.linalg.norm(x0 + s * d))
+
+
+def separation_verdict(mission: Mission, flights: Mapping[str, Flight],
+                       end_s: float | None = None) -> dict[str, Any]:
+    """The team's separation figures for summary.json: lost or not by the mission's standard
+    (holding before activation included), the worst conflict and the first conflicts."""
+    std = mission.safety
+    conflicts = separation_conflicts(std, flights, end_s)
+    worst = min(conflicts, key=lambda c: (c.min_3d_m, c.start_s), default=None)
+    return {
+        "separation_lost": bool(conflicts),
+        "separation_standard": {"min_horizontal_separation_m": std.min_horizontal_m,
+                                "min_vertical_separation_m": std.min_vertical_m},
+        "min_horizontal_separation_m": None if worst is None else round(worst.min_h_m, 1),
+        "min_vertical_separation_m": None if worst is None else round(worst.min_v_m, 1),
+        "separation_conflict_pair": None if worst is None else list(worst.pair),
+        "separation_conflict_at_s": None if worst is None else round(worst.start_s, 1),
+        "separation_conflicts_total": len(conflicts),
+        "separation_conflicts": [c.as_json() for c in conflicts[:MAX_CONFLICTS_LISTED]],
+    }
+
+
+def separation_text(team: Mapping[str, Any]) -> str | None:
+    """One line about a lost separation (None when it was kept, or never judged)."""
+    if not team.get("separation_lost"):
+        return None
+    n = int(team.get("separation_conflicts_total") or 0)
+    pair = " and ".join(team.get("separation_conflict_pair") or ["?", "?"])
+    return (f"SEPARATION LOST: {pair} at t = {team.get('separation_conflict_at_s')} s, "
+            f"{team.get('min_horizontal_separation_m')} m apart horizontally and "
+            f"{team.get('min_vertical_separation_m')} m vertically "
+            f"({n} conflict{'s' if n != 1 else ''} in all)")
 
 
 @dataclass(frozen=True)
@@ -398,7 +532,8 @@ def write_pictures(run_dir: Path, mission: Mission, flights: Mapping[str, Flight
                  routes=_latest_plans(plans, 0.0) or None, t_s=end_s,
                  title=f"{mission.name}: flown, {team['targets_visited']}/"
                        f"{team['targets_total']} targets, {team['incursions']} incursions, "
-                       f"{team['mission_time_s']:.0f} s")
+                       f"{team['mission_time_s']:.0f} s"
+                       + (", SEPARATION LOST" if team.get("separation_lost") else ""))
     return paths
 
 

@@ -41,9 +41,13 @@ def verdict(summary: dict[str, object]) -> str:
         problems.append("left the field")
     if not team["all_home"]:
         problems.append("not home")
-    sep = team.get("min_separation_m")
-    if isinstance(sep, int | float) and sep < 30.0:
-        problems.append("separation < 30 m")
+    if "separation_lost" in team:  # the run record's verdict, by the scenario's standard
+        if team["separation_lost"]:
+            problems.append("separation lost")
+    else:  # a record written before the judge had one
+        sep = team.get("min_separation_m")
+        if isinstance(sep, int | float) and sep < 30.0:
+            problems.append("separation < 30 m")
     return "ok" if not problems else ", ".join(problems)
 
 

@@ -931,7 +931,8 @@ def check_partitions(mission: Mission) -> str | None:
 def mission_ok(summary: dict[str, Any]) -> bool:
     t = summary["team"]
     return bool(t["targets_visited"] == t["targets_total"] and t["incursions"] == 0
-                and not t["left_field"] and t["all_home"])
+                and not t["left_field"] and t["all_home"]
+                and not t.get("separation_lost", False))
 
 
 def add_fly_arguments(p: Any) -> None:
@@ -1032,6 +1033,12 @@ def print_summary(summary: dict[str, Any], run_dir: Path, wall_s: float) -> None
                             f"after {wall_s:.0f} s wall"))
     con.print(detail_table(summary))
     con.print(vehicle_table(summary))
+    from groundstation.record import separation_text
+
+    lost = separation_text(summary["team"])
+    if lost is not None:
+        sys.stdout.write(f"{lost}\n")
+        write_error("ecops-sitl fly", lost)
     sys.stdout.write(f"run record: {run_dir}\n")
     for p in summary.get("pictures", []):
         sys.stdout.write(f"picture: {p}\n")

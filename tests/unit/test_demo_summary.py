@@ -30,5 +30,8 @@ def test_a_missed_bar_or_a_missing_record_exits_one(tmp_path: Path) -> None:
     missed = (Path("c.toml"), _record(tmp_path / "c", targets_visited=2), 1, 70.0)
     close = (Path("d.toml"), _record(tmp_path / "d", min_separation_m=12.0), 1, 70.0)
     nothing = (Path("e.toml"), tmp_path / "e", 2, 3.0)
-    for bad in (entered, missed, close, nothing):
+    # the record's own verdict (by the scenario's standard), even at 40 m in 3-D
+    lost = (Path("f.toml"), _record(tmp_path / "f", separation_lost=True,
+                                    min_separation_m=40.0), 0, 70.0)
+    for bad in (entered, missed, close, nothing, lost):
         assert summarise([good, bad], 140.0) == 1, bad[0]
