@@ -131,7 +131,7 @@ def test_report_fails_the_run_and_the_picture_says_so(tmp_path: Path,
         return real(*args, **kw)  # type: ignore[arg-type]
 
     monkeypatch.setattr(groundstation.plot, "plot_mission", recording)
-    summary, paths = report(run, tmp_path / "pics")
+    summary, _ = report(run, tmp_path / "pics")
     assert summary["team"]["separation_lost"] is True
     assert any(t.endswith(", SEPARATION LOST") for t in titles), titles
     gs = [sys.executable, "-m", "groundstation.cli", "report", "--no-pictures"]
