@@ -256,6 +256,15 @@ def judge(mission: Mission, flights: Mapping[str, Flight], tracks: Mapping[str, 
 # --- loss of separation ----------------------------------------------------------------------
 
 MAX_CONFLICTS_LISTED = 20
+HEIGHT_KEEPING_TOLERANCE_M = 3.0
+"""Aircraft at layers the vertical minimum V apart keep their heights only to a metre or so
+(the SITL: +-0.5 m). Like air traffic control, which counts an aircraft at its assigned level
+while its reported altitude is within a tolerance of it, the judge takes a pair as vertically
+separated down to V minus this (at most a tenth of V): at V = 30 m, 27 m."""
+
+
+def height_keeping_tolerance_m(standard: SeparationStandard) -> float:
+    return min(HEIGHT_KEEPING_TOLERANCE_M, 0.1 * standard.min_vertical_m)
 
 
 @dataclass(frozen=True)
@@ -354,14 +363,18 @@ def _min_distance_3d(p0: FloatArray, p1: FloatArray, z0: float, z1: float) -> fl
 def separation_verdict(mission: Mission, flights: Mapping[str, Flight],
                        end_s: float | None = None) -> dict[str, Any]:
     """The team's separation figures for summary.json: lost or not by the mission's standard
-    (holding before activation included), the worst conflict and the first conflicts."""
+    (vertically less the height-keeping tolerance; holding before activation included), the
+    worst conflict and the first conflicts."""
     std = mission.safety
-    conflicts = separation_conflicts(std, flights, end_s)
+    tol = height_keeping_tolerance_m(std)
+    judged = SeparationStandard(std.min_horizontal_m, std.min_vertical_m - tol)
+    conflicts = separation_conflicts(judged, flights, end_s)
     worst = min(conflicts, key=lambda c: (c.min_3d_m, c.start_s), default=None)
     return {
         "separation_lost": bool(conflicts),
         "separation_standard": {"min_horizontal_separation_m": std.min_horizontal_m,
-                                "min_vertical_separation_m": std.min_vertical_m},
+                                "min_vertical_separation_m": std.min_vertical_m,
+                                "height_keeping_tolerance_m": tol},
         "min_horizontal_separation_m": None if worst is None else round(worst.min_h_m, 1),
         "min_vertical_separation_m": None if worst is None else round(worst.min_v_m, 1),
         "separation_conflict_pair": None if worst is None else list(worst.pair),

@@ -87,11 +87,17 @@ def test_the_same_pair_30_m_apart_vertically_passes(tmp_path: Path) -> None:
     assert team["min_separation_m"] >= 30.0
     assert separation_text(team) is None
     assert team["separation_standard"] == {"min_horizontal_separation_m": 100.0,
-                                           "min_vertical_separation_m": 30.0}
-    # 29 m apart is closer than the vertical minimum: a conflict, though 3-D distance > 29 m
-    m, run = home_circle_run(tmp_path, alt2_m=129.0, name="run29")
+                                           "min_vertical_separation_m": 30.0,
+                                           "height_keeping_tolerance_m": 3.0}
+    # Layers 30 m apart kept to within the height-keeping tolerance (3 m) are separated ...
+    m, run = home_circle_run(tmp_path, alt2_m=127.5, name="run27")
     team = analyse(run, m, {"uav1": 10.0, "uav2": 10.0})[0]["team"]
-    assert team["separation_lost"] is True and team["min_vertical_separation_m"] == 29.0
+    assert team["separation_lost"] is False
+    # ... 26 m apart is a conflict, though the 3-D distance is more than 26 m.
+    m, run = home_circle_run(tmp_path, alt2_m=126.0, name="run26")
+    team = analyse(run, m, {"uav1": 10.0, "uav2": 10.0})[0]["team"]
+    assert team["separation_lost"] is True and team["min_vertical_separation_m"] == 26.0
+    assert team["min_horizontal_separation_m"] == pytest.approx(23.9, abs=0.5)
 
 
 def _flight(vid: str, t: list[float], ne: list[tuple[float, float]], alt: list[float]) -> Flight:

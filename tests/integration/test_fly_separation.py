@@ -1,0 +1,82 @@
+"""Issue 21, keep the aircraft apart: three aircraft asking to hold 150 m apart at the SAME
+altitude, holding circles overlapping, five targets (tests/integration/data/
+separation-same-alt.toml), flown by `ecops-sitl fly` in real processes.
+
+Before altitude layers, this case ended with two aircraft circling home at one altitude 3.3 m
+apart and an exit status of 0. Now the scenario's layers (70, 100, 130 m above home) are
+announced, flown (holding, missions, the final Home item, the SITL's RTL altitude), and the
+judge finds no conflict. The 3-D distance is checked here independently of the judge, on a
+0.1 s common grid over everything both tlogs hold (holding before activation included).
+
+Cost: about 50-70 s wall (speed-up 8).
+"""
+
+from __future__ import annotations
+
+import itertools
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from ecops.scenario import parse_scenario
+from groundstation.record import read_jsonl, read_tlog
+from tests.integration.test_fly import check_record, run_fly
+
+pytestmark = pytest.mark.slow
+
+SCENARIO = Path(__file__).with_name("data") / "separation-same-alt.toml"
+
+
+def test_three_aircraft_at_one_altitude_are_kept_apart(tmp_path: Path) -> None:
+    mission = parse_scenario(SCENARIO.read_bytes(), str(SCENARIO))
+    assert {v.start.alt_m for v in mission.vehicles} == {100.0}  # the operator asked for one
+    run_dir = tmp_path / "sep"
+    rc, out, _ = run_fly(SCENARIO, run_dir, 8.0)
+    # The operator is told which vehicles were given another altitude (stderr into `out`).
+    assert "vehicle 'uav1' holds, flies and returns at 70 m above home, not 100 m" in out, out
+    assert "vehicle 'uav3' holds, flies and returns at 130 m above home, not 100 m" in out, out
+    s = check_record(run_dir, mission)
+    team = s["team"]
+    assert team["separation_lost"] is False, team["separation_conflicts"]
+    assert team["separation_conflicts"] == [] and team["separation_conflicts_total"] == 0
+    assert "SEPARATION LOST" not in out
+    assert rc == 0, out
+    layers = {"uav1": 70.0, "uav2": 100.0, "uav3": 130.0}
+    [load] = [e for e in read_jsonl(run_dir / "events.jsonl") if e["kind"] == "mission_load"]
+    assert load["layers_m"] == layers
+
+    # What the aircraft did: held, flew and came home at their layers ...
+    tracks = {v.id: read_tlog(run_dir / f"{v.id}.tlog", v.id) for v in mission.vehicles}
+    act = {vid: float(v["activation_sim_s"]) for vid, v in s["run"]["vehicles"].items()}
+    for vid, tr in tracks.items():
+        settled = tr.alt_m[tr.t_sim_s > tr.t_sim_s[0] + 5.0]
+        assert abs(float(np.median(settled)) - layers[vid]) < 2.0, vid
+        assert np.all(np.abs(settled - layers[vid]) < 10.0), (vid, settled.min(), settled.max())
+        uploaded = {round(z, 1) for u in tr.uploads if u.accepted for *_, z, _ in
+                    u.items.values()}
+        assert uploaded == {layers[vid]}, (vid, uploaded)  # Current, Next and the final Home
+
+    # ... and every pair stayed at least 30 m apart in 3-D for the whole run.
+    frame = mission.frame
+    pos = {}
+    for vid, tr in tracks.items():
+        t = tr.t_sim_s - act[vid]
+        ne = frame.to_local(tr.lat, tr.lon)
+        pos[vid] = (t, ne, tr.alt_m)
+    end_s = float(s["run"]["mission_time_s"])
+    closest = {}
+    for a, b in itertools.combinations(sorted(pos), 2):
+        (ta, nea, za), (tb, neb, zb) = pos[a], pos[b]
+        grid = np.arange(max(ta[0], tb[0]), min(ta[-1], tb[-1], end_s), 0.1)
+        pa = np.stack([np.interp(grid, ta, nea[:, 0]), np.interp(grid, ta, nea[:, 1]),
+                       np.interp(grid, ta, za)], axis=1)
+        pb = np.stack([np.interp(grid, tb, neb[:, 0]), np.interp(grid, tb, neb[:, 1]),
+                       np.interp(grid, tb, zb)], axis=1)
+        d = np.linalg.norm(pa - pb, axis=1)
+        closest[f"{a}-{b}"] = (round(float(d.min()), 1), round(float(grid[d.argmin()]), 1))
+        assert grid[0] < 0.0  # the holding before activation is in it
+    (tmp_path / "closest.json").write_text(json.dumps(closest))
+    print("closest approach per pair (m, t_s):", closest)
+    assert all(d >= 30.0 for d, _ in closest.values()), closest
