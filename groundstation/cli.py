@@ -283,12 +283,22 @@ def cmd_mission_load(ns: argparse.Namespace) -> int:
     if ns.without_popups:
         text = without_popups(mission)
     vehicles = [v.id for v in mission.vehicles]
+    _print_notes(mission)
     with _team(ns) as team:
         answers = team.load_mission(text, vehicles)
     rc = _settle(answers, f"mission {mission.name}")
     if rc == EXIT_OK:
         _out(f"mission {mission.name} loaded on {', '.join(sorted(answers.replies))}")
     return rc
+
+
+def _print_notes(mission: Any) -> None:
+    """What the operator should know about a valid scenario: the soft warnings and which
+    vehicles were given another altitude layer than they asked for (stderr, one line each)."""
+    from ecops.scenario import layer_notes, scenario_warnings
+
+    for line in (*layer_notes(mission), *scenario_warnings(mission)):
+        sys.stderr.write(f"groundstation: note: {line}\n")
 
 
 def _expected(ns: argparse.Namespace) -> list[str]:
@@ -404,14 +414,28 @@ def cmd_report(ns: argparse.Namespace) -> int:
         raise UsageError(str(exc)) from None
     if ns.json:
         _out(json.dumps(summary, indent=2))
-        return EXIT_OK
+        return _separation_rc(summary)
     con = _console()
     con.print(summary_table([summary], title=f"run {ns.run_dir}"))
     con.print(detail_table(summary))
     con.print(vehicle_table(summary))
     for p in paths:
         _out(f"picture: {p}")
-    return EXIT_OK
+    return _separation_rc(summary)
+
+
+EXIT_SEPARATION_LOST = 1  # the run failed: two aircraft lost separation (as ecops-sitl fly)
+
+
+def _separation_rc(summary: dict[str, Any]) -> int:
+    """A run in which two aircraft lost separation fails: one line naming the worst pair."""
+    from groundstation.record import separation_text
+
+    line = separation_text(summary["team"])
+    if line is None:
+        return EXIT_OK
+    _err(line)
+    return EXIT_SEPARATION_LOST
 
 
 def main(argv: Sequence[str] | None = None) -> int:
