@@ -202,22 +202,12 @@ class MissionPut(msgspec.Struct, frozen=True):
     sender: Name = "groundstation"
 
 
-class _Frame(msgspec.Struct, array_like=True, frozen=True):
-    channel: str
-    sender: str
-    incarnation: int
-    counter: int
-    time_ms: int
-    payload: bytes
-
-
 T = TypeVar("T")
 
 _decoders: dict[type, msgspec.json.Decoder[Any]] = {
     cls: msgspec.json.Decoder(cls)
     for cls in (State, Answer, Plan, Event, Visit, CommandBody, ReadOnlyRequest, MissionPut)
 }
-_frame_decoder = msgspec.msgpack.Decoder(_Frame)
 _NAMES: dict[type, str] = {
     State: "state", Answer: "answer", Plan: "plan", Event: "event", Visit: "visit",
     CommandBody: "command", ReadOnlyRequest: "status or ping request",
@@ -313,15 +303,10 @@ def visit(data: bytes) -> Visit:
 
 
 def frame_unverified(data: bytes) -> tuple[str, str, bytes]:
-    """(channel, sender, payload) of a signed frame, **without** checking its tag: for a reader
-    that has no key (it can trust nothing it hears anyway). Raises `WireError`."""
-    if len(data) > auth.MAX_FRAME_BYTES:
-        raise WireError(f"frame of {len(data)} bytes is over {auth.MAX_FRAME_BYTES}",
-                        OVERSIZED)
-    if not auth.is_sealed(data) or len(data) < len(auth.MAGIC) + auth.TAG_BYTES + 1:
-        raise WireError("not a signed frame")
+    """(channel, sender, payload) of a signed frame, **without** checking its tag
+    (`ecops.market.auth.peek`). Raises `WireError`."""
     try:
-        f = _frame_decoder.decode(bytes(data[len(auth.MAGIC):-auth.TAG_BYTES]))
-    except (msgspec.DecodeError, RecursionError, ValueError, TypeError, OverflowError) as exc:
-        raise WireError(f"signed frame unreadable: {str(exc)[:200]}") from None
+        f = auth.peek(data)
+    except auth.AuthError as exc:
+        raise WireError(str(exc), OVERSIZED if exc.reason == OVERSIZED else MALFORMED) from None
     return f.channel, f.sender, f.payload

@@ -119,11 +119,26 @@ def unseal(key: TeamKey, data: bytes) -> Frame:
     head, tag = data[:-TAG_BYTES], data[-TAG_BYTES:]
     if not hmac.compare_digest(key.tag(head), tag):
         raise AuthError(BAD_SIGNATURE, "signature does not match the team key")
+    # Only a team member gets past the tag: a bad layout is a bug, or a newer frame format.
+    return _fields(head)
+
+
+def peek(data: bytes) -> Frame:
+    """Read a signed frame **without** checking its tag: for a reader with no key (it can
+    trust nothing it hears anyway). Raises `AuthError` (never anything else)."""
+    data = bytes(data)
+    if len(data) > MAX_FRAME_BYTES:
+        raise AuthError(OVERSIZED, f"frame of {len(data)} bytes is over {MAX_FRAME_BYTES}")
+    if not is_sealed(data) or len(data) < len(MAGIC) + TAG_BYTES + 1:
+        raise AuthError(UNSIGNED, "not a signed frame")
+    return _fields(data[:-TAG_BYTES])
+
+
+def _fields(head: bytes) -> Frame:
     try:
         channel, sender, inc, ctr, t_ms, payload = _fields_decoder.decode(head[len(MAGIC):])
-    except (msgspec.DecodeError, ValueError, TypeError, OverflowError) as exc:
-        # Only a team member can get here: a bug, or a newer frame format.
-        raise AuthError(MALFORMED, f"signed frame unreadable: {exc}") from None
+    except (msgspec.DecodeError, RecursionError, ValueError, TypeError, OverflowError) as exc:
+        raise AuthError(MALFORMED, f"signed frame unreadable: {str(exc)[:200]}") from None
     if inc < 0 or ctr < 0:
         raise AuthError(MALFORMED, "negative incarnation or counter")
     return Frame(channel, sender, inc, ctr, t_ms, payload)
