@@ -42,6 +42,7 @@ from dataclasses import replace
 from typing import Any
 
 import numpy as np
+from shapely.geometry import Point, Polygon
 
 from companion.autopilot import (
     AutopilotError,
@@ -936,6 +937,8 @@ class Daemon:
             window_s = None if window is None else (float(window[0]), float(window[1]))
             vn, ve = body.get("velocity_mps", (0.0, 0.0))
             ne = self.mission.frame.to_local(lat, lon)
+            if not Polygon(self.mission.field_ne).covers(Point(float(ne[0]), float(ne[1]))):
+                raise ValueError(f"({lat:.7f}, {lon:.7f}) is outside the field")
             spec = TaskSpec(id=tid, lat=lat, lon=lon, north_m=float(ne[0]),
                             east_m=float(ne[1]), reward=reward, window_s=window_s,
                             velocity_mps=(float(vn), float(ve)))

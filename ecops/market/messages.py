@@ -60,6 +60,9 @@ class TaskSpec:
         _finite(self.lat, self.lon, self.north_m, self.east_m, self.reward, *self.velocity_mps)
         if self.window_s is not None:
             _finite(*self.window_s)
+            lo, hi = self.window_s
+            if not 0.0 <= lo <= hi <= limits.MAX_TIME_S:
+                raise ValueError(f"window_s outside 0 <= start <= end <= {limits.MAX_TIME_S:g}")
         if not (-90.0 <= self.lat <= 90.0 and -180.0 <= self.lon <= 180.0):
             raise ValueError("lat/lon out of range")
         # Bounded so that no valuation downstream can overflow to inf (found by fuzzing: a task
