@@ -102,7 +102,12 @@ def status_table(team: str, states: Mapping[str, Mapping[str, Any]],
                  missing: Sequence[str], *, title: str | None = None,
                  note: str | None = None) -> Table:
     coordinator = team_coordinator(states)
-    table = Table(title=title or f"team {team}", title_justify="left", caption=note,
+    # What a vehicle's state directory could not be trusted with at its start (it said so
+    # loudly in its own log; the operator sees it here too).
+    lines = [f"{vid}: {err}" for vid in sorted(states)
+             for err in (states[vid].get("state_errors") or ())]
+    caption = "\n".join([*([note] if note else []), *lines]) or None
+    table = Table(title=title or f"team {team}", title_justify="left", caption=caption,
                   caption_justify="left")
     for name in COLUMNS:
         table.add_column(name, justify="right" if name in ("lat", "lon", "alt_m", "speed_mps",

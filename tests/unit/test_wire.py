@@ -182,3 +182,18 @@ def test_decoders_run_in_a_fresh_thread_too() -> None:
         return await asyncio.to_thread(decode)
 
     assert asyncio.run(main()) == ["malformed", "malformed"]
+
+
+def test_status_shows_what_a_state_directory_could_not_be_trusted_with() -> None:
+    import io
+
+    from rich.console import Console
+
+    from groundstation.status import status_table
+
+    st = wire.plain(wire.state(json.dumps({
+        "vehicle": "uav2", "team": "t", "t": 1.0,
+        "state_errors": ["progress.json: not JSON; restored from progress.json.prev"]}).encode()))
+    out = io.StringIO()
+    Console(file=out, width=200).print(status_table("t", {"uav2": st}, []))
+    assert "uav2: progress.json: not JSON; restored from progress.json.prev" in out.getvalue()
