@@ -348,9 +348,11 @@ class StateDir:
                 self.problem(f"{trouble}; continuing above {source} ({value}) + "
                              f"{INCARNATION_MARGIN}, or the wall clock if later")
         n = min(MAX_COUNT, max(clock, 0 if last is None else last + 1))
-        if not self._write_rotating("incarnation", f"{n}\n".encode()):
-            self.problem(f"{path}: cannot be written: the next start may not be above {n} "
-                         "unless the wall clock is set")
+        # Saved before it is used, or the start fails (OSError: the CLI's one line, exit 78):
+        # a start that cannot keep its incarnation cannot promise the next one is above it.
+        backup = path.with_name("incarnation.prev") if "incarnation" in self._trusted else None
+        atomic_write(path, f"{n}\n".encode(), backup=backup)
+        self._trusted.add("incarnation")
         return n
 
     def _has_history(self) -> bool:
