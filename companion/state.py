@@ -350,8 +350,9 @@ class StateDir:
         n = min(MAX_COUNT, max(clock, 0 if last is None else last + 1))
         # Saved before it is used, or the start fails (OSError: the CLI's one line, exit 78):
         # a start that cannot keep its incarnation cannot promise the next one is above it.
-        prev = path.with_name("incarnation.prev") if "incarnation" in self._trusted else None
-        atomic_write(path, f"{n}\n".encode(), backup=prev)
+        keep: Path | None = (path.with_name("incarnation.prev")
+                             if "incarnation" in self._trusted else None)
+        atomic_write(path, f"{n}\n".encode(), backup=keep)
         self._trusted.add("incarnation")
         return n
 
