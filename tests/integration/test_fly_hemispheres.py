@@ -78,7 +78,9 @@ def test_canberra_flies_and_flies_again_over_its_record(tmp_path: Path) -> None:
         assert (s["run"]["started_utc"], s["run"]["vehicles"]["uav1"]["ports"]) != first
         log_text = (run_dir / "logs" / "uav1-companion.log").read_text()
         assert log_text.count("ecops-companion uav1 (team") == 1, "log of two runs"
-        assert "incarnation 0" in log_text  # a state directory of its own, not the first's
+        # a state directory of its own, not the first's: its incarnation written once
+        assert (run_dir / "state" / "uav1" / "incarnation").is_file()
+        assert not (run_dir / "state" / "uav1" / "incarnation.prev").exists()
         assert "from the state directory" not in log_text and "already active" not in log_text
         assert not [e for e in events if e["kind"] == "restored"]
         loaded = [e for e in events if e["kind"] == "mission_loaded"
