@@ -83,6 +83,15 @@ def fly_a_while(d: Daemon) -> None:
     d._save_progress()
 
 
+def flown_progress(tmp_path: Path) -> tuple[Path, dict[str, Any]]:
+    """A daemon that flew a while and stopped: its state directory and its progress.json."""
+    first, _ = start(tmp_path)
+    fly_a_while(first)
+    stop(first)
+    state = tmp_path / "state"
+    return state, json.loads((state / "progress.json").read_text())
+
+
 def stop(*daemons: Daemon) -> None:
     for d in daemons:
         if d.worker is not None:
@@ -159,11 +168,7 @@ def test_truncated_progress_is_restored_from_the_write_before_and_said(tmp_path:
 
 def test_with_no_good_progress_left_it_starts_inactive_with_no_claims_and_says_so(
         tmp_path: Path) -> None:
-    first, _ = start(tmp_path)
-    fly_a_while(first)
-    stop(first)
-    state = tmp_path / "state"
-    doc = json.loads((state / "progress.json").read_text())
+    state, doc = flown_progress(tmp_path)
     doc["activated_mono_s"] = float("nan")  # mission time would be nan: the market fails
     (state / "progress.json").write_text(json.dumps(doc))
     (state / "progress.json.prev").unlink(missing_ok=True)
@@ -179,11 +184,7 @@ def test_with_no_good_progress_left_it_starts_inactive_with_no_claims_and_says_s
 
 
 def test_an_activation_the_clocks_put_in_the_future_is_not_restored(tmp_path: Path) -> None:
-    first, _ = start(tmp_path)
-    fly_a_while(first)
-    stop(first)
-    state = tmp_path / "state"
-    doc = json.loads((state / "progress.json").read_text())
+    state, doc = flown_progress(tmp_path)
     doc["boot_id"] = "another boot"  # so the wall clock counts
     doc["activated_unix_s"] += 3600.0
     (state / "progress.json").write_text(json.dumps(doc))
@@ -222,11 +223,7 @@ def test_the_replay_windows_survive_a_restart(tmp_path: Path) -> None:
 
 def test_a_flight_older_than_the_vehicles_endurance_is_over_not_restored(
         tmp_path: Path) -> None:
-    first, _ = start(tmp_path)
-    fly_a_while(first)
-    stop(first)
-    state = tmp_path / "state"
-    doc = json.loads((state / "progress.json").read_text())
+    state, doc = flown_progress(tmp_path)
     doc["boot_id"] = "another boot"  # rebooted the next morning
     doc["activated_unix_s"] -= 12 * 3600.0
     (state / "progress.json").write_text(json.dumps(doc))
@@ -241,11 +238,7 @@ def test_a_flight_older_than_the_vehicles_endurance_is_over_not_restored(
 
 
 def test_after_a_reboot_the_saved_activation_is_in_this_boots_clocks(tmp_path: Path) -> None:
-    first, _ = start(tmp_path)
-    fly_a_while(first)
-    stop(first)
-    state = tmp_path / "state"
-    doc = json.loads((state / "progress.json").read_text())
+    state, doc = flown_progress(tmp_path)
     doc["boot_id"] = "the boot before"  # the machine rebooted: its CLOCK_MONOTONIC restarted
     doc["activated_mono_s"] = 1.0e6
     doc["activated_unix_s"] -= 30.0
