@@ -48,11 +48,17 @@ def _kind_problem(mode: int) -> str | None:
     return f"not a regular file ({kind})" if kind else "not a regular file"
 
 
-def read_input_file(path: str | os.PathLike[str], *, limit: int) -> bytes:
-    """The whole content of regular file `path`, at most `limit` bytes, or `InputFileError`."""
+def read_input_file(path: str | os.PathLike[str], *, limit: int,
+                    follow_links: bool = True) -> bytes:
+    """The whole content of regular file `path`, at most `limit` bytes, or `InputFileError`
+    (errno ENOENT when it does not exist). `follow_links=False` refuses a symbolic link."""
+    flags = os.O_RDONLY | os.O_NONBLOCK | os.O_NOCTTY | os.O_CLOEXEC
     try:
-        fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK | os.O_NOCTTY | os.O_CLOEXEC)
+        fd = os.open(path, flags if follow_links else flags | os.O_NOFOLLOW)
     except OSError as exc:
+        if exc.errno == errno.ELOOP and not follow_links:
+            raise InputFileError(exc.errno, "a symbolic link, not a regular file",
+                                 str(path)) from None
         raise InputFileError(exc.errno, exc.strerror or str(exc), str(path)) from None
     try:
         st = os.fstat(fd)

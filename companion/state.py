@@ -39,13 +39,14 @@ import json
 import logging
 import math
 import os
-import stat
 import tempfile
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TypeVar
+
+from companion.files import InputFileError, read_input_file
 
 log = logging.getLogger(__name__)
 
@@ -104,47 +105,18 @@ def _sync_dir(directory: Path) -> None:
 
 
 def read_bounded(path: Path, max_bytes: int) -> bytes:
-    """The bytes of `path`, a regular file of at most `max_bytes`. `FileNotFoundError` if it
-    does not exist; `StateFileError` naming it otherwise. The kind and size are checked before
-    reading (a FIFO would block, a device or a huge file would eat the memory)."""
+    """The bytes of `path`, a regular file (not a link) of at most `max_bytes`
+    (`companion.files.read_input_file`). `FileNotFoundError` if it does not exist;
+    `StateFileError` naming it otherwise."""
     try:
-        st = os.lstat(path)
-    except FileNotFoundError:
-        raise
-    except OSError as exc:
-        raise StateFileError(f"{path}: cannot read: {exc.strerror or exc}") from None
-    if stat.S_ISLNK(st.st_mode):
-        raise StateFileError(f"{path}: a symbolic link, not a regular file")
-    if not stat.S_ISREG(st.st_mode):
-        raise StateFileError(f"{path}: not a regular file")
-    if st.st_size > max_bytes:
-        raise StateFileError(f"{path}: {st.st_size} bytes, over the {max_bytes}-byte limit")
-    try:
-        fd = os.open(path, os.O_RDONLY | os.O_NOFOLLOW | os.O_NONBLOCK | os.O_CLOEXEC)
-    except FileNotFoundError:
-        raise
-    except OSError as exc:
-        if exc.errno == errno.ELOOP:
-            raise StateFileError(f"{path}: a symbolic link, not a regular file") from None
-        raise StateFileError(f"{path}: cannot read: {exc.strerror or exc}") from None
-    try:
-        if not stat.S_ISREG(os.fstat(fd).st_mode):  # swapped since the lstat
-            raise StateFileError(f"{path}: not a regular file")
-        chunks: list[bytes] = []
-        size = 0
-        while size <= max_bytes:
-            chunk = os.read(fd, max_bytes + 1 - size)
-            if not chunk:
-                break
-            chunks.append(chunk)
-            size += len(chunk)
-    except OSError as exc:
-        raise StateFileError(f"{path}: cannot read: {exc.strerror or exc}") from None
-    finally:
-        os.close(fd)
-    if size > max_bytes:
-        raise StateFileError(f"{path}: over the {max_bytes}-byte limit")
-    return b"".join(chunks)
+        return read_input_file(path, limit=max_bytes, follow_links=False)
+    except InputFileError as exc:
+        if exc.errno == errno.ENOENT:
+            raise FileNotFoundError(errno.ENOENT, exc.strerror, str(path)) from None
+        if exc.errno == errno.EFBIG:
+            raise StateFileError(f"{path}: over the {max_bytes}-byte limit "
+                                 f"({exc.strerror})") from None
+        raise StateFileError(f"{path}: {exc.strerror}") from None
 
 
 def boot_id() -> str:
