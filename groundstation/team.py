@@ -114,17 +114,6 @@ class Team:
             self.session.close()
             self.session = None
 
-    # --- discovery ---------------------------------------------------------------------------
-
-    def alive(self) -> set[str]:
-        """Names whose presence token is seen. Not who the team is: anyone can declare one."""
-        out = set()
-        for reply in self.session.liveliness().get(key(self.team, "presence", "*"),
-                                                   timeout=min(self.timeout_s, 2.0)):
-            if reply.ok is not None:
-                out.add(str(reply.ok.key_expr).rsplit("/", 1)[-1])
-        return out
-
     def _query(self, vehicle: str, body: dict[str, Any], timeout_s: float) -> list[Reply]:
         replies = query(self.session, self.team, vehicle, body, guard=self.guard,
                         timeout_s=timeout_s)
