@@ -104,6 +104,11 @@ class MarketView:
     bad_messages: int = 0
     rejected: Mapping[str, int] = field(default_factory=dict)  # codec refusals by reason
     versions: Mapping[str, tuple[int, int]] = field(default_factory=dict)  # of `tasks`' rows
+    # The term this vehicle follows: whom its coordinator's newest broadcast listed as members
+    # (this vehicle among them: `listed`) and whether its market had converged.
+    term_members: tuple[str, ...] = ()
+    listed: bool = False
+    converged: bool = False
 
 
 @dataclass
@@ -315,7 +320,8 @@ class MarketCoordination:
             is_coordinator=node.is_coordinator, epoch=node.epoch, activated=node.activated,
             events=tuple(node.drain_events()), acks=tuple(acks), bad_messages=self.bad_messages,
             rejected=dict(self.rejected),
-            versions={t: v.rows[t].version for t in tasks if t in v.rows})
+            versions={t: v.rows[t].version for t in tasks if t in v.rows},
+            term_members=v.term_members, listed=v.listed, converged=v.converged)
 
 
 __all__ = ["MarketCoordination", "MarketView", "Message", "market_config", "operator_check"]

@@ -335,6 +335,8 @@ class Daemon:
             "coordinator": self.view.coordinator,
             "is_coordinator": self.view.is_coordinator,
             "epoch": self.view.epoch,
+            "term": {"members": list(self.view.term_members), "listed": self.view.listed,
+                     "converged": self.view.converged},
             "peers": sorted(self.peers),
             "roster": None if self.roster is None else sorted(self.roster),
             "current_waypoint": gen.current_index if gen and gen.active else None,

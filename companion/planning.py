@@ -39,6 +39,10 @@ T = TypeVar("T")
 
 
 DEPART_CALLS = 4  # worker calls a departure's evolution is cut into (see PlanningRunner.tick)
+# Mission seconds a departure may spend evolving before the vehicle is sent on its way: the
+# off-line population has evolved all through the hold already, and every second spent here
+# the vehicle circles (at a SITL speed-up of 10, a 1.5 s wall departure was 15 s of loiter).
+DEPART_BUDGET_SIM_S = 5.0
 
 
 class Worker:
@@ -289,6 +293,7 @@ class PlanningRunner:
     async def tick(self, period_sim_s: float, *, reroot: VehicleState | None = None,
                    retime_s: float | None = None, depart: VehicleState | None = None,
                    depart_generations: int = 20,
+                   depart_budget_sim_s: float = DEPART_BUDGET_SIM_S,
                    visits: Mapping[str, float] | None = None) -> PlanResult | None:
         """One planning tick; skipped (returns the last result) if the previous one still runs."""
         if self._busy:
@@ -300,14 +305,18 @@ class PlanningRunner:
                 await self.worker.run(self.valuer.depart_begin, depart)
                 # In DEPART_CALLS calls: the market's step runs between two (it is queued at
                 # nearly every boundary), so more calls make the departure itself late.
+                # At least one call; then while the budget (wall, for that much mission
+                # time) lasts, up to `depart_generations`.
                 step = max(1, -(-depart_generations // DEPART_CALLS))
-                for done in range(0, depart_generations, step):
-                    await self.worker.run(self.valuer.depart_step,
-                                          min(step, depart_generations - done))
+                t_end = t0 + depart_budget_sim_s / self.speedup
+                done = 0
+                while done < depart_generations and (done == 0 or time.monotonic() < t_end):
+                    n = min(step, depart_generations - done)
+                    await self.worker.run(self.valuer.depart_step, n)
+                    done += n
                 j = await self.worker.run(self.valuer.depart_end)
                 log.info("departure plan: J %.1f after %d generations from two starts "
-                         "(%.0f ms wall)", j, 2 * depart_generations,
-                         1000 * (time.monotonic() - t0))
+                         "(%.0f ms wall)", j, 2 * done, 1000 * (time.monotonic() - t0))
             if retime_s is not None:
                 await self.worker.run(self.valuer.retime, retime_s)
             if reroot is not None:

@@ -84,6 +84,14 @@ class PlanningCounts(msgspec.Struct, frozen=True):
     last_tick_ms: float = 0.0
 
 
+class Term(msgspec.Struct, frozen=True):
+    """The coordinator's term a vehicle follows, as its newest broadcast said."""
+
+    members: Ids = ()
+    listed: bool = False  # this vehicle is counted in it
+    converged: bool = False  # the term's market has settled its allocation
+
+
 class State(msgspec.Struct, frozen=True):
     """A vehicle's state (docs/companion.md, "State"): the `status` answer and `state/*`."""
 
@@ -109,6 +117,7 @@ class State(msgspec.Struct, frozen=True):
     coordinator: Id | None = None
     is_coordinator: bool = False
     epoch: int | None = None
+    term: Term | None = None
     peers: Ids = ()
     roster: Ids | None = None  # the loaded mission's vehicles (None: no mission)
     current_waypoint: Annotated[int, Meta(ge=0)] | None = None

@@ -23,7 +23,15 @@ from pathlib import Path
 from typing import Any
 
 from groundstation.argparsing import OneLineParser, write_error
-from groundstation.team import EXIT_OK, EXIT_PARTIAL, EXIT_USAGE, Answers, Team, TeamError
+from groundstation.team import (
+    EXIT_OK,
+    EXIT_PARTIAL,
+    EXIT_USAGE,
+    READY_TIMEOUT_S,
+    Answers,
+    Team,
+    TeamError,
+)
 
 DEFAULT_CONNECT = "tcp/127.0.0.1:7447"
 DEFAULT_TEAM = "ecops"
@@ -85,6 +93,13 @@ def _positive(text: str) -> float:
     return x
 
 
+def _ready_timeout(text: str) -> float:
+    x = _number(text)
+    if not 0 <= x <= 3600:
+        raise argparse.ArgumentTypeError(f"expected 0-3600 seconds, got {text!r}")
+    return x
+
+
 def _add_team_options(p: argparse.ArgumentParser) -> None:
     env_connect = [x for x in os.environ.get("ECOPS_CONNECT", "").split(",") if x.strip()]
     g = p.add_argument_group("team network")
@@ -128,6 +143,12 @@ def build_parser() -> argparse.ArgumentParser:
                           "every vehicle seen)")
     act.add_argument("--scenario", type=Path, default=None,
                      help="take the vehicle list from this scenario file")
+    act.add_argument("--ready-timeout-s", type=_ready_timeout, default=READY_TIMEOUT_S,
+                     metavar="S", help="wait this long (wall) for every vehicle to be counted "
+                     "in one coordinator's term and the market to converge (default "
+                     f"{READY_TIMEOUT_S:g})")
+    act.add_argument("--force", action="store_true",
+                     help="activate even if the team has not formed in that time")
     _add_team_options(act)
 
     target = sub.add_parser("target", help="target add ...: inject a pop-up target")
@@ -320,7 +341,9 @@ def cmd_activate(ns: argparse.Namespace) -> int:
     want = _expected(ns)
     with _team(ns) as team:
         vehicles = sorted(team.expected(want))
-        answers = team.activate(vehicles)
+        answers = team.activate(vehicles, ready_timeout_s=ns.ready_timeout_s, force=ns.force)
+        for line in team.notes:
+            sys.stderr.write(f"groundstation: note: {line}\n")
     rc = _settle(answers, "activate")
     if rc == EXIT_OK:
         _out(f"activated: {', '.join(sorted(answers.replies))} acknowledged")

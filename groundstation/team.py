@@ -28,10 +28,13 @@ from companion.config import ZenohConfig
 from companion.network import Reply, key, open_client, query
 from companion.security import Guard, wall_ms
 from ecops.market.auth import BAD_SIGNATURE, TeamKey
+from groundstation.readiness import Readiness, judge
 
 EXIT_OK = 0
 EXIT_PARTIAL = 1  # some vehicles did not answer or refused
 EXIT_USAGE = 2  # bad input, unknown id, unreachable team
+READY_TIMEOUT_S = 30.0  # wall seconds `activate` waits for the team to form and settle
+READY_POLL_S = 0.2
 SETTLE_S = 1.0  # wall seconds a fresh session waits for peers when nobody is named
 MAX_NAMED = 64  # vehicle names whose refused answers are told apart; the rest are lumped
 
@@ -92,6 +95,8 @@ class Team:
         self.refused_by: dict[str, Counter[str]] = {}  # claimed vehicle -> refused answers
         self.session: Any = None
         self.activate_sent_at: float | None = None  # time.monotonic() of the last activation
+        self.readiness: Readiness | None = None  # judged by the last activation
+        self.notes: list[str] = []  # what the operator should know of what was done
         self._opened_at = 0.0
 
     def __enter__(self) -> Team:
@@ -257,7 +262,12 @@ class Team:
         answers = self.ask_each(want, {"cmd": "mission_load", "scenario": text})
         return answers
 
-    def activate(self, vehicles: Iterable[str]) -> Answers:
+    def activate(self, vehicles: Iterable[str], *, ready_timeout_s: float = READY_TIMEOUT_S,
+                 force: bool = False) -> Answers:
+        """Activate `vehicles` once the team is ready (`groundstation.readiness`): refused,
+        with what is missing, when it has not formed within `ready_timeout_s` (unless
+        `force`); a market still trading then is activated as it stands (`self.notes` says
+        so)."""
         want = set(vehicles)
         states = self.discover(want)
         self._require(states, want)
@@ -271,8 +281,32 @@ class Team:
             raise TeamError("vehicles have different missions loaded: " + ", ".join(
                 f"{v}={states[v]['mission']}" for v in sorted(want)) + "; nothing was changed",
                 EXIT_PARTIAL)
+        self.readiness = self.wait_ready(want, states, ready_timeout_s)
+        if not self.readiness.formed:
+            if not force:
+                raise TeamError(f"team not formed after {ready_timeout_s:g} s: "
+                                f"{self.readiness.summary()}; nothing was changed "
+                                "(--force activates it as it is)", EXIT_PARTIAL)
+            self.notes.append(f"activating a team that has not formed "
+                              f"({self.readiness.summary()}): --force")
+        elif not self.readiness.converged:
+            self.notes.append(f"the market had not converged after {ready_timeout_s:g} s: "
+                              "activating on the allocation as it stands")
         self.activate_sent_at = time.monotonic()
         return self.ask_each(want, {"cmd": "activate"})
+
+    def wait_ready(self, want: set[str], states: dict[str, dict[str, Any]],
+                   timeout_s: float) -> Readiness:
+        """Ask until the team is formed and its market converged, or `timeout_s` passed."""
+        end = time.monotonic() + timeout_s
+        while True:
+            verdict = judge(states, want)
+            if verdict.ready or time.monotonic() >= end:
+                return verdict
+            time.sleep(READY_POLL_S)
+            fresh = self.ask_all({"cmd": "status"}, timeout_s=min(1.5, self.timeout_s))
+            states = {v: r["state"] for v, r in fresh.items()
+                      if r.get("ok") and isinstance(r.get("state"), dict)}
 
     def add_target(self, target: dict[str, Any], vehicles: Iterable[str]) -> Answers:
         want = set(vehicles)

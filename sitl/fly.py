@@ -438,10 +438,13 @@ class Fly:
             self._check_children()
             self._progress(f"holding for off-line planning ({self.opts.hold_s:g} s)")
             time.sleep(0.1)
+        self._progress("waiting for the team to form and its market to converge")
         try:
             answers = self.team.activate(vids)
         except TeamError as exc:
             raise FlyError(f"activate: {exc}") from None
+        for line in self.team.notes:
+            sys.stderr.write(f"ecops-sitl fly: note: {line}\n")
         # Mission time starts when the command went out (the daemons start their clocks on
         # receipt, a few ms later), not when the last acknowledgement came back.
         now = self.team.activate_sent_at or time.monotonic()
@@ -453,7 +456,9 @@ class Fly:
             fix = v.relay.fix if v.relay else None
             if fix is not None:
                 v.activation_sim_s = round(fix.boot_s + (now - fix.wall_s) * self.speedup, 3)
-        self.event("activated", vehicles=",".join(vids))
+        ready = self.team.readiness
+        self.event("activated", vehicles=",".join(vids),
+                   converged=ready is not None and ready.converged)
 
     # --- the mission -------------------------------------------------------------------------
 

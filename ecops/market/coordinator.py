@@ -180,6 +180,7 @@ class CoordinatorAgent:
             orphans = sorted(t for t, r in self.rows.items() if r.owner == v)
             for t in orphans:
                 self._set_owner(t, None)
+            self.converged = False
             self._event(now, "vehicle_lost", vehicle=v, tasks=orphans)
         if lost and self.phase == "idle":
             self.deadline = now  # auction the orphans at once
@@ -492,10 +493,10 @@ class CoordinatorAgent:
     def _finish_round(self, now: float, moved: tuple[int, ...]) -> None:
         self.phase = "transfer"
         self._answers = {}
-        self._broadcast(now, FinalResults, transferred=moved, **self._table())
         self.trading_rounds += 1
         self.quiet = 0 if moved else self.quiet + 1
         self.converged = not moved and self._exhausted
+        self._broadcast(now, FinalResults, transferred=moved, **self._table())
         self._event(now, "round", round=self.round, trades=len(moved), quiet=self.quiet)
         self.phase = "idle"
         self.deadline = now if moved else now + self.config.round_gap_s
@@ -516,6 +517,7 @@ class CoordinatorAgent:
             "done": tuple(sorted(self.done)),
             "activated": self.activated,
             "mission": self.mission,
+            "converged": self.converged,
         }
 
     def _merge_reports(self, now: float) -> None:
@@ -561,6 +563,7 @@ class CoordinatorAgent:
             if cur is not None and cur.owner != msg.sender and ver > cur.version:
                 self._set_owner(t, msg.sender)
         self.members[msg.sender] = msg.incarnation
+        self.converged = False  # a new member: trades with it have not been tried
         self._event(now, "vehicle_joined", vehicle=msg.sender, incarnation=msg.incarnation)
         self._broadcast(now, Heartbeat, **self._table())  # the table changed between rounds
         if self.phase == "idle" and self.unassigned():

@@ -162,6 +162,9 @@ class TableBroadcast(CoordinatorBroadcast):
     done: tuple[Id, ...]
     activated: bool
     mission: Annotated[str, Meta(max_length=64)] = ""  # name of the loaded mission
+    # The coordinator's market has converged (a trade-free round in which every member had
+    # offered all it would sell): what an operator waits for before activating.
+    converged: bool = False
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -71,6 +71,8 @@ class VehicleAgent:
         self.seen_seq = -1  # newest table version the coordinator of this term announced
         self.last_heard = float("-inf")  # last broadcast of this term
         self.listed = False  # the newest broadcast of this term listed (id, incarnation)
+        self.term_members: tuple[str, ...] = ()  # whom that broadcast listed
+        self.converged = False  # the newest table of this term said the market converged
         self.lease_until = float("-inf")
         self.pending_release: dict[str, tuple[int, int]] = {}  # task -> (epoch, round) sold in
         self.activated = False
@@ -144,6 +146,8 @@ class VehicleAgent:
         self.table_seq = -1
         self.seen_seq = -1
         self.listed = False
+        self.term_members = ()
+        self.converged = False
         self.lease_until = float("-inf")
         self.pending_release.clear()
         self.rows = {}
@@ -182,6 +186,7 @@ class VehicleAgent:
         self.last_heard = now
         self.seen_seq = max(self.seen_seq, msg.current_seq)
         self.listed = me in msg.members
+        self.term_members = tuple(m.id for m in msg.members)
         if self.listed:
             self.lease_until = now + self.config.claim_lease_s
         else:
@@ -230,12 +235,15 @@ class VehicleAgent:
             self.table_seq = -1
             self.seen_seq = -1
             self.listed = False
+            self.converged = False
             self.pending_release.clear()
             self.rows = {}
         return True
 
     def _apply_table(self, msg: TableBroadcast) -> None:
         self.activated = self.activated or msg.activated
+        if msg.table_seq >= self.table_seq:  # (an older table, reordered, says nothing new)
+            self.converged = msg.converged
         for t in msg.done:
             if t not in self.done:
                 self.done.add(t)

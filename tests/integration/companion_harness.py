@@ -36,6 +36,7 @@ from companion.config import ZenohConfig
 from companion.network import ask, open_client
 from ecops.mission import Mission
 from ecops.scenario import parse_scenario
+from groundstation.readiness import judge
 from sitl.children import free_ports
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -340,20 +341,21 @@ def fly(scenario: Path, workdir: Path, *, autopilot: str = "ardupilot", speedup:
 
 def _wait_team(session: Any, ids: Sequence[str],
                timeout_s: float = 60.0) -> dict[str, dict[str, Any]]:
+    """Wait as `groundstation activate` does (`groundstation.readiness`): formed, and the
+    market converged (or still trading after `timeout_s`)."""
     end = time.monotonic() + timeout_s
     states: dict[str, Any] = {}
-    while time.monotonic() < end:
+    while True:
         for vid in ids:
             rs = ask(session, TEAM, vid, {"cmd": "status"}, timeout_s=5.0)
             if rs:
                 states[vid] = rs[0]["state"]
-        if len(states) == len(ids) and all(
-                set(s["peers"]) == set(ids) - {v} for v, s in states.items()) and len(
-                {s["coordinator"] for s in states.values()}) == 1 and states[ids[0]][
-                "coordinator"] is not None:
+        verdict = judge(states, ids)
+        if verdict.ready or (verdict.formed and time.monotonic() > end):
             return states
+        if time.monotonic() > end:
+            raise AssertionError(f"the team did not form: {verdict.summary()}: {states}")
         time.sleep(0.3)
-    raise AssertionError(f"the team did not form: {states}")
 
 
 def _ask_until(session: Any, vehicle: str, body: dict[str, Any], expect: int = 1,

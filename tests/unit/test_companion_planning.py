@@ -120,7 +120,7 @@ def test_the_departure_leaves_the_worker_to_the_market_between_its_batches() -> 
     async def both() -> None:
         departing = asyncio.ensure_future(runner.tick(
             1.0, depart=VehicleState(150.0, 30.0, math.radians(90.0), 3.0, 1.0),
-            depart_generations=20))
+            depart_generations=20, depart_budget_sim_s=math.inf))
         while not order:  # the departure has begun
             await asyncio.sleep(0)
         await worker.run(market_step)
@@ -135,3 +135,30 @@ def test_the_departure_leaves_the_worker_to_the_market_between_its_batches() -> 
     assert order.count("depart_step") == DEPART_CALLS  # a quarter of the generations each
     assert v.planner.tasks == ("t1", "t2")  # the market's sale reached the plan kept
     assert set(v.planner.best().task_order) <= {"t1", "t2"}
+
+
+def test_a_departure_out_of_budget_sends_the_vehicle_after_one_batch() -> None:
+    """The vehicle circles while its departure evolves: past its budget (mission seconds, as
+    wall time at the speed-up) it leaves with what one batch gave, never with none."""
+    v = make_planner(FIG13, "uav1", 1000)
+    v.reroot(VehicleState(150.0, 0.0, 0.0, 0.0, 1.0))
+    v.planner.step(2)
+    v.set_tasks(frozenset({"t1", "t2", "t3"}))
+    worker = Worker("test-brain")
+    runner = PlanningRunner(v, worker, speedup=10.0, cpu_fraction=0.5)
+    order: list[str] = []
+    run = worker.run
+
+    async def logged(fn: Any, *args: Any) -> Any:
+        order.append(getattr(fn, "__name__", "?"))
+        return await run(fn, *args)
+
+    worker.run = logged  # type: ignore[method-assign]
+    try:
+        result = asyncio.run(runner.tick(
+            1.0, depart=VehicleState(150.0, 30.0, math.radians(90.0), 3.0, 1.0),
+            depart_generations=20, depart_budget_sim_s=0.0))
+    finally:
+        worker.close()
+    assert order.count("depart_step") == 1
+    assert result is not None and set(result.task_order) == {"t1", "t2", "t3"}
