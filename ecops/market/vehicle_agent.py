@@ -238,6 +238,11 @@ class VehicleAgent:
             self.converged = False
             self.pending_release.clear()
             self.rows = {}
+        elif self.coordinator is None:
+            # The term this vehicle stopped following (`forget_term`, after a long stop) went
+            # on: follow it again, or the election would count it leaderless for good.
+            log.debug("%s follows %s in epoch %d again", self.id, msg.sender, msg.epoch)
+            self.coordinator = msg.sender
         return True
 
     def _apply_table(self, msg: TableBroadcast) -> None:

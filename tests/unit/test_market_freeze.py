@@ -108,3 +108,36 @@ def test_an_epoch_notice_for_another_coordinator_is_ignored(addressee: str | Non
     c.receive(notice, fleet.now)
     assert c.is_coordinator
     assert (c.coordinator.epoch > epoch) == reclaims
+
+
+@pytest.mark.parametrize("seed", [3, 5])
+def test_a_thawed_follower_follows_its_term_again_and_nobody_is_elected(seed: int) -> None:
+    """A follower stopped past the presence timeout forgets its term and hears it again: it
+    must follow that same term's coordinator (once its status said "no coordinator" for good,
+    and the roster's first vehicle, so stopped, went on to claim a term of its own)."""
+    fleet, _ = make_fleet(seed, 3, 8, CFG, NET)
+    inv = Invariants()
+    fleet.observe(inv)
+    assert fleet.run_until_quiet(120.0)
+    first = fleet.nodes["uav1"]
+    assert first.is_coordinator
+    # uav1 stops long enough to lose its term to uav2 and rejoins as a follower ...
+    fleet.freeze(fleet.now, "uav1")
+    fleet.thaw(fleet.now + 4 * CFG.presence_timeout_s, "uav1")
+    fleet.run_until(fleet.now + 4 * CFG.presence_timeout_s + 10.0)
+    assert fleet.run_until_quiet(fleet.now + 60.0)
+    (coord,) = fleet.coordinators()
+    assert coord.id != "uav1" and first.vehicle.coordinator == coord.id
+    for follower in ("uav1", next(v for v in ("uav2", "uav3") if v != coord.id)):
+        # ... then a follower stops as long; the coordinator's term goes on meanwhile.
+        elections = sum(1 for _, ev in fleet.events if ev.kind == "coordinator_elected")
+        fleet.freeze(fleet.now, follower)
+        fleet.thaw(fleet.now + 4 * CFG.presence_timeout_s, follower)
+        fleet.run_until(fleet.now + 4 * CFG.presence_timeout_s + 10.0)
+        assert fleet.run_until_quiet(fleet.now + 60.0)
+        node = fleet.nodes[follower].vehicle
+        assert node.coordinator == coord.id and node.epoch == coord.coordinator.epoch
+        assert node.listed and [n.id for n in fleet.coordinators()] == [coord.id]
+        assert sum(1 for _, ev in fleet.events if ev.kind == "coordinator_elected") == elections
+    assert not inv.violations, inv.violations
+    assert single_owner_everywhere(fleet) == []
