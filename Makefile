@@ -6,7 +6,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test
+.PHONY: demo test check lint
 
 # Reinstall when the dependency list changes.
 $(STAMP): pyproject.toml
@@ -19,7 +19,15 @@ $(STAMP): pyproject.toml
 demo: $(STAMP)
 	$(BIN)/python -m sitl.demo
 
-test: $(STAMP)
+# Lint and types over every package (what `make test` and `make check` both start with).
+lint: $(STAMP)
 	$(BIN)/ruff check .
-	$(BIN)/mypy --strict ecops/
+	$(BIN)/mypy --strict ecops/ companion/ groundstation/ sitl/
+
+# The whole suite, integration tests with real processes included: what CI runs.
+test: lint
 	$(BIN)/python -m pytest
+
+# The inner loop: lint, types and the unit tests (no processes, no network).
+check: lint
+	$(BIN)/python -m pytest tests/unit -q

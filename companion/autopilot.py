@@ -314,7 +314,8 @@ class AutopilotLink:
             attempts += 1
             if attempts > 1 and refresh is not None:
                 sent = refresh()
-            return mission_raw.upload_mission(mission_items(sent, personality))
+            upload: Awaitable[Any] = mission_raw.upload_mission(mission_items(sent, personality))
+            return upload
 
         retries = await self._retrying("mission upload", send, self.upload_timeout_s, on_retry)
         retries += await self._retrying("set current item",

@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import functools
 import logging
 import math
 import os
@@ -741,7 +742,7 @@ class Daemon:
                     t0 = time.monotonic()
                     done = await self.autopilot.upload(
                         pending, on_retry=self._upload_retry,
-                        refresh=lambda p=pending: self._refreshed(p))
+                        refresh=functools.partial(self._refreshed, pending))
                     self.upload_ms.append(1000 * (time.monotonic() - t0))
                     self.uploads += 1
                     if self._pending is pending or self._pending is done.mission:
@@ -1167,7 +1168,8 @@ class Daemon:
             # beyond `MISSED_LAG_MAX_S`.
             here = self.position_ne()
             lag = 0.0
-            if here is not None and gen.active and gen.current_index < len(gen.waypoints) - 1:
+            flown = gen.waypoints
+            if here is not None and flown is not None and gen.current_index < len(flown) - 1:
                 lag = min(MISSED_LAG_MAX_S, max(0.0, gen.lag_s(now, here)))
             missed = await self.worker.run(planning.valuer.take_back_overdue,
                                            now - t0 - lag - shift, MISSED_VISIT_S,
