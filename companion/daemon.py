@@ -274,7 +274,8 @@ class Daemon:
             standard_waypoints=t.standard_waypoints, commit_horizon_s=t.commit_horizon_s,
             near_waypoint_m=t.near_waypoint_m,
             acceptance_radius_m=self.cfg.mavlink.acceptance_radius_m,
-            visit_span_s=2.0 * mission.visit_radius_m / spec.cruise_speed_mps)
+            visit_span_s=2.0 * mission.visit_radius_m / spec.cruise_speed_mps,
+            visit_radius_m=mission.visit_radius_m)
         # Legs keep half the planner's margin: the plan keeps all of it, so splitting a leg
         # a few times always gets there, and the other half is the aircraft's to wander in.
         keep_out = KeepOut.of_mission(mission, 0.5 * mission.no_fly_margin_m)
@@ -1075,6 +1076,8 @@ class Daemon:
             p = np.asarray(target.position_at(max(t, 0.0)), dtype=float)
             if _dist_to_segment(p, a, b) <= self.mission.visit_radius_m:
                 self.visited[tid] = t
+                if self.generator is not None:
+                    self.generator.note_visit(p)
                 self._visited_q.append(tid)
                 self.event("visited", target=tid)
                 self._save_progress()  # before the team hears of it: never flown twice

@@ -362,6 +362,7 @@ class WaypointParams:
     # ends in between (see `_commit_end`).
     visit_span_s: float = 0.0
     final_loiter: bool = True  # last item holds at home (NAV_LOITER_UNLIM)
+    visit_radius_m: float = 0.0  # a target's mark is reached once its target is visited
 
     @property
     def spacing_s(self) -> float:
@@ -412,6 +413,7 @@ class WaypointGenerator:
         self.time_shift_s = 0.0  # total re-timing applied so far (the planner must follow)
         self._last_ne: FloatArray | None = None  # the vehicle at the last tick
         self._from_ne: FloatArray | None = None  # ...and at the one before (this tick's start)
+        self._visited_ne: list[FloatArray] = []  # targets visited, where (`note_visit`)
 
     @property
     def active(self) -> bool:
@@ -453,10 +455,30 @@ class WaypointGenerator:
         last = self._last_tick_s if self._last_tick_s is not None else now_s - p.tick_period_s
         self._last_tick_s = now_s
         steps = max(1, round((now_s - last) / p.tick_period_s))
+        moved = self._leave_visited_mark(pos)
         if self.counter >= p.recommit_ticks:
             return self._recommit(now_s, pos, evolving, first=False)
         self.counter = min(self.counter + steps, p.recommit_ticks)
-        return WaypointOutput(upload=self._advance(now_s, pos, force=force_upload))
+        return WaypointOutput(upload=self._advance(now_s, pos, force=force_upload or moved))
+
+    def _leave_visited_mark(self, pos: FloatArray) -> bool:
+        """Current is a visited target's waypoint: on to the first waypoint ahead (before any
+        re-timing, which measures the lag to Current). Whether Current moved."""
+        assert self.waypoints is not None
+        wp, i = self.waypoints, self.current_index
+        if not (self._is_mark(i) and self._visited(wp.ne[i])) or i >= len(wp) - 1:
+            return False
+        self.current_index = max(i + 1, first_ahead(wp.ne, pos, from_index=i,
+                                                    near_m=self._near()))
+        return True
+
+    def note_visit(self, target_ne: npt.ArrayLike) -> None:
+        """The target at `target_ne` was visited (the daemon saw the track pass within the
+        visit radius, between ticks or not): its mark counts as reached, however far the
+        1 Hz positions' straight stretches stayed from it. Otherwise Current is held at that
+        mark for good, the same route is never sent again, and the aircraft, its mission
+        flown, circles home with the rest of its plan unflown."""
+        self._visited_ne.append(np.asarray(target_ne, dtype=float).reshape(2))
 
     def rejoin(self, now_s: float, position_ne: npt.ArrayLike) -> FourItemMission | None:
         """The autopilot link is back: Current from the vehicle's position now, wherever it is.
@@ -476,7 +498,8 @@ class WaypointGenerator:
                           window=2)
         # Never rejoin past a target the vehicle was still on its way to: off the path, a
         # later leg (the way back home, say) can be nearer than the one it was flying.
-        marks = [i for i in range(floor, idx) if self._is_mark(i)]
+        marks = [i for i in range(floor, idx)
+                 if self._is_mark(i) and not self._visited(self.waypoints.ne[i])]
         self.current_index = self._clear_rejoin(pos, marks[0] if marks else idx)
         self._retime(now_s, pos)
         self.last_upload = self._mission(now_s)
@@ -596,13 +619,20 @@ class WaypointGenerator:
 
     def _been_near(self, q: FloatArray, pos: FloatArray) -> bool:
         """Did the vehicle come within twice the acceptance radius of `q` since the last tick
-        (the straight stretch from where it was then to `pos`)?"""
+        (the straight stretch from where it was then to `pos`), or is `q` a visited target?"""
+        if self._visited(q):
+            return True
         a = pos if self._from_ne is None else self._from_ne
         ab = pos - a
         denom = float(ab @ ab)
         u = 0.0 if denom <= 0.0 else min(1.0, max(0.0, float((q - a) @ ab) / denom))
         closest = a + u * ab
         return float(np.hypot(*(q - closest))) <= 2.0 * self.params.acceptance_radius_m
+
+    def _visited(self, q: FloatArray) -> bool:
+        """Is `q` (a mark: a target's waypoint) where a visited target was?"""
+        near = max(self.params.visit_radius_m, self.params.acceptance_radius_m)
+        return any(float(np.hypot(*(q - v))) <= near for v in self._visited_ne)
 
     def _commit_end(self, total: Trajectory, want_s: float) -> float:
         """The committed part ends at `want_s`, or at a mark up to `visit_span_s` later. The

@@ -387,6 +387,30 @@ def test_a_target_passed_between_two_late_ticks_is_not_flown_again() -> None:
     assert float(cur[1]) > 1.0, cur  # on the leg east, not back to the corner
 
 
+@pytest.mark.parametrize("recommit", [False, True])
+def test_a_visited_target_is_passed_however_wide_the_ticks_saw_it(recommit: bool) -> None:
+    """The aircraft passed its target within the visit radius (the daemon's 10 Hz track saw
+    it), but the straight stretch between two 1 Hz positions (the second 27 s late) stayed
+    62 m off. Current must not stay at that target's waypoint: the same route is never sent
+    again, and the aircraft, its mission flown, circled home for 500 s with three targets
+    unflown."""
+    target = (1000.0, 0.0)
+    plan = route([(0, 0), target, (1000, 1000), (0, 0)])
+    mark_s = 1000.0 / SPEED
+    marked = Trajectory.of(plan.times_s, plan.ne, (mark_s,), (target,))
+    gen = WaypointGenerator(params(recommit_ticks=1000, visit_radius_m=50.0), FRAME, HOME)
+    fly(gen, marked, 53, evolve={0: marked})  # 64 m short of it
+    assert gen.waypoints is not None
+    assert float(np.hypot(*(gen.waypoints.ne[gen.current_index] - target))) < 1.0
+    gen.note_visit(target)
+    if recommit:
+        gen.counter = gen.params.recommit_ticks  # the next tick re-commits
+    o = gen.tick(80.0, (1040.0, 440.0), None)  # the chord from (936, 0) 62 m off it
+    assert o.upload is not None
+    cur = FRAME.to_local(o.upload.current.lat, o.upload.current.lon)
+    assert float(np.hypot(*(cur - target))) > 100.0, cur  # on, not back to the target
+
+
 class Aircraft:
     """A fixed wing flying the uploaded 4-item missions the way the autopilots do: constant
     speed, turn rate limited by the minimum turn radius, on to the next item once within the
