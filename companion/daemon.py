@@ -86,6 +86,7 @@ from ecops.waypoints import (
     CommitPoint,
     FourItemMission,
     KeepOut,
+    RanOutWatch,
     Trajectory,
     WaypointGenerator,
     WaypointParams,
@@ -101,6 +102,7 @@ HARD_STOP_WALL_S = 1.6  # ...whatever happens: then zenoh is closed and the proc
 STATE_SAVE_WALL_S = 5.0  # state.json in the state directory at most this often
 FAILSAFE_GRACE_S = 60.0  # after a link_back, a failsafe RTL/LOITER is taken back (sim s)
 ALLOCATION_WAIT_S = 20.0  # after activation, hold this long (sim) for a first task
+RAN_OUT_S = 10.0  # the autopilot on its final Home item this long (sim) with a plan unflown
 MISSED_VISIT_S = 30.0  # a committed target not visited this long after its plan time: replan
 MISSED_LAG_MAX_S = 120.0  # ...plus how late the vehicle is on its plan, up to this
 MAX_INBOX = 5000  # market messages buffered between two coordination ticks
@@ -186,6 +188,7 @@ class Daemon:
         self._offline_rooted = False
         self._rejoin_until = -math.inf
         self._off_auto_ticks = 0
+        self._ran_out = RanOutWatch(RAN_OUT_S)
         self._failsafe_texts = 0
         self._failsafe_owed = False  # a failsafe RTL/LOITER not taken back yet
         self._resume_pending = False  # stopped (SIGSTOP) and the market not told yet
@@ -1142,6 +1145,7 @@ class Daemon:
             self._command_wake.set()
         elif self.link_up:
             self._failsafe_check(now)
+            self._ran_out_check(now)
             pos = self.position_ne()
             best = planning.best
             if pos is not None:
@@ -1210,6 +1214,21 @@ class Daemon:
             self._failsafe_owed = False
             self._off_auto_ticks = 0
             self.event("failsafe_mode", mode=mode.value)
+            self._rejoin = True
+            self._command_wake.set()
+
+    def _ran_out_check(self, now: float) -> None:
+        """A vehicle never circles home with its plan unflown (`RanOutWatch`): the mission is
+        made again from where it is (a rejoin)."""
+        gen, tel = self.generator, self.autopilot.telemetry
+        if gen is None or gen.waypoints is None or self._pending is not None or self._rejoin:
+            self._ran_out.since_s = None
+            return
+        plan_left = gen.current_index < len(gen.waypoints) - 1 and any(
+            t not in self.visited for t in self.view.tasks)
+        on_final_home = tel.mode is FlightMode.AUTO and tel.mission_current == 3
+        if self._ran_out.update(now, on_final_home=on_final_home, plan_left=plan_left):
+            self.event("mission_ran_out", current=gen.current_index)
             self._rejoin = True
             self._command_wake.set()
 

@@ -697,3 +697,29 @@ class WaypointGenerator:
         return four_item_mission(self.frame, self.home, wp[i], wp[j], alt_m=p.altitude_m,
                                  acceptance_radius_m=p.acceptance_radius_m,
                                  current_index=i, now_s=now_s, final_loiter=p.final_loiter)
+
+
+@dataclass
+class RanOutWatch:
+    """Says when a vehicle has flown its whole 4-item mission with its plan unflown.
+
+    The autopilot on the final Home item (flying there or holding) while the generator's Current
+    is not the plan's end and tasks remain means no upload came in time (a rule that held
+    Current back, a lost upload). Held for `after_s` (an upload just sent is not yet the
+    autopilot's mission), it asks once for the mission to be made again from where the vehicle
+    is; then it watches afresh."""
+
+    after_s: float = 10.0
+    since_s: float | None = None
+
+    def update(self, now_s: float, *, on_final_home: bool, plan_left: bool) -> bool:
+        if not (on_final_home and plan_left):
+            self.since_s = None
+            return False
+        if self.since_s is None:
+            self.since_s = now_s
+            return False
+        if now_s - self.since_s < self.after_s:
+            return False
+        self.since_s = None
+        return True

@@ -14,6 +14,7 @@ from ecops.mission import Mission
 from ecops.waypoints import (
     ItemKind,
     KeepOut,
+    RanOutWatch,
     Trajectory,
     WaypointGenerator,
     WaypointParams,
@@ -576,3 +577,22 @@ def test_keep_out_rejects_a_bad_clearance() -> None:
     _, mission = around_corner(40.0)
     with pytest.raises(ValueError, match="clearance"):
         KeepOut.of_mission(mission, -1.0)
+
+
+def test_a_mission_flown_to_its_end_with_the_plan_left_asks_for_a_new_one_once() -> None:
+    w = RanOutWatch(after_s=10.0)
+    assert not w.update(0.0, on_final_home=True, plan_left=True)
+    assert not w.update(9.9, on_final_home=True, plan_left=True)  # an upload may be on its way
+    assert w.update(10.0, on_final_home=True, plan_left=True)
+    assert not w.update(11.0, on_final_home=True, plan_left=True)  # once, then afresh
+    assert w.update(21.0, on_final_home=True, plan_left=True)
+    # home at the end of the plan, or flying the mission's Current/Next: nothing to do
+    for t in range(30, 100, 5):
+        assert not w.update(float(t), on_final_home=True, plan_left=False)
+    for t in range(100, 200, 5):
+        assert not w.update(float(t), on_final_home=False, plan_left=True)
+    # a gap resets the wait
+    assert not w.update(200.0, on_final_home=True, plan_left=True)
+    assert not w.update(205.0, on_final_home=False, plan_left=True)
+    assert not w.update(212.0, on_final_home=True, plan_left=True)
+    assert w.update(222.0, on_final_home=True, plan_left=True)
