@@ -1,38 +1,112 @@
-"""`PlannerValuer`: the evolutionary planner seen as a market valuer, plus plan-following.
+"""`PlannerValuer`: a vehicle's evolutionary planner as its market valuer, and its plan.
 
-`ecops.planner.VehiclePlanner` already answers the market's questions (`value_of`,
-`update_target`, `remove_target`, `set_tasks`); this wrapper adds what a simulated vehicle
-needs: `step(generations)` between market events, the best `plan()`, and `advance_to(t_s)`,
-which commits the plan up to `t_s` (the vehicle flew it: re-root there) and returns the
-tasks visited on the way.
+One class for every consumer: the companion daemon (which runs it on its worker thread and
+flies it), the fleet harness and `groundstation plan` (which simulate the flight with
+`advance_to`). `ecops.planner.VehiclePlanner` answers the market's questions; this adds the
+committed trajectory (tasks the flown part visits stay this vehicle's at full value), sensor
+reports, overdue commitments handed back to the planner, and the departure at activation.
+Pure and single-threaded: the caller owns the thread.
 """
 
 from __future__ import annotations
 
-from collections.abc import Iterable
+import copy
+import math
+from collections.abc import Mapping
 
 from ecops.mission import Target
-from ecops.planner import Plan, VehiclePlanner
+from ecops.planner import Plan, VehiclePlanner, VehicleState
 
 
 class PlannerValuer:
+    """`VehiclePlanner` as the market's `TaskValuer`, aware of the committed trajectory.
+
+    When the planner is re-rooted at the end of the committed trajectory, tasks the committed
+    part already flies through leave the planner (`committed_tasks`): the vehicle will visit
+    them whatever the evolving path does. For the market they are still this vehicle's, worth
+    their full reward, so they are never sold cheaply to a vehicle that would fly there too.
+    A committed task the vehicle has not visited well after the plan had it there (the flight
+    went otherwise: a gust, a dropout, a skipped waypoint) goes back to the planner
+    (`take_back_overdue`), so it is planned again rather than forgotten.
+    In the daemon it runs on the worker thread only.
+    """
+
     def __init__(self, planner: VehiclePlanner) -> None:
         self.planner = planner
+        self.committed: dict[str, float] = {}  # task -> reward, flown by the committed part
+        self.committed_at: dict[str, float] = {}  # task -> planned visit (mission time)
+        self.owned: frozenset[str] = frozenset()
+        # target -> (t_s, position_ne, velocity_mps) of its latest sensor report
+        self.reports: dict[str, tuple[float, tuple[float, float], tuple[float, float]]] = {}
+        # The two copies a departure evolves (`depart_begin` .. `depart_end`): the market runs
+        # between their batches and what it changes (tasks, targets) reaches them too.
+        self._departing: tuple[VehiclePlanner, ...] = ()
+
+    def _planners(self) -> tuple[VehiclePlanner, ...]:
+        """Every planner a change of tasks or targets must reach."""
+        return (self.planner, *self._departing)
 
     # --- TaskValuer ----------------------------------------------------------------------
     def value_of(self, task_ids: frozenset[str]) -> float:
-        return self.planner.value_of(frozenset(task_ids))
+        ids = frozenset(task_ids)
+        fixed = sum(r for t, r in self.committed.items() if t in ids)
+        return float(self.planner.value_of(ids - self.committed.keys()) + fixed)
 
     def update_target(self, target: Target) -> None:
-        self.planner.update_target(target)
+        seen = self.reports.get(target.id)
+        if seen is not None:  # the market's spec is the old prediction; the report is newer
+            t_s, ne, vel = seen
+            target = target.observed(t_s, ne, vel, self.planner.mission.frame)
+        for p in self._planners():
+            p.update_target(target)
+
+    def report_target(self, target_id: str, t_s: float, position_ne: tuple[float, float],
+                      velocity_mps: tuple[float, float]) -> str:
+        """A sensor report: where `target_id` was at mission time `t_s`, how it moves.
+
+        Returns "updated", or why it changed nothing: "unknown" (not a target this planner
+        has heard of: a pop-up not revealed yet, a typo), "stale" (not newer than the last
+        report). A committed task whose prediction moved by more than half the visit radius
+        at its planned visit goes back to the planner: the committed path flies to where the
+        target was thought to be."""
+        last = self.reports.get(target_id)
+        if last is not None and t_s <= last[0]:
+            return "stale"
+        try:
+            old = self.planner.known_target(target_id)
+        except KeyError:
+            return "unknown"
+        self.reports[target_id] = (t_s, position_ne, velocity_mps)
+        new = old.observed(t_s, position_ne, velocity_mps, self.planner.mission.frame)
+        for p in self._planners():
+            p.update_target(new)
+        tv = self.committed_at.get(target_id)
+        if tv is not None:
+            a, b = old.position_at(tv), new.position_at(tv)
+            if math.hypot(a[0] - b[0], a[1] - b[1]) > 0.5 * self.planner.mission.visit_radius_m:
+                self.committed.pop(target_id, None)
+                self.committed_at.pop(target_id, None)
+                for p in self._planners():
+                    p.set_tasks(sorted(self.owned - self.committed.keys()))
+        return "updated"
 
     def remove_target(self, target_id: str) -> None:
-        self.planner.remove_target(target_id)
+        self.committed.pop(target_id, None)
+        self.committed_at.pop(target_id, None)
+        self.owned = self.owned - {target_id}
+        for p in self._planners():
+            p.remove_target(target_id)
 
     def set_tasks(self, task_ids: frozenset[str]) -> None:
-        self.planner.set_tasks(sorted(task_ids))
+        self.owned = frozenset(task_ids)
+        # a committed task sold anyway is no longer ours to count
+        for t in [t for t in self.committed if t not in self.owned]:
+            del self.committed[t]
+            self.committed_at.pop(t, None)
+        for p in self._planners():
+            p.set_tasks(sorted(self.owned - self.committed.keys()))
 
-    # --- planning and plan-following -------------------------------------------------------
+    # --- planning ------------------------------------------------------------------------
     def step(self, generations: int) -> Plan:
         return self.planner.step(generations)
 
@@ -40,7 +114,8 @@ class PlannerValuer:
         return self.planner.best()
 
     def advance_to(self, t_s: float) -> tuple[str, ...]:
-        """The vehicle flew its best plan up to `t_s`: re-root there; tasks visited meanwhile."""
+        """A simulated vehicle (the fleet harness) flew its best plan up to `t_s`: re-root there;
+        the tasks it visited meanwhile (it flies the plan exactly, so nothing stays committed)."""
         if t_s <= self.planner.root.t_s:
             return ()
         best = self.planner.best()
@@ -48,5 +123,67 @@ class PlannerValuer:
         self.planner.reroot(best.state_at(t_s))
         return tuple(sorted(set(visited) | set(self.planner.committed_tasks)))
 
-    def owned(self) -> Iterable[str]:
-        return self.planner.tasks
+    def reroot(self, state: VehicleState, visits: Mapping[str, float] | None = None) -> None:
+        """Re-root at the commit point; `visits` are the visit times of the plan the committed
+        trajectory was taken from (default: the planner's best now)."""
+        if visits is None:
+            visits = self.planner.best().visit_times_s
+        self.planner.reroot(state, visits)
+        for t in self.planner.committed_tasks:
+            self.committed[t] = self.planner.known_target(t).reward
+            self.committed_at[t] = visits.get(t, state.t_s)
+
+    def retime(self, t_s: float) -> None:
+        shift = t_s - self.planner.root.t_s
+        self.planner.retime(t_s)
+        self.committed_at = {t: v + shift for t, v in self.committed_at.items()}
+
+    def take_back_overdue(self, now_s: float, grace_s: float,
+                          visited: frozenset[str]) -> list[str]:
+        """Committed tasks still not visited `grace_s` after their planned visit: plan them
+        again. Returns their ids."""
+        late = [t for t, v in self.committed_at.items()
+                if now_s > v + grace_s and t not in visited and t in self.owned]
+        if late:
+            for t in late:
+                self.committed.pop(t, None)
+                self.committed_at.pop(t, None)
+            for p in self._planners():
+                p.set_tasks(sorted(self.owned - self.committed.keys()))
+        return late
+
+    def depart(self, state: VehicleState, generations: int) -> float:
+        """The whole departure in one call (`depart_begin`, `depart_step`, `depart_end`)."""
+        self.depart_begin(state)
+        self.depart_step(generations)
+        return self.depart_end()
+
+    def depart_begin(self, state: VehicleState) -> None:
+        """Activation: plan from where the holding vehicle really is. Re-laying the off-line
+        population from another point of the holding circle (another heading) can strand it
+        in a poor task order, so a re-seeded copy is evolved too and the better one kept.
+        The holding vehicle flew none of the off-line plan, however long it held (a vehicle
+        given its first task well after activation): the plans are re-timed to the departure
+        before they are re-laid, or the re-rooting would trim the holding time off them as
+        flown and drop every task they reached by then as done. The copies are evolved in
+        batches (`depart_step`, one worker call each), so the market's step — and with it a
+        coordinator's heartbeat — never waits for the whole departure."""
+        kept = copy.deepcopy(self.planner)
+        kept.retime(state.t_s)
+        kept.reroot(state)
+        fresh = copy.deepcopy(self.planner)
+        fresh.retime(state.t_s)
+        fresh.reroot(state)
+        fresh.reseed(fresh.config.mu)  # every heuristic seed, detours included, from `state`
+        self._departing = (kept, fresh)
+
+    def depart_step(self, generations: int) -> None:
+        for p in self._departing:
+            p.step(generations)
+
+    def depart_end(self) -> float:
+        """Keep the better of the two copies; its J."""
+        kept, fresh = self._departing
+        self._departing = ()
+        self.planner = fresh if fresh.best().J > kept.best().J else kept
+        return self.planner.best().J
