@@ -23,7 +23,7 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
 from companion import wire
@@ -157,8 +157,7 @@ def test_sitl_run_range_checks(option: str, value: str) -> None:
     ok = {"--speedup": _float_outside(1e-300, math.inf), "--loss-pct": _float_outside(0.0, 100.0),
           "--instance": lambda t: int(t) if 1 <= int(t) <= 250 else int("x"),
           "--mission-capacity": lambda t: int(t) if 1 <= int(t) <= 10_000 else int("x")}[option]
-    if not _rejects(ok)(value):
-        return  # a valid value: it would fly
+    assume(_rejects(ok)(value))  # a valid value would fly
     code, out, err = _run(sitl_cli.main, ["run", "--out", "udpout:127.0.0.1:9",
                                           f"{option}={value}"])
     _one_line_error(code, out, err, "ecops-sitl")

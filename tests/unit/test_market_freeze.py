@@ -7,7 +7,7 @@ a notice meant for a stale coordinator does not make the current one claim again
 from __future__ import annotations
 
 import pytest
-from hypothesis import given, settings
+from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
 from ecops.fleet import Fleet, NetConfig
@@ -76,8 +76,7 @@ def test_thaw_after_any_long_freeze(seed: int, frozen_s: float) -> None:
     fleet, _ = make_fleet(seed, 3, 8, CFG, NET)
     assert fleet.run_until_quiet(120.0)
     c = fleet.coordinator()
-    if c is None or not c.vehicle.claims():
-        return  # the set-up needs a coordinator that flies something
+    assume(c is not None and c.vehicle.claims())  # the set-up needs a coordinator that flies
     _freeze_coordinator(seed, frozen_s)
 
 

@@ -5,7 +5,7 @@ else, and no task ever has two owners."""
 from __future__ import annotations
 
 import pytest
-from hypothesis import given, settings
+from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
 from ecops.market.config import MarketConfig
@@ -63,8 +63,8 @@ def test_a_restored_vehicle_never_gets_back_what_it_visited(down_s: float,
 def test_restore_keeps_one_owner_per_task(seed: int, down_s: float, report_visit: bool) -> None:
     fleet, _ = make_fleet(seed, 3, 8, CFG)
     assert fleet.run_until_quiet(120.0)
-    if any(len(fleet.allocation()[v]) < 2 for v in fleet.live()[1:]):
-        return  # the set-up needs a victim with two tasks
+    # the set-up needs a victim with two tasks
+    assume(all(len(fleet.allocation()[v]) >= 2 for v in fleet.live()[1:]))
     _crash_and_restore(seed, down_s, report_visit)
 
 
