@@ -61,6 +61,7 @@ from companion.coordination import (
     market_config,
     operator_check,
 )
+from companion.journal import JOURNAL_NAME, Journal
 from companion.network import (
     VEHICLE_ID,
     Command,
@@ -143,6 +144,7 @@ class Daemon:
         self.clock = SimClock(cfg.runtime.speedup)
         self.notifier = notifier or Notifier()
         self.state_dir = StateDir(cfg.runtime.state_dir)
+        self.journal = Journal(cfg.runtime.state_dir / JOURNAL_NAME)
         self.stall = StallWatch()
         self.incarnation = 0
         self.autopilot = AutopilotLink(
@@ -289,13 +291,24 @@ class Daemon:
     # --- events and state --------------------------------------------------------------------
 
     def event(self, kind: str, **fields: Any) -> None:
-        """One log line per event that matters; the same as JSON on zenoh for the GS/run record."""
+        """One log line per event that matters (for people); the same in the journal, exact,
+        and as JSON on zenoh for the ground station and the run record."""
         t = self.mission_time()
         detail = " ".join(f"{k}={v}" for k, v in fields.items())
         log.info("%s %s%s", kind, detail, f" (t={t:.1f})" if t is not None else "")
+        self._journal(kind, **fields)
         if self.network is not None and self.network.is_open:
             self.network.publish_event({"t": None if t is None else round(t, 2), "kind": kind,
                                         "vehicle": self.vid, **fields})
+
+    def _journal(self, kind: str, **fields: Any) -> None:
+        # `vehicle` is this daemon; an event's own `vehicle` (a market event about another
+        # vehicle: lost, joined) is its `subject`.
+        self.journal.write({"t": self.mission_time(), "clock_s": self.clock.now(),
+                            "wall_s": time.time(), "kind": kind, "vehicle": self.vid,
+                            "daemon_incarnation": self.incarnation,
+                            **{("subject" if k == "vehicle" else k): v
+                               for k, v in fields.items()}})
 
     def mission_time(self) -> float | None:
         if self.activated_at_s is None:
@@ -377,6 +390,7 @@ class Daemon:
             self.state_dir.prepare()
             self.stall.start()
             self.incarnation = self.state_dir.next_incarnation()
+            self._journal("up", team=self.cfg.vehicle.team, speedup=self.cfg.runtime.speedup)
             self.network.guard = self._make_guard()
             if self.key is not None:
                 log.info("team key loaded (fingerprint %s); every market message and command "

@@ -4,9 +4,10 @@ For every fault `ecops-sitl fly` played (`fault` events), when the team noticed 
 lost vehicle's tasks had new owners and when those were visited; who owned what when; which
 target was reported visited by whom.
 
-The daemons' events are read from their logs (`logs/<vehicle>-companion.log`, one line per
-event): what a daemon publishes on zenoh in the moment it comes back (SIGCONT, a restart) is
-lost while its sessions open again, the log has it. Every time is the orchestrator's mission
+The daemons' events are read from their journals (`state/<vehicle>/events.jsonl`, exact
+times; the logs, `logs/<vehicle>-companion.log`, in an older record): what a daemon publishes on
+zenoh in the moment it comes back (SIGCONT, a restart) is lost while its sessions open again,
+the journal has it. Every time is the orchestrator's mission
 time: its own events' `t`; a daemon's `t` (which starts at its own receipt of `activate`, which
 a loaded CPU delays by seconds) plus the offset its zenoh events show (`t_fly`, stamped on
 receipt, minus `t`). A market event's `t_market` (when the market decided it, on the daemon's
@@ -28,9 +29,11 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
+from companion.journal import JOURNAL_NAME, read_journal
 from groundstation.record import read_jsonl
 
 Event = dict[str, Any]
+ROUNDING_S = 0.01  # a zenoh event's `t` is rounded to this
 
 
 def when(e: Event) -> float:
@@ -160,11 +163,34 @@ _UP_LINE = re.compile(r" INFO companion: ecops-companion \S+ \(team .*\) up;")
 
 
 def log_events(run_dir: Path, vehicle: str, events: list[Event]) -> list[Event]:
-    """The daemon's own events from its log (`logs/<vehicle>-companion.log`), `t_fly` from the
-    daemon's `t` by the offset its zenoh events in `events` show (median of `t_fly - t`), for
-    each process apart: a restarted daemon's restored clock sits another 0.6 s or so off the
-    orchestrator's, and one median over both put its re-election at the end of a run (after
-    the orchestrator began to stop the daemons) before the stop."""
+    """The daemon's own events, `t_fly` from the daemon's `t` by the offset its zenoh events in
+    `events` show (median of `t_fly - t`), for each process apart: a restarted daemon's
+    restored clock sits another 0.6 s or so off the orchestrator's, and one median over both
+    put its re-election at the end of a run (after the orchestrator began to stop the daemons)
+    before the stop. Read from the daemon's journal (`state/<vehicle>/events.jsonl`: exact
+    times, one life per incarnation), or from its log in a record made before there was one."""
+    runs = _journal_runs(run_dir, vehicle)
+    if runs is None:
+        runs = _log_runs(run_dir, vehicle)
+    return _on_fly_clock(runs, vehicle, events)
+
+
+def _journal_runs(run_dir: Path, vehicle: str) -> list[list[Event]] | None:
+    path = run_dir / "state" / vehicle / JOURNAL_NAME
+    if not path.is_file():
+        return None
+    runs: dict[object, list[Event]] = {}  # one list per process, in order of appearance
+    for rec in read_journal(path):
+        if rec.get("vehicle") != vehicle or rec.get("kind") == "up":
+            continue
+        t = rec.get("t")
+        ev: Event = {**rec, "source": "companion", "from_log": True,
+                     "t": None if t is None else float(t)}
+        runs.setdefault(rec.get("daemon_incarnation"), []).append(ev)
+    return list(runs.values())
+
+
+def _log_runs(run_dir: Path, vehicle: str) -> list[list[Event]]:
     path = run_dir / "logs" / f"{vehicle}-companion.log"
     if not path.exists():
         return []
@@ -185,15 +211,21 @@ def log_events(run_dir: Path, vehicle: str, events: list[Event]) -> list[Event]:
             if eq and k not in ev:
                 ev[k] = _value(val)
         runs[-1].append(ev)
+    return runs
+
+
+def _on_fly_clock(runs: list[list[Event]], vehicle: str, events: list[Event]) -> list[Event]:
     mine = [e for e in events if e.get("source") == "companion" and e.get("vehicle") == vehicle
             and e.get("t") is not None and e.get("t_fly") is not None]
     overall = [when(e) - float(e["t"]) for e in mine]
     out: list[Event] = []
     for i, run in enumerate(runs):
-        times = [float(e["t"]) for e in run if e["t"] is not None]
         # this process's zenoh events: those in its span of daemon time, up to the next's start
-        nxt = [float(e["t"]) for later in runs[i + 1:] for e in later if e["t"] is not None]
-        lo = min(times) if times else math.inf
+        # (less the zenoh events' rounding of `t` to 0.01 s)
+        times = [float(e["t"]) - ROUNDING_S for e in run if e["t"] is not None]
+        nxt = [float(e["t"]) - ROUNDING_S for later in runs[i + 1:] for e in later
+               if e["t"] is not None]
+        lo = -math.inf if i == 0 else (min(times) if times else math.inf)
         hi = min(nxt) if nxt else math.inf
         offsets = [when(e) - float(e["t"]) for e in mine if lo <= float(e["t"]) < hi]
         offset = statistics.median(offsets or overall or [0.0])
