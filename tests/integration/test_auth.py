@@ -256,8 +256,13 @@ def test_strangers_are_refused_logged_and_counted(tmp_path: Path, free_port: Cal
         sub.undeclare()
         rogue.close()
 
-    # The operator with the key still commands the team.
-    p = gs(z1, "activate", key_path=team_key)
+    # The control shadowed uav2 (its signed frames now count as replays to uav1), so the team
+    # cannot form again: `activate` says so and changes nothing; with --force the operator with
+    # the key still commands the team.
+    p = gs(z1, "activate", "--ready-timeout-s", "5", key_path=team_key)
+    assert p.returncode == 1 and "team not formed" in p.stderr and "uav2" in p.stderr, p.stderr
+    assert not any(s["active"] for s in states(z1)["vehicles"].values())
+    p = gs(z1, "activate", "--ready-timeout-s", "0", "--force", key_path=team_key)
     assert p.returncode == 0, p.stderr
     assert all(s["active"] for s in states(z1)["vehicles"].values())
     for d in (d1, d2):
