@@ -17,9 +17,12 @@ zenoh events (mission time), never from the wall clock.
   gives one vehicle everything; the paper's time-dependent weights are what make sharing pay.
   One vehicle cannot reach both by 180 s (at least 207 s), two can (about 120 s each).
 
-Judged by sim time only (mission time from the daemons, tlog stamps from the SITL), so a
-loaded CPU makes them slower, not flaky. Cost on 2 shared cores: about 35-100 s of wall time
-each (speed-up 10).
+Judged by sim time (mission time from the daemons, tlog stamps from the SITL). A loaded CPU
+still costs sim time where the daemons compute: at speed-up 10 a second of wall time spent
+planning or trading is 10 s of the aircraft circling. So the team is activated only once it is
+formed and its market converged (as `groundstation activate` waits), and a departure evolves
+for at most 5 s of mission time; measured on 2 unloaded cores, t2 (window to 180 s) is visited
+at 143-148 s. Cost on 2 shared cores: about 35-100 s of wall time each (speed-up 10).
 """
 
 from __future__ import annotations
