@@ -92,19 +92,14 @@ def test_a_committed_target_not_visited_is_planned_again() -> None:
     assert "t1" in v.planner.tasks and "t1" not in v.committed
 
 
-def test_the_departure_leaves_the_worker_to_the_market_between_its_batches() -> None:
-    """The departure evolves two copies of the population for 20 generations each. Done in one
-    worker call, it held the worker — and with it the market's step, so a coordinator's
-    heartbeat — for 1-2.4 s wall on a loaded machine, longer than the team's presence timeout:
-    the coordinator's term went silent and another vehicle claimed one. In batches, a market
-    step asked for meanwhile runs before the departure is over, and a task it sells or buys
-    reaches the plan the departure keeps."""
+def _departing_runner(speedup: float) -> tuple[Any, Worker, PlanningRunner, list[str]]:
+    """A Fig. 13 planner holding t1-t3 on a worker whose calls are logged by name (`order`)."""
     v = make_planner(FIG13, "uav1", 1000)
     v.reroot(VehicleState(150.0, 0.0, 0.0, 0.0, 1.0))
     v.planner.step(2)
     v.set_tasks(frozenset({"t1", "t2", "t3"}))
     worker = Worker("test-brain")
-    runner = PlanningRunner(v, worker, speedup=5.0, cpu_fraction=0.5)
+    runner = PlanningRunner(v, worker, speedup=speedup, cpu_fraction=0.5)
     order: list[str] = []
     run = worker.run
 
@@ -113,6 +108,17 @@ def test_the_departure_leaves_the_worker_to_the_market_between_its_batches() -> 
         return await run(fn, *args)
 
     worker.run = logged  # type: ignore[method-assign]
+    return v, worker, runner, order
+
+
+def test_the_departure_leaves_the_worker_to_the_market_between_its_batches() -> None:
+    """The departure evolves two copies of the population for 20 generations each. Done in one
+    worker call, it held the worker — and with it the market's step, so a coordinator's
+    heartbeat — for 1-2.4 s wall on a loaded machine, longer than the team's presence timeout:
+    the coordinator's term went silent and another vehicle claimed one. In batches, a market
+    step asked for meanwhile runs before the departure is over, and a task it sells or buys
+    reaches the plan the departure keeps."""
+    v, worker, runner, order = _departing_runner(speedup=5.0)
 
     def market_step() -> None:  # what the market may do mid-departure: sell t3
         v.set_tasks(frozenset({"t1", "t2"}))
@@ -140,20 +146,7 @@ def test_the_departure_leaves_the_worker_to_the_market_between_its_batches() -> 
 def test_a_departure_out_of_budget_sends_the_vehicle_after_one_batch() -> None:
     """The vehicle circles while its departure evolves: past its budget (mission seconds, as
     wall time at the speed-up) it leaves with what one batch gave, never with none."""
-    v = make_planner(FIG13, "uav1", 1000)
-    v.reroot(VehicleState(150.0, 0.0, 0.0, 0.0, 1.0))
-    v.planner.step(2)
-    v.set_tasks(frozenset({"t1", "t2", "t3"}))
-    worker = Worker("test-brain")
-    runner = PlanningRunner(v, worker, speedup=10.0, cpu_fraction=0.5)
-    order: list[str] = []
-    run = worker.run
-
-    async def logged(fn: Any, *args: Any) -> Any:
-        order.append(getattr(fn, "__name__", "?"))
-        return await run(fn, *args)
-
-    worker.run = logged  # type: ignore[method-assign]
+    _, worker, runner, order = _departing_runner(speedup=10.0)
     try:
         result = asyncio.run(runner.tick(
             1.0, depart=VehicleState(150.0, 30.0, math.radians(90.0), 3.0, 1.0),
