@@ -519,14 +519,23 @@ class VehiclePlanner:
         return self._score_rows(segs, table, q_cap)
 
     def _score_rows(self, segs: SegmentArrays, table: TaskTable, q_cap: int) -> Evaluation:
+        """Score candidates sampled `q` times each, `rows_per_chunk(q, n)` candidates at a
+        time: the objective's (P, Q, n) arrays stay within `SCORE_CHUNK_CELLS` cells however
+        many candidates a batch has (candidates are scored independently)."""
         total = segs.total_length
         ds = self.sample_step_m
         q = min(math.ceil(float(total.max(initial=0.0)) / ds) + 1, q_cap)
         arc_s = np.arange(q, dtype=np.float64) * ds
-        pos, _, _ = segs.sample(arc_s)
-        valid = arc_s[None, :] <= total[:, None]
         times = np.asarray(self._root.t_s + arc_s / self.speed_mps, dtype=np.float64)
-        return self.objective.evaluate(pos, valid, times, total, self._root.fuel_fraction, table)
+        step = rows_per_chunk(q, len(table))
+        parts: list[Evaluation] = []
+        for lo in range(0, max(total.size, 1), step):
+            rows = np.arange(lo, min(lo + step, total.size))
+            pos, _, _ = _rows(segs, rows).sample(arc_s)
+            valid = arc_s[None, :] <= total[rows, None]
+            parts.append(self.objective.evaluate(pos, valid, times, total[rows],
+                                                 self._root.fuel_fraction, table))
+        return parts[0] if len(parts) == 1 else Evaluation.concat(parts)
 
     def _make_plan(self, g: Genome, table: TaskTable) -> Plan:
         segs, _ = self._build(g, table)
@@ -697,12 +706,7 @@ class VehiclePlanner:
         top = np.argsort(-self._ev.rank_key, kind="stable")[:width]
         g = self._pop.take(top)
         ids = self._tasks
-        for tid in [t for t in ids if t not in task_ids]:
-            i = ids.index(tid)
-            pos = np.argmax(g.order == i, axis=1)
-            g = g.remove_task(i)
-            g = Genome.concat([g, _cleared(g, pos)])  # variant: fresh leg past the gap
-            ids = ids[:i] + ids[i + 1:]
+        g, ids = _removal_variants(g, ids, [t for t in ids if t not in task_ids])
         for tid in sorted(task_ids - set(ids)):
             n = g.n_tasks
             rows = np.repeat(np.arange(g.size), n + 2)
@@ -754,6 +758,15 @@ def _lay(pos: FloatArray, head: FloatArray, s: FloatArray, curvature: FloatArray
 _SPLIT_GAIN = 0.9
 """Score a batch in two parts when that leaves at most this share of its samples."""
 
+SCORE_CHUNK_CELLS = 1 << 21
+"""Most candidate x sample x task cells the objective scores at once (its largest temporary,
+the (P, Q, n, 2) offsets to the targets, is then 32 MiB)."""
+
+
+def rows_per_chunk(q: int, n_tasks: int) -> int:
+    """Candidates scored together when each has `q` samples and there are `n_tasks` tasks."""
+    return max(1, SCORE_CHUNK_CELLS // (max(q, 1) * max(n_tasks, 1)))
+
 
 def _rows(segs: SegmentArrays, rows: IntArray) -> SegmentArrays:
     return SegmentArrays(segs.start_ne[rows], segs.start_heading[rows], segs.curvature[rows],
@@ -788,6 +801,28 @@ def _rows_equal(a: Genome, b: Genome, rows_b: IntArray) -> BoolArray:
     same &= np.all((a.seg_len == b.seg_len[rows_b]).reshape(p, -1), axis=1)
     same &= np.all((a.seg_k == b.seg_k[rows_b]).reshape(p, -1), axis=1)
     return np.asarray(same, dtype=np.bool_)
+
+
+def _removal_variants(
+    g: Genome, ids: tuple[str, ...], remove: list[str]
+) -> tuple[Genome, tuple[str, ...]]:
+    """The members of `g` without the tasks `remove`, each as it was and with fresh legs
+    past the gaps: one variant per gap with only that leg cleared, and (for two gaps or more)
+    one with every such leg cleared, so at most `g.size * (len(remove) + 2)` rows. (Every
+    subset of gaps cleared would be 2^k rows: a query for the empty set of a vehicle owning
+    20 tasks would lay out millions of candidates.) Returns the genome and its task ids."""
+    keep, every = g, g
+    singles: list[Genome] = []
+    for tid in remove:
+        i = ids.index(tid)
+        pos = np.argmax(keep.order == i, axis=1)  # variants share the members' orders
+        keep, every = keep.remove_task(i), every.remove_task(i)
+        singles = [s.remove_task(i) for s in singles]
+        singles.append(_cleared(keep, pos))
+        every = _cleared(every, pos)
+        ids = ids[:i] + ids[i + 1:]
+    parts = [keep, *singles, *([every] if len(remove) > 1 else [])]
+    return Genome.concat(parts), ids
 
 
 def _cleared(g: Genome, legs: IntArray) -> Genome:
