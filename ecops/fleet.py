@@ -275,10 +275,16 @@ class Fleet:
                 return
         self.now = max(self.now, t_end)
 
-    def run_until_quiet(self, t_max: float, quiet_rounds: int | None = None) -> bool:
+    def run_until_quiet(
+        self,
+        t_max: float,
+        quiet_rounds: int | None = None,
+        stop: Callable[[], bool] | None = None,
+    ) -> bool:
         """Run until the market has converged: nothing unassigned, no operator command pending,
         and the active coordinator has seen `quiet_rounds` rounds without a trade, the last of
-        them with every member's sell offers exhausted. False if `t_max` came first."""
+        them with every member's sell offers exhausted. False if `t_max` came first, or if
+        `stop()` (asked after every event, e.g. a planning budget) said to stop first."""
         q = quiet_rounds or self.config.quiet_rounds
 
         def done(f: Fleet) -> bool:
@@ -294,7 +300,7 @@ class Fleet:
                 and c.coordinator.phase == "idle"
             )
 
-        self.run_until(t_max, done)
+        self.run_until(t_max, done if stop is None else (lambda f: done(f) or stop()))
         return done(self)
 
     # --- observation ------------------------------------------------------------------------

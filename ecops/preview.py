@@ -7,7 +7,10 @@ vehicle's plan and returns the allocation, the routes and the objective as the J
 SPEC 5.3 (`PlanPreview.to_json`). Pop-up targets (`appears_at_s > 0`) are left out.
 
 Deterministic for a seed. A wall-clock budget can be imposed by passing `clock` (a callable
-returning seconds, e.g. `time.monotonic`) with `budget_s`: `ecops` itself reads no clock.
+returning seconds, e.g. `time.monotonic`) with `budget_s`: `ecops` itself reads no clock. The
+budget is checked before every value query, planning step and market event: once it is spent
+no more work is handed out, the market stops where it is (not converged) and each vehicle keeps
+the best plan it has for the tasks it holds; targets nobody holds yet are listed `unassigned`.
 """
 
 from __future__ import annotations
@@ -22,7 +25,7 @@ from ecops.fleet import Fleet, NetConfig
 from ecops.market.config import MarketConfig
 from ecops.market.planner_valuer import PlannerValuer
 from ecops.market.tasks import spec_of
-from ecops.mission import Mission
+from ecops.mission import Mission, Target
 from ecops.planner import Plan, PlannerConfig, VehiclePlanner
 
 ROUTE_STEP_M = 15.0
@@ -54,6 +57,7 @@ class PlanPreview:
     converged: bool
     market: Mapping[str, float | int]  # rounds, messages, bytes, sim seconds to converge
     skipped: Mapping[str, tuple[str, ...]]
+    unassigned: tuple[str, ...] = ()  # known targets the market had not allocated (budget)
 
     @property
     def j(self) -> float:
@@ -72,8 +76,42 @@ class PlanPreview:
             "planning_time_s": round(self.planning_time_s, 3),
             "feasible": {v: p.feasible for v, p in self.plans.items()},
             "skipped": {v: list(ts) for v, ts in self.skipped.items()},
+            "unassigned": list(self.unassigned),
             "market": dict(self.market),
         }
+
+
+class _BudgetSpent(Exception):
+    """The planning budget ran out in the middle of a market event."""
+
+
+class _Budgeted:
+    """A vehicle's `PlannerValuer` that takes no new work once the budget is spent: a value
+    query or a planning step then raises `_BudgetSpent`, which ends the market run (the fleet
+    is not run again, so the event it interrupts is never resumed)."""
+
+    def __init__(self, inner: PlannerValuer, spent: Callable[[], bool]) -> None:
+        self.inner = inner
+        self.spent = spent
+
+    def value_of(self, task_ids: frozenset[str]) -> float:
+        if self.spent():
+            raise _BudgetSpent
+        return self.inner.value_of(task_ids)
+
+    def update_target(self, target: Target) -> None:
+        self.inner.update_target(target)
+
+    def remove_target(self, target_id: str) -> None:
+        self.inner.remove_target(target_id)
+
+    def set_tasks(self, task_ids: frozenset[str]) -> None:
+        self.inner.set_tasks(task_ids)
+
+    def step(self, generations: int) -> Plan:
+        if self.spent():
+            raise _BudgetSpent
+        return self.inner.step(generations)
 
 
 def plan_mission(
@@ -97,9 +135,10 @@ def plan_mission(
     valuers = {
         v: PlannerValuer(VehiclePlanner(mission, v, rngs[v], cfg.planner)) for v in roster
     }
+    budgeted = {v: _Budgeted(valuers[v], over_budget) for v in roster}
     fleet = Fleet(
         roster,
-        lambda v: valuers[v],
+        lambda v: budgeted[v],
         np.random.default_rng(seeds[-1]),
         cfg.market,
         NetConfig(presence_timeout_s=cfg.market.presence_timeout_s),
@@ -109,11 +148,14 @@ def plan_mission(
     fleet.load(0.0, mission.name, [spec_of(t) for t in known])
     converged = False
     t = 0.0
-    while t < cfg.max_market_s and not over_budget():
-        t = min(t + 1.0, cfg.max_market_s)
-        if fleet.run_until_quiet(t):
-            converged = True
-            break
+    try:
+        while t < cfg.max_market_s and not over_budget():
+            t = min(t + 1.0, cfg.max_market_s)
+            if fleet.run_until_quiet(t, stop=over_budget):
+                converged = True
+                break
+    except _BudgetSpent:
+        pass
     coordinator = fleet.coordinator()
     market_s = fleet.now
     allocation = {v: fleet.nodes[v].owned(fleet.now) for v in roster}
@@ -122,7 +164,7 @@ def plan_mission(
         val = valuers[v]
         val.set_tasks(allocation[v])
         done = 0
-        while done < cfg.polish_generations and not (done and over_budget()):
+        while done < cfg.polish_generations and not over_budget():
             val.step(10)
             done += 10
         best = val.plan()
@@ -135,6 +177,8 @@ def plan_mission(
             if val.plan().J < best.J:
                 val.step(max(cfg.polish_generations, 10))
         plans[v] = max((best, val.plan()), key=lambda p: (p.feasible, p.J))
+    held = frozenset().union(*allocation.values())
+    unassigned = tuple(sorted(t.id for t in known if t.id not in held))
     routes = {v: _latlon(mission, p) for v, p in plans.items()}
     elapsed = (clock() - t0) if clock is not None else 0.0
     return PlanPreview(
@@ -153,6 +197,7 @@ def plan_mission(
             "sim_time_s": round(market_s, 3),
         },
         skipped={v: p.skipped for v, p in plans.items()},
+        unassigned=unassigned,
     )
 
 

@@ -57,8 +57,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", metavar="PLAN.json", help="also write the JSON object to this file")
     p.add_argument("--png", metavar="FILE", help="draw field, obstacles, targets and routes")
     p.add_argument("--budget-s", type=_budget, default=None, metavar="S",
-                   help="bound the planning time (wall-clock seconds; repeatable only when "
-                   "the budget is not reached)")
+                   help="bound the planning time (wall-clock seconds): then the market stops "
+                   "unconverged and targets not yet allocated are listed; repeatable only "
+                   "when the budget is not reached")
     return p
 
 
@@ -133,6 +134,10 @@ def _summary(obj: dict[str, object]) -> str:
     for v, tasks in assignments.items():
         order = " -> ".join(["start", *tasks, "home"])
         lines.append(f"  {v}: {order}  (J_v = {per[v]:.1f})")
+    unassigned = obj.get("unassigned") or []
+    assert isinstance(unassigned, list)
+    if unassigned:
+        lines.append(f"  not allocated when the budget ran out: {', '.join(unassigned)}")
     lines.append(
         f"market: {'converged' if market['converged'] else 'NOT converged'} after "
         f"{market['rounds']} rounds, {market['messages']} messages, {market['bytes']} bytes; "

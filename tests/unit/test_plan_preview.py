@@ -161,3 +161,43 @@ def test_values_the_market_or_planner_cannot_take_are_one_line(
     assert plan_main([str(bad), "--json", "--budget-s", "5"]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and needle in err and "Traceback" not in err, err
+
+
+def _random_mission(n_vehicles: int, n_targets: int) -> Mission:
+    from ecops.scenario import dump_scenario
+    from ecops.scenario_gen import random_scenario
+
+    doc = random_scenario(np.random.default_rng(14), n_vehicles, n_targets, 0, 0,
+                          field_size_m=(5000.0, 5000.0), name="budget")
+    return parse_scenario(dump_scenario(doc).encode(), "budget.toml")
+
+
+def test_the_budget_stops_value_queries_once_the_clock_has_passed_it(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    # A clock that runs one second per value query: the preview must hand out no query once
+    # 25 s have passed, not finish the simulated second (hundreds of queries) it was in.
+    from ecops.planner import VehiclePlanner
+
+    mission = _random_mission(4, 12)
+    now = [0.0]
+    real = VehiclePlanner.value_of
+
+    def one_second_each(self: VehiclePlanner, task_ids: frozenset[str]) -> float:
+        now[0] += 1.0
+        return real(self, task_ids)
+
+    monkeypatch.setattr(VehiclePlanner, "value_of", one_second_each)
+    preview = plan_mission(mission, 0, config=LIGHT, budget_s=25.0, clock=lambda: now[0])
+    assert now[0] <= 25.0
+    assert not preview.converged
+    obj = preview.to_json()
+    # Nothing lost: each known target is planned (visited or skipped) by one vehicle, or
+    # listed as not yet allocated.
+    assignments, skipped, unassigned = obj["assignments"], obj["skipped"], obj["unassigned"]
+    assert isinstance(assignments, dict) and isinstance(skipped, dict)
+    assert isinstance(unassigned, list)
+    held = [t for v in assignments for t in (*assignments[v], *skipped[v])]
+    known = sorted(t.id for t in mission.targets if not t.is_popup)
+    assert sorted(held + unassigned) == known
+
