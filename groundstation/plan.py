@@ -78,6 +78,7 @@ def _write_atomic(path: Path, text: str) -> None:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    started = time.monotonic()  # the budget counts reading the scenario too
     ns = build_parser().parse_args(list(sys.argv[1:] if argv is None else argv))
     from companion.files import read_scenario
     from ecops.preview import plan_mission
@@ -94,7 +95,8 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     for line in (*layer_notes(mission), *scenario_warnings(mission)):
         sys.stderr.write(f"groundstation plan: note: {line}\n")
-    preview = plan_mission(mission, ns.seed, budget_s=ns.budget_s, clock=time.monotonic)
+    budget_s = None if ns.budget_s is None else ns.budget_s - (time.monotonic() - started)
+    preview = plan_mission(mission, ns.seed, budget_s=budget_s, clock=time.monotonic)
     obj = preview.to_json()
     # Where each vehicle holds, flies and returns (heights above home; `[safety]` layers).
     obj["layers_m"] = {v.id: mission.layer_height_m(v.id) for v in mission.vehicles}
