@@ -230,6 +230,8 @@ def main(argv: list[str] | None = None) -> int:
         best = min(paper_runs, key=lambda r: r["plan_median_ms"])
         data["paper_cycle"] = best
         data["paper_cycle_load"] = best["load"]
+        # the plan preview of issue 14 (8 UAVs x 48 targets): alone, a wall-clock budget
+        data["preview"] = [live.plan_preview(8, 24 if quick else 48, 5.0 if quick else 20.0)]
         _out(report.live_table(data))
         save()
     if "sitl" in only:

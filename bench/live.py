@@ -200,6 +200,43 @@ def companion_memory(settle_s: float = 15.0) -> dict[str, object]:
             _stop(s)
 
 
+def plan_preview(n_vehicles: int, n_targets: int, budget_s: float,
+                 mem_cap_bytes: int = 6_000_000_000) -> dict[str, object]:
+    """`groundstation plan --budget-s` on a random obstacle-free scenario of `n_vehicles` x
+    `n_targets` on a 9 x 9 km field (issue 14's case), as a real process under an address
+    space cap: wall seconds, peak RSS (from its rusage), planning time, how far the market got."""
+    import json
+
+    from ecops.scenario import dump_scenario
+    from ecops.scenario_gen import random_scenario
+
+    doc = random_scenario(np.random.default_rng(14), n_vehicles, n_targets, 0, 0,
+                          field_size_m=(9000.0, 9000.0), name=f"preview-{n_vehicles}x{n_targets}")
+
+    def cap() -> None:
+        resource.setrlimit(resource.RLIMIT_AS, (mem_cap_bytes, mem_cap_bytes))
+
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "scenario.toml"
+        path.write_text(dump_scenario(doc))
+        t0 = time.perf_counter()
+        p = subprocess.Popen([sys.executable, "-m", "groundstation.plan", str(path), "--json",
+                              "--budget-s", str(budget_s)], cwd=ROOT, stdout=subprocess.PIPE,
+                             stderr=subprocess.DEVNULL, preexec_fn=cap)
+        out = p.stdout.read() if p.stdout else b""
+        _, status, usage = os.wait4(p.pid, 0)
+        wall = time.perf_counter() - t0
+        p.returncode = os.waitstatus_to_exitcode(status)
+    row: dict[str, object] = {"vehicles": n_vehicles, "targets": n_targets,
+                              "budget_s": budget_s, "wall_s": wall,
+                              "peak_rss_mb": usage.ru_maxrss / 1024.0, "exit": p.returncode}
+    if p.returncode == 0:
+        obj = json.loads(out)
+        row.update(planning_s=obj["planning_time_s"], converged=obj["market"]["converged"],
+                   rounds=obj["market"]["rounds"], unassigned=len(obj["unassigned"]))
+    return row
+
+
 def sitl_speed(speedups: tuple[float, ...], counts: tuple[int, ...],
                wall_s: float = 8.0) -> list[dict[str, float]]:
     sitl = _exe("ecops-sitl")

@@ -144,6 +144,17 @@ def paths_table(data: dict[str, Any]) -> str:
 
 
 # ------------------------------------------------------------------------------ real time
+def preview_line(r: dict[str, Any]) -> str:
+    """One line of `live.plan_preview` figures."""
+    head = (f"plan preview {r['vehicles']} x {r['targets']}, --budget-s {r['budget_s']}: "
+            f"wall {r['wall_s']:.1f} s, peak RSS {r['peak_rss_mb']:.0f} MB")
+    if r["exit"] != 0:
+        return head + f", exit {r['exit']}"
+    return head + (f", planning {r['planning_s']:.1f} s, market "
+                   f"{'converged' if r['converged'] else 'not converged'} after {r['rounds']} "
+                   f"rounds, {r['unassigned']} targets unallocated")
+
+
 def live_table(data: dict[str, Any]) -> str:
     rows = [[c["vehicles"], c["tasks"], c["plan_ms"], c["market_ms"], c["total_ms"],
              c["worst_ms"]] for c in data["cycles"]]
@@ -166,7 +177,8 @@ def live_table(data: dict[str, Any]) -> str:
                       f"{r['plan_median_ms']:.1f} ms, with the market part "
                       f"{r['median_ms']:.1f} ms" for r in data.get("paper_cycle_runs", []))
             + ".\n\n"
-            + mem_line)
+            + mem_line
+            + "".join(f"\n\n{preview_line(r)}" for r in data.get("preview", [])))
 
 
 def _sitl_load(s: dict[str, Any], load: float | None) -> str:
