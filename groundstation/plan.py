@@ -57,8 +57,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", metavar="PLAN.json", help="also write the JSON object to this file")
     p.add_argument("--png", metavar="FILE", help="draw field, obstacles, targets and routes")
     p.add_argument("--budget-s", type=_budget, default=None, metavar="S",
-                   help="bound the planning time (wall-clock seconds; repeatable only when "
-                   "the budget is not reached)")
+                   help="bound the planning time (wall-clock seconds): then the market stops "
+                   "unconverged and targets not yet allocated are listed; repeatable only "
+                   "when the budget is not reached")
     return p
 
 
@@ -77,6 +78,7 @@ def _write_atomic(path: Path, text: str) -> None:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    started = time.monotonic()  # the budget counts reading the scenario too
     ns = build_parser().parse_args(list(sys.argv[1:] if argv is None else argv))
     from companion.files import read_scenario
     from ecops.preview import plan_mission
@@ -93,7 +95,8 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     for line in (*layer_notes(mission), *scenario_warnings(mission)):
         sys.stderr.write(f"groundstation plan: note: {line}\n")
-    preview = plan_mission(mission, ns.seed, budget_s=ns.budget_s, clock=time.monotonic)
+    budget_s = None if ns.budget_s is None else ns.budget_s - (time.monotonic() - started)
+    preview = plan_mission(mission, ns.seed, budget_s=budget_s, clock=time.monotonic)
     obj = preview.to_json()
     # Where each vehicle holds, flies and returns (heights above home; `[safety]` layers).
     obj["layers_m"] = {v.id: mission.layer_height_m(v.id) for v in mission.vehicles}
@@ -133,6 +136,10 @@ def _summary(obj: dict[str, object]) -> str:
     for v, tasks in assignments.items():
         order = " -> ".join(["start", *tasks, "home"])
         lines.append(f"  {v}: {order}  (J_v = {per[v]:.1f})")
+    unassigned = obj.get("unassigned") or []
+    assert isinstance(unassigned, list)
+    if unassigned:
+        lines.append(f"  not allocated when the budget ran out: {', '.join(unassigned)}")
     lines.append(
         f"market: {'converged' if market['converged'] else 'NOT converged'} after "
         f"{market['rounds']} rounds, {market['messages']} messages, {market['bytes']} bytes; "
