@@ -77,6 +77,10 @@ SUPPORTED_EVENTS = ("link_dropout", "kill_companion", "restart_companion", "stop
 # was judged not home at 202.5 m).
 HOME_ARRIVED_M = HOME_RADIUS_M - 50.0
 HOME_SETTLE_S = 40.0  # sim s: many planning ticks (1 Hz) for a plan to take up a new task
+# Home means settled there: a fixed wing arriving at its loiter point swings out past the circle
+# before it holds (one ended a run inside the radius live and was judged 228 m out 0.1 s
+# later), so every vehicle stays inside for this long (sim s) before the run ends.
+HOME_HOLD_S = 20.0
 DEPARTED_M = 400.0  # a vehicle must have been this far from home before it counts as back
 LOOP_ASK_S = 1.0  # wall seconds an in-flight command may hold up the orchestrator's loop
 IDLE_AFTER_S = 60.0  # mission seconds before "nobody has a task" can mean "all done"
@@ -701,7 +705,7 @@ class Fly:
             self._home_since = t
         # One that holds a task its plan skips has given up on it, unless the task is new to
         # it and its plan has not caught up yet: done once all have stayed home a while.
-        if busy and t - self._home_since < HOME_SETTLE_S:
+        if t - self._home_since < (HOME_SETTLE_S if busy else HOME_HOLD_S):
             return False
         if self._handover_at is not None and t - self._handover_at < HOME_SETTLE_S:
             return False

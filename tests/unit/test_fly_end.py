@@ -3,7 +3,8 @@ anything left to do) and every aircraft back inside the home circle — decided 
 the record's 200 m that the tlog's last sample agrees. A running daemon whose plan still goes to
 one of its tasks is not done wherever it is (runs ended with an aircraft crossing home on its
 way to a target another aircraft had flown over, and with one that had just bought it); one
-holding a task its plan skips is done once all have stayed home a while."""
+holding a task its plan skips is done once all have stayed home a while; and every one must
+have stayed inside for `HOME_HOLD_S` (a fixed wing arriving swings out before it holds)."""
 
 from __future__ import annotations
 
@@ -12,7 +13,7 @@ from types import SimpleNamespace
 
 from ecops.scenario import parse_scenario
 from groundstation.record import HOME_RADIUS_M
-from sitl.fly import HOME_ARRIVED_M, HOME_SETTLE_S, Fly, FlyOptions, Vehicle
+from sitl.fly import HOME_ARRIVED_M, HOME_HOLD_S, HOME_SETTLE_S, Fly, FlyOptions, Vehicle
 from sitl.relay import Fix
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -39,11 +40,26 @@ def put(f: Fly, relays: dict[str, SimpleNamespace], vid: str, north_m: float) ->
     relays[vid].fix = Fix(0.0, 0.0, float(lat), float(lon), 100.0, 0.0, 0.0)
 
 
-def test_done_at_once_when_nobody_flies_for_anything(tmp_path: Path) -> None:
+def test_done_once_all_stayed_home_when_nobody_flies_for_anything(tmp_path: Path) -> None:
     f, relays = fly_at(tmp_path)
     for vid in f.vehicles:
         put(f, relays, vid, 100.0)
-    assert f._all_home(120.0)
+    assert not f._all_home(120.0)
+    assert f._all_home(120.0 + HOME_HOLD_S)
+
+
+def test_an_aircraft_swinging_out_of_its_loiter_entry_is_not_home_yet(tmp_path: Path) -> None:
+    """Arriving at its loiter point a fixed wing swings out past the circle before it holds: a
+    run ended inside the radius live and was judged 228 m out at its last sample."""
+    f, relays = fly_at(tmp_path)
+    for vid in f.vehicles:
+        put(f, relays, vid, 100.0)
+    assert not f._all_home(100.0)
+    put(f, relays, "uav1", HOME_RADIUS_M + 28.0)  # swung out
+    assert not f._all_home(100.0 + HOME_HOLD_S)
+    put(f, relays, "uav1", 90.0)  # holding: the wait starts again
+    assert not f._all_home(110.0 + HOME_HOLD_S)
+    assert f._all_home(110.0 + 2 * HOME_HOLD_S)
 
 
 def test_decided_inside_the_records_radius(tmp_path: Path) -> None:
@@ -54,7 +70,8 @@ def test_decided_inside_the_records_radius(tmp_path: Path) -> None:
     put(f, relays, "uav2", 0.5 * (HOME_ARRIVED_M + HOME_RADIUS_M))
     assert not f._all_home(120.0)
     put(f, relays, "uav2", HOME_ARRIVED_M - 1.0)
-    assert f._all_home(121.0)
+    assert not f._all_home(121.0)
+    assert f._all_home(121.0 + HOME_HOLD_S)
 
 
 def test_a_daemon_whose_plan_goes_to_a_task_is_not_done_wherever_it_is(tmp_path: Path) -> None:
@@ -70,7 +87,8 @@ def test_a_daemon_whose_plan_goes_to_a_task_is_not_done_wherever_it_is(tmp_path:
     assert not f._all_home(300.0 + 6 * HOME_SETTLE_S)
     f.vehicles["uav2"].state = {"tasks": [], "visited": ["t3"],  # it visited t3
                                 "plan": {"order": [], "J": -1.0}}
-    assert f._all_home(600.0)
+    assert not f._all_home(600.0)
+    assert f._all_home(600.0 + HOME_HOLD_S)
 
 
 def test_a_daemon_holding_a_task_its_plan_skips_is_done_once_all_stayed_home(
@@ -119,4 +137,5 @@ def test_not_done_while_a_task_goes_from_one_owner_to_another(tmp_path: Path) ->
     for t in range(442, 442 + 3 * int(HOME_SETTLE_S)):
         assert not f._all_home(float(t))  # its plan goes there
     f.vehicles["uav2"].state = {"tasks": [], "visited": ["t3"], "plan": {"order": []}}
-    assert f._all_home(600.0)  # visited: nothing handed over
+    assert not f._all_home(600.0)  # visited: nothing handed over, home once all stayed
+    assert f._all_home(600.0 + HOME_HOLD_S)
