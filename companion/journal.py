@@ -4,7 +4,7 @@
 reads: the same events the daemon publishes on zenoh, also those it could not publish (a
 daemon coming back from SIGSTOP or a restart says things while its session reopens), with
 exact times (`t`: mission time, `clock_s`: the daemon's clock, both unrounded) and the
-process's `incarnation`, so the lives of a restarted daemon are told apart. The log line
+process's `daemon_incarnation`, so the lives of a restarted daemon are told apart. The log line
 stays for people; programs read this.
 
 Bounded: past `max_bytes` the file is renamed to `events.jsonl.1` (replacing an older one)

@@ -49,14 +49,12 @@ def judge(states: Mapping[str, Mapping[str, Any]], want: Iterable[str]) -> Readi
     if silent:
         problems.append(f"no answer from {_names(silent)}")
     heard = {v: states[v] for v in sorted(want & set(states))}
-    terms = {(s.get("coordinator"), s.get("epoch")) for s in heard.values()}
     if not heard:
         return Readiness(tuple(problems), False)
     leaderless = sorted(v for v, s in heard.items() if s.get("coordinator") is None)
     if leaderless:
         problems.append(f"{_names(leaderless)} follow no coordinator yet")
-    terms.discard((None, None))
-    terms = {t for t in terms if t[0] is not None}
+    terms = {(s["coordinator"], s.get("epoch")) for v, s in heard.items() if v not in leaderless}
     if len(terms) > 1:
         problems.append("vehicles follow different coordinators: " + ", ".join(
             f"{v} -> {s.get('coordinator')} (epoch {s.get('epoch')})" for v, s in heard.items()))
