@@ -222,6 +222,7 @@ class AutopilotLink:
         self.connected = False
         self._changed = asyncio.Event()
         self._on_link: list[Callable[[LinkState], None]] = []
+        self._on_position: list[Callable[[Telemetry], None]] = []
 
     # --- lifecycle ---------------------------------------------------------------------------
 
@@ -266,6 +267,11 @@ class AutopilotLink:
 
     def on_link_change(self, callback: Callable[[LinkState], None]) -> None:
         self._on_link.append(callback)
+
+    def on_position(self, callback: Callable[[Telemetry], None]) -> None:
+        """Call `callback(telemetry)` at every position report, as it arrives: what judges
+        the track needs every fix, not the latest one when it next looks."""
+        self._on_position.append(callback)
 
     def coroutines(self) -> dict[str, Coroutine[Any, Any, None]]:
         """Named coroutines to run in the daemon's TaskGroup once connected."""
@@ -389,6 +395,8 @@ class AutopilotLink:
                                  lon=float(p.longitude_deg),
                                  alt_rel_m=float(p.relative_altitude_m),
                                  alt_amsl_m=float(p.absolute_altitude_m))
+        for callback in self._on_position:
+            callback(self.telemetry)
 
     def _set_velocity(self, v: Any) -> None:
         n, e = float(v.north_m_s), float(v.east_m_s)

@@ -52,6 +52,7 @@ from companion.autopilot import (
     AutopilotTimeout,
     FlightMode,
     LinkState,
+    Telemetry,
 )
 from companion.config import CompanionConfig
 from companion.coordination import (
@@ -83,6 +84,7 @@ from ecops.market.messages import TaskSpec
 from ecops.market.tasks import spec_of, target_of
 from ecops.mission import Mission, Target, VehicleSpec
 from ecops.planner import VehicleState
+from ecops.visits import VisitTrack
 from ecops.waypoints import (
     CommitPoint,
     FourItemMission,
@@ -155,6 +157,7 @@ class Daemon:
             connect_timeout_s=cfg.mavlink.connect_timeout_s,
             command_timeout_s=cfg.mavlink.command_timeout_s,
             upload_timeout_s=cfg.mavlink.upload_timeout_s)
+        self.autopilot.on_position(self._on_position_fix)
         self.network: Network | None = None
         self._initial_mission = (mission, mission_text)
         self.mission: Mission | None = None
@@ -180,7 +183,7 @@ class Daemon:
         self._presence_dirty = True
         self._visited_q: list[str] = []
         self.visited: dict[str, float] = {}  # target -> mission time of the visit
-        self._last_pos: tuple[float, float] | None = None
+        self._track = VisitTrack()  # position fixes not yet judged for visits
         self._rooted_cp: CommitPoint | None = None
         self._shift_seen = 0.0
         # visit times (mission s) of the plan the committed trajectory was last taken from
@@ -253,6 +256,7 @@ class Daemon:
         self.planning = PlanningRunner(valuer, worker, speedup=self.cfg.runtime.speedup,
                                        cpu_fraction=self.cfg.timing.planning_cpu_fraction)
         self.mission, self.spec = mission, spec
+        self._track.reset()
         self.view = MarketView()
         self.reported = {}
         # The team's members are the mission's vehicles: strangers' presence tokens are no
@@ -697,6 +701,15 @@ class Daemon:
     def _on_mavsdk_link(self, state: LinkState) -> None:
         self.mavsdk_connected = state.connected
 
+    def _on_position_fix(self, tel: Telemetry) -> None:
+        """Every position report of an active flight goes on the visit track, with the
+        mission time it arrived at."""
+        t = self.mission_time()
+        if t is None or self.mission is None or not self.active or not tel.has_position:
+            return
+        p = self.mission.frame.to_local(tel.lat, tel.lon)
+        self._track.add(t, (float(p[0]), float(p[1])))
+
     def _check_stopped(self) -> bool:
         """Whether this process was stopped for longer than the team needs to see it gone and
         the market has not yet been told (see `_coordinate`). Then what it flew for is stale —
@@ -1068,18 +1081,18 @@ class Daemon:
 
     def _check_visits(self) -> None:
         """A target counts as visited when the track since the last check passes within the
-        visit radius (telemetry arrives in steps of tens of metres at a high speed-up)."""
+        visit radius: every position report is judged (`VisitTrack`), however long the
+        checks are apart."""
         pos = self.position_ne()
         t = self.mission_time()
         if pos is None or self.mission is None or t is None or not self.active:
-            self._last_pos = pos
+            self._track.reset()
             return
-        a = np.asarray(self._last_pos if self._last_pos is not None else pos, dtype=float)
-        b = np.asarray(pos, dtype=float)
-        self._last_pos = pos
-        for tid in self.view.tasks:
-            if tid in self.visited:
-                continue
+        if self._track.pending == 0:
+            self._track.add(t, pos)  # no report since the last check: where it is now
+        mission = self.mission
+
+        def position_at(tid: str, t_s: float) -> tuple[float, float] | None:
             spec = self.view.specs.get(tid)
             if tid in self.reported:
                 target = self.reported[tid]
@@ -1087,17 +1100,21 @@ class Daemon:
                 target = target_of(spec)
             else:
                 try:
-                    target = self.mission.target(tid)
+                    target = mission.target(tid)
                 except KeyError:
-                    continue
-            p = np.asarray(target.position_at(max(t, 0.0)), dtype=float)
-            if _dist_to_segment(p, a, b) <= self.mission.visit_radius_m:
-                self.visited[tid] = t
-                if self.generator is not None:
-                    self.generator.note_visit(p)
-                self._visited_q.append(tid)
-                self.event("visited", target=tid)
-                self._save_progress()  # before the team hears of it: never flown twice
+                    return None
+            return target.position_at(t_s)
+
+        todo = [tid for tid in self.view.tasks if tid not in self.visited]
+        visits = self._track.judge(todo, position_at, mission.visit_radius_m)
+        for visit in visits:
+            self.visited[visit.target] = visit.t_s
+            if self.generator is not None:
+                self.generator.note_visit(position_at(visit.target, visit.t_s) or pos)
+            self._visited_q.append(visit.target)
+            self.event("visited", target=visit.target, t_visit=round(visit.t_s, 2))
+        if visits:
+            self._save_progress()  # before the team hears of it: never flown twice
 
     def _vehicle_state(self, t_s: float) -> VehicleState | None:
         pos = self.position_ne()
@@ -1297,13 +1314,6 @@ class Daemon:
 def _same_mission(a: Mission, b: Mission) -> bool:
     """The same mission, wherever each was read from."""
     return replace(a, source="") == replace(b, source="")
-
-
-def _dist_to_segment(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> float:
-    ab = b - a
-    den = float(ab @ ab)
-    u = 0.0 if den <= 0.0 else min(max(float((p - a) @ ab) / den, 0.0), 1.0)
-    return float(np.hypot(*(a + u * ab - p)))
 
 
 def _plain(value: object) -> object:
