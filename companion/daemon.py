@@ -188,6 +188,7 @@ class Daemon:
         self._shift_seen = 0.0
         # visit times (mission s) of the plan the committed trajectory was last taken from
         self._plan_visits: dict[str, float] = {}
+        self._plan_wake = asyncio.Event()  # a waypoint tick asks for an on-line planning step
         self._last_save = -math.inf
         self._loading = False
         self._offline_rooted = False
@@ -425,6 +426,7 @@ class Daemon:
                         "offline-5hz", t.offline_planning_hz, self._offline))
                     self._spawn("waypoints-1hz", self._every(
                         "waypoints-1hz", t.waypoint_hz, self._waypoints))
+                    self._spawn("online-planning", self._online_planning())
                     self._spawn("watchdog", self._watchdog())
             except* Shutdown:
                 pass
@@ -1182,6 +1184,34 @@ class Daemon:
             if pos is not None:
                 evolving = best.trajectory.shifted(t0) if best is not None else None
                 self._apply(gen.tick(now, pos, evolving), best)
+        self._plan_wake.set()
+
+    async def _online_planning(self) -> None:
+        """On-line planning from the commit point, woken by each waypoint tick. It runs on the
+        worker behind the market's steps, so it has a task of its own: a waypoint tick that
+        waited for it would come tens of seconds (sim) late on a busy CPU, and between two
+        such ticks the aircraft flies Current, Next and turns for Home."""
+        while True:
+            await self._plan_wake.wait()
+            self._plan_wake.clear()
+            try:
+                await self._plan_online()
+            except (ValueError, KeyError) as exc:
+                log.warning("online-planning: %s", exc)
+            except Exception:  # a bug in one step must not bring the aircraft's daemon down
+                log.exception("online-planning failed")
+
+    async def _plan_online(self) -> None:
+        """One on-line planning step: the missed rule, then the planner re-timed and re-rooted
+        as the waypoint generator now stands, then evolved for one tick's budget."""
+        gen, planning = self.generator, self.planning
+        t0 = self.activated_at_s
+        if (gen is None or planning is None or self.spec is None or t0 is None
+                or not self.active or not gen.active or planning.busy
+                or self._check_stopped()):
+            return  # (a busy planner would skip the tick and lose its re-rooting)
+        now = self.clock.now()
+        period = 1.0 / self.cfg.timing.waypoint_hz
         # The planner follows the committed trajectory: re-timed when the vehicle ran late,
         # re-rooted at the commit point when it moved.
         retime = None

@@ -16,6 +16,7 @@ the timeouts and the aircraft.
 from __future__ import annotations
 
 import asyncio
+import threading
 from collections.abc import Callable
 from dataclasses import replace
 from pathlib import Path
@@ -198,6 +199,7 @@ def test_a_committed_target_is_not_given_up_on_while_the_vehicle_is_late_for_it(
             clock.t = float(t)
             at(200.0, -900.0 + SPEED_MPS * t * 2.0 / 7.0)
             asyncio.run(d._waypoints(float(t)))
+            asyncio.run(d._plan_online())
         assert "visit_missed" not in events and "t1" in valuer.committed_at
         # on time, it is given up on as before: the aircraft is where the plan has it
         assert valuer.take_back_overdue(clock.t, MISSED_VISIT_S, frozenset()) == ["t1"]
@@ -220,6 +222,38 @@ def test_a_committed_target_is_given_up_on_once_the_plan_is_flown(tmp_path: Path
         at(float(end[0]), float(end[1]))  # circling there
         clock.t = 200.0
         asyncio.run(d._waypoints(clock.t))
+        asyncio.run(d._plan_online())
         assert "visit_missed" in events and "t1" not in d.planning.valuer.committed_at
     finally:
+        d.worker.close()
+
+
+def test_the_waypoint_tick_does_not_wait_for_a_busy_worker(tmp_path: Path) -> None:
+    """The worker is busy with a long market step: the 1 Hz waypoint tick still advances
+    Current and uploads (it hands planning to its own task), where it used to wait for the
+    planner behind the market and come tens of seconds (sim) late."""
+    d, clock, _events, at = committed_flight(tmp_path, 50.0)
+    assert d.generator is not None and d.worker is not None
+    gen = d.generator
+    release = threading.Event()
+    sent: list[FourItemMission] = []
+    d._send = sent.append  # type: ignore[method-assign]
+    try:
+        first = gen.current_index
+
+        async def run() -> None:
+            busy = asyncio.ensure_future(d.worker.run(release.wait, 30.0))  # type: ignore[union-attr]
+            await asyncio.sleep(0)
+            for t in range(1, 41):
+                clock.t = float(t)
+                at(200.0, -900.0 + SPEED_MPS * t)
+                await asyncio.wait_for(d._waypoints(float(t)), 20.0)
+            assert not busy.done()  # every tick ran while the worker was held
+            release.set()
+            await busy
+
+        asyncio.run(run())
+        assert gen.current_index > first and sent
+    finally:
+        release.set()
         d.worker.close()
