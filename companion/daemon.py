@@ -1179,6 +1179,7 @@ class Daemon:
         elif self.link_up:
             self._failsafe_check(now)
             self._ran_out_check(now)
+            self._check_visits()  # the generator hears of a visit before it moves Current
             pos = self.position_ne()
             best = planning.best
             if pos is not None:
