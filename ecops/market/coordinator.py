@@ -602,6 +602,11 @@ class CoordinatorAgent:
             self.specs[msg.task.id] = msg.task
             self._set_owner(msg.task.id, None)
             detail = f"target {msg.task.id} added"
+        elif self.activated:
+            # Relays repeat the operator's Activate until it is acknowledged: each copy is
+            # answered, but the activation happened once (one event, one table broadcast).
+            self._ack(True, "already activated", msg.request)
+            return
         else:
             self.activated = True
             detail = "activated"

@@ -134,6 +134,25 @@ def test_operator_popup_is_auctioned_at_once_and_activation_spreads() -> None:
     assert {a.request for a in fleet.acks} >= {2, 3}
 
 
+def test_a_repeated_activation_is_answered_but_happens_once() -> None:
+    """Relays repeat the operator's Activate until it is acknowledged (40 copies reached a
+    busy coordinator in one step): each is acknowledged, one `operator` event is made."""
+    fleet, _inst = make_fleet(5, 3, 5, CFG)
+    fleet.run_until_quiet(120.0)
+    t0 = fleet.now
+    for _ in range(5):
+        fleet.operator(t0, op(Activate))
+    fleet.run_until(t0 + 2.0)
+    coord = next(v for v in fleet.live() if fleet.nodes[v].is_coordinator)
+    said = [ev for who, ev in fleet.events
+            if ev.kind == "operator" and ev.data.get("detail") == "activated" and who == coord]
+    assert len(said) == 1
+    details = [a.detail for a in fleet.acks]
+    assert details.count("activated") == 1 and "already activated" in details
+    assert all(a.ok for a in fleet.acks)
+    assert all(fleet.nodes[v].activated for v in fleet.live())
+
+
 def test_completed_task_leaves_the_market() -> None:
     fleet, _ = make_fleet(6, 2, 4, CFG)
     fleet.run_until_quiet(60.0)
