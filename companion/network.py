@@ -495,7 +495,8 @@ def query(session: Any, team: str, vehicle: str, body: dict[str, Any], *,
             continue
         sample = reply.ok
         if sample is None:
-            guard.reject("answer", auth.MALFORMED, "an error reply", "cmd")
+            if not _is_timeout(reply):  # a timeout is no answer (the caller says who gave none)
+                guard.reject("answer", auth.MALFORMED, "an error reply", "cmd")
             continue
         rkey = str(sample.key_expr)
         if len(sample.payload) > wire.MAX_ANSWER_BYTES:  # (not copied)
@@ -507,6 +508,18 @@ def query(session: Any, team: str, vehicle: str, body: dict[str, Any], *,
         out.append(read_answer(guard, team, rkey, bytes(sample.payload.to_bytes()),
                                nonce=nonce, cmd=name))
     return out
+
+
+def _is_timeout(reply: Any) -> bool:
+    """An error reply that is zenoh's own "the query timed out" (payload `Timeout...`)."""
+    err = getattr(reply, "err", None)
+    if err is None:
+        return False
+    try:
+        text = bytes(err.payload.to_bytes()[:32]).decode("utf-8", "replace")
+    except Exception:  # (whatever the error carries: not a timeout we can recognise)
+        return False
+    return text.startswith("Timeout")
 
 
 def ask(session: Any, team: str, vehicle: str, body: dict[str, Any], *,
