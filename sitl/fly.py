@@ -43,7 +43,8 @@ import shutil
 import signal
 import sys
 import time
-from collections.abc import Iterator
+from collections import Counter
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from pathlib import Path
@@ -85,6 +86,23 @@ DEPARTED_M = 400.0  # a vehicle must have been this far from home before it coun
 LOOP_ASK_S = 1.0  # wall seconds an in-flight command may hold up the orchestrator's loop
 IDLE_AFTER_S = 60.0  # mission seconds before "nobody has a task" can mean "all done"
 
+
+
+def checked_payload(kind: str, check: Callable[[bytes], Any], payload: bytes,
+                    refused: Counter[str]) -> dict[str, Any] | None:
+    """`payload` as the JSON object it is, once `check` (the typed, bounded decoding the ground
+    station uses, `companion.wire`) has taken it; else None, counted in `refused[kind]`."""
+    from companion import wire
+
+    try:
+        check(payload)
+        out = json.loads(payload)
+    except (wire.WireError, ValueError, RecursionError):
+        out = None
+    if not isinstance(out, dict):
+        refused[kind] += 1
+        return None
+    return out
 
 class Interrupted(Exception):
     """SIGINT or SIGTERM reached the orchestrator."""
@@ -151,6 +169,9 @@ class Fly:
         self.started_utc = datetime.now(UTC).isoformat(timespec="seconds")
         self.revealed: set[str] = set()
         self.visited: dict[str, str] = {}
+        # Payloads heard on the team's keys that are not what a daemon publishes, by key:
+        # dropped (never recorded, never judged), and counted in the record.
+        self.refused_payloads: Counter[str] = Counter()
         self._home_since: float | None = None  # mission time all were first back, this time
         self._held: set[tuple[str, str]] = set()  # (vehicle, task) the running daemons hold
         self._handover_at: float | None = None  # a task last let go of unvisited
@@ -358,14 +379,16 @@ class Fly:
         self._wait_for_autopilots()
 
     def _subscribe(self) -> None:
+        from companion import wire
         from companion.network import subscribe
 
+        def valid(kind: str, check: Callable[[bytes], Any],
+                  payload: bytes) -> dict[str, Any] | None:
+            return checked_payload(kind, check, payload, self.refused_payloads)
+
         def on_event(vehicle: str, payload: bytes) -> None:
-            try:
-                ev = json.loads(payload)
-            except ValueError:
-                return
-            if isinstance(ev, dict) and self.events is not None:
+            ev = valid("events", wire.event, payload)
+            if ev is not None and self.events is not None:
                 ev.setdefault("vehicle", vehicle)
                 ev.setdefault("source", "companion")
                 # One clock for every vehicle's events: each daemon's `t` starts at its own
@@ -375,21 +398,17 @@ class Fly:
                 self.events.write(ev)
 
         def on_plan(vehicle: str, payload: bytes) -> None:
-            try:
-                plan = json.loads(payload)
-            except ValueError:
-                return
-            if isinstance(plan, dict) and self.plans is not None:
+            plan = valid("plan", wire.plan, payload)
+            if plan is not None and self.plans is not None:
                 self.plans.write(plan)
 
         def on_state(vehicle: str, payload: bytes) -> None:
             v = self.vehicles.get(vehicle)
             if v is None:
                 return
-            with contextlib.suppress(ValueError):
-                st = json.loads(payload)
-                if isinstance(st, dict):
-                    v.state = st
+            st = valid("state", wire.state, payload)
+            if st is not None:
+                v.state = st
 
         self._subs = [subscribe(self.team.session, self.opts.team, "events", on_event),
                       subscribe(self.team.session, self.opts.team, "plan", on_plan),
@@ -816,6 +835,7 @@ class Fly:
             },
             "netns": self.use_netns,
             "live_visited": dict(self.visited),
+            "refused_payloads": dict(self.refused_payloads),
         }
 
     def write_record(self, run: dict[str, Any]) -> dict[str, Any]:

@@ -266,3 +266,25 @@ def test_a_file_or_a_dangling_link_is_no_run_dir(tmp_path: Path) -> None:
     (tmp_path / "dangling").symlink_to(tmp_path / "nowhere")
     code, _, err = _fly_cli(tmp_path / "dangling")
     assert code == 2 and "dangling symbolic link" in err
+
+
+def test_fly_records_only_what_the_daemons_publish() -> None:
+    """State, plan and event payloads go through the ground station's typed decoding before
+    fly keeps, records or judges them; refused ones are counted by key."""
+    from collections import Counter
+
+    from companion import wire
+    from sitl.fly import checked_payload
+
+    refused: Counter[str] = Counter()
+    good = b'{"vehicle": "uav1", "current_waypoint": 2, "active": true}'
+    assert checked_payload("state", wire.state, good, refused) == {
+        "vehicle": "uav1", "current_waypoint": 2, "active": True}
+    for junk in (b'{"vehicle": "uav1", "current_waypoint": "x"}', b"[" * 200_000, b"\xff",
+                 b"[1, 2]", b'{"kind": "visited"}'):
+        assert checked_payload("state", wire.state, junk, refused) is None
+    assert checked_payload("events", wire.event, b'{"kind": "up", "vehicle": "uav1"}',
+                           refused) is not None
+    assert checked_payload("plan", wire.plan, b'{"vehicle": "uav1", "waypoints": [[91, 0]]}',
+                           refused) is None
+    assert refused == Counter({"state": 5, "plan": 1})
