@@ -373,7 +373,8 @@ class Daemon:
             "planning": None if self.planning is None else {
                 "ticks": self.planning.ticks, "generations": self.planning.generations,
                 "cpu_s": round(self.planning.cpu_s, 3),
-                "last_tick_ms": round(self.planning.last_tick_ms, 1)},
+                "last_tick_ms": round(self.planning.last_tick_ms, 1),
+                "idle_ticks": self.planning.idle_ticks},
             "incarnation": self.incarnation,
             "state_errors": list(self.state_dir.problems),  # what the state dir could not give
             "auth": None if self.key is None else self.key.fingerprint,
@@ -618,9 +619,10 @@ class Daemon:
         if p is None or p.ticks == 0:
             return
         ms = sorted(self.upload_ms)
-        log.info("summary: planning %d ticks, %d generations, %.2f s CPU (%.1f ms/tick); "
-                 "%d uploads (median %.0f ms); visited %s", p.ticks, p.generations, p.cpu_s,
-                 1000 * p.cpu_s / p.ticks, self.uploads, ms[len(ms) // 2] if ms else math.nan,
+        log.info("summary: planning %d ticks, %d generations, %.2f s CPU (%.1f ms/tick), "
+                 "%d ticks skipped converged; %d uploads (median %.0f ms); visited %s",
+                 p.ticks, p.generations, p.cpu_s, 1000 * p.cpu_s / p.ticks, p.idle_ticks,
+                 self.uploads, ms[len(ms) // 2] if ms else math.nan,
                  ",".join(self.visited) or "-")
 
     def _spawn(self, name: str, coro: Awaitable[None]) -> None:

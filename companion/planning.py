@@ -43,6 +43,12 @@ DEPART_CALLS = 4  # worker calls a departure's evolution is cut into (see Planni
 # off-line population has evolved all through the hold already, and every second spent here
 # the vehicle circles (at a SITL speed-up of 10, a 1.5 s wall departure was 15 s of loiter).
 DEPART_BUDGET_SIM_S = 5.0
+# A plan that has not improved for IDLE_AFTER_TICKS ticks with nothing it depends on changed
+# has converged: ticks then evolve only every 2nd, 4th, ... up to every IDLE_MAX_BACKOFF-th
+# (a holding daemon spent its whole planning budget every tick, 56 % of a core). A change
+# (tasks, targets, a re-rooting or re-timing, the departure) brings the full rate back at once.
+IDLE_AFTER_TICKS = 20
+IDLE_MAX_BACKOFF = 16
 
 
 class Worker:
@@ -125,7 +131,12 @@ class PlanningRunner:
         self.generations = 0
         self.ticks = 0
         self.last_tick_ms = 0.0
+        self.idle_ticks = 0  # ticks skipped because the plan had converged
         self._busy = False
+        self._revision_seen = -1
+        self._stale = 0  # ticks in a row without improvement or change
+        self._backoff = 1  # evolve every this many ticks while stale
+        self._skipped = 0
 
     def budget_s(self, period_sim_s: float) -> float:
         """Wall (CPU) seconds one tick of `period_sim_s` may spend planning."""
@@ -142,6 +153,9 @@ class PlanningRunner:
                    visits: Mapping[str, float] | None = None) -> PlanResult | None:
         """One planning tick; skipped (returns the last result) if the previous one still runs."""
         if self._busy:
+            return self.best
+        if depart is None and reroot is None and retime_s is None and self._converged():
+            self.idle_ticks += 1
             return self.best
         self._busy = True
         try:
@@ -184,8 +198,30 @@ class PlanningRunner:
         self.generations += gens
         self.ticks += 1
         self.last_tick_ms = used * 1000.0
-        self.best = result
+        before, self.best = self.best, result
+        gain = math.inf if before is None else result.J - before.J
+        improved = gain > 1e-9 * max(1.0, abs(result.J))
+        if improved or self.valuer.revision != self._revision_seen:
+            self._stale, self._backoff = 0, 1
+        else:
+            self._stale += 1
+        self._revision_seen = self.valuer.revision
         return result
+
+    def _converged(self) -> bool:
+        """Whether this tick may be skipped: the plan has gone `IDLE_AFTER_TICKS` ticks without
+        improving while nothing it depends on changed, and the back-off says not yet."""
+        if self.valuer.revision != self._revision_seen:
+            self._stale, self._backoff, self._skipped = 0, 1, 0
+            return False
+        if self._stale < IDLE_AFTER_TICKS:
+            return False
+        self._skipped += 1
+        if self._skipped < self._backoff:
+            return True
+        self._skipped = 0
+        self._backoff = min(2 * self._backoff, IDLE_MAX_BACKOFF)
+        return False
 
     def _evolve(self, generations: int) -> float:
         t0 = time.thread_time()

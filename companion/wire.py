@@ -82,6 +82,7 @@ class PlanningCounts(msgspec.Struct, frozen=True):
     generations: Count = 0
     cpu_s: float = 0.0
     last_tick_ms: float = 0.0
+    idle_ticks: Count = 0  # skipped: the plan had converged and nothing changed
 
 
 class Term(msgspec.Struct, frozen=True):

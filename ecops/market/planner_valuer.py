@@ -41,6 +41,9 @@ class PlannerValuer:
         # The two copies a departure evolves (`depart_begin` .. `depart_end`): the market runs
         # between their batches and what it changes (tasks, targets) reaches them too.
         self._departing: tuple[VehiclePlanner, ...] = ()
+        # Counts the changes to what the plan depends on (tasks, targets, root, timing): a
+        # caller that sees it unchanged knows only more evolution can improve the plan.
+        self.revision = 0
 
     def _planners(self) -> tuple[VehiclePlanner, ...]:
         """Every planner a change of tasks or targets must reach."""
@@ -57,6 +60,7 @@ class PlannerValuer:
         if seen is not None:  # the market's spec is the old prediction; the report is newer
             t_s, ne, vel = seen
             target = target.observed(t_s, ne, vel, self.planner.mission.frame)
+        self.revision += 1
         for p in self._planners():
             p.update_target(target)
 
@@ -77,6 +81,7 @@ class PlannerValuer:
         except KeyError:
             return "unknown"
         self.reports[target_id] = (t_s, position_ne, velocity_mps)
+        self.revision += 1
         new = old.observed(t_s, position_ne, velocity_mps, self.planner.mission.frame)
         for p in self._planners():
             p.update_target(new)
@@ -91,6 +96,7 @@ class PlannerValuer:
         return "updated"
 
     def remove_target(self, target_id: str) -> None:
+        self.revision += 1
         self.committed.pop(target_id, None)
         self.committed_at.pop(target_id, None)
         self.owned = self.owned - {target_id}
@@ -98,6 +104,8 @@ class PlannerValuer:
             p.remove_target(target_id)
 
     def set_tasks(self, task_ids: frozenset[str]) -> None:
+        if frozenset(task_ids) != self.owned:
+            self.revision += 1
         self.owned = frozenset(task_ids)
         # a committed task sold anyway is no longer ours to count
         for t in [t for t in self.committed if t not in self.owned]:
@@ -118,6 +126,7 @@ class PlannerValuer:
         the tasks it visited meanwhile (it flies the plan exactly, so nothing stays committed)."""
         if t_s <= self.planner.root.t_s:
             return ()
+        self.revision += 1
         best = self.planner.best()
         visited = tuple(t for t, when in best.visit_times_s.items() if when <= t_s)
         self.planner.reroot(best.state_at(t_s))
@@ -128,6 +137,7 @@ class PlannerValuer:
         trajectory was taken from (default: the planner's best now)."""
         if visits is None:
             visits = self.planner.best().visit_times_s
+        self.revision += 1
         self.planner.reroot(state, visits)
         for t in self.planner.committed_tasks:
             self.committed[t] = self.planner.known_target(t).reward
@@ -135,6 +145,7 @@ class PlannerValuer:
 
     def retime(self, t_s: float) -> None:
         shift = t_s - self.planner.root.t_s
+        self.revision += 1
         self.planner.retime(t_s)
         self.committed_at = {t: v + shift for t, v in self.committed_at.items()}
 
@@ -145,6 +156,7 @@ class PlannerValuer:
         late = [t for t, v in self.committed_at.items()
                 if now_s > v + grace_s and t not in visited and t in self.owned]
         if late:
+            self.revision += 1
             for t in late:
                 self.committed.pop(t, None)
                 self.committed_at.pop(t, None)
@@ -185,5 +197,6 @@ class PlannerValuer:
         """Keep the better of the two copies; its J."""
         kept, fresh = self._departing
         self._departing = ()
+        self.revision += 1
         self.planner = fresh if fresh.best().J > kept.best().J else kept
         return self.planner.best().J

@@ -155,3 +155,51 @@ def test_a_departure_out_of_budget_sends_the_vehicle_after_one_batch() -> None:
         worker.close()
     assert order.count("depart_step") == 1
     assert result is not None and set(result.task_order) == {"t1", "t2", "t3"}
+
+
+def test_a_converged_plan_backs_off_and_any_change_brings_the_full_rate_back() -> None:
+    """Holding with nothing changing, the planner stops spending its budget every tick once
+    the plan no longer improves (a holding daemon used 56 % of a core); a change of tasks, or
+    a re-rooting, makes the very next tick evolve again."""
+    from companion.planning import IDLE_AFTER_TICKS, IDLE_MAX_BACKOFF
+
+    v = make_planner(FIG13, "uav1", 1000)
+    v.reroot(VehicleState(150.0, 0.0, 0.0, 0.0, 1.0))
+    v.set_tasks(frozenset({"t2"}))
+    worker = Worker("test-brain")
+    runner = PlanningRunner(v, worker, speedup=1e6, cpu_fraction=0.5)  # one batch per tick
+
+    async def ticks(n: int, **kw: Any) -> None:
+        for _ in range(n):
+            await runner.tick(1.0, **kw)
+
+    async def until_idle() -> None:
+        idle = runner.idle_ticks
+        for _ in range(600):
+            await runner.tick(1.0)
+            if runner.idle_ticks > idle:
+                return
+        raise AssertionError("never converged")
+
+    try:
+        asyncio.run(until_idle())
+        before_ticks, before_idle = runner.ticks, runner.idle_ticks
+        asyncio.run(ticks(10 * IDLE_MAX_BACKOFF))
+        evolved = runner.ticks - before_ticks  # every 2nd, 4th, 8th, then every 16th
+        assert evolved <= 10 + 4 and runner.idle_ticks - before_idle == 160 - evolved
+        # a re-rooting is never skipped, and starts the count again
+        n = runner.ticks
+        asyncio.run(ticks(IDLE_AFTER_TICKS, reroot=VehicleState(160.0, 0.0, 0.0, 5.0, 1.0)))
+        assert runner.ticks == n + IDLE_AFTER_TICKS
+        # the same tasks again are no change; other tasks are, from the very next tick
+        asyncio.run(until_idle())
+        v.set_tasks(frozenset({"t2"}))
+        n, idle = runner.ticks, runner.idle_ticks
+        asyncio.run(ticks(2))
+        assert runner.ticks <= n + 1 and runner.idle_ticks >= idle + 1
+        v.set_tasks(frozenset({"t3"}))
+        n = runner.ticks
+        asyncio.run(ticks(IDLE_AFTER_TICKS))
+        assert runner.ticks == n + IDLE_AFTER_TICKS
+    finally:
+        worker.close()
