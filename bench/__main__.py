@@ -176,7 +176,8 @@ def main(argv: list[str] | None = None) -> int:
     mem_thread = None
     if "live" in only:
         mem_thread = threading.Thread(
-            target=lambda: memory.update(live.companion_memory(8.0 if quick else 15.0)),
+            target=lambda: memory.update(
+                live.companion_memory(8.0 if quick else 15.0, 5.0 if quick else 60.0)),
             name="companion-memory")
         mem_thread.start()
     # Everything measured in CPU time runs in one pool of worker processes, a job per

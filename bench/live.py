@@ -162,8 +162,9 @@ def _stop(p: subprocess.Popen[bytes]) -> None:
             p.wait()
 
 
-def companion_memory(settle_s: float = 15.0) -> dict[str, object]:
-    """Run one real daemon against one real SITL; RSS and CPU after `settle_s`."""
+def companion_memory(settle_s: float = 15.0, measure_s: float = 60.0) -> dict[str, object]:
+    """Run one real daemon against one real SITL, holding at speed-up 1 before activation:
+    RSS after `settle_s`, and its CPU share over the `measure_s` after that."""
     comp, sitl = _exe("ecops-companion"), _exe("ecops-sitl")
     if comp is None or sitl is None:
         return {"ok": False, "why": "ecops-companion / ecops-sitl not installed"}
@@ -191,10 +192,11 @@ def companion_memory(settle_s: float = 15.0) -> dict[str, object]:
                 return {"ok": False, "why": f"ecops-companion exited {c.returncode}: "
                         + (err.strip().splitlines() or [""])[-1][:200]}
             cpu0, t0 = _cpu_s(c.pid), time.perf_counter()
-            time.sleep(5.0)
+            time.sleep(measure_s)
             cpu = (_cpu_s(c.pid) - cpu0) / (time.perf_counter() - t0)
             return {"ok": True, "rss_mb": _rss_mb(c.pid), "sitl_rss_mb": _rss_mb(s.pid),
-                    "cpu_pct": 100 * cpu, "state": "holding, waiting for activate"}
+                    "cpu_pct": 100 * cpu, "measured_s": measure_s,
+                    "state": "holding, waiting for activate"}
         finally:
             _stop(c)
             _stop(s)

@@ -161,7 +161,8 @@ def live_table(data: dict[str, Any]) -> str:
     pc = data["paper_cycle"]
     mem = data["memory"]
     mem_line = (f"`ecops-companion` RSS {mem['rss_mb']:.0f} MB, {mem['cpu_pct']:.1f} % CPU "
-                f"({mem['state']}); its `ecops-sitl run` {mem['sitl_rss_mb']:.0f} MB"
+                f"over {mem.get('measured_s', 5.0):.0f} s ({mem['state']}, speed-up 1); its "
+                f"`ecops-sitl run` {mem['sitl_rss_mb']:.0f} MB"
                 if mem.get("ok") else f"daemon memory not measured: {mem.get('why')}")
     return ("CPU ms per vehicle per 1 Hz cycle (reroot + 10 generations + best(), plus its "
             "share of a trading round)\n\n"
