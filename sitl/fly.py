@@ -50,6 +50,8 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
+import tomli_w
+
 from ecops.mission import Event, Mission, Target, VehicleSpec
 from ecops.truth import true_positions, true_state
 from groundstation.argparsing import write_error
@@ -272,26 +274,26 @@ class Fly:
         # pair, so a cut-off peer is seen gone after one lease on both sides; bounded open and
         # retry times bring a healed link back within about a second (docs/reliability.md).
         earlier = [u.id for u in self.mission.vehicles[:len(connect)]]
-        peers = ", ".join(f'"tcp/{self._zenoh_host(u)}:{p}"'
-                          for u, p in zip(earlier, connect, strict=True))
+        peers = [f"tcp/{self._zenoh_host(u)}:{p}" for u, p in zip(earlier, connect, strict=True)]
         listen = [f"tcp/{self._zenoh_host(v.id)}:{v.zenoh_port}"]
         if self.topo is not None:
             listen.append(self._gs_endpoint(v))
-        security = ([f'key_file = "{self.key_path.resolve()}"'] if self.opts.authenticate
-                    else ["authenticate = false"])
-        return "\n".join([
-            "# written by ecops-sitl fly", "[vehicle]", f'id = "{v.id}"',
-            f'team = "{self.opts.team}"', "", "[mavlink]",
-            f'url = "udpin://127.0.0.1:{v.mav_port}"', f"system_id = {v.spec.system_id}",
-            "connect_timeout_s = 5.0", "", "[zenoh]",
-            "listen = [" + ", ".join(f'"{e}"' for e in listen) + "]", f"connect = [{peers}]",
-            "lease_s = 1.0", "gossip = false", "open_timeout_ms = 1000", "connect_retry_ms = 250",
-            "", "[security]", *security,
-            "", "[runtime]", f"speedup = {self.speedup:g}",
+        security: dict[str, Any] = ({"key_file": str(self.key_path.resolve())}
+                                    if self.opts.authenticate else {"authenticate": False})
+        doc = {
+            "vehicle": {"id": v.id, "team": self.opts.team},
+            "mavlink": {"url": f"udpin://127.0.0.1:{v.mav_port}",
+                        "system_id": v.spec.system_id, "connect_timeout_s": 5.0},
+            "zenoh": {"listen": listen, "connect": peers, "lease_s": 1.0, "gossip": False,
+                      "open_timeout_ms": 1000, "connect_retry_ms": 250},
+            "security": security,
             # Absolute: the daemon reads a relative state_dir from its config file's directory.
-            'log_level = "info"', f'state_dir = "{(self.run_dir / "state" / v.id).resolve()}"',
-            "",
-        ])
+            "runtime": {"speedup": self.speedup, "log_level": "info",
+                        "state_dir": str((self.run_dir / "state" / v.id).resolve())},
+        }
+        # Written by a TOML writer, never by pasting strings: a run directory may hold any
+        # character TOML must escape.
+        return "# written by ecops-sitl fly\n" + tomli_w.dumps(doc)
 
     def _sitl_args(self, v: Vehicle) -> list[str]:
         home = self.mission.home

@@ -124,6 +124,26 @@ def test_a_relative_run_dir_gives_the_daemons_their_own_state_dir(
         f.plans.close()  # type: ignore[union-attr]
 
 
+def test_a_run_dir_with_characters_toml_must_escape_gives_valid_configs(
+        tmp_path: Path) -> None:
+    """The daemons' configs are written by a TOML writer: a quote, a backslash or a '#' in the
+    run directory's path used to end the string early (the daemon then refused its config)."""
+    src = ROOT / "scenarios" / "paper-fig11.toml"
+    mission = parse_scenario(src.read_bytes(), str(src))
+    run = tmp_path / 'my "runs" \\ #1'
+    f = Fly(mission, src.read_text(), run, FlyOptions(speedup=5.0))
+    f.prepare()
+    try:
+        for vid, v in f.vehicles.items():
+            cfg = load_config(v.config)
+            assert cfg.runtime.state_dir == run.resolve() / "state" / vid
+            assert cfg.security.key_file is not None and cfg.security.key_file.parent == (
+                run.resolve() / "config")
+    finally:
+        f.events.close()  # type: ignore[union-attr]
+        f.plans.close()  # type: ignore[union-attr]
+
+
 # --- RUN_DIR: written new or empty; replaced only with --overwrite, only a run record --------
 
 FIG13 = ROOT / "scenarios" / "paper-fig13.toml"
