@@ -22,7 +22,7 @@ demo: $(STAMP)
 # Lint and types over every package (what `make test` and `make check` both start with).
 lint: $(STAMP)
 	$(BIN)/ruff check .
-	$(BIN)/mypy --strict ecops/ companion/ groundstation/ sitl/
+	$(BIN)/mypy --strict ecops/ companion/ groundstation/ sitl/ bench/
 
 # The whole suite, integration tests with real processes included: what CI runs.
 test: lint

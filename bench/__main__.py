@@ -37,7 +37,8 @@ def _out(line: str) -> None:
 
 def plan_rows(quick: bool) -> list[Row]:
     if quick:
-        seeds, b = (0, 1), (0.2,)
+        seeds: tuple[int, ...] = (0, 1)
+        b = (0.2,)
         return [
             Row("small, exact", 3, 8, False, seeds,
                 ("dp", "milp", "ours", "tour", "greedy", "cbba", "pyvrp", "ortools"), b),
@@ -147,14 +148,14 @@ def main(argv: list[str] | None = None) -> int:
         if not saved.exists():
             sys.stderr.write(f"python -m bench: --report-only: {saved} does not exist\n")
             return 2
-        data = json.loads(saved.read_text())
+        kept: dict[str, Any] = json.loads(saved.read_text())
         for extra in args.merge:
             other = json.loads(extra.read_text())
             for k in ("alloc", "paths", "cycles", "paper_cycle", "memory", "sitl"):
-                if k in other and k not in data:
-                    data[k] = other[k]
-            data["elapsed_parts_s"] = [data.get("elapsed_s", 0.0), other.get("elapsed_s", 0.0)]
-        _out(f"wrote {report.write(data, out_dir)}")
+                if k in other and k not in kept:
+                    kept[k] = other[k]
+            kept["elapsed_parts_s"] = [kept.get("elapsed_s", 0.0), other.get("elapsed_s", 0.0)]
+        _out(f"wrote {report.write(kept, out_dir)}")
         return 0
     t0 = time.perf_counter()
     data: dict[str, Any] = {"machine": report.machine(), "quick": quick, "jobs": args.jobs}

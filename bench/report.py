@@ -279,14 +279,14 @@ def _plots(data: dict[str, Any], img: Path) -> dict[str, str]:
         fig.savefig(img / "cycle_ms.png", dpi=110)
         plt.close(fig)
         out["cycle_ms"] = "cycle_ms.png"
-    s = data.get("sitl")
-    if s and "rows" in s and s["rows"]:
+    sitl: dict[str, Any] | None = data.get("sitl")
+    if sitl and "rows" in sitl and sitl["rows"]:
         fig, ax = plt.subplots(figsize=(6, 3.6))
-        for n in sorted({r["instances"] for r in s["rows"]}):
-            rs = [r for r in s["rows"] if r["instances"] == n and math.isfinite(r["speedup"])]
-            ax.plot([r["speedup"] for r in rs], [r["rtf"] for r in rs], "o-",
+        for n in sorted({r["instances"] for r in sitl["rows"]}):
+            rs = [r for r in sitl["rows"] if r["instances"] == n and math.isfinite(r["speedup"])]
+            ax.plot([float(r["speedup"]) for r in rs], [float(r["rtf"]) for r in rs], "o-",
                     label=f"{n} instance(s)")
-        lim = max(r["speedup"] for r in s["rows"] if math.isfinite(r["speedup"]))
+        lim = max(r["speedup"] for r in sitl["rows"] if math.isfinite(r["speedup"]))
         ax.plot([1, lim], [1, lim], color="grey", ls="--", lw=0.8, label="keeps pace")
         ax.set_xscale("log")
         ax.set_yscale("log")
