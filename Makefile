@@ -28,6 +28,7 @@ lint: $(STAMP)
 test: lint
 	$(BIN)/python -m pytest
 
-# The inner loop: lint, types and the unit tests (no processes, no network).
+# The inner loop: lint, types and the unit tests (no processes, no network), on every core,
+# leaving out the `heavy` ones (quality bars, closed-loop properties: `make test` runs them).
 check: lint
-	$(BIN)/python -m pytest tests/unit -q
+	$(BIN)/python -m pytest tests/unit -q -m "not heavy" -n auto

@@ -8,6 +8,7 @@ import tomllib
 from pathlib import Path
 
 import numpy as np
+import pytest
 from shapely.geometry import Point, Polygon
 
 from ecops.fleet import Fleet, op
@@ -34,6 +35,7 @@ def _without_windows() -> Mission:
     return mission_from_document(doc, str(FIG12))
 
 
+@pytest.mark.heavy
 def test_fig12_popup_is_auctioned_in_flight_and_visited() -> None:
     mission = _without_windows()
     roster = tuple(v.id for v in mission.vehicles)

@@ -6,6 +6,7 @@ from __future__ import annotations
 import os
 from dataclasses import dataclass
 
+import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -158,6 +159,7 @@ EXAMPLES = int(os.environ.get("MARKET_EXAMPLES", "40"))  # more for a soak run
     fifo=st.booleans(),
     schedule=st.lists(faults, max_size=8),
 )
+@pytest.mark.heavy
 def test_invariants_hold_under_random_faults(
     seed: int,
     n: int,
@@ -203,6 +205,7 @@ no_partition = st.builds(
     fifo=st.booleans(),
     schedule=st.lists(no_partition, max_size=6),
 )
+@pytest.mark.heavy
 def test_without_partitions_no_task_ever_has_two_owners(
     seed: int, n: int, tasks: int, delay_hi: float, fifo: bool, schedule: list[Fault]
 ) -> None:

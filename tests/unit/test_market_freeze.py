@@ -72,6 +72,7 @@ def test_a_thawed_coordinator_rejoins_the_new_term_without_two_owners(seed: int)
 @settings(max_examples=15, deadline=None)
 @given(seed=st.integers(0, 10_000),
        frozen_s=st.floats(2.0 * CFG.presence_timeout_s, 8.0 * CFG.presence_timeout_s))
+@pytest.mark.heavy
 def test_thaw_after_any_long_freeze(seed: int, frozen_s: float) -> None:
     fleet, _ = make_fleet(seed, 3, 8, CFG, NET)
     assert fleet.run_until_quiet(120.0)

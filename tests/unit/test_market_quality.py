@@ -4,6 +4,7 @@ optimum on small instances and against a sequential single-item greedy auction o
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from ecops.market.config import MarketConfig
 from ecops.market.instances import exhaustive_optimum, sequential_greedy
@@ -12,6 +13,7 @@ from tests.unit.market_helpers import make_fleet
 CFG = MarketConfig()
 
 
+@pytest.mark.heavy
 def test_small_instances_reach_the_exhaustive_optimum() -> None:
     ratios = []
     for seed in range(12):
@@ -24,6 +26,7 @@ def test_small_instances_reach_the_exhaustive_optimum() -> None:
     assert float(np.mean(ratios)) >= 0.97, ratios
 
 
+@pytest.mark.heavy
 def test_four_vehicles_twenty_targets_at_least_the_greedy_auction() -> None:
     wins = 0
     for seed in range(8):

@@ -51,6 +51,7 @@ def _crash_and_restore(seed: int, down_s: float, report_visit: bool) -> None:
 
 @pytest.mark.parametrize("down_s", [0.3, 4.0])
 @pytest.mark.parametrize("report_visit", [True, False])
+@pytest.mark.heavy
 def test_a_restored_vehicle_never_gets_back_what_it_visited(down_s: float,
                                                            report_visit: bool) -> None:
     for seed in (7, 11, 23):
@@ -60,6 +61,7 @@ def test_a_restored_vehicle_never_gets_back_what_it_visited(down_s: float,
 @settings(max_examples=8, deadline=None)
 @given(seed=st.integers(0, 10_000), down_s=st.floats(0.05, 8.0),
        report_visit=st.booleans())
+@pytest.mark.heavy
 def test_restore_keeps_one_owner_per_task(seed: int, down_s: float, report_visit: bool) -> None:
     fleet, _ = make_fleet(seed, 3, 8, CFG)
     assert fleet.run_until_quiet(120.0)

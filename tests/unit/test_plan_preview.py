@@ -58,6 +58,7 @@ def _check_contract(mission: Mission, obj: dict[str, object]) -> None:
             assert np.linalg.norm(ne - tgt, axis=1).min() <= mission.visit_radius_m
 
 
+@pytest.mark.heavy
 def test_fig11_preview_keeps_the_contract_and_is_repeatable() -> None:
     mission = _mission("paper-fig11")
     a = plan_mission(mission, 3, config=LIGHT)
@@ -127,6 +128,7 @@ def test_route_spacing_constant_matches_the_spec() -> None:
     assert 60.0 - math.sqrt(60.0**2 - (ROUTE_STEP_M / 2) ** 2) < 2.0
 
 
+@pytest.mark.heavy
 def test_a_mission_at_the_edges_of_the_bounds_plans_to_finite_numbers() -> None:
     """Every numeric key at its largest allowed value (ecops.limits) still plans: no overflow
     in the planner's sample counts (endurance 1e308 used to raise OverflowError there)."""

@@ -67,6 +67,7 @@ def test_dropping_many_tasks_lays_out_candidates_linear_in_the_tasks_dropped(
     assert np.isfinite(value)
 
 
+@pytest.mark.heavy
 def test_value_query_objective_arrays_stay_within_the_chunk(
     monkeypatch: pytest.MonkeyPatch,
 ) -> None:
@@ -88,6 +89,7 @@ def test_value_query_objective_arrays_stay_within_the_chunk(
     assert max(cells) <= MAX_CELLS
 
 
+@pytest.mark.heavy
 def test_chunked_scoring_answers_as_scoring_in_one_go(monkeypatch: pytest.MonkeyPatch) -> None:
     m = _mission(9)
     queries = [frozenset(), frozenset({"t0", "t1", "t2"}), frozenset(f"t{i}" for i in range(8)),

@@ -8,6 +8,7 @@ under the "1 s of planning" the bars are stated for; the bench reports the timed
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from ecops.bench.instances import (
     RADIUS_M,
@@ -25,6 +26,7 @@ CROSSING_GENERATIONS = 40
 TOUR_GENERATIONS = 10
 
 
+@pytest.mark.heavy
 def test_crossings_are_flyable_and_near_the_visibility_graph_bound() -> None:
     ratios = []
     for inst in range(20):
@@ -40,6 +42,7 @@ def test_crossings_are_flyable_and_near_the_visibility_graph_bound() -> None:
     assert np.quantile(ratios, 0.9) <= 1.25, sorted(ratios)
 
 
+@pytest.mark.heavy
 def test_eight_target_tours_are_within_two_percent_of_exhaustive_search() -> None:
     flown_ok = euclid_ok = 0
     for inst in range(50):

@@ -775,6 +775,7 @@ def _predicted_conflict(crafts: list[Craft], horizon: float) -> bool:
 
 @settings(max_examples=25, deadline=None)
 @given(_encounter(2))
+@pytest.mark.heavy
 def test_pairs_in_predicted_conflict_stay_separated_and_agree_on_the_mover(
         crafts: list[Craft]) -> None:
     conflict = _predicted_conflict(crafts, LOOK + 60.0)
@@ -791,6 +792,7 @@ def test_pairs_in_predicted_conflict_stay_separated_and_agree_on_the_mover(
 
 @settings(max_examples=12, deadline=None)
 @given(_encounter(3))
+@pytest.mark.heavy
 def test_triples_in_predicted_conflict_stay_separated(crafts: list[Craft]) -> None:
     worst = fly(crafts, LOOK + 60.0)
     assert worst >= -1e-6
