@@ -8,8 +8,10 @@ import logging
 import math
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 
+from ecops.limits import MAX_HEIGHT_M, MAX_TIME_S, SCENARIO_RANGES, Range
 from groundstation.argparsing import OneLineParser, write_error
 
 EXIT_NOT_BUILT = 2
@@ -38,6 +40,35 @@ def _floats(text: str, n: int, what: str) -> list[float]:
     return vals
 
 
+def _bounded(what: str, rng: Range) -> Callable[[str], float]:
+    """An argparse type: a number within `rng` (the bounds of `ecops.limits`, so the SITL takes
+    what a scenario may hold and nothing its model or its MAVLink fields cannot carry)."""
+    def parse(text: str) -> float:
+        try:
+            value = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+        problem = rng.problem(value)
+        if problem:
+            raise argparse.ArgumentTypeError(f"{what} {problem}, got {text!r}")
+        return value
+
+    parse.__name__ = what  # argparse names the type in some messages
+    return parse
+
+
+# The aircraft's numbers, bounded as a scenario's are (ecops.limits): beyond them the model's
+# arithmetic overflows to NaN and MAVLink's packed fields refuse the values (a traceback).
+CRUISE_SPEED = SCENARIO_RANGES["vehicles.cruise_speed_mps"]
+LOITER_RADIUS = SCENARIO_RANGES["vehicles.min_turn_radius_m"]
+ENDURANCE = SCENARIO_RANGES["vehicles.endurance_s"]
+HOME_ALT = SCENARIO_RANGES["home.alt_m"]
+RADIUS = Range(0.0, 5_000.0, lo_open=True, unit="m")
+HEIGHT = Range(0.0, MAX_HEIGHT_M, lo_open=True, unit="m")
+START_HEIGHT = Range(10.0, MAX_HEIGHT_M, unit="m")
+SIM_TIME = Range(0.0, MAX_TIME_S, lo_open=True, unit="s")
+
+
 def _check_latlon(lat: float, lon: float, text: str) -> None:
     if not -90 <= lat <= 90 or not -180 <= lon <= 180:
         raise argparse.ArgumentTypeError(f"latitude/longitude out of range in {text!r}")
@@ -46,6 +77,9 @@ def _check_latlon(lat: float, lon: float, text: str) -> None:
 def parse_home(text: str) -> tuple[float, float, float, float]:
     lat, lon, alt, hdg = _floats(text, 4, "LAT,LON,ALT_M,HDG_DEG")
     _check_latlon(lat, lon, text)
+    problem = HOME_ALT.problem(alt)
+    if problem:
+        raise argparse.ArgumentTypeError(f"home elevation ALT_M {problem} in {text!r}")
     if not 0 <= hdg <= 360:
         raise argparse.ArgumentTypeError(f"heading must be 0-360 degrees in {text!r}")
     return lat, lon, alt, hdg
@@ -54,8 +88,11 @@ def parse_home(text: str) -> tuple[float, float, float, float]:
 def parse_start(text: str) -> tuple[float, float, float]:
     lat, lon, alt = _floats(text, 3, "LAT,LON,ALT_M")
     _check_latlon(lat, lon, text)
-    if alt < 10:
+    if alt < START_HEIGHT.lo:
         raise argparse.ArgumentTypeError(f"start altitude must be >= 10 m above home: {text!r}")
+    problem = START_HEIGHT.problem(alt)
+    if problem:
+        raise argparse.ArgumentTypeError(f"start altitude above home {problem} in {text!r}")
     return lat, lon, alt
 
 
@@ -121,7 +158,8 @@ def add_run_arguments(run: argparse.ArgumentParser) -> None:
                           "tcpin:HOST:PORT")
     run.add_argument("--tlog", type=Path, default=None, metavar="PATH",
                      help="record every MAVLink packet sent and received (tlog format)")
-    run.add_argument("--failsafe-timeout", type=_positive, default=5.0, metavar="SECONDS",
+    run.add_argument("--failsafe-timeout", type=_bounded("failsafe timeout", SIM_TIME),
+                     default=5.0, metavar="SECONDS",
                      help="controller heartbeat silence (simulation s) before RTL (default 5)")
     run.add_argument("--controller", type=_controller, default=None, metavar="SYSID[:COMPID]",
                      help="the controlling component watched by the failsafe; COMPID 0 or "
@@ -133,13 +171,18 @@ def add_run_arguments(run: argparse.ArgumentParser) -> None:
     run.add_argument("--loss-pct", type=float, default=0.0, metavar="PCT",
                      help="random packet loss per packet and direction, percent")
     run.add_argument("--seed", type=int, default=0, help="seed for the packet-loss generator")
-    run.add_argument("--cruise-speed", type=_positive, default=18.0, metavar="MPS")
-    run.add_argument("--wp-radius", type=_positive, default=30.0, metavar="M",
+    run.add_argument("--cruise-speed", type=_bounded("cruise speed", CRUISE_SPEED),
+                     default=18.0, metavar="MPS")
+    run.add_argument("--wp-radius", type=_bounded("waypoint radius", RADIUS),
+                     default=30.0, metavar="M",
                      help="default waypoint acceptance radius (item param2 overrides)")
-    run.add_argument("--loiter-radius", type=_positive, default=80.0, metavar="M")
-    run.add_argument("--rtl-alt", type=_positive, default=100.0, metavar="M",
+    run.add_argument("--loiter-radius", type=_bounded("loiter radius", LOITER_RADIUS),
+                     default=80.0, metavar="M")
+    run.add_argument("--rtl-alt", type=_bounded("RTL altitude", HEIGHT),
+                     default=100.0, metavar="M",
                      help="RTL altitude above home")
-    run.add_argument("--endurance", type=_positive, default=3600.0, metavar="S",
+    run.add_argument("--endurance", type=_bounded("endurance", ENDURANCE),
+                     default=3600.0, metavar="S",
                      help="battery endurance at cruise, seconds")
     run.add_argument("--wind", type=parse_wind, default=(0.0, 0.0), metavar="SPEED_MPS,FROM_DEG",
                      help="steady wind blowing from FROM_DEG (compass), default calm")

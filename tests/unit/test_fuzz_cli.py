@@ -123,8 +123,11 @@ def test_groundstation_refuses_unknown_commands_and_options(junk: list[str]) -> 
 SITL_RUN_CASES: list[tuple[str, Callable[[str], Any]]] = [
     ("--home", sitl_cli.parse_home), ("--start", sitl_cli.parse_start),
     ("--wind", sitl_cli.parse_wind), ("--controller", sitl_cli._controller),
-    ("--failsafe-timeout", sitl_cli._positive), ("--cruise-speed", sitl_cli._positive),
-    ("--wp-radius", sitl_cli._positive), ("--duration", sitl_cli._positive),
+    ("--failsafe-timeout", sitl_cli._bounded("failsafe timeout", sitl_cli.SIM_TIME)),
+    ("--cruise-speed", sitl_cli._bounded("cruise speed", sitl_cli.CRUISE_SPEED)),
+    ("--wp-radius", sitl_cli._bounded("waypoint radius", sitl_cli.RADIUS)),
+    ("--endurance", sitl_cli._bounded("endurance", sitl_cli.ENDURANCE)),
+    ("--duration", sitl_cli._positive),
     ("--dropout", sitl_cli._dropout),
 ]
 
@@ -148,6 +151,51 @@ def test_sitl_run_refuses_a_bad_argument_before_it_flies(
     code, out, err = _run(sitl_cli.main, ["run", "--out", "udpout:127.0.0.1:9",
                                           f"{option}={value}"])
     _one_line_error(code, out, err, "ecops-sitl")
+
+
+# The aircraft's numbers, each in the word that carries it. Before they were bounded as a
+# scenario's are (ecops.limits), `--cruise-speed 1e308`, `--loiter-radius 1e308`,
+# `--endurance 1e308` and an ALT_M of 1e308 in --home or --start passed their parsers and then
+# ended the SITL with a traceback (NaN to int, MAVLink fields that cannot pack them).
+AIRCRAFT_WORDS = ["--cruise-speed={}", "--loiter-radius={}", "--wp-radius={}", "--rtl-alt={}",
+                  "--endurance={}", "--failsafe-timeout={}", "--home=37.74,-92.14,{},0",
+                  "--start=37.74,-92.14,{}", "--home=-35.36,149.16,584,{}"]
+_NUMBER_WORDS = (st.sampled_from(["1e308", "-1e308", "1e20", "1e6", "99999", "86400", "86401",
+                                  "9000", "5000", "5001", "100", "100.5", "10", "1", "0.5",
+                                  "1e-300", "0", "-0.0", "-1", "nan", "inf"])
+                 | st.floats().map(repr) | st.integers(-(10**12), 10**12).map(str))
+
+
+@settings(max_examples=max(60, FUZZ_EXAMPLES // 2), deadline=None,
+          suppress_health_check=[HealthCheck.too_slow])
+@given(word=st.sampled_from(AIRCRAFT_WORDS), value=_NUMBER_WORDS)
+def test_sitl_run_flies_what_its_parser_takes_or_refuses_it_in_one_line(word: str,
+                                                                        value: str) -> None:
+    """Whatever the SITL's parser takes, the simulation runs with (3 s of sim time, as fast as
+    the CPU goes): no value gets past the command line to fail in the model."""
+    import signal
+
+    handlers = {sig: signal.getsignal(sig) for sig in (signal.SIGTERM, signal.SIGINT)}
+    try:
+        code, out, err = _run(sitl_cli.main, ["run", "--max-speed", "--duration", "3",
+                                              "--out", "udpout:127.0.0.1:9",
+                                              word.format(value)])
+    finally:  # the SITL installs its own (stop at the next step): give pytest its own back
+        for sig, handler in handlers.items():
+            signal.signal(sig, handler)
+    if code != 0:
+        _one_line_error(code, out, err, "ecops-sitl")
+
+
+def test_aircraft_numbers_past_their_bounds_are_named_not_raised() -> None:
+    for word, needle in (("--cruise-speed=1e308", "cruise speed must be <= 100 m/s"),
+                         ("--loiter-radius=1e308", "loiter radius must be <= 5000 m"),
+                         ("--endurance=1e308", "endurance must be <= 86400 s"),
+                         ("--start=37.74,-92.14,1e308", "start altitude above home must be <="),
+                         ("--home=-35.36,149.16,1e308,0", "home elevation ALT_M must be <= 9000")):
+        code, out, err = _run(sitl_cli.main, ["run", "--out", "udpout:127.0.0.1:9", word])
+        _one_line_error(code, out, err, "ecops-sitl")
+        assert needle in err, err
 
 
 @settings(max_examples=60, deadline=None)
