@@ -7,6 +7,7 @@ the same answer. See docs/run-record.md.
 
 from __future__ import annotations
 
+import math
 import os
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -64,12 +65,25 @@ def load_run(run_dir: Path) -> tuple[Mission, dict[str, Any]]:
 def _checked_run(path: Path, run: Any) -> dict[str, Any]:
     """summary.json's `run`, with the shape of every entry the report uses checked."""
     def bad(key: str, value: Any, want: str) -> RecordError:
+        # keys come from the file: a newline in one must not split the one-line error
+        key = "".join(c if c.isprintable() else repr(c)[1:-1] for c in key)
         shown = repr(value)
         shown = shown if len(shown) <= 60 else shown[:57] + "..."
         return RecordError(f"{path}: {key} = {shown}: expected {want}")
 
     if not isinstance(run, dict):
         raise bad("run", run, "an object")
+    # `run` is copied into the judged summary, which `report --json` prints: JSON has no NaN
+    # or infinity (Python's json reads them), so none may come through from the file.
+    stack: list[tuple[str, Any]] = [("run", run)]
+    while stack:
+        key, node = stack.pop()
+        if isinstance(node, float) and not math.isfinite(node):
+            raise bad(key, node, "a finite number (JSON has no NaN or infinity)")
+        if isinstance(node, dict):
+            stack.extend((f"{key}.{k}", v) for k, v in node.items())
+        elif isinstance(node, list):
+            stack.extend((f"{key}[{i}]", v) for i, v in enumerate(node))
     for key in _RUN_NUMBERS:
         if run.get(key) is not None and not finite_number(run[key]):
             raise bad(f"run.{key}", run[key], "a number")

@@ -32,14 +32,16 @@ FUZZ = settings(max_examples=max(25, FUZZ_EXAMPLES // 4), deadline=None,
                                        HealthCheck.function_scoped_fixture])
 
 # Any JSON value, including the shapes that broke the reader: wrong types, huge integers,
-# NaN (json takes it), deep nesting.
+# NaN (json takes it; it once came through `run` into `report --json`), deep nesting, keys
+# with control characters (they once split the one-line error).
 json_values: st.SearchStrategy[Any] = st.recursive(
     st.none() | st.booleans() | st.integers() | st.floats() | st.text(max_size=12)
     | st.sampled_from([10**400, -(10**30), math.nan, math.inf, deep_list(80), "uav1", []]),
     lambda inner: st.lists(inner, max_size=4)
     | st.dictionaries(st.sampled_from(["run", "vehicles", "uav1", "uav2", "activation_sim_s",
                                        "mission_time_s", "wall_s", "speedup", "t", "vehicle",
-                                       "waypoints"]) | st.text(max_size=6), inner, max_size=4),
+                                       "waypoints", "a\nb", "\r", "uav1\n"])
+                      | st.text(max_size=6), inner, max_size=4),
     max_leaves=12,
 )
 

@@ -8,6 +8,7 @@ is passed and when, which no-fly polygon is crossed, how close two UAVs come.
 from __future__ import annotations
 
 import json
+import math
 import os
 import struct
 import subprocess
@@ -313,6 +314,36 @@ def test_summary_with_the_wrong_shapes_names_the_key(tmp_path: Path) -> None:
     assert "nested more than" in _report_error(run, pictures=False)
     summ.write_bytes(b'{"run": "\xff"}')
     assert "not UTF-8" in _report_error(run, pictures=False)
+
+
+def test_nan_in_the_run_metadata_is_refused_not_printed_as_json(tmp_path: Path) -> None:
+    """`run` is copied into the judged summary: a NaN there (Python's json reads it) made
+    `report --json` print `"run": NaN`, which is not JSON (found by test_fuzz_record)."""
+    _, run = fig11_run(tmp_path)
+    summ = run / "summary.json"
+    meta = json.loads(summ.read_text())
+    for where, value in ((("vehicles", "uav2", "note"), math.nan), (("extra",), [1, math.inf]),
+                         (("vehicles", "uav1", "t"), -math.inf)):
+        doc = json.loads(json.dumps(meta))
+        node = doc["run"]
+        for step in where[:-1]:
+            node = node[step]
+        node[where[-1]] = value
+        summ.write_text(json.dumps(doc))
+        assert "expected a finite number" in _report_error(run, pictures=False)
+    summ.write_text('{"run": {"vehicles": {"uav1": {"activation_sim_s": 30.0}, '
+                    '"uav2": {"run": NaN}}}}')
+    bad = subprocess.run([sys.executable, "-m", "groundstation.cli", "report", str(run),
+                          "--json", "--no-pictures"], capture_output=True, text=True,
+                         timeout=120)
+    assert bad.returncode == 2 and bad.stdout == "", bad.stdout[-300:]
+    assert bad.stderr.count("\n") == 1 and "run.vehicles.uav2.run = nan" in bad.stderr
+
+
+def test_a_key_with_a_newline_stays_on_the_one_line(tmp_path: Path) -> None:
+    _, run = fig11_run(tmp_path)
+    (run / "summary.json").write_text(json.dumps({"run": {"vehicles": {"a\nb": 3}}}))
+    assert "run.vehicles.a\\nb = 3" in _report_error(run, pictures=False)
 
 
 def test_bad_event_and_plan_lines_name_file_and_line(tmp_path: Path) -> None:
