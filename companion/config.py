@@ -27,6 +27,8 @@ EX_CONFIG = 78
 MAX_CONFIG_BYTES = 256 * 1024  # a full config is ~1 kB
 
 LOG_LEVELS = ("debug", "info", "warning", "error")
+# zenoh's lease, seconds: every node of a team uses the same (daemons and ground station)
+LEASE_RANGE_S = (0.5, 60.0)
 ONBOARD_COMPONENT_IDS = range(191, 195)  # MAV_COMP_ID_ONBOARD_COMPUTER .. 4
 
 # Every pattern here is used with fullmatch: `^...$` with match() let "adv\n" through ($ also
@@ -399,7 +401,7 @@ def parse_config(text: str, source: str = "<string>", *, base_dir: Path | None =
     zen = ZenohConfig(
         listen=z.strings("listen", _check_listen_endpoint),
         connect=z.strings("connect", _check_endpoint),
-        lease_s=_f(z.number("lease_s", 3.0, lo=0.5, hi=60.0)),
+        lease_s=_f(z.number("lease_s", 3.0, lo=LEASE_RANGE_S[0], hi=LEASE_RANGE_S[1])),
         gossip=bool(z.get("gossip", bool, True)),
         open_timeout_ms=z.integer("open_timeout_ms", None, allowed=range(100, 600_001)),
         connect_retry_ms=z.integer("connect_retry_ms", None, allowed=range(10, 600_001)),

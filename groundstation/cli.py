@@ -18,10 +18,11 @@ import math
 import os
 import re
 import sys
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
+from companion.config import LEASE_RANGE_S
 from groundstation.argparsing import OneLineParser, write_error
 from groundstation.team import (
     EXIT_OK,
@@ -93,6 +94,23 @@ def _positive(text: str) -> float:
     return x
 
 
+def _seconds(lo: float, hi: float, *, lo_open: bool = True) -> Callable[[str], float]:
+    """An argparse type: seconds within (lo, hi] ([lo, hi] with lo_open=False). Beyond a
+    bound a wait is no longer a wait (time.sleep overflows; zenoh cannot take the lease)."""
+    def parse(text: str) -> float:
+        x = _number(text)
+        if x < lo or (lo_open and x <= lo) or x > hi:
+            raise argparse.ArgumentTypeError(
+                f"expected seconds in {'(' if lo_open else '['}{lo:g}, {hi:g}], got {text!r}")
+        return x
+
+    parse.__name__ = "seconds"
+    return parse
+
+
+_WAIT_S = _seconds(0.0, 3600.0)
+
+
 def _ready_timeout(text: str) -> float:
     x = _number(text)
     if not 0 <= x <= 3600:
@@ -109,10 +127,12 @@ def _add_team_options(p: argparse.ArgumentParser) -> None:
     g.add_argument("--connect", action="append", default=None, metavar="ENDPOINT",
                    help="zenoh endpoint of a vehicle, repeatable (env ECOPS_CONNECT, "
                         f"comma-separated; default {DEFAULT_CONNECT})")
-    g.add_argument("--timeout", type=_positive, default=5.0, metavar="S",
-                   help="wall seconds to wait for the vehicles' answers (default 5)")
-    g.add_argument("--lease-s", type=_positive, default=3.0, metavar="S",
-                   help="zenoh lease, as in the daemons' [zenoh] lease_s (default 3)")
+    g.add_argument("--timeout", type=_WAIT_S, default=5.0, metavar="S",
+                   help="wall seconds to wait for the vehicles' answers (at most 3600, "
+                        "default 5)")
+    g.add_argument("--lease-s", type=_seconds(*LEASE_RANGE_S, lo_open=False), default=3.0,
+                   metavar="S", help="zenoh lease, as in the daemons' [zenoh] lease_s "
+                                     "(0.5-60, default 3)")
     g.add_argument("--key-file", type=Path, default=None, metavar="FILE",
                    help="the team key that signs commands (env ECOPS_KEY_FILE, else the "
                         "systemd credential ecops-team-key; without one, commands go unsigned "
@@ -180,9 +200,9 @@ def build_parser() -> argparse.ArgumentParser:
     watch.add_argument("--map", type=Path, default=None, metavar="PATH",
                        help="write a map picture (.png or .svg) here while running "
                             "(needs --scenario)")
-    watch.add_argument("--map-every", type=_positive, default=5.0, metavar="S",
+    watch.add_argument("--map-every", type=_WAIT_S, default=5.0, metavar="S",
                        help="wall seconds between map refreshes (default 5)")
-    watch.add_argument("--interval", type=_positive, default=1.0, metavar="S",
+    watch.add_argument("--interval", type=_WAIT_S, default=1.0, metavar="S",
                        help="wall seconds between table refreshes (default 1)")
     watch.add_argument("--duration", type=_positive, default=None, metavar="S",
                        help="stop after this many wall seconds (default: until Ctrl-C)")

@@ -73,12 +73,26 @@ GS_CASES: list[tuple[list[str], str, Callable[[str], Any], list[str]]] = [
     (["target", "add"], "--window", gs._pair, ["--id", "p1", "--lat", "37.75", "--lon", "-92"]),
     (["target", "add"], "--velocity", gs._pair, ["--id", "p1", "--lat", "37.7", "--lon", "-92"]),
     (["activate"], "--vehicles", gs._ids, []),
-    (["status"], "--timeout", gs._positive, ["--json"]),
-    (["status"], "--lease-s", gs._positive, []),
+    (["status"], "--timeout", gs._WAIT_S, ["--json"]),
+    (["status"], "--lease-s", gs._seconds(0.5, 60.0, lo_open=False), []),
     (["status"], "--team", gs._ident, []),
-    (["watch"], "--interval", gs._positive, ["--duration", "1"]),
-    (["mission", "load", SCENARIO], "--timeout", gs._positive, []),
+    (["watch"], "--interval", gs._WAIT_S, ["--duration", "1"]),
+    (["watch"], "--map-every", gs._WAIT_S, ["--duration", "1"]),
+    (["mission", "load", SCENARIO], "--timeout", gs._WAIT_S, []),
 ]
+
+
+def test_waits_past_their_bounds_are_named_before_any_network() -> None:
+    """`watch --interval 1e308` showed one table, then time.sleep overflowed (a traceback);
+    `--lease-s 1e308` failed in zenoh with a line that named neither option nor value."""
+    for argv, option in ((["watch", "--interval", "1e308"], "--interval"),
+                         (["watch", "--map-every", "1e308"], "--map-every"),
+                         (["status", "--timeout", "1e308"], "--timeout"),
+                         (["status", "--lease-s", "1e308"], "--lease-s"),
+                         (["status", "--lease-s", "0.1"], "--lease-s")):
+        code, out, err = _run(gs.main, [*argv, "--connect", "tcp/127.0.0.1:9"])
+        _one_line_error(code, out, err, "groundstation")
+        assert f"argument {option}: expected seconds in" in err, err
 
 
 def _run(main: Callable[[Sequence[str]], int], argv: list[str]) -> tuple[int, str, str]:
