@@ -958,7 +958,7 @@ def mission_ok(summary: dict[str, Any]) -> bool:
 
 
 def add_fly_arguments(p: Any) -> None:
-    from sitl.cli import _positive
+    from sitl.cli import SIM_TIME, _bounded, _positive
 
     p.add_argument("scenario", type=Path, metavar="SCENARIO", help="scenario TOML (SPEC 5.2)")
     p.add_argument("--speedup", type=_positive, default=5.0, metavar="S",
@@ -970,9 +970,10 @@ def add_fly_arguments(p: Any) -> None:
                         "other files stay); without it RUN_DIR must be new or empty")
     p.add_argument("--autopilot", choices=("ardupilot", "px4"), default="ardupilot")
     p.add_argument("--team", default="fly", help="zenoh team name (default fly)")
-    p.add_argument("--hold", type=_positive, default=10.0, metavar="S",
+    p.add_argument("--hold", type=_bounded("hold", SIM_TIME), default=10.0, metavar="S",
                    help="simulation seconds of off-line planning before activation (default 10)")
-    p.add_argument("--time-limit", type=_positive, default=None, metavar="S",
+    p.add_argument("--time-limit", type=_bounded("time limit", SIM_TIME), default=None,
+                   metavar="S",
                    help="stop at this mission time (default: the scenario's time_limit_s)")
     p.add_argument("--no-pictures", action="store_true")
     p.add_argument("--netns", action="store_true",

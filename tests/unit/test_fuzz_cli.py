@@ -230,12 +230,28 @@ def test_sitl_run_range_checks(option: str, value: str) -> None:
 @given(option=st.sampled_from(["--speedup", "--time-limit", "--hold"]), data=st.data())
 def test_sitl_fly_refuses_a_bad_argument_before_it_starts_anything(
         tmp_path: Path, option: str, data: st.DataObject) -> None:
-    value = data.draw(bad_values(sitl_cli._positive))
+    parse = (sitl_cli._positive if option == "--speedup"
+             else sitl_cli._bounded(option, sitl_cli.SIM_TIME))
+    value = data.draw(bad_values(parse))
     run_dir = tmp_path / "run"
     code, out, err = _run(sitl_cli.main, ["fly", SCENARIO, "--out", str(run_dir),
                                           f"{option}={value}"])
     _one_line_error(code, out, err, "ecops-sitl")
     assert not run_dir.exists()  # nothing written, nothing started
+
+
+def test_fly_times_past_a_day_are_refused_by_the_parser() -> None:
+    """A scenario's times are at most a day (ecops.limits): `fly --time-limit 1e308` or
+    `--hold 1e308` used to be taken (a run that never ends, or never activates)."""
+    import pytest
+
+    for option, what in (("--time-limit", "time limit"), ("--hold", "hold")):
+        err = io.StringIO()
+        with contextlib.redirect_stderr(err), pytest.raises(SystemExit) as info:
+            sitl_cli.build_parser().parse_args(["fly", SCENARIO, "--out", "run",
+                                                f"{option}=1e308"])
+        assert info.value.code == 2
+        assert f"argument {option}: {what} must be <= 86400 s" in err.getvalue(), err.getvalue()
 
 
 @settings(max_examples=40, deadline=None,
