@@ -371,15 +371,26 @@ def cmd_activate(ns: argparse.Namespace) -> int:
 
 
 def target_body(ns: argparse.Namespace) -> dict[str, Any]:
+    from ecops.limits import SCENARIO_RANGES, target_speed_problem
+
+    # A scenario's bounds (ecops.limits), checked here too: with or without --scenario, a
+    # value every daemon would refuse is named before the team is asked.
     body: dict[str, Any] = {"id": ns.id, "lat": ns.lat, "lon": ns.lon, "reward": ns.reward}
-    if ns.reward < 0:
-        raise UsageError(f"--reward {ns.reward:g}: must be >= 0")
+    problem = SCENARIO_RANGES["targets.reward"].problem(ns.reward)
+    if problem:
+        raise UsageError(f"--reward {ns.reward:g}: {problem}")
     if ns.window is not None:
         a, b = ns.window
         if not 0 <= a <= b:
             raise UsageError(f"--window {a:g},{b:g}: need 0 <= START_S <= END_S")
+        problem = SCENARIO_RANGES["targets.window_s[]"].problem(b)
+        if problem:
+            raise UsageError(f"--window {a:g},{b:g}: END_S {problem}")
         body["window_s"] = [a, b]
     if ns.velocity is not None:
+        problem = target_speed_problem(ns.velocity)
+        if problem:
+            raise UsageError(f"--velocity {ns.velocity[0]:g},{ns.velocity[1]:g}: {problem}")
         body["velocity_mps"] = list(ns.velocity)
     if ns.scenario is not None:
         from ecops.scenario import ScenarioError, target_from_document

@@ -95,6 +95,19 @@ def test_waits_past_their_bounds_are_named_before_any_network() -> None:
         assert f"argument {option}: expected seconds in" in err, err
 
 
+def test_target_add_applies_a_scenarios_bounds_without_one() -> None:
+    """Without --scenario, `target add --reward 2e9` (or a window past a day, a target at
+    1e5 m/s) went to the team, and with no team said only that it was unreachable."""
+    base = ["target", "add", "--id", "p1", "--lat", "37.75", "--lon", "-92.14",
+            "--connect", "tcp/127.0.0.1:9", "--timeout", "1"]
+    for extra, needle in ((["--reward", "2e9"], "--reward 2e+09: must be <= 1e+09"),
+                          (["--window", "0,1e308"], "END_S must be <= 86400 s"),
+                          (["--velocity", "1e5,0"], "target speed 100000 m/s is over")):
+        code, out, err = _run(gs.main, [*base, *extra])
+        _one_line_error(code, out, err, "groundstation")
+        assert needle in err, err
+
+
 def _run(main: Callable[[Sequence[str]], int], argv: list[str]) -> tuple[int, str, str]:
     out, err = io.StringIO(), io.StringIO()
     with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
