@@ -369,7 +369,7 @@ def parse_config(text: str, source: str = "<string>", *, base_dir: Path | None =
     v = root.table_of("vehicle")
     vid = v.string("id", required=True, check=_check_id)
     team = v.string("team", required=True, check=_check_id)
-    scenario_text = v.string("scenario")
+    scenario_text = v.string("scenario", check=_check_path)
     scenario: Path | None = None
     if scenario_text is not None:
         scenario = Path(scenario_text)
@@ -411,7 +411,7 @@ def parse_config(text: str, source: str = "<string>", *, base_dir: Path | None =
 
     sec = root.table_of("security")
     authenticate = bool(sec.get("authenticate", bool, True))
-    key_text = sec.string("key_file")
+    key_text = sec.string("key_file", check=_check_path)
     key_file: Path | None = None
     if key_text is not None:
         if not key_text:
@@ -429,7 +429,7 @@ def parse_config(text: str, source: str = "<string>", *, base_dir: Path | None =
 
     r = root.table_of("runtime")
     default_state = env.get("STATE_DIRECTORY", "").split(":")[0] or "/var/lib/ecops-companion"
-    state_text = r.string("state_dir", default_state)
+    state_text = r.string("state_dir", default_state, check=_check_path)
     state_dir = Path(str(state_text))
     if not state_dir.is_absolute() and base_dir is not None:
         state_dir = base_dir / state_dir
@@ -461,13 +461,18 @@ def parse_config(text: str, source: str = "<string>", *, base_dir: Path | None =
                            security=security, source=source)
 
 
+def _check_path(value: str) -> str | None:
+    # No file name can hold a NUL (the OS calls refuse it with ValueError, not OSError).
+    return "a path cannot hold a NUL character" if "\x00" in value else None
+
+
 def _tls_files(z: _Section, base_dir: Path | None) -> dict[str, Path | None]:
     """[zenoh] tls_root_ca, tls_certificate, tls_private_key: all three or none, existing
     files; with them every listen/connect endpoint must be tls/ (mutual TLS)."""
     names = ("tls_root_ca", "tls_certificate", "tls_private_key")
     out: dict[str, Path | None] = {}
     for name in names:
-        text = z.string(name)
+        text = z.string(name, check=_check_path)
         if text is None:
             out[name] = None
             continue

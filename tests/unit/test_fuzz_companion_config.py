@@ -4,7 +4,9 @@ source — never another exception (the daemon turns ConfigError into exit 78)."
 
 from __future__ import annotations
 
+import dataclasses
 import tomllib
+from pathlib import Path
 from typing import Any
 
 import pytest
@@ -25,6 +27,7 @@ FULL = """\
 id = "uav1"
 team = "alpha"
 altitude_m = 120.0
+scenario = "SCENARIO"
 
 [mavlink]
 url = "udpin://127.0.0.1:14601"
@@ -39,6 +42,9 @@ acceptance_radius_m = 30.0
 listen = ["tcp/0.0.0.0:7447"]
 connect = ["tcp/10.0.0.2:7447", "tcp/10.0.0.3:7447"]
 lease_s = 3.0
+
+[security]
+key_file = "/etc/ecops/team.key"
 
 [runtime]
 speedup = 1.0
@@ -56,6 +62,8 @@ commit_horizon_s = 30.0
 near_waypoint_m = 40.0
 planning_cpu_fraction = 0.35
 """
+FULL = FULL.replace("SCENARIO", str(Path(__file__).resolve().parents[2] / "scenarios"
+                                    / "paper-fig11.toml"))
 MINIMAL = """\
 [vehicle]
 id = "uav2"
@@ -83,7 +91,21 @@ def loads_or_config_error(text: str) -> str:
     except Exception as exc:  # the finding this harness exists for
         raise AssertionError(f"parse_config raised {type(exc).__name__}: {exc!r}") from exc
     assert isinstance(cfg, CompanionConfig)
+    # every path it gives is one the OS can be asked about (a NUL made os.stat, mkdir and
+    # open raise ValueError: a traceback at --check, issue 13)
+    for path in _paths_of(cfg):
+        assert "\x00" not in str(path), path
     return "ok"
+
+
+def _paths_of(node: Any) -> list[Path]:
+    if isinstance(node, Path):
+        return [node]
+    if dataclasses.is_dataclass(node) and not isinstance(node, type):
+        return [p for f in dataclasses.fields(node) for p in _paths_of(getattr(node, f.name))]
+    if isinstance(node, dict):
+        return [p for v in node.values() for p in _paths_of(v)]
+    return []
 
 
 def test_the_seed_configs_load() -> None:
@@ -121,6 +143,16 @@ def test_hostile_values_in_every_key(value: str) -> None:
         if "=" in line:
             key = line.split("=", 1)[0]
             loads_or_config_error("\n".join([*lines[:i], f"{key}= {value}", *lines[i + 1:]]))
+
+
+@pytest.mark.parametrize("key", ["scenario", "key_file", "state_dir"])
+def test_a_nul_in_a_path_is_named_not_raised(key: str) -> None:
+    """`state_dir = "/tmp/a\\u0000b"` (legal TOML) passed the parser and then raised
+    ValueError ('embedded null byte') in --check; so did scenario, key_file and the TLS files."""
+    lines = [f'{key} = "/tmp/a\\u0000b"' if line.startswith(f"{key} =") else line
+             for line in FULL.splitlines()]
+    with pytest.raises(ConfigError, match=f"{key} = '/tmp/a\\\\x00b': a path cannot hold a NUL"):
+        parse_config("\n".join(lines), "fuzz.toml", env={})
 
 
 def test_control_characters_in_keys_and_values_stay_on_one_line() -> None:
