@@ -6,11 +6,13 @@ import argparse
 import json
 import logging
 import math
+import os
 import sys
 import time
 from collections.abc import Callable
 from pathlib import Path
 
+from companion.files import regular_file_problem
 from ecops.limits import MAX_HEIGHT_M, MAX_TIME_S, SCENARIO_RANGES, Range
 from groundstation.argparsing import OneLineParser, write_error
 
@@ -230,6 +232,13 @@ def run_main(ns: argparse.Namespace) -> int:
         return fail(f"--loss-pct must be in [0, 100), got {ns.loss_pct}")
     if ns.mission_capacity < 1:
         return fail("--mission-capacity must be at least 1")
+    # Files it writes must be regular files or new: opening a FIFO for writing blocks until
+    # a reader comes (for ever, and SIGTERM cannot end it), and a device is no record.
+    for option, path in (("--tlog", ns.tlog), ("--stats", ns.stats)):
+        if path is not None and os.path.exists(path):
+            problem = regular_file_problem(path)
+            if problem:
+                return fail(f"cannot write {option} {path}: {problem}")
     logging.basicConfig(level=ns.log_level, stream=sys.stdout,
                         format=f"%(asctime)s sitl[{ns.instance}] %(levelname)s %(message)s")
     personality = PERSONALITIES[ns.autopilot]

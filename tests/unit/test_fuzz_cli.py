@@ -253,6 +253,24 @@ def test_sitl_fly_refuses_a_bad_argument_before_it_starts_anything(
     assert not run_dir.exists()  # nothing written, nothing started
 
 
+def test_sitl_run_writes_its_tlog_and_stats_only_to_regular_files(tmp_path: Path) -> None:
+    """A FIFO as --tlog blocked the SITL in open() until a reader came, SIGTERM or not."""
+    import os
+    import subprocess
+    import sys
+
+    fifo = tmp_path / "x.tlog"
+    os.mkfifo(fifo)
+    for option, path, what in (("--tlog", fifo, "a FIFO"), ("--stats", fifo, "a FIFO"),
+                               ("--tlog", Path("/dev/full"), "a character device"),
+                               ("--stats", tmp_path, "a directory")):
+        proc = subprocess.run([sys.executable, "-m", "sitl.cli", "run", "--max-speed",
+                               "--duration", "1", "--out", "udpout:127.0.0.1:9", option,
+                               str(path)], capture_output=True, text=True, timeout=30)
+        assert proc.returncode == 2 and proc.stderr.count("\n") == 1, proc.stderr
+        assert f"cannot write {option} {path}: not a regular file ({what})" in proc.stderr
+
+
 def test_fly_times_past_a_day_are_refused_by_the_parser() -> None:
     """A scenario's times are at most a day (ecops.limits): `fly --time-limit 1e308` or
     `--hold 1e308` used to be taken (a run that never ends, or never activates)."""
