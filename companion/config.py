@@ -27,6 +27,8 @@ EX_CONFIG = 78
 MAX_CONFIG_BYTES = 256 * 1024  # a full config is ~1 kB
 
 LOG_LEVELS = ("debug", "info", "warning", "error")
+# zenoh's lease, seconds: every node of a team uses the same (daemons and ground station)
+LEASE_RANGE_S = (0.5, 60.0)
 ONBOARD_COMPONENT_IDS = range(191, 195)  # MAV_COMP_ID_ONBOARD_COMPUTER .. 4
 
 # Every pattern here is used with fullmatch: `^...$` with match() let "adv\n" through ($ also
@@ -367,7 +369,7 @@ def parse_config(text: str, source: str = "<string>", *, base_dir: Path | None =
     v = root.table_of("vehicle")
     vid = v.string("id", required=True, check=_check_id)
     team = v.string("team", required=True, check=_check_id)
-    scenario_text = v.string("scenario")
+    scenario_text = v.string("scenario", check=_check_path)
     scenario: Path | None = None
     if scenario_text is not None:
         scenario = Path(scenario_text)
@@ -399,7 +401,7 @@ def parse_config(text: str, source: str = "<string>", *, base_dir: Path | None =
     zen = ZenohConfig(
         listen=z.strings("listen", _check_listen_endpoint),
         connect=z.strings("connect", _check_endpoint),
-        lease_s=_f(z.number("lease_s", 3.0, lo=0.5, hi=60.0)),
+        lease_s=_f(z.number("lease_s", 3.0, lo=LEASE_RANGE_S[0], hi=LEASE_RANGE_S[1])),
         gossip=bool(z.get("gossip", bool, True)),
         open_timeout_ms=z.integer("open_timeout_ms", None, allowed=range(100, 600_001)),
         connect_retry_ms=z.integer("connect_retry_ms", None, allowed=range(10, 600_001)),
@@ -409,7 +411,7 @@ def parse_config(text: str, source: str = "<string>", *, base_dir: Path | None =
 
     sec = root.table_of("security")
     authenticate = bool(sec.get("authenticate", bool, True))
-    key_text = sec.string("key_file")
+    key_text = sec.string("key_file", check=_check_path)
     key_file: Path | None = None
     if key_text is not None:
         if not key_text:
@@ -427,7 +429,7 @@ def parse_config(text: str, source: str = "<string>", *, base_dir: Path | None =
 
     r = root.table_of("runtime")
     default_state = env.get("STATE_DIRECTORY", "").split(":")[0] or "/var/lib/ecops-companion"
-    state_text = r.string("state_dir", default_state)
+    state_text = r.string("state_dir", default_state, check=_check_path)
     state_dir = Path(str(state_text))
     if not state_dir.is_absolute() and base_dir is not None:
         state_dir = base_dir / state_dir
@@ -459,13 +461,18 @@ def parse_config(text: str, source: str = "<string>", *, base_dir: Path | None =
                            security=security, source=source)
 
 
+def _check_path(value: str) -> str | None:
+    # No file name can hold a NUL (the OS calls refuse it with ValueError, not OSError).
+    return "a path cannot hold a NUL character" if "\x00" in value else None
+
+
 def _tls_files(z: _Section, base_dir: Path | None) -> dict[str, Path | None]:
     """[zenoh] tls_root_ca, tls_certificate, tls_private_key: all three or none, existing
     files; with them every listen/connect endpoint must be tls/ (mutual TLS)."""
     names = ("tls_root_ca", "tls_certificate", "tls_private_key")
     out: dict[str, Path | None] = {}
     for name in names:
-        text = z.string(name)
+        text = z.string(name, check=_check_path)
         if text is None:
             out[name] = None
             continue

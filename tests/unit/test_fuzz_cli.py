@@ -73,12 +73,39 @@ GS_CASES: list[tuple[list[str], str, Callable[[str], Any], list[str]]] = [
     (["target", "add"], "--window", gs._pair, ["--id", "p1", "--lat", "37.75", "--lon", "-92"]),
     (["target", "add"], "--velocity", gs._pair, ["--id", "p1", "--lat", "37.7", "--lon", "-92"]),
     (["activate"], "--vehicles", gs._ids, []),
-    (["status"], "--timeout", gs._positive, ["--json"]),
-    (["status"], "--lease-s", gs._positive, []),
+    (["status"], "--timeout", gs._WAIT_S, ["--json"]),
+    (["status"], "--lease-s", gs._seconds(0.5, 60.0, lo_open=False), []),
     (["status"], "--team", gs._ident, []),
-    (["watch"], "--interval", gs._positive, ["--duration", "1"]),
-    (["mission", "load", SCENARIO], "--timeout", gs._positive, []),
+    (["watch"], "--interval", gs._WAIT_S, ["--duration", "1"]),
+    (["watch"], "--map-every", gs._WAIT_S, ["--duration", "1"]),
+    (["mission", "load", SCENARIO], "--timeout", gs._WAIT_S, []),
 ]
+
+
+def test_waits_past_their_bounds_are_named_before_any_network() -> None:
+    """`watch --interval 1e308` showed one table, then time.sleep overflowed (a traceback);
+    `--lease-s 1e308` failed in zenoh with a line that named neither option nor value."""
+    for argv, option in ((["watch", "--interval", "1e308"], "--interval"),
+                         (["watch", "--map-every", "1e308"], "--map-every"),
+                         (["status", "--timeout", "1e308"], "--timeout"),
+                         (["status", "--lease-s", "1e308"], "--lease-s"),
+                         (["status", "--lease-s", "0.1"], "--lease-s")):
+        code, out, err = _run(gs.main, [*argv, "--connect", "tcp/127.0.0.1:9"])
+        _one_line_error(code, out, err, "groundstation")
+        assert f"argument {option}: expected seconds in" in err, err
+
+
+def test_target_add_applies_a_scenarios_bounds_without_one() -> None:
+    """Without --scenario, `target add --reward 2e9` (or a window past a day, a target at
+    1e5 m/s) went to the team, and with no team said only that it was unreachable."""
+    base = ["target", "add", "--id", "p1", "--lat", "37.75", "--lon", "-92.14",
+            "--connect", "tcp/127.0.0.1:9", "--timeout", "1"]
+    for extra, needle in ((["--reward", "2e9"], "--reward 2e+09: must be <= 1e+09"),
+                          (["--window", "0,1e308"], "END_S must be <= 86400 s"),
+                          (["--velocity", "1e5,0"], "target speed 100000 m/s is over")):
+        code, out, err = _run(gs.main, [*base, *extra])
+        _one_line_error(code, out, err, "groundstation")
+        assert needle in err, err
 
 
 def _run(main: Callable[[Sequence[str]], int], argv: list[str]) -> tuple[int, str, str]:
@@ -123,8 +150,11 @@ def test_groundstation_refuses_unknown_commands_and_options(junk: list[str]) -> 
 SITL_RUN_CASES: list[tuple[str, Callable[[str], Any]]] = [
     ("--home", sitl_cli.parse_home), ("--start", sitl_cli.parse_start),
     ("--wind", sitl_cli.parse_wind), ("--controller", sitl_cli._controller),
-    ("--failsafe-timeout", sitl_cli._positive), ("--cruise-speed", sitl_cli._positive),
-    ("--wp-radius", sitl_cli._positive), ("--duration", sitl_cli._positive),
+    ("--failsafe-timeout", sitl_cli._bounded("failsafe timeout", sitl_cli.SIM_TIME)),
+    ("--cruise-speed", sitl_cli._bounded("cruise speed", sitl_cli.CRUISE_SPEED)),
+    ("--wp-radius", sitl_cli._bounded("waypoint radius", sitl_cli.RADIUS)),
+    ("--endurance", sitl_cli._bounded("endurance", sitl_cli.ENDURANCE)),
+    ("--duration", sitl_cli._positive),
     ("--dropout", sitl_cli._dropout),
 ]
 
@@ -150,6 +180,51 @@ def test_sitl_run_refuses_a_bad_argument_before_it_flies(
     _one_line_error(code, out, err, "ecops-sitl")
 
 
+# The aircraft's numbers, each in the word that carries it. Before they were bounded as a
+# scenario's are (ecops.limits), `--cruise-speed 1e308`, `--loiter-radius 1e308`,
+# `--endurance 1e308` and an ALT_M of 1e308 in --home or --start passed their parsers and then
+# ended the SITL with a traceback (NaN to int, MAVLink fields that cannot pack them).
+AIRCRAFT_WORDS = ["--cruise-speed={}", "--loiter-radius={}", "--wp-radius={}", "--rtl-alt={}",
+                  "--endurance={}", "--failsafe-timeout={}", "--home=37.74,-92.14,{},0",
+                  "--start=37.74,-92.14,{}", "--home=-35.36,149.16,584,{}"]
+_NUMBER_WORDS = (st.sampled_from(["1e308", "-1e308", "1e20", "1e6", "99999", "86400", "86401",
+                                  "9000", "5000", "5001", "100", "100.5", "10", "1", "0.5",
+                                  "1e-300", "0", "-0.0", "-1", "nan", "inf"])
+                 | st.floats().map(repr) | st.integers(-(10**12), 10**12).map(str))
+
+
+@settings(max_examples=max(60, FUZZ_EXAMPLES // 2), deadline=None,
+          suppress_health_check=[HealthCheck.too_slow])
+@given(word=st.sampled_from(AIRCRAFT_WORDS), value=_NUMBER_WORDS)
+def test_sitl_run_flies_what_its_parser_takes_or_refuses_it_in_one_line(word: str,
+                                                                        value: str) -> None:
+    """Whatever the SITL's parser takes, the simulation runs with (3 s of sim time, as fast as
+    the CPU goes): no value gets past the command line to fail in the model."""
+    import signal
+
+    handlers = {sig: signal.getsignal(sig) for sig in (signal.SIGTERM, signal.SIGINT)}
+    try:
+        code, out, err = _run(sitl_cli.main, ["run", "--max-speed", "--duration", "3",
+                                              "--out", "udpout:127.0.0.1:9",
+                                              word.format(value)])
+    finally:  # the SITL installs its own (stop at the next step): give pytest its own back
+        for sig, handler in handlers.items():
+            signal.signal(sig, handler)
+    if code != 0:
+        _one_line_error(code, out, err, "ecops-sitl")
+
+
+def test_aircraft_numbers_past_their_bounds_are_named_not_raised() -> None:
+    for word, needle in (("--cruise-speed=1e308", "cruise speed must be <= 100 m/s"),
+                         ("--loiter-radius=1e308", "loiter radius must be <= 5000 m"),
+                         ("--endurance=1e308", "endurance must be <= 86400 s"),
+                         ("--start=37.74,-92.14,1e308", "start altitude above home must be <="),
+                         ("--home=-35.36,149.16,1e308,0", "home elevation ALT_M must be <= 9000")):
+        code, out, err = _run(sitl_cli.main, ["run", "--out", "udpout:127.0.0.1:9", word])
+        _one_line_error(code, out, err, "ecops-sitl")
+        assert needle in err, err
+
+
 @settings(max_examples=60, deadline=None)
 @given(option=st.sampled_from(["--speedup", "--loss-pct", "--instance", "--mission-capacity"]),
        value=st.sampled_from(["-1", "0", "nan", "inf", "100", "251", "-5", "1e9", "x"]))
@@ -168,12 +243,46 @@ def test_sitl_run_range_checks(option: str, value: str) -> None:
 @given(option=st.sampled_from(["--speedup", "--time-limit", "--hold"]), data=st.data())
 def test_sitl_fly_refuses_a_bad_argument_before_it_starts_anything(
         tmp_path: Path, option: str, data: st.DataObject) -> None:
-    value = data.draw(bad_values(sitl_cli._positive))
+    parse = (sitl_cli._positive if option == "--speedup"
+             else sitl_cli._bounded(option, sitl_cli.SIM_TIME))
+    value = data.draw(bad_values(parse))
     run_dir = tmp_path / "run"
     code, out, err = _run(sitl_cli.main, ["fly", SCENARIO, "--out", str(run_dir),
                                           f"{option}={value}"])
     _one_line_error(code, out, err, "ecops-sitl")
     assert not run_dir.exists()  # nothing written, nothing started
+
+
+def test_sitl_run_writes_its_tlog_and_stats_only_to_regular_files(tmp_path: Path) -> None:
+    """A FIFO as --tlog blocked the SITL in open() until a reader came, SIGTERM or not."""
+    import os
+    import subprocess
+    import sys
+
+    fifo = tmp_path / "x.tlog"
+    os.mkfifo(fifo)
+    for option, path, what in (("--tlog", fifo, "a FIFO"), ("--stats", fifo, "a FIFO"),
+                               ("--tlog", Path("/dev/full"), "a character device"),
+                               ("--stats", tmp_path, "a directory")):
+        proc = subprocess.run([sys.executable, "-m", "sitl.cli", "run", "--max-speed",
+                               "--duration", "1", "--out", "udpout:127.0.0.1:9", option,
+                               str(path)], capture_output=True, text=True, timeout=30)
+        assert proc.returncode == 2 and proc.stderr.count("\n") == 1, proc.stderr
+        assert f"cannot write {option} {path}: not a regular file ({what})" in proc.stderr
+
+
+def test_fly_times_past_a_day_are_refused_by_the_parser() -> None:
+    """A scenario's times are at most a day (ecops.limits): `fly --time-limit 1e308` or
+    `--hold 1e308` used to be taken (a run that never ends, or never activates)."""
+    import pytest
+
+    for option, what in (("--time-limit", "time limit"), ("--hold", "hold")):
+        err = io.StringIO()
+        with contextlib.redirect_stderr(err), pytest.raises(SystemExit) as info:
+            sitl_cli.build_parser().parse_args(["fly", SCENARIO, "--out", "run",
+                                                f"{option}=1e308"])
+        assert info.value.code == 2
+        assert f"argument {option}: {what} must be <= 86400 s" in err.getvalue(), err.getvalue()
 
 
 @settings(max_examples=40, deadline=None,
