@@ -11,7 +11,8 @@ Key space (see docs/companion.md): everything lives under `ecops/<team>/`.
 
     market/<vehicle>      put   market codec bytes from that vehicle (broadcast to the team)
     presence/<vehicle>    token liveliness: alive while that vehicle's daemon is up and heard
-    state/<vehicle>       put+queryable  JSON status (1 Hz put; answer to `get`)
+    state/<vehicle>       put+queryable  JSON status (2 Hz sim put; answer to `get`); the peers'
+                          separation monitors read it (`on_peer_state`)
     plan/<vehicle>        put   JSON waypoints for display (on each re-commit)
     events/<vehicle>      put   JSON event lines (activation, upload, dropout, ...)
     cmd/<vehicle>         queryable  acknowledged ground-station commands (JSON in, JSON out)
@@ -181,6 +182,9 @@ class Network:
         self._pubs: dict[str, Any] = {}
         self._close_lock = threading.Lock()
         self.dropped = 0
+        # Peers' states, decoded, straight to the loop (not through `inbox`: the pump may wait
+        # seconds for the worker, and a separation monitor needs them at >= 2 Hz).
+        self.on_peer_state: Callable[[wire.State], None] | None = None
 
     # --- lifecycle ---------------------------------------------------------------------------
 
@@ -195,6 +199,7 @@ class Network:
             s.declare_subscriber(key(self.team, "market", "*"), self._on_market),
             s.declare_subscriber(key(self.team, "mission"), self._on_mission),
             s.declare_subscriber(key(self.team, "sensor", "*"), self._on_sensor),
+            s.declare_subscriber(key(self.team, "state", "*"), self._on_peer_state),
             s.declare_queryable(key(self.team, "state", me), self._on_state_query),
             s.declare_queryable(key(self.team, "cmd", me), self._on_command),
         ]
@@ -293,6 +298,26 @@ class Network:
                                     origin=f"market/{sender}")
         if payload is not None:
             self._hand_over(MarketBytes(sender, payload))
+
+    def _on_peer_state(self, sample: Any) -> None:
+        # Unsigned, like every state (the ground station reads them): see docs/companion.md
+        # "Separation" for what a forged one can do.
+        sender = str(sample.key_expr).rsplit("/", 1)[-1]
+        callback = self.on_peer_state
+        if sender == self.vehicle_id or callback is None:
+            return
+        if self._too_big("state", sample, wire.MAX_STATE_BYTES, f"state/{sender[:64]}"):
+            return
+        try:
+            st = wire.state(bytes(sample.payload.to_bytes()))
+        except wire.WireError as exc:
+            self.guard.reject("state", exc.reason, str(exc), f"state/{sender[:64]}")
+            return
+        if st.vehicle != sender:
+            self.guard.reject("state", auth.MALFORMED, f"vehicle {st.vehicle[:64]!r} on the "
+                              f"key of {sender[:64]!r}", f"state/{sender[:64]}")
+            return
+        self.loop.call_soon_threadsafe(callback, st)
 
     def _on_presence(self, sample: Any) -> None:
         vehicle = str(sample.key_expr).rsplit("/", 1)[-1]

@@ -93,6 +93,39 @@ class Term(msgspec.Struct, frozen=True):
     converged: bool = False  # the term's market has settled its allocation
 
 
+class SepHold(msgspec.Struct, frozen=True):
+    """The circle a vehicle holds on (before activation, circling home)."""
+
+    lat: Lat
+    lon: Lon
+    radius_m: Annotated[float, Meta(gt=0.0, le=10_000.0)]
+
+
+class SepMission(msgspec.Struct, frozen=True):
+    """The 4-item mission its autopilot holds (Home, Current, Next, Home), with the active item:
+    what the autopilot flies alone if the companion dies."""
+
+    current: tuple[Lat, Lon]
+    next: tuple[Lat, Lon]
+    home: tuple[Lat, Lon]
+    alt_m: float
+    home_alt_m: float
+    active_item: Annotated[int, Meta(ge=0, le=3)] = 1
+    loiter_radius_m: Annotated[float, Meta(gt=0.0, le=10_000.0)] = 90.0
+
+
+class Separation(msgspec.Struct, frozen=True):
+    """What the peers' separation monitors read of a vehicle (docs/companion.md,
+    "Separation"): its velocity, commanded height and layer, hold, last mission."""
+
+    vel_ne_mps: tuple[float, float] = (0.0, 0.0)
+    target_alt_m: float | None = None  # the height commanded now (layer + offset)
+    layer_alt_m: float | None = None
+    offset_m: float = 0.0
+    hold: SepHold | None = None
+    mission: SepMission | None = None
+
+
 class State(msgspec.Struct, frozen=True):
     """A vehicle's state (docs/companion.md, "State"): the `status` answer and `state/*`."""
 
@@ -133,6 +166,7 @@ class State(msgspec.Struct, frozen=True):
     # what the state directory could not be trusted with at start, one line each
     state_errors: Annotated[tuple[Annotated[str, Meta(max_length=MAX_ERROR_CHARS)], ...],
                             Meta(max_length=64)] = ()
+    separation: Separation | None = None  # for the peers' in-flight separation rule
 
 
 class Answer(msgspec.Struct, frozen=True, omit_defaults=True):

@@ -1,0 +1,240 @@
+"""The daemon's side of the in-flight separation rule (`ecops.separation.SeparationMonitor`).
+
+`SeparationFeed` turns what the daemon has into the monitor's inputs and its actions into
+heights to fly; it does no I/O itself (the daemon routes telemetry, peers' states and presence
+in, and uploads what `at_height` makes):
+
+* own state: the autopilot's telemetry (position, velocity, height above home), with the
+  circle it holds on when it holds (before activation at its start, circling home);
+* peers: their published states (`state/<vehicle>`, 2 Hz sim, field `separation`:
+  velocity, commanded height, layer, hold, the 4-item mission their autopilot holds),
+  stamped with this daemon's clock at receipt (the daemons' clocks are not shared); a peer
+  whose presence token is gone is `lost`: its autopilot is then predicted flying its last
+  mission alone;
+* what goes out in this vehicle's own state (`published`), for the peers' monitors.
+
+Heights: the mission the autopilot flies has Current and Next at the commanded height (the
+layer, or the layer plus the monitor's offset); the final Home stays at the layer (a vehicle
+whose companion dies mid-offset returns and circles home at its own layer, not a neighbour's)
+unless the autopilot is already on it, then it takes the commanded height too.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+from dataclasses import replace
+from typing import Any
+
+from companion import wire
+from companion.autopilot import FlightMode, Telemetry
+from ecops.mission import Mission
+from ecops.separation import (
+    Action,
+    Hold,
+    LastMission,
+    MonitorConfig,
+    PeerTrack,
+    SeparationEvent,
+    SeparationMonitor,
+)
+from ecops.waypoints import FourItemMission
+
+FINAL_HOME_ITEM = 3
+HOME_ZONE_FACTOR = 2.0  # within this many loiter radii of home on its final item: circling
+
+
+def at_height(mission: FourItemMission, alt_m: float, layer_alt_m: float,
+              active_item: int = 1) -> FourItemMission:
+    """`mission` with Current and Next at `alt_m`; Home items at the layer, the final Home at
+    `alt_m` when the autopilot already flies it (`active_item` 3)."""
+    final = alt_m if active_item >= FINAL_HOME_ITEM else layer_alt_m
+    return replace(mission, home=replace(mission.home, alt_m=layer_alt_m),
+                   current=replace(mission.current, alt_m=alt_m),
+                   next=replace(mission.next, alt_m=alt_m),
+                   final_home=replace(mission.final_home, alt_m=final))
+
+
+def _fin(x: float, default: float = 0.0) -> float:
+    return x if math.isfinite(x) else default
+
+
+class SeparationFeed:
+    """One vehicle's separation monitor and the inputs it is fed (see the module docstring).
+    Times are the daemon's clock (`SimClock.now()`)."""
+
+    def __init__(self, mission: Mission, vehicle_id: str, layer_alt_m: float, *,
+                 loiter_radius_m: float, config: MonitorConfig | None = None,
+                 lookahead_s: float = 60.0) -> None:
+        self.mission = mission
+        self.vid = vehicle_id
+        self.spec = mission.vehicle(vehicle_id)
+        self.layer_alt_m = float(layer_alt_m)
+        self.loiter_radius_m = loiter_radius_m  # of the final Home item (NAV_LOITER_UNLIM)
+        self.hold_radius_m = (config or MonitorConfig()).rtl_radius_m  # the autopilot's own
+        self.system_ids = {v.id: v.system_id for v in mission.vehicles}
+        # Both sides of a pair must agree who moves: system ids from the mission (index + 1),
+        # never from a config.
+        self.monitor = SeparationMonitor(
+            vehicle_id, self.spec.system_id, mission.safety, lookahead_s,
+            layer_alt_m=layer_alt_m, floor_m=min(mission.min_height_m, layer_alt_m),
+            ceiling_m=max(mission.max_height_m, layer_alt_m), config=config,
+            peer_layers_m={v.id: mission.layer_height_m(v.id) for v in mission.vehicles
+                           if v.id != vehicle_id})
+        self.flown: FourItemMission | None = None  # the last mission the autopilot took
+        self.flown_item = 1
+
+    @property
+    def commanded_alt_m(self) -> float:
+        return self.monitor.commanded_alt_m
+
+    # --- own state ---------------------------------------------------------------------------
+
+    def _hold(self, tel: Telemetry, ne: tuple[float, float], active: bool) -> Hold | None:
+        """The circle it holds on: before activation at its start (the SITL and the operator
+        hold it there), circling home on the final item or in RTL/LOITER near home."""
+        if not active:
+            return Hold(self.spec.start_ne, self.hold_radius_m)
+        home = self.mission.home_ne
+        near = math.dist(ne, home)
+        on_final = tel.mode is FlightMode.AUTO and tel.mission_current == FINAL_HOME_ITEM
+        if on_final and near <= HOME_ZONE_FACTOR * self.loiter_radius_m:
+            return Hold(home, self.loiter_radius_m)
+        returning = tel.mode in (FlightMode.RTL, FlightMode.LOITER)
+        if returning and near <= HOME_ZONE_FACTOR * self.hold_radius_m:
+            return Hold(home, self.hold_radius_m)
+        return None
+
+    def own_track(self, tel: Telemetry, now: float, *, active: bool) -> PeerTrack | None:
+        if not (tel.has_position and math.isfinite(tel.alt_rel_m)):
+            return None
+        p = self.mission.frame.to_local(tel.lat, tel.lon)
+        ne = (float(p[0]), float(p[1]))
+        vel = (_fin(tel.velocity_ne_mps[0]), _fin(tel.velocity_ne_mps[1]))
+        return PeerTrack(self.vid, self.spec.system_id, now, ne, float(tel.alt_rel_m), vel,
+                         target_alt_m=self.commanded_alt_m, hold=self._hold(tel, ne, active))
+
+    def own(self, tel: Telemetry, now: float, *, active: bool) -> None:
+        track = self.own_track(tel, now, active=active)
+        if track is not None:
+            self.monitor.own_state(track, now)
+
+    def published(self, tel: Telemetry, now: float, *, active: bool) -> dict[str, Any]:
+        """The `separation` field of this vehicle's state (finite numbers only)."""
+        out: dict[str, Any] = {
+            "vel_ne_mps": [round(_fin(v), 2) for v in tel.velocity_ne_mps],
+            "target_alt_m": round(self.commanded_alt_m, 2),
+            "layer_alt_m": round(self.layer_alt_m, 2),
+            "offset_m": round(self.monitor.offset_m, 2), "hold": None, "mission": None}
+        track = self.own_track(tel, now, active=active)
+        if track is not None and track.hold is not None:
+            c = self.mission.frame.to_geo(track.hold.centre_ne_m)
+            out["hold"] = {"lat": round(float(c[0]), 7), "lon": round(float(c[1]), 7),
+                           "radius_m": track.hold.radius_m}
+        m = self.flown
+        if m is not None:
+            item = tel.mission_current if tel.mission_current in (1, 2, 3) else self.flown_item
+            out["mission"] = {
+                "current": [m.current.lat, m.current.lon], "next": [m.next.lat, m.next.lon],
+                "home": [m.final_home.lat, m.final_home.lon], "alt_m": m.current.alt_m,
+                "home_alt_m": m.final_home.alt_m, "active_item": item,
+                "loiter_radius_m": self.loiter_radius_m}
+        return out
+
+    # --- peers ---------------------------------------------------------------------------
+
+    def peer(self, st: wire.State, now: float) -> bool:
+        """A peer's state; False when it is not one the monitor can use (not of this team's
+        mission, no position yet)."""
+        vid = st.vehicle
+        sysid = self.system_ids.get(vid)
+        if vid == self.vid or sysid is None or st.lat is None or st.lon is None \
+                or st.alt_m is None:
+            return False
+        frame = self.mission.frame
+        p = frame.to_local(st.lat, st.lon)
+        sep = st.separation
+        vel: tuple[float, float] = (0.0, 0.0)
+        hold = None
+        target = None
+        if sep is not None:
+            vel = sep.vel_ne_mps
+            target = sep.target_alt_m
+            if sep.hold is not None:
+                c = frame.to_local(sep.hold.lat, sep.hold.lon)
+                hold = Hold((float(c[0]), float(c[1])), sep.hold.radius_m)
+            if sep.layer_alt_m is not None:
+                self.monitor.peer_layers_m[vid] = sep.layer_alt_m
+        elif st.ground_speed_mps is not None and st.heading_deg is not None:
+            h = math.radians(st.heading_deg)  # an older daemon: its nose for its track
+            vel = (st.ground_speed_mps * math.cos(h), st.ground_speed_mps * math.sin(h))
+        try:
+            track = PeerTrack(vid, sysid, now, (float(p[0]), float(p[1])), st.alt_m, vel,
+                              target_alt_m=target, hold=hold)
+        except ValueError:
+            return False
+        self.monitor.peer_state(track, now)
+        if sep is not None and sep.mission is not None:
+            m = sep.mission
+
+            def ne(q: tuple[float, float]) -> tuple[float, float]:
+                x = frame.to_local(q[0], q[1])
+                return (float(x[0]), float(x[1]))
+
+            with contextlib.suppress(ValueError):  # not finite: no mission to predict from
+                self.monitor.peer_mission(vid, LastMission(
+                    ne(m.current), ne(m.next), ne(m.home), m.alt_m, active_item=m.active_item,
+                    loiter_radius_m=m.loiter_radius_m, home_alt_m=m.home_alt_m), now)
+        return True
+
+    def lost(self, vehicle: str, now: float) -> None:
+        """Its presence token is gone: its companion stopped."""
+        self.monitor.peer_lost(vehicle, now)
+
+    # --- the timer and its outputs ----------------------------------------------------------
+
+    def tick(self, now: float) -> tuple[list[Action], list[SeparationEvent]]:
+        self.monitor.handle_timer(now)
+        return self.monitor.actions(), self.monitor.drain_events()
+
+    def for_upload(self, mission: FourItemMission, active_item: int = 1) -> FourItemMission:
+        return at_height(mission, self.commanded_alt_m, self.layer_alt_m, active_item)
+
+    def uploaded(self, mission: FourItemMission, active_item: int) -> None:
+        self.flown, self.flown_item = mission, active_item
+
+    def reupload_item(self, tel: Telemetry) -> int | None:
+        """The autopilot's active item when the mission it flies has other heights than the
+        commanded ones for the items still ahead (re-upload it, keeping that item); else
+        None."""
+        m = self.flown
+        if m is None or tel.mode is not FlightMode.AUTO:
+            return None
+        item = tel.mission_current if tel.mission_current in (1, 2, 3) else self.flown_item
+        want = self.for_upload(m, item)
+        ahead = range(max(item, 1), 4)
+        if all(abs(want.items[i].alt_m - m.items[i].alt_m) <= 0.5 for i in ahead):
+            return None
+        return item
+
+
+EVENT_KINDS = {"resolution_started": "separation_resolve",
+               "resolution_cleared": "separation_resume"}
+
+
+def event_kind(ev: SeparationEvent) -> str:
+    """The journal's name of a monitor event: `separation_resolve`, `separation_resume`,
+    otherwise `separation_<kind>` (conflict_predicted, peer_silent, separation_lost, ...)."""
+    return EVENT_KINDS.get(ev.kind, f"separation_{ev.kind}")
+
+
+def event_fields(ev: SeparationEvent) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for k, v in ev.data.items():
+        if isinstance(v, float):
+            out[k] = round(v, 2) if math.isfinite(v) else None
+        elif isinstance(v, list | tuple):
+            out[k] = ",".join(str(x) for x in v) or "-"
+        else:
+            out[k] = v
+    return out

@@ -1,0 +1,209 @@
+"""The daemon's separation adapter (`companion.separation.SeparationFeed`) with the real
+monitor and the real wire format: two vehicles at ONE height flying head-on, each feed given
+its own telemetry and the other's state as published (encoded, decoded by `companion.wire`),
+every 0.5 s; the aircraft fly the height their feed commands at 3 m/s (what the re-uploaded
+mission makes the autopilot do). Also the heights of the missions uploaded, and a peer whose
+companion died."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+
+from companion import wire
+from companion.autopilot import FlightMode, Telemetry
+from companion.separation import SeparationFeed, at_height, event_kind
+from ecops.mission import Mission
+from ecops.scenario import parse_scenario
+from ecops.waypoints import FourItemMission, four_item_mission
+
+ROOT = Path(__file__).resolve().parents[2]
+SCENARIO = ROOT / "tests" / "integration" / "data" / "separation-head-on.toml"
+LAYER_M = 100.0  # both at one height (`ecops-sitl fly --altitude`), not their layers
+DT_S = 0.5
+SPEED_MPS = 18.0
+CLIMB_MPS = 3.0
+
+
+def mission() -> Mission:
+    return parse_scenario(SCENARIO.read_text(), str(SCENARIO))
+
+
+class Aircraft:
+    """Straight and level at constant speed; the height follows the commanded one at
+    `CLIMB_MPS` (as the SITL's height controller does, rate-limited at 3 m/s)."""
+
+    def __init__(self, m: Mission, ne: tuple[float, float], vel: tuple[float, float]) -> None:
+        self.m = m
+        self.ne = np.array(ne, dtype=float)
+        self.vel = np.array(vel, dtype=float)
+        self.alt = LAYER_M
+
+    def step(self, target_alt_m: float) -> None:
+        self.ne = self.ne + self.vel * DT_S
+        d = target_alt_m - self.alt
+        self.alt += math.copysign(min(abs(d), CLIMB_MPS * DT_S), d)
+
+    def telemetry(self, item: int = 1) -> Telemetry:
+        lat, lon = self.m.frame.to_geo(self.ne)
+        return Telemetry(lat=float(lat), lon=float(lon), alt_rel_m=self.alt,
+                         velocity_ne_mps=(float(self.vel[0]), float(self.vel[1])),
+                         ground_speed_mps=float(np.hypot(*self.vel)), mode=FlightMode.AUTO,
+                         mission_current=item)
+
+
+def published(feed: SeparationFeed, ac: Aircraft, now: float) -> wire.State:
+    """The vehicle's state as a peer receives it: through the wire format."""
+    tel = ac.telemetry()
+    state = {"vehicle": feed.vid, "lat": tel.lat, "lon": tel.lon, "alt_m": tel.alt_rel_m,
+             "active": True, "separation": feed.published(tel, now, active=True)}
+    return wire.state(wire.encode(state))
+
+
+def mission_ahead(m: Mission, ne: tuple[float, float], next_ne: tuple[float, float],
+                  alt_m: float = LAYER_M) -> FourItemMission:
+    return four_item_mission(m.frame, m.home, np.array(ne), np.array(next_ne), alt_m=alt_m,
+                             acceptance_radius_m=30.0)
+
+
+def fly(feeds: dict[str, SeparationFeed], aircraft: dict[str, Aircraft], seconds: float, *,
+        silent: dict[str, float] | None = None
+        ) -> tuple[float, list[tuple[str, str, dict[str, object]]], dict[str, list[float]]]:
+    """Closed loop; returns the least margin max(dh/H, |dv|/V) - 1 seen, the journal's events
+    (vehicle, kind, data) and each vehicle's commanded heights. A vehicle in `silent` stops
+    publishing at that time and its presence goes (its aircraft flies on at its height)."""
+    silent = silent or {}
+    m = next(iter(feeds.values())).mission
+    std = m.safety
+    least = math.inf
+    events: list[tuple[str, str, dict[str, object]]] = []
+    commanded: dict[str, list[float]] = {v: [] for v in feeds}
+    now = 0.0
+    told: set[str] = set()
+    while now < seconds:
+        for vid, feed in feeds.items():
+            if vid in silent and now >= silent[vid]:
+                continue
+            feed.own(aircraft[vid].telemetry(), now, active=True)
+        for vid, feed in feeds.items():
+            if vid in silent and now >= silent[vid]:
+                if vid not in told:
+                    told.add(vid)
+                    for other, f in feeds.items():
+                        if other != vid:
+                            f.lost(vid, now)
+                continue
+            for other, f in feeds.items():
+                if other != vid and not (other in silent and now >= silent[other]):
+                    f.peer(published(feed, aircraft[vid], now), now)
+        for vid, feed in feeds.items():
+            if vid in silent and now >= silent[vid]:
+                continue
+            _, evs = feed.tick(now)
+            events += [(vid, event_kind(e), dict(e.data)) for e in evs]
+            commanded[vid].append(feed.commanded_alt_m)
+        for vid, ac in aircraft.items():
+            frozen = vid in silent and now >= silent[vid]
+            ac.step(ac.alt if frozen else feeds[vid].commanded_alt_m)
+        names = sorted(aircraft)
+        for i, a in enumerate(names):
+            for b in names[i + 1:]:
+                dh = float(np.hypot(*(aircraft[a].ne - aircraft[b].ne)))
+                dv = aircraft[a].alt - aircraft[b].alt
+                least = min(least, std.margin(dh, dv))
+        now += DT_S
+    return least, events, commanded
+
+
+def head_on() -> tuple[dict[str, SeparationFeed], dict[str, Aircraft]]:
+    m = mission()
+    feeds = {v.id: SeparationFeed(m, v.id, LAYER_M, loiter_radius_m=90.0)
+             for v in m.vehicles}
+    aircraft = {"uav1": Aircraft(m, (0.0, -1500.0), (0.0, SPEED_MPS)),
+                "uav2": Aircraft(m, (0.0, 1500.0), (0.0, -SPEED_MPS))}
+    # the missions their autopilots hold: on along the line, past each other
+    feeds["uav1"].uploaded(mission_ahead(m, (0.0, 1000.0), (0.0, 1100.0)), 1)
+    feeds["uav2"].uploaded(mission_ahead(m, (0.0, -1000.0), (0.0, -1100.0)), 1)
+    return feeds, aircraft
+
+
+def test_a_head_on_pair_at_one_height_is_resolved_by_the_higher_id_climbing() -> None:
+    feeds, aircraft = head_on()
+    std = feeds["uav1"].mission.safety
+    # Without the rule they meet at one height: 3 km apart, 36 m/s closing.
+    assert std.in_conflict(0.0, 0.0)
+    least, events, commanded = fly(feeds, aircraft, 150.0)
+    assert least >= -1e-9, least  # never closer than both minima at once
+    kinds = [(v, k) for v, k, _ in events]
+    # Both sides predicted the conflict and named the same mover; only uav2 moved, up one step.
+    predicted = [d for v, k, d in events if k == "separation_conflict_predicted"]
+    assert {d["mover"] for d in predicted} == {"uav2"} and len(predicted) == 2, predicted
+    [(resolver, start)] = [(v, d) for v, k, d in events if k == "separation_resolve"]
+    assert resolver == "uav2" and start["reason"] == "priority" and start["offset_m"] == 30.0
+    assert set(commanded["uav1"]) == {LAYER_M}
+    assert max(commanded["uav2"]) == LAYER_M + 30.0
+    # ... and came back to its height once clear of uav1 (no oscillation: one of each).
+    assert kinds.count(("uav2", "separation_resume")) == 1
+    assert commanded["uav2"][-1] == LAYER_M
+    assert ("uav1", "separation_resolve") not in kinds
+
+
+def test_a_peer_whose_companion_died_is_avoided_whatever_the_ids() -> None:
+    feeds, aircraft = head_on()
+    # uav2 (the one that would move) dies 5 s in: its aircraft flies on at its height along
+    # its mission, and uav1, which keeps its layer against a live uav2, moves instead.
+    least, events, commanded = fly(feeds, aircraft, 150.0, silent={"uav2": 5.0})
+    assert least >= -1e-9, least
+    silent = [d for v, k, d in events if k == "separation_peer_silent"]
+    assert silent and silent[0]["lost"] is True and silent[0]["mission"] is True, silent
+    resolves = [d for v, k, d in events if v == "uav1" and k == "separation_resolve"]
+    assert resolves and resolves[0]["reason"] == "silent_peer", resolves
+    assert abs(max(commanded["uav1"], key=lambda a: abs(a - LAYER_M)) - LAYER_M) >= 30.0
+
+
+def test_missions_fly_the_commanded_height_and_return_at_the_layer() -> None:
+    m = mission()
+    base = mission_ahead(m, (0.0, 100.0), (0.0, 300.0))
+    up = at_height(base, 130.0, LAYER_M, active_item=2)
+    assert (up.home.alt_m, up.current.alt_m, up.next.alt_m, up.final_home.alt_m) == (
+        100.0, 130.0, 130.0, 100.0)  # a companion dying now leaves it returning at its layer
+    home = at_height(base, 130.0, LAYER_M, active_item=3)
+    assert home.final_home.alt_m == 130.0  # already flying home: at the commanded height
+    assert (up.current.lat, up.next.lon) == (base.current.lat, base.next.lon)  # same route
+
+
+def test_an_offset_asks_for_a_reupload_of_the_mission_flown_keeping_its_item() -> None:
+    feeds, aircraft = head_on()
+    f2 = feeds["uav2"]
+    flown = f2.flown
+    assert flown is not None
+    tel = aircraft["uav2"].telemetry(item=2)
+    assert f2.reupload_item(tel) is None  # at its height: nothing to do
+    fly(feeds, aircraft, 30.0)  # predicted a lookahead (60 s) ahead, at 20 s: uav2 climbs
+    assert f2.commanded_alt_m == LAYER_M + 30.0
+    assert f2.reupload_item(tel) == 2  # on Next: re-upload, stay on Next
+    f2.uploaded(f2.for_upload(flown, 2), 2)
+    assert f2.reupload_item(tel) is None
+    assert f2.flown is not None and f2.flown.next.alt_m == LAYER_M + 30.0
+    # not in AUTO (RTL, LOITER: the autopilot's own height): no upload changes that
+    assert f2.reupload_item(Telemetry(mode=FlightMode.RTL)) is None
+
+
+def test_the_published_state_round_trips_and_older_states_still_decode() -> None:
+    feeds, aircraft = head_on()
+    st = published(feeds["uav1"], aircraft["uav1"], 0.0)
+    assert st.separation is not None
+    assert st.separation.target_alt_m == LAYER_M and st.separation.layer_alt_m == LAYER_M
+    assert st.separation.vel_ne_mps == (0.0, SPEED_MPS)
+    assert st.separation.mission is not None and st.separation.mission.active_item == 1
+    old = wire.state(b'{"vehicle": "uav1", "lat": 37.74, "lon": -92.14, "alt_m": 100.0}')
+    assert old.separation is None
+    assert feeds["uav2"].peer(old, 0.0)  # a peer without the field is still tracked
+    # before activation the holding circle is published (at the start)
+    tel = aircraft["uav1"].telemetry()
+    hold = feeds["uav1"].published(tel, 0.0, active=False)["hold"]
+    start = feeds["uav1"].spec.start
+    assert (round(hold["lat"], 5), round(hold["lon"], 5)) == (round(start.lat, 5),
+                                                                round(start.lon, 5))
