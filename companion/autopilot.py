@@ -83,6 +83,7 @@ class Uploaded:
 
     mission: FourItemMission
     retries: int
+    current_item: int = 1  # the item made active after the upload
 
 
 class Personality(Enum):
@@ -298,8 +299,13 @@ class AutopilotLink:
     # --- commands ----------------------------------------------------------------------------
 
     async def upload(self, mission: FourItemMission, *, on_retry: RetryHook | None = None,
-                     refresh: Callable[[], FourItemMission] | None = None) -> Uploaded:
+                     refresh: Callable[[], FourItemMission] | None = None,
+                     current_item: int = 1) -> Uploaded:
         """Upload Home, Current, Next, Home and make Current (seq 1) the active item.
+
+        `current_item` 2 or 3 keeps the autopilot on Next or the final Home instead (the same
+        route at another height: the separation rule's re-upload must not send it back to a
+        Current it passed); a refreshed mission always starts at Current.
 
         A step that times out is tried again (`UPLOAD_ATTEMPTS` in all, pauses
         `UPLOAD_BACKOFF_S`); each retry is logged and reported to `on_retry(step, attempt,
@@ -324,10 +330,11 @@ class AutopilotLink:
             return upload
 
         retries = await self._retrying("mission upload", send, self.upload_timeout_s, on_retry)
+        item = current_item if sent is mission and current_item in (1, 2, 3) else 1
         retries += await self._retrying("set current item",
-                                        lambda: mission_raw.set_current_mission_item(1),
+                                        lambda: mission_raw.set_current_mission_item(item),
                                         self.command_timeout_s, on_retry)
-        return Uploaded(sent, retries)
+        return Uploaded(sent, retries, item)
 
     async def _retrying(self, what: str, call: Callable[[], Awaitable[Any]], timeout_s: float,
                         on_retry: RetryHook | None) -> int:

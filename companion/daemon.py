@@ -8,7 +8,9 @@ Named coroutines (SPEC 2.1, issue 6):
                         target visits
     offline-5hz         off-line planning while holding, before activation
     waypoints-1hz       the waypoint counter, uploads, the plan for display; on-line planning
-                        from the commit point; state for the ground station
+                        from the commit point
+    separation-2hz      this vehicle's state out (ground station, peers), the in-flight
+                        separation rule (`companion.separation`) and its height changes
     watchdog            sd_notify WATCHDOG=1 while every tick is alive
     shutdown            waits for SIGTERM/SIGINT, then ends the group
 
@@ -77,13 +79,16 @@ from companion.notify import Notifier
 from companion.planning import PlanningRunner, PlanResult, Worker, fuel_left, make_planner
 from companion.security import Guard, parse_replay, replay_json, summarise
 from companion.sensor import SensorError, decode_report
+from companion.separation import SeparationFeed, event_fields, event_kind
 from companion.stall import StallWatch
 from companion.state import Progress, StateDir, boot_id
+from companion.wire import State as WireState
 from ecops.market.auth import TeamKey
 from ecops.market.messages import TaskSpec
 from ecops.market.tasks import spec_of, target_of
 from ecops.mission import Mission, Target, VehicleSpec
 from ecops.planner import VehicleState
+from ecops.separation import MonitorConfig
 from ecops.visits import VisitTrack
 from ecops.waypoints import (
     CommitPoint,
@@ -115,6 +120,7 @@ RESTORE_CLOCK_SLACK_S = 5.0  # an activation this far "ahead" of the clocks is a
 MAX_PEERS = 64  # names kept as peers before a mission names the team's members
 PEER_LOG_MAX = 20  # `peer` lines (and events) at most per window; the rest are counted
 PEER_LOG_WINDOW_S = 10.0  # wall seconds
+SEPARATION_PERIOD_S = 0.5  # sim: state out and the separation rule (peers need >= 2 Hz)
 
 
 class SimClock:
@@ -218,6 +224,8 @@ class Daemon:
         self._replay_saved = (0, 0)  # the guard's replay_changes() at the last save
         self._replay_saved_mono = -math.inf
         self._replay_writing: threading.Thread | None = None
+        self.sep: SeparationFeed | None = None  # the in-flight separation rule, with a mission
+        self._sep_keep: tuple[FourItemMission, int] | None = None  # a re-upload at a new height
 
     # --- mission -----------------------------------------------------------------------------
 
@@ -290,6 +298,12 @@ class Daemon:
         # a few times always gets there, and the other half is the aircraft's to wander in.
         keep_out = KeepOut.of_mission(mission, 0.5 * mission.no_fly_margin_m)
         self.generator = WaypointGenerator(params, mission.frame, mission.home, keep_out)
+        # A peer is silent after 2 s without a state, but never after less wall time than the
+        # link watch allows (at speed-up 8, 2 s is 0.25 s wall: a busy loop's hiccup).
+        stale_s = max(MonitorConfig.stale_after_s, LINK_STALE_MIN_WALL_S * self.cfg.runtime.speedup)
+        self.sep = SeparationFeed(mission, self.vid, alt,
+                                  loiter_radius_m=3.0 * self.cfg.mavlink.acceptance_radius_m,
+                                  config=MonitorConfig(stale_after_s=stale_s))
         if new_flight if new_flight is not None else text is not None:
             self.state_dir.clear_progress()  # first: a crash must not pair it with the new one
         if text is not None:
@@ -379,6 +393,8 @@ class Daemon:
             "state_errors": list(self.state_dir.problems),  # what the state dir could not give
             "auth": None if self.key is None else self.key.fingerprint,
             "rejected": self.rejected(),
+            "separation": None if self.sep is None else self.sep.published(
+                tel, self.clock.now(), active=self.active),
         }
 
     def rejected(self) -> dict[str, Any]:
@@ -408,6 +424,7 @@ class Daemon:
             else:
                 log.warning("security.authenticate = false: this team is NOT authenticated; "
                             "anyone on its network can command it")
+            self.network.on_peer_state = self._on_peer_state
             self.network.open()
             await self.start_mission()
             self.notifier.ready(f"{self.vid}: waiting for autopilot")
@@ -428,6 +445,8 @@ class Daemon:
                     self._spawn("waypoints-1hz", self._every(
                         "waypoints-1hz", t.waypoint_hz, self._waypoints))
                     self._spawn("online-planning", self._online_planning())
+                    self._spawn("separation-2hz", self._every(
+                        "separation-2hz", 1.0 / SEPARATION_PERIOD_S, self._separation))
                     self._spawn("watchdog", self._watchdog())
             except* Shutdown:
                 pass
@@ -775,17 +794,26 @@ class Daemon:
             try:
                 if pending is not None:
                     t0 = time.monotonic()
+                    # At the height the separation rule commands; its own re-upload (the same
+                    # route) keeps the autopilot's active item.
+                    keep, self._sep_keep = self._sep_keep, None
+                    item = keep[1] if keep is not None and keep[0] is pending else 1
+                    raw = [pending]  # what `_refreshed` made, before its height
                     done = await self.autopilot.upload(
-                        pending, on_retry=self._upload_retry,
-                        refresh=functools.partial(self._refreshed, pending))
+                        self._at_height(pending, item), on_retry=self._upload_retry,
+                        refresh=functools.partial(self._refreshed_at_height, pending, raw),
+                        current_item=item)
                     self.upload_ms.append(1000 * (time.monotonic() - t0))
                     self.uploads += 1
-                    if self._pending is pending or self._pending is done.mission:
+                    if self._pending is pending or self._pending is raw[0]:
                         self._pending = None
                     sent = done.mission
+                    if self.sep is not None:
+                        self.sep.uploaded(sent, done.current_item)
                     self.event("upload", current=sent.current_index,
                                lat=round(sent.current.lat, 6),
-                               lon=round(sent.current.lon, 6), retries=done.retries)
+                               lon=round(sent.current.lon, 6), alt_m=round(sent.current.alt_m, 1),
+                               item=done.current_item, retries=done.retries)
                 if self._need_auto and self._pending is None:
                     await self.autopilot.set_mode(FlightMode.AUTO)
                     self._need_auto = False
@@ -799,6 +827,14 @@ class Daemon:
                 self._command_wake.set()
             if self._pending is not None or self._need_auto:
                 self._command_wake.set()
+
+    def _at_height(self, mission: FourItemMission, item: int) -> FourItemMission:
+        return mission if self.sep is None else self.sep.for_upload(mission, item)
+
+    def _refreshed_at_height(self, stale: FourItemMission,
+                             raw: list[FourItemMission]) -> FourItemMission:
+        raw[0] = self._refreshed(stale)
+        return self._at_height(raw[0], 1)
 
     def _refreshed(self, stale: FourItemMission) -> FourItemMission:
         """The mission to send after an upload timed out: made again for where the vehicle is
@@ -825,6 +861,35 @@ class Daemon:
     def _send(self, mission: FourItemMission) -> None:
         self._pending = mission
         self._command_wake.set()
+
+    # --- separation --------------------------------------------------------------------------
+
+    def _on_peer_state(self, state: WireState) -> None:
+        """A peer's state (on the loop, as it arrives): to the separation monitor."""
+        if self.sep is not None and (self.roster is None or state.vehicle in self.roster):
+            self.sep.peer(state, self.clock.now())
+
+    async def _separation(self, now: float) -> None:
+        """Every `SEPARATION_PERIOD_S` (sim): the state out (peers' monitors need >= 2 Hz),
+        then the separation rule on its own clock; a changed commanded height re-uploads the
+        mission the autopilot flies (same route, same active item) at that height."""
+        sep = self.sep
+        if sep is not None:
+            tel = self.autopilot.telemetry
+            sep.own(tel, now, active=self.active)
+            _actions, events = sep.tick(now)  # the actions change `sep.commanded_alt_m`
+            for ev in events:
+                peer = ev.data.get("peer") if ev.kind == "conflict_predicted" else None
+                more = sep.describe(peer) if isinstance(peer, str) else {}
+                self.event(event_kind(ev), **event_fields(ev), **more)
+            item = sep.reupload_item(tel)
+            if (item is not None and sep.flown is not None and self._pending is None
+                    and self.link_up and not self._rejoin and not self._check_stopped()):
+                self._pending = sep.flown
+                self._sep_keep = (sep.flown, item)
+                self._command_wake.set()
+        if self.network is not None:
+            self.network.publish_state(self.state())
 
     # --- zenoh -------------------------------------------------------------------------------
 
@@ -875,6 +940,8 @@ class Daemon:
                                   "to say who the team is")
             return
         (self.peers.add if item.alive else self.peers.discard)(v)
+        if not item.alive and self.sep is not None:
+            self.sep.lost(v, self.clock.now())
         self._presence_dirty = True
         self._peer_line(v, item.alive)
 
@@ -1147,12 +1214,9 @@ class Daemon:
         """1 Hz: the waypoint behaviour (SPEC 2.2), then on-line planning from the commit point."""
         if time.monotonic() - self._peer_window_t0 >= PEER_LOG_WINDOW_S:
             self._flush_peer_lines()
-        if self.network is not None:
-            state = self.state()
-            self.network.publish_state(state)
-            if time.monotonic() - self._last_save >= STATE_SAVE_WALL_S:
-                self._last_save = time.monotonic()
-                self.state_dir.save_state(state)
+        if self.network is not None and time.monotonic() - self._last_save >= STATE_SAVE_WALL_S:
+            self._last_save = time.monotonic()
+            self.state_dir.save_state(self.state())
         gen, planning = self.generator, self.planning
         if gen is None or planning is None or self.spec is None or self._check_stopped():
             return

@@ -41,6 +41,7 @@ from ecops.separation import (
 from ecops.waypoints import FourItemMission
 
 FINAL_HOME_ITEM = 3
+HEIGHT_KEEPING_TOLERANCE_M = 3.0  # at most a tenth of the vertical minimum (as the judge's)
 HOME_ZONE_FACTOR = 2.0  # within this many loiter radii of home on its final item: circling
 
 
@@ -59,6 +60,17 @@ def _fin(x: float, default: float = 0.0) -> float:
     return x if math.isfinite(x) else default
 
 
+def level(alt_m: float, target_alt_m: float | None, tolerance_m: float) -> float:
+    """The height the monitor is given: an aircraft within the height-keeping tolerance of its
+    commanded height is at that height (as air traffic control counts an aircraft at its
+    assigned level). Two aircraft at heights the vertical minimum apart, each keeping its
+    height to +-0.5 m, would otherwise be predicted in conflict whenever they are near, and
+    move for nothing."""
+    if target_alt_m is not None and abs(alt_m - target_alt_m) <= tolerance_m:
+        return target_alt_m
+    return alt_m
+
+
 class SeparationFeed:
     """One vehicle's separation monitor and the inputs it is fed (see the module docstring).
     Times are the daemon's clock (`SimClock.now()`)."""
@@ -73,6 +85,8 @@ class SeparationFeed:
         self.loiter_radius_m = loiter_radius_m  # of the final Home item (NAV_LOITER_UNLIM)
         self.hold_radius_m = (config or MonitorConfig()).rtl_radius_m  # the autopilot's own
         self.system_ids = {v.id: v.system_id for v in mission.vehicles}
+        self.tolerance_m = min(HEIGHT_KEEPING_TOLERANCE_M,
+                               0.1 * mission.safety.min_vertical_m)
         # Both sides of a pair must agree who moves: system ids from the mission (index + 1),
         # never from a config.
         self.monitor = SeparationMonitor(
@@ -111,8 +125,10 @@ class SeparationFeed:
         p = self.mission.frame.to_local(tel.lat, tel.lon)
         ne = (float(p[0]), float(p[1]))
         vel = (_fin(tel.velocity_ne_mps[0]), _fin(tel.velocity_ne_mps[1]))
-        return PeerTrack(self.vid, self.spec.system_id, now, ne, float(tel.alt_rel_m), vel,
-                         target_alt_m=self.commanded_alt_m, hold=self._hold(tel, ne, active))
+        target = self.commanded_alt_m
+        return PeerTrack(self.vid, self.spec.system_id, now, ne,
+                         level(float(tel.alt_rel_m), target, self.tolerance_m), vel,
+                         target_alt_m=target, hold=self._hold(tel, ne, active))
 
     def own(self, tel: Telemetry, now: float, *, active: bool) -> None:
         track = self.own_track(tel, now, active=active)
@@ -169,7 +185,8 @@ class SeparationFeed:
             h = math.radians(st.heading_deg)  # an older daemon: its nose for its track
             vel = (st.ground_speed_mps * math.cos(h), st.ground_speed_mps * math.sin(h))
         try:
-            track = PeerTrack(vid, sysid, now, (float(p[0]), float(p[1])), st.alt_m, vel,
+            track = PeerTrack(vid, sysid, now, (float(p[0]), float(p[1])),
+                              level(st.alt_m, target, self.tolerance_m), vel,
                               target_alt_m=target, hold=hold)
         except ValueError:
             return False
@@ -186,6 +203,15 @@ class SeparationFeed:
                     ne(m.current), ne(m.next), ne(m.home), m.alt_m, active_item=m.active_item,
                     loiter_radius_m=m.loiter_radius_m, home_alt_m=m.home_alt_m), now)
         return True
+
+    def describe(self, vehicle: str) -> dict[str, Any]:
+        """What the monitor last heard of a peer, for the journal's conflict events."""
+        t = self.monitor.peer_track(vehicle)
+        if t is None:
+            return {}
+        return {"peer_alt_m": round(t.alt_m, 2), "peer_target_alt_m": t.target_alt_m,
+                "peer_vel_ne_mps": [round(v, 1) for v in t.vel_ne_mps],
+                "peer_hold": t.hold is not None}
 
     def lost(self, vehicle: str, now: float) -> None:
         """Its presence token is gone: its companion stopped."""

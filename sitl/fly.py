@@ -150,6 +150,10 @@ class FlyOptions:
     loss_pct: dict[str, float] = field(default_factory=dict)
     # RUN_DIR may hold an earlier run record, which is removed first (sitl.rundir).
     overwrite: bool = False
+    # Heights above home that replace vehicles' altitude layers (their companions' `[vehicle]
+    # altitude_m`, their SITLs' holding and RTL altitude): aircraft at one height, for testing
+    # the in-flight separation rule. Layers assure separation; these do not.
+    altitude_m: dict[str, float] = field(default_factory=dict)
 
 
 class Fly:
@@ -280,8 +284,10 @@ class Fly:
             listen.append(self._gs_endpoint(v))
         security: dict[str, Any] = ({"key_file": str(self.key_path.resolve())}
                                     if self.opts.authenticate else {"authenticate": False})
+        height = self.opts.altitude_m.get(v.id)
         doc = {
-            "vehicle": {"id": v.id, "team": self.opts.team},
+            "vehicle": {"id": v.id, "team": self.opts.team,
+                        **({} if height is None else {"altitude_m": height})},
             "mavlink": {"url": f"udpin://127.0.0.1:{v.mav_port}",
                         "system_id": v.spec.system_id, "connect_timeout_s": 5.0},
             "zenoh": {"listen": listen, "connect": peers, "lease_s": 1.0, "gossip": False,
@@ -300,7 +306,7 @@ class Fly:
         start = v.spec.start
         # Each SITL holds at its vehicle's altitude layer (height above home, which the SITL
         # takes) and its own RTL/failsafe returns and circles home there too.
-        height = self.mission.layer_height_m(v.id)
+        height = self.opts.altitude_m.get(v.id, self.mission.layer_height_m(v.id))
         # OPTION=VALUE for values that may start with a minus (southern latitudes, western
         # longitudes): never read as an option, by whatever parser the child has.
         return [sys.executable, "-m", "sitl.cli", "run",
@@ -1005,10 +1011,29 @@ def add_fly_arguments(p: Any) -> None:
                    help="random packet loss on a vehicle's companion<->autopilot link "
                         "(ecops-sitl run --loss-pct), percent; without VEHICLE= every "
                         "vehicle's; repeatable")
+    p.add_argument("--altitude", type=_altitude, action="append", default=[],
+                   metavar="VEHICLE=M",
+                   help="fly VEHICLE at M metres above home instead of its altitude layer "
+                        "(holding, missions, RTL): aircraft at one height, to test the "
+                        "in-flight separation rule; repeatable")
     p.add_argument("--quiet", action="store_true", help="no progress line")
     p.add_argument("--unauthenticated", action="store_true",
                    help="run the team without a key (default: a fresh key per run in "
                         "RUN_DIR/config/team.key signs every market message and command)")
+
+
+def _altitude(text: str) -> tuple[str, float]:
+    import argparse
+
+    vid, _, metres = text.rpartition("=")
+    try:
+        value = float(metres)
+    except ValueError:
+        value = math.nan
+    if not vid or not 10.0 <= value <= 10_000.0:
+        raise argparse.ArgumentTypeError(f"expected VEHICLE=M with M in [10, 10000] metres "
+                                         f"above home, got {text!r}")
+    return vid, value
 
 
 def _loss(text: str) -> tuple[str, float]:
@@ -1047,11 +1072,17 @@ def fly_main(ns: Any) -> int:
     if unknown:
         return fail(f"--loss-pct {unknown[0]}=...: no vehicle {unknown[0]!r} in "
                     f"{ns.scenario}")
+    altitudes = dict(getattr(ns, "altitude", []))
+    unknown = sorted(set(altitudes) - {v.id for v in mission.vehicles})
+    if unknown:
+        return fail(f"--altitude {unknown[0]}=...: no vehicle {unknown[0]!r} in "
+                    f"{ns.scenario}")
     opts = FlyOptions(speedup=ns.speedup, autopilot=ns.autopilot, team=ns.team,
                       loss_pct=dict(ns.loss_pct),
                       hold_s=ns.hold, time_limit_s=ns.time_limit, progress=not ns.quiet,
                       pictures=not ns.no_pictures, netns=ns.netns, overwrite=ns.overwrite,
-                      authenticate=not getattr(ns, "unauthenticated", False))
+                      authenticate=not getattr(ns, "unauthenticated", False),
+                      altitude_m=altitudes)
     from ecops.scenario import layer_notes
 
     for note in layer_notes(mission):

@@ -182,6 +182,11 @@ class SeparationMonitor:
     def peers(self) -> tuple[str, ...]:
         return tuple(sorted(self._peers))
 
+    def peer_track(self, vehicle: str) -> PeerTrack | None:
+        """The last report held of `vehicle`."""
+        p = self._peers.get(vehicle)
+        return None if p is None else p.track
+
     # --- inputs ----------------------------------------------------------------------------
     def own_state(self, track: PeerTrack, now: float) -> None:
         del now

@@ -8,7 +8,10 @@ announced, flown (holding, missions, the final Home item, the SITL's RTL altitud
 judge finds no conflict. The 3-D distance is checked here independently of the judge, on a
 0.1 s common grid over everything both tlogs hold (holding before activation included).
 
-Cost: about 50-70 s wall (speed-up 8).
+Also a head-on pair forced to one height (separation-head-on.toml, `--altitude`): only the
+in-flight separation rule keeps them apart.
+
+Cost: about 50-70 s wall for the three, 30-40 s for the head-on pair (speed-up 8).
 """
 
 from __future__ import annotations
@@ -20,13 +23,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from ecops.mission import Mission
 from ecops.scenario import parse_scenario
-from groundstation.record import read_jsonl, read_tlog
+from groundstation.record import Track, read_jsonl, read_tlog
 from tests.integration.test_fly import check_record, run_fly
 
 pytestmark = pytest.mark.slow
 
 SCENARIO = Path(__file__).with_name("data") / "separation-same-alt.toml"
+HEAD_ON = Path(__file__).with_name("data") / "separation-head-on.toml"
 
 
 def test_three_aircraft_at_one_altitude_are_kept_apart(tmp_path: Path) -> None:
@@ -61,13 +66,23 @@ def test_three_aircraft_at_one_altitude_are_kept_apart(tmp_path: Path) -> None:
     # ... and every pair stayed at least 30 m apart in 3-D for the whole run, less the
     # standard's height-keeping tolerance (two aircraft holding over one circle at adjacent
     # layers are exactly the vertical minimum apart: 29.3 m was measured in a 250 s hold).
+    closest = closest_3d(mission, tracks, act, float(s["run"]["mission_time_s"]))
+    (tmp_path / "closest.json").write_text(json.dumps(closest))
+    print("closest approach per pair (m, t_s):", closest)
+    tol = float(team["separation_standard"]["height_keeping_tolerance_m"])
+    assert all(d >= 30.0 - tol for d, _ in closest.values()), closest
+
+
+def closest_3d(mission: Mission, tracks: dict[str, Track], act: dict[str, float],
+               end_s: float) -> dict[str, tuple[float, float]]:
+    """Per pair: the least 3-D distance (m) and its mission time, on a 0.1 s common grid over
+    everything both tlogs hold (the holding before activation included)."""
     frame = mission.frame
     pos = {}
     for vid, tr in tracks.items():
         t = tr.t_sim_s - act[vid]
         ne = frame.to_local(tr.lat, tr.lon)
         pos[vid] = (t, ne, tr.alt_m)
-    end_s = float(s["run"]["mission_time_s"])
     closest = {}
     for a, b in itertools.combinations(sorted(pos), 2):
         (ta, nea, za), (tb, neb, zb) = pos[a], pos[b]
@@ -79,7 +94,41 @@ def test_three_aircraft_at_one_altitude_are_kept_apart(tmp_path: Path) -> None:
         d = np.linalg.norm(pa - pb, axis=1)
         closest[f"{a}-{b}"] = (round(float(d.min()), 1), round(float(grid[d.argmin()]), 1))
         assert grid[0] < 0.0  # the holding before activation is in it
+    return closest
+
+
+def test_a_head_on_pair_at_one_height_is_kept_apart_in_flight(tmp_path: Path) -> None:
+    """Both aircraft forced to 100 m above home (`--altitude`: no layers to keep them apart);
+    their paths meet head-on over home and they circle home together. The in-flight rule
+    must part them: uav2 (the higher system id) climbs one vertical minimum, re-uploading its
+    mission at that height, and journals `separation_resolve`; uav1 keeps 100 m."""
+    mission = parse_scenario(HEAD_ON.read_bytes(), str(HEAD_ON))
+    run_dir = tmp_path / "head-on"
+    rc, out, _ = run_fly(HEAD_ON, run_dir, 8.0,
+                         extra=("--altitude", "uav1=100", "--altitude", "uav2=100"))
+    s = check_record(run_dir, mission)
+    team = s["team"]
+    assert team["separation_lost"] is False, team["separation_conflicts"]
+    assert rc == 0, out
+    events = read_jsonl(run_dir / "events.jsonl")
+    comp = [e for e in events if e.get("source") == "companion"]
+    resolves = [e for e in comp if e["kind"] == "separation_resolve"]
+    print("resolutions:", resolves)
+    assert resolves and {e["vehicle"] for e in resolves} == {"uav2"}, resolves
+    assert resolves[0]["reason"] == "priority" and resolves[0]["offset_m"] == 30.0
+    predicted = [e for e in comp if e["kind"] == "separation_conflict_predicted"]
+    # whoever predicted it first (uav1 may never: uav2 is climbing by then) names uav2
+    assert predicted and {e["mover"] for e in predicted} == {"uav2"}, predicted
+    assert not [e for e in comp if e["kind"] == "separation_separation_lost"]
+    tracks = {v.id: read_tlog(run_dir / f"{v.id}.tlog", v.id) for v in mission.vehicles}
+    # uav2 flew a mission at 130 m (the re-upload), uav1 only ever 100 m
+    heights = {vid: {round(z, 1) for u in tr.uploads if u.accepted for *_, z, _ in
+                     u.items.values()} for vid, tr in tracks.items()}
+    assert heights["uav1"] == {100.0}, heights
+    assert 130.0 in heights["uav2"], heights
+    act = {vid: float(v["activation_sim_s"]) for vid, v in s["run"]["vehicles"].items()}
+    closest = closest_3d(mission, tracks, act, float(s["run"]["mission_time_s"]))
     (tmp_path / "closest.json").write_text(json.dumps(closest))
-    print("closest approach per pair (m, t_s):", closest)
+    print("closest approach (m, t_s):", closest, "min separation:", team["min_separation_m"])
     tol = float(team["separation_standard"]["height_keeping_tolerance_m"])
     assert all(d >= 30.0 - tol for d, _ in closest.values()), closest

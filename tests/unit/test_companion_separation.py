@@ -207,3 +207,38 @@ def test_the_published_state_round_trips_and_older_states_still_decode() -> None
     start = feeds["uav1"].spec.start
     assert (round(hold["lat"], 5), round(hold["lon"], 5)) == (round(start.lat, 5),
                                                                 round(start.lon, 5))
+
+
+def test_aircraft_keeping_their_heights_to_a_metre_are_not_moved_for_nothing() -> None:
+    """Circling home together at heights the vertical minimum apart, one 0.3 m low and the
+    other 0.3 m high of it (29.4 m apart: the SITL keeps its height to +-0.5 m): each is
+    taken at its commanded height: no conflict. Taken as reported, they are predicted in
+    conflict (and found to have lost separation) every time."""
+    m = mission()
+    home = m.frame.to_geo((0.0, 0.0))
+    tel = {"uav1": Telemetry(lat=float(home[0]), lon=float(home[1]), alt_rel_m=100.3,
+                             velocity_ne_mps=(0.0, 18.0), mode=FlightMode.AUTO,
+                             mission_current=3),
+           "uav2": Telemetry(lat=float(home[0]), lon=float(home[1]), alt_rel_m=129.7,
+                             velocity_ne_mps=(0.0, -18.0), mode=FlightMode.AUTO,
+                             mission_current=3)}
+    layers = {"uav1": 100.0, "uav2": 130.0}
+    for tolerance_m, flagged in ((None, False), (0.0, True)):
+        feeds = {v: SeparationFeed(m, v, layers[v], loiter_radius_m=90.0) for v in layers}
+        if tolerance_m is not None:
+            for f in feeds.values():
+                f.tolerance_m = tolerance_m
+        kinds = []
+        for step in range(4):
+            now = step * DT_S
+            for v, f in feeds.items():
+                f.own(tel[v], now, active=True)
+                other = "uav2" if v == "uav1" else "uav1"
+                o = tel[other]
+                st = {"vehicle": other, "lat": o.lat, "lon": o.lon, "alt_m": o.alt_rel_m,
+                      "separation": feeds[other].published(o, now, active=True)}
+                f.peer(wire.state(wire.encode(st)), now)
+            for f in feeds.values():
+                kinds += [event_kind(e) for e in f.tick(now)[1]]
+        assert ("separation_conflict_predicted" in kinds) is flagged, (tolerance_m, kinds)
+        assert flagged or kinds == [], kinds
