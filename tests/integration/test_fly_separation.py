@@ -9,9 +9,10 @@ judge finds no conflict. The 3-D distance is checked here independently of the j
 0.1 s common grid over everything both tlogs hold (holding before activation included).
 
 Also a head-on pair forced to one height (separation-head-on.toml, `--altitude`): only the
-in-flight separation rule keeps them apart.
+in-flight separation rule keeps them apart; and the same pair with uav2's daemon SIGKILLed
+(separation-dead-companion.toml): uav1 avoids the aircraft flying on alone.
 
-Cost: about 50-70 s wall for the three, 30-40 s for the head-on pair (speed-up 8).
+Cost: about 50-70 s wall for the three, 30-50 s for each pair (speed-up 8).
 """
 
 from __future__ import annotations
@@ -26,12 +27,13 @@ import pytest
 from ecops.mission import Mission
 from ecops.scenario import parse_scenario
 from groundstation.record import Track, read_jsonl, read_tlog
-from tests.integration.test_fly import check_record, run_fly
+from tests.integration.test_fly import check_record, run_fly, summary_of
 
 pytestmark = pytest.mark.slow
 
 SCENARIO = Path(__file__).with_name("data") / "separation-same-alt.toml"
 HEAD_ON = Path(__file__).with_name("data") / "separation-head-on.toml"
+DEAD = Path(__file__).with_name("data") / "separation-dead-companion.toml"
 
 
 def test_three_aircraft_at_one_altitude_are_kept_apart(tmp_path: Path) -> None:
@@ -132,3 +134,36 @@ def test_a_head_on_pair_at_one_height_is_kept_apart_in_flight(tmp_path: Path) ->
     print("closest approach (m, t_s):", closest, "min separation:", team["min_separation_m"])
     tol = float(team["separation_standard"]["height_keeping_tolerance_m"])
     assert all(d >= 30.0 - tol for d, _ in closest.values()), closest
+
+
+def test_an_aircraft_whose_companion_died_is_avoided(tmp_path: Path) -> None:
+    """The head-on pair at 100 m, uav2's daemon SIGKILLed after its first upload: its
+    autopilot flies on alone (its last mission, then its link-loss failsafe home at 100 m).
+    uav1, the lower id (it keeps its height against a live uav2), hears uav2 fall silent with
+    its last mission known and moves itself (`separation_resolve`, reason `silent_peer`)."""
+    mission = parse_scenario(DEAD.read_bytes(), str(DEAD))
+    run_dir = tmp_path / "dead"
+    rc, out, _ = run_fly(DEAD, run_dir, 8.0,
+                         extra=("--altitude", "uav1=100", "--altitude", "uav2=100"))
+    s = summary_of(run_dir)
+    team = s["team"]
+    assert team["separation_lost"] is False, team["separation_conflicts"]
+    events = read_jsonl(run_dir / "events.jsonl")
+    comp = [e for e in events if e.get("source") == "companion"]
+    [kill] = [e for e in events if e["kind"] == "fault" and e.get("fault") == "kill_companion"]
+    silent = [e for e in comp if e["kind"] == "separation_peer_silent"
+              and e["vehicle"] == "uav1" and e["peer"] == "uav2" and e["t"] is not None]
+    assert silent and silent[0]["mission"] is True, silent  # its last mission was known
+    resolves = [e for e in comp if e["kind"] == "separation_resolve"]
+    print("kill:", kill, "resolutions:", resolves)
+    assert resolves and resolves[0]["vehicle"] == "uav1", resolves
+    assert resolves[0]["reason"] == "silent_peer" and resolves[0]["t"] > kill["t"], resolves
+    tracks = {v.id: read_tlog(run_dir / f"{v.id}.tlog", v.id) for v in mission.vehicles}
+    act = {vid: float(v["activation_sim_s"]) for vid, v in s["run"]["vehicles"].items()}
+    closest = closest_3d(mission, tracks, act, float(s["run"]["mission_time_s"]))
+    (tmp_path / "closest.json").write_text(json.dumps(closest))
+    print("closest approach (m, t_s):", closest, "min separation:", team["min_separation_m"],
+          "rc", rc)
+    tol = float(team["separation_standard"]["height_keeping_tolerance_m"])
+    assert all(d >= 30.0 - tol for d, _ in closest.values()), closest
+    assert "SEPARATION LOST" not in out and "Traceback" not in out
