@@ -120,7 +120,8 @@ RESTORE_CLOCK_SLACK_S = 5.0  # an activation this far "ahead" of the clocks is a
 MAX_PEERS = 64  # names kept as peers before a mission names the team's members
 PEER_LOG_MAX = 20  # `peer` lines (and events) at most per window; the rest are counted
 PEER_LOG_WINDOW_S = 10.0  # wall seconds
-SEPARATION_PERIOD_S = 0.5  # sim: state out and the separation rule (peers need >= 2 Hz)
+# sim: the state out and the separation rule's evaluation (peers' monitors need >= 2 Hz)
+SEPARATION_PERIOD_S = MonitorConfig.period_s
 
 
 class SimClock:
