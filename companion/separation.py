@@ -42,6 +42,11 @@ from ecops.waypoints import FourItemMission
 
 FINAL_HOME_ITEM = 3
 HEIGHT_KEEPING_TOLERANCE_M = 3.0  # at most a tenth of the vertical minimum (as the judge's)
+# A peer's report beyond these is not an aircraft's (and would overflow the predictions): it
+# is dropped, never given to the monitor.
+MAX_SPEED_MPS = 400.0
+MAX_HEIGHT_M = 50_000.0
+MAX_RANGE_M = 500_000.0  # from home
 HOME_ZONE_FACTOR = 2.0  # within this many loiter radii of home on its final item: circling
 
 
@@ -161,11 +166,12 @@ class SeparationFeed:
 
     def peer(self, st: wire.State, now: float) -> bool:
         """A peer's state; False when it is not one the monitor can use (not of this team's
-        mission, no position yet)."""
+        mission, no position yet, values no aircraft has). States are unsigned: whatever one
+        says, the monitor is never given a value its predictions cannot take."""
         vid = st.vehicle
         sysid = self.system_ids.get(vid)
         if vid == self.vid or sysid is None or st.lat is None or st.lon is None \
-                or st.alt_m is None:
+                or st.alt_m is None or not _sane(st):
             return False
         frame = self.mission.frame
         p = frame.to_local(st.lat, st.lon)
@@ -178,12 +184,16 @@ class SeparationFeed:
             target = sep.target_alt_m
             if sep.hold is not None:
                 c = frame.to_local(sep.hold.lat, sep.hold.lon)
+                if not _near((float(c[0]), float(c[1]))):
+                    return False
                 hold = Hold((float(c[0]), float(c[1])), sep.hold.radius_m)
             if sep.layer_alt_m is not None:
                 self.monitor.peer_layers_m[vid] = sep.layer_alt_m
         elif st.ground_speed_mps is not None and st.heading_deg is not None:
             h = math.radians(st.heading_deg)  # an older daemon: its nose for its track
             vel = (st.ground_speed_mps * math.cos(h), st.ground_speed_mps * math.sin(h))
+        if not _near((float(p[0]), float(p[1]))):
+            return False
         try:
             track = PeerTrack(vid, sysid, now, (float(p[0]), float(p[1])),
                               level(st.alt_m, target, self.tolerance_m), vel,
@@ -198,10 +208,12 @@ class SeparationFeed:
                 x = frame.to_local(q[0], q[1])
                 return (float(x[0]), float(x[1]))
 
-            with contextlib.suppress(ValueError):  # not finite: no mission to predict from
-                self.monitor.peer_mission(vid, LastMission(
-                    ne(m.current), ne(m.next), ne(m.home), m.alt_m, active_item=m.active_item,
-                    loiter_radius_m=m.loiter_radius_m, home_alt_m=m.home_alt_m), now)
+            points = (ne(m.current), ne(m.next), ne(m.home))
+            if all(_near(p) for p in points) and _height(m.alt_m) and _height(m.home_alt_m):
+                with contextlib.suppress(ValueError):  # no mission to predict from
+                    self.monitor.peer_mission(vid, LastMission(
+                        *points, m.alt_m, active_item=m.active_item,
+                        loiter_radius_m=m.loiter_radius_m, home_alt_m=m.home_alt_m), now)
         return True
 
     def describe(self, vehicle: str) -> dict[str, Any]:
@@ -242,6 +254,28 @@ class SeparationFeed:
         if all(abs(want.items[i].alt_m - m.items[i].alt_m) <= 0.5 for i in ahead):
             return None
         return item
+
+
+def _height(x: float | None) -> bool:
+    return x is None or (math.isfinite(x) and abs(x) <= MAX_HEIGHT_M)
+
+
+def _near(ne: tuple[float, float]) -> bool:
+    return all(math.isfinite(x) for x in ne) and math.hypot(*ne) <= MAX_RANGE_M
+
+
+def _sane(st: wire.State) -> bool:
+    sep = st.separation
+    if not _height(st.alt_m):
+        return False
+    if sep is None:  # an older daemon: its ground speed and heading, if both are there
+        gs, hdg = st.ground_speed_mps, st.heading_deg
+        if gs is None or hdg is None:
+            return True
+        return math.isfinite(gs) and 0.0 <= gs <= MAX_SPEED_MPS and math.isfinite(hdg)
+    v = sep.vel_ne_mps
+    return (all(math.isfinite(x) for x in v) and math.hypot(*v) <= MAX_SPEED_MPS
+            and _height(sep.target_alt_m) and _height(sep.layer_alt_m))
 
 
 EVENT_KINDS = {"resolution_started": "separation_resolve",

@@ -7,10 +7,13 @@ companion died."""
 
 from __future__ import annotations
 
+import functools
 import math
 from pathlib import Path
 
 import numpy as np
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from companion import wire
 from companion.autopilot import FlightMode, Telemetry
@@ -27,6 +30,7 @@ SPEED_MPS = 18.0
 CLIMB_MPS = 3.0
 
 
+@functools.cache
 def mission() -> Mission:
     return parse_scenario(SCENARIO.read_text(), str(SCENARIO))
 
@@ -242,3 +246,69 @@ def test_aircraft_keeping_their_heights_to_a_metre_are_not_moved_for_nothing() -
                 kinds += [event_kind(e) for e in f.tick(now)[1]]
         assert ("separation_conflict_predicted" in kinds) is flagged, (tolerance_m, kinds)
         assert flagged or kinds == [], kinds
+
+
+numbers = st.one_of(st.floats(allow_nan=True, allow_infinity=True), st.integers(-10**6, 10**6),
+                    st.sampled_from([0.0, 1e308, -1e308, 1e-308, 90.0, -180.0]), st.none())
+latlon = st.lists(numbers, min_size=2, max_size=2)
+separation_fields = st.fixed_dictionaries({}, optional={
+    "vel_ne_mps": st.lists(numbers, min_size=2, max_size=2), "target_alt_m": numbers,
+    "layer_alt_m": numbers, "offset_m": numbers,
+    "hold": st.fixed_dictionaries({"lat": numbers, "lon": numbers, "radius_m": numbers}),
+    "mission": st.fixed_dictionaries({"current": latlon, "next": latlon, "home": latlon,
+                                      "alt_m": numbers, "home_alt_m": numbers},
+                                     optional={"active_item": numbers,
+                                               "loiter_radius_m": numbers})})
+states = st.fixed_dictionaries(
+    {"vehicle": st.sampled_from(["uav1", "uav2", "uav9"])},
+    optional={"lat": numbers, "lon": numbers, "alt_m": numbers, "ground_speed_mps": numbers,
+              "heading_deg": numbers, "separation": st.one_of(st.none(), separation_fields)})
+
+
+@settings(max_examples=100, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(st.lists(states, min_size=1, max_size=4))
+def test_no_peer_state_that_decodes_breaks_the_monitor(docs: list[dict[str, object]]) -> None:
+    """States are unsigned: whatever decodes is given to the feed, and the monitor's
+    evaluation never fails on it (a NaN circle centre or a 1e308 m/s velocity would make
+    every evaluation raise, and the rule would be off for every peer); a genuine peer's
+    report after it is still taken."""
+    feeds, aircraft = head_on()
+    f1 = feeds["uav1"]
+    now = 0.0
+    for doc in docs:
+        try:
+            state = wire.state(wire.encode(doc))
+        except wire.WireError:
+            continue
+        f1.own(aircraft["uav1"].telemetry(), now, active=True)
+        f1.peer(state, now)
+        f1.tick(now)
+        now += DT_S
+    genuine = published(feeds["uav2"], aircraft["uav2"], now)
+    assert f1.peer(genuine, now)
+    f1.tick(now)
+    track = f1.monitor.peer_track("uav2")
+    assert track is not None and track.t_s == now
+
+
+def test_peer_states_no_aircraft_could_send_are_dropped() -> None:
+    """A velocity of 1e308 m/s, a height of 1e308 m, a holding circle or mission on the other
+    side of the Earth: each decodes, and each, given to the monitor, made every evaluation
+    raise (its predictions overflow), silencing the rule for every peer."""
+    feeds, aircraft = head_on()
+    f1 = feeds["uav1"]
+    good = wire.plain(published(feeds["uav2"], aircraft["uav2"], 0.0))
+    sep = good["separation"]
+    far = {"lat": -37.7, "lon": 87.8, "radius_m": 90.0}
+    hostile = [{**good, "separation": {**sep, "vel_ne_mps": [1e308, 0.0]}},
+               {**good, "alt_m": 1e308},
+               {**good, "separation": {**sep, "target_alt_m": -1e308}},
+               {**good, "separation": {**sep, "hold": far}},
+               {**good, "separation": {**sep, "mission": {
+                   **sep["mission"], "next": [far["lat"], far["lon"]]}}}]
+    for now, doc in enumerate(hostile):
+        f1.own(aircraft["uav1"].telemetry(), float(now), active=True)
+        st = wire.state(wire.encode(doc))
+        f1.peer(st, float(now))
+        f1.tick(float(now))  # never raises
+    assert f1.peer(wire.state(wire.encode(good)), 10.0)
