@@ -27,7 +27,9 @@ silent without a mission: its last track dead-reckoned, for `forget_after_s`.
   or descent included: the first one clear of all is taken; else the first clear of the
   peers it must give way to; else the one with the least time in conflict.
 * The offset is held until returning to the layer (descent or climb included) is predicted
-  clear of every peer, continuously for `clear_hold_s`: no oscillation.
+  clear of every peer, continuously for `clear_hold_s`: no oscillation. A move that clears
+  nothing is not changed for another that clears nothing before it could have been flown
+  (step / climb rate); a clear one is taken at once.
 
 **Guarantees** (tests/unit/test_separation.py checks them in closed loop): a conflict between
 team aircraft flying straight that is first predicted at least the lookahead ahead is resolved
@@ -163,6 +165,7 @@ class SeparationMonitor:
         self.step_m = self.config.step_m or standard.min_vertical_m
         self.offset_m = 0.0
         self._offset_since: float | None = None
+        self._moved_at: float | None = None  # the last change of the offset
         self._clear_since: float | None = None
         self._own: PeerTrack | None = None
         self._peers: dict[str, _Peer] = {}
@@ -366,6 +369,13 @@ class SeparationMonitor:
                 best = a
         if best is None or best.offset_m == self.offset_m or best.cost() >= current.cost():
             return
+        # A move that clears nothing is held at least as long as flying it takes (step / climb
+        # rate) before it is changed for another that clears nothing: two movers re-deciding
+        # on each other's half-flown moves (their states a second or more behind under load)
+        # flipped between the same offsets and met at one (flown, 70 m each).
+        if (not best.clear and self.offset_m != 0.0 and self._moved_at is not None
+                and now - self._moved_at < self.step_m / self.config.climb_mps):
+            return
         if mover:
             reason = "priority"
         elif any(not self._live(p, now) for p in current.obliged):
@@ -383,6 +393,7 @@ class SeparationMonitor:
         was = self.offset_m
         self.offset_m = offset_m
         self._clear_since = None
+        self._moved_at = now
         alt = self.commanded_alt_m
         if offset_m == 0.0:
             held = 0.0 if self._offset_since is None else now - self._offset_since

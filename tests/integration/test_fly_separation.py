@@ -103,7 +103,8 @@ def test_a_head_on_pair_at_one_height_is_kept_apart_in_flight(tmp_path: Path) ->
     """Both aircraft forced to 100 m above home (`--altitude`: no layers to keep them apart);
     their paths meet head-on over home and they circle home together. The in-flight rule
     must part them: uav2 (the higher system id) climbs one vertical minimum, re-uploading its
-    mission at that height, and journals `separation_resolve`; uav1 keeps 100 m."""
+    mission at that height, and journals `separation_resolve`; uav1 keeps 100 m unless as the
+    last resort."""
     mission = parse_scenario(HEAD_ON.read_bytes(), str(HEAD_ON))
     run_dir = tmp_path / "head-on"
     rc, out, _ = run_fly(HEAD_ON, run_dir, 8.0,
@@ -116,8 +117,10 @@ def test_a_head_on_pair_at_one_height_is_kept_apart_in_flight(tmp_path: Path) ->
     comp = [e for e in events if e.get("source") == "companion"]
     resolves = [e for e in comp if e["kind"] == "separation_resolve"]
     print("resolutions:", resolves)
-    assert resolves and {e["vehicle"] for e in resolves} == {"uav2"}, resolves
+    assert resolves and resolves[0]["vehicle"] == "uav2", resolves
     assert resolves[0]["reason"] == "priority" and resolves[0]["offset_m"] == 30.0
+    # uav1 only ever moves as the last resort (uav2's move not yet seen 20 s before)
+    assert all(e["reason"] == "last_resort" for e in resolves if e["vehicle"] == "uav1")
     predicted = [e for e in comp if e["kind"] == "separation_conflict_predicted"]
     # whoever predicted it first (uav1 may never: uav2 is climbing by then) names uav2
     assert predicted and {e["mover"] for e in predicted} == {"uav2"}, predicted
@@ -126,8 +129,9 @@ def test_a_head_on_pair_at_one_height_is_kept_apart_in_flight(tmp_path: Path) ->
     # uav2 flew a mission at 130 m (the re-upload), uav1 only ever 100 m
     heights = {vid: {round(z, 1) for u in tr.uploads if u.accepted for *_, z, _ in
                      u.items.values()} for vid, tr in tracks.items()}
-    assert heights["uav1"] == {100.0}, heights
     assert 130.0 in heights["uav2"], heights
+    if not any(e["vehicle"] == "uav1" for e in resolves):
+        assert heights["uav1"] == {100.0}, heights
     act = {vid: float(v["activation_sim_s"]) for vid, v in s["run"]["vehicles"].items()}
     closest = closest_3d(mission, tracks, act, float(s["run"]["mission_time_s"]))
     (tmp_path / "closest.json").write_text(json.dumps(closest))
