@@ -27,9 +27,8 @@ silent without a mission: its last track dead-reckoned, for `forget_after_s`.
   or descent included: the first one clear of all is taken; else the first clear of the
   peers it must give way to; else the one with the least time in conflict.
 * The offset is held until returning to the layer (descent or climb included) is predicted
-  clear of every peer, continuously for `clear_hold_s`: no oscillation. A move that clears
-  nothing is not changed for another that clears nothing before it could have been flown
-  (step / climb rate); a clear one is taken at once.
+  clear of every peer, continuously for `clear_hold_s`: no oscillation. A move is not
+  changed for another before it could have been flown (step / climb rate).
 
 **Guarantees** (tests/unit/test_separation.py checks them in closed loop): a conflict between
 team aircraft flying straight that is first predicted at least the lookahead ahead is resolved
@@ -369,11 +368,13 @@ class SeparationMonitor:
                 best = a
         if best is None or best.offset_m == self.offset_m or best.cost() >= current.cost():
             return
-        # A move that clears nothing is held at least as long as flying it takes (step / climb
-        # rate) before it is changed for another that clears nothing: two movers re-deciding
-        # on each other's half-flown moves (their states a second or more behind under load)
-        # flipped between the same offsets and met at one (flown, 70 m each).
-        if (not best.clear and self.offset_m != 0.0 and self._moved_at is not None
+        # A move is held at least as long as flying it takes (step / climb rate) before it is
+        # changed for another: an aircraft slow to follow (its re-upload seconds late under
+        # load) is predicted from where it still is, so the move it has not begun looked
+        # worse than the opposite one at every re-decision; flown, it flipped between +30 and
+        # -30 m six times and lost separation. Two movers re-deciding on each other's
+        # half-flown moves met at one offset the same way.
+        if (self.offset_m != 0.0 and self._moved_at is not None
                 and now - self._moved_at < self.step_m / self.config.climb_mps):
             return
         if mover:
