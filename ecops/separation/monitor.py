@@ -27,7 +27,8 @@ silent without a mission: its last track dead-reckoned, for `forget_after_s`.
   or descent included: the first one clear of all is taken; else the first clear of the
   peers it must give way to; else the one with the least time in conflict.
 * The offset is held until returning to the layer (descent or climb included) is predicted
-  clear of every peer, continuously for `clear_hold_s`: no oscillation.
+  clear of every peer, continuously for `clear_hold_s`: no oscillation. A move is not
+  changed for another before it could have been flown (step / climb rate).
 
 **Guarantees** (tests/unit/test_separation.py checks them in closed loop): a conflict between
 team aircraft flying straight that is first predicted at least the lookahead ahead is resolved
@@ -163,6 +164,7 @@ class SeparationMonitor:
         self.step_m = self.config.step_m or standard.min_vertical_m
         self.offset_m = 0.0
         self._offset_since: float | None = None
+        self._moved_at: float | None = None  # the last change of the offset
         self._clear_since: float | None = None
         self._own: PeerTrack | None = None
         self._peers: dict[str, _Peer] = {}
@@ -181,6 +183,11 @@ class SeparationMonitor:
 
     def peers(self) -> tuple[str, ...]:
         return tuple(sorted(self._peers))
+
+    def peer_track(self, vehicle: str) -> PeerTrack | None:
+        """The last report held of `vehicle`."""
+        p = self._peers.get(vehicle)
+        return None if p is None else p.track
 
     # --- inputs ----------------------------------------------------------------------------
     def own_state(self, track: PeerTrack, now: float) -> None:
@@ -361,6 +368,15 @@ class SeparationMonitor:
                 best = a
         if best is None or best.offset_m == self.offset_m or best.cost() >= current.cost():
             return
+        # A move is held at least as long as flying it takes (step / climb rate) before it is
+        # changed for another: an aircraft slow to follow (its re-upload seconds late under
+        # load) is predicted from where it still is, so the move it has not begun looked
+        # worse than the opposite one at every re-decision; flown, it flipped between +30 and
+        # -30 m six times and lost separation. Two movers re-deciding on each other's
+        # half-flown moves met at one offset the same way.
+        if (self.offset_m != 0.0 and self._moved_at is not None
+                and now - self._moved_at < self.step_m / self.config.climb_mps):
+            return
         if mover:
             reason = "priority"
         elif any(not self._live(p, now) for p in current.obliged):
@@ -378,6 +394,7 @@ class SeparationMonitor:
         was = self.offset_m
         self.offset_m = offset_m
         self._clear_since = None
+        self._moved_at = now
         alt = self.commanded_alt_m
         if offset_m == 0.0:
             held = 0.0 if self._offset_since is None else now - self._offset_since
