@@ -260,6 +260,19 @@ class Daemon:
         if self.active:  # activated by the team while we were building
             worker.close()
             raise ValueError("mission already active")
+        # Saved before it is taken: a mission the state directory cannot hold would be lost
+        # at the next restart, so it is refused and the daemon keeps what it had.
+        cleared = new_flight if new_flight is not None else text is not None
+        if cleared:
+            self.state_dir.clear_progress()  # first: a crash must not pair it with the new one
+        if text is not None:
+            problem = self.state_dir.save_mission(text)
+            if problem is not None:
+                if cleared:
+                    self.state_dir.unclear_progress()
+                worker.close()
+                raise ValueError(f"cannot save the mission in the state directory ({problem}); "
+                                 "nothing was changed")
         if self.worker is not None:
             self.worker.close()
         self.worker, self.market = worker, market
@@ -305,10 +318,6 @@ class Daemon:
         self.sep = SeparationFeed(mission, self.vid, alt,
                                   loiter_radius_m=3.0 * self.cfg.mavlink.acceptance_radius_m,
                                   config=MonitorConfig(stale_after_s=stale_s))
-        if new_flight if new_flight is not None else text is not None:
-            self.state_dir.clear_progress()  # first: a crash must not pair it with the new one
-        if text is not None:
-            self.state_dir.save_mission(text)
         self.event("mission_loaded", mission=mission.name, source=mission.source,
                    targets=len(mission.targets), altitude_m=round(alt, 1))
 

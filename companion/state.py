@@ -259,6 +259,7 @@ class StateDir:
         self.root = root
         self.problems: list[str] = []
         self._trusted: set[str] = set()  # files read back good or written by this process
+        self.last_write_error = ""  # why the last write that failed failed
         self._failed: set[str] = set()  # files found bad by this process
 
     def prepare(self) -> None:
@@ -349,8 +350,11 @@ class StateDir:
 
     # --- mission -------------------------------------------------------------------------
 
-    def save_mission(self, text: str) -> None:
-        self._write_rotating("mission.toml", text.encode())
+    def save_mission(self, text: str) -> str | None:
+        """Save the mission's text; None, or why it could not be written."""
+        if self._write_rotating("mission.toml", text.encode()):
+            return None
+        return self.last_write_error
 
     def load_mission(self, parse: Callable[[str, str], T],
                      accept_prev: Callable[[T], bool] | None = None) -> tuple[T, str] | None:
@@ -412,6 +416,13 @@ class StateDir:
                          "progress (activation, visits, claims) is lost; starting inactive "
                          "with no claims")
         return got
+
+    def unclear_progress(self) -> None:
+        """Undo `clear_progress` (the new mission could not be taken after all): the flight
+        set aside is the one in progress again."""
+        with contextlib.suppress(OSError):
+            os.replace(self.root / "progress.json.replaced", self.root / "progress.json")
+        _sync_dir(self.root)
 
     def clear_progress(self) -> None:
         """A new mission: the former flight's progress is set aside as
@@ -480,6 +491,7 @@ class StateDir:
             atomic_write(self.root / name, data, backup=backup)
         except OSError as exc:
             log.warning("state directory: cannot write %s: %s", self.root / name, exc)
+            self.last_write_error = f"{self.root / name}: {exc.strerror or exc}"
             return False
         self._trusted.add(name)
         return True

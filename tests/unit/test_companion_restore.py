@@ -254,3 +254,34 @@ def test_after_a_reboot_the_saved_activation_is_in_this_boots_clocks(tmp_path: P
         assert t is not None and 0.0 <= t <= 60.0 * SPEEDUP  # about 30 s (wall) ago
     finally:
         stop(third)
+
+
+def test_a_mission_the_state_directory_cannot_hold_is_refused_and_nothing_changes(
+        tmp_path: Path) -> None:
+    """A mission load whose mission cannot be saved (here `mission.toml` and its backup are
+    directories with files in them; on a real vehicle, a full disk) was taken: the restart
+    then had no mission to carry on. It is refused with the reason, and the daemon keeps its
+    mission and its flight's progress."""
+    first, _ = start(tmp_path)
+    fly_a_while(first)
+    first.active = False  # (a mission load needs an inactive daemon)
+    state = tmp_path / "state"
+    before = (state / "progress.json").read_text()
+    for name in ("mission.toml", "mission.toml.prev"):
+        (state / name).unlink(missing_ok=True)
+        (state / name).mkdir()
+        (state / name / "x").write_text("x")
+    fig13 = parse_scenario(FIG13.read_text(), str(FIG13))
+    try:
+        try:
+            asyncio.run(first.load_mission(fig13, FIG13.read_text()))
+        except ValueError as exc:
+            assert "cannot save the mission" in str(exc) and "mission.toml" in str(exc)
+            assert "nothing was changed" in str(exc)
+        else:
+            raise AssertionError("the load was taken")
+        assert first.mission is not None and first.mission.name == "paper-fig11"
+        assert (state / "progress.json").read_text() == before
+        assert not (state / "progress.json.replaced").exists()
+    finally:
+        stop(first)
