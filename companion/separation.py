@@ -52,13 +52,17 @@ HOME_ZONE_FACTOR = 2.0  # within this many loiter radii of home on its final ite
 
 def at_height(mission: FourItemMission, alt_m: float, layer_alt_m: float,
               active_item: int = 1) -> FourItemMission:
-    """`mission` with Current and Next at `alt_m`; Home items at the layer, the final Home at
-    `alt_m` when the autopilot already flies it (`active_item` 3)."""
-    final = alt_m if active_item >= FINAL_HOME_ITEM else layer_alt_m
+    """`mission` with Current, Next and the final Home at `alt_m` (the item 0 Home, never
+    flown, at the layer). The final Home follows the commanded height too: near home the
+    autopilot runs through Current and Next within seconds, and a final Home at the layer
+    took an aircraft moved out of a conflict straight back down into it. A companion that
+    dies mid-offset leaves its aircraft circling home at that height, which its peers know
+    (its last 4-item mission, heights included, is what they predict it flies)."""
+    del active_item  # (every item ahead flies the commanded height, whichever is active)
     return replace(mission, home=replace(mission.home, alt_m=layer_alt_m),
                    current=replace(mission.current, alt_m=alt_m),
                    next=replace(mission.next, alt_m=alt_m),
-                   final_home=replace(mission.final_home, alt_m=final))
+                   final_home=replace(mission.final_home, alt_m=alt_m))
 
 
 def _fin(x: float, default: float = 0.0) -> float:

@@ -167,15 +167,19 @@ def test_a_peer_whose_companion_died_is_avoided_whatever_the_ids() -> None:
     assert abs(max(commanded["uav1"], key=lambda a: abs(a - LAYER_M)) - LAYER_M) >= 30.0
 
 
-def test_missions_fly_the_commanded_height_and_return_at_the_layer() -> None:
+def test_missions_fly_the_commanded_height_to_the_end() -> None:
+    """Every item the autopilot flies is at the commanded height, the final Home included:
+    near home it runs through Current and Next within seconds, and a final Home at the layer
+    took a moved aircraft back down into the conflict (a head-on flight, 25.5 m apart)."""
     m = mission()
     base = mission_ahead(m, (0.0, 100.0), (0.0, 300.0))
-    up = at_height(base, 130.0, LAYER_M, active_item=2)
-    assert (up.home.alt_m, up.current.alt_m, up.next.alt_m, up.final_home.alt_m) == (
-        100.0, 130.0, 130.0, 100.0)  # a companion dying now leaves it returning at its layer
-    home = at_height(base, 130.0, LAYER_M, active_item=3)
-    assert home.final_home.alt_m == 130.0  # already flying home: at the commanded height
-    assert (up.current.lat, up.next.lon) == (base.current.lat, base.next.lon)  # same route
+    for item in (1, 2, 3):
+        up = at_height(base, 130.0, LAYER_M, active_item=item)
+        assert (up.home.alt_m, up.current.alt_m, up.next.alt_m, up.final_home.alt_m) == (
+            100.0, 130.0, 130.0, 130.0)
+        assert (up.current.lat, up.next.lon) == (base.current.lat, base.next.lon)  # same route
+    back = at_height(base, LAYER_M, LAYER_M)
+    assert back.final_home.alt_m == LAYER_M  # resumed: home at the layer again
 
 
 def test_an_offset_asks_for_a_reupload_of_the_mission_flown_keeping_its_item() -> None:

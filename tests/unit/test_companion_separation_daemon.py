@@ -3,8 +3,8 @@ mission, waypoint generator, monitor, `AutopilotLink.upload`); only MAVSDK's mis
 and the telemetry are stand-ins. A peer flying head-on at this vehicle's height loses its
 companion: on the next `separation-2hz` tick this vehicle (the lower id, which keeps its
 height against a live peer) moves one vertical minimum, journals `separation_resolve`, and
-the mission the autopilot flies is uploaded again at the new height, the final Home at the
-layer, the autopilot kept on the item it was flying (Next), not sent back to Current."""
+the mission the autopilot flies is uploaded again at the new height (the final Home too),
+the autopilot kept on the item it was flying (Next), not sent back to Current."""
 
 from __future__ import annotations
 
@@ -90,8 +90,8 @@ def test_a_resolution_reuploads_the_mission_flown_at_the_new_height(tmp_path: Pa
     assert d._pending is not None  # the mission flown, to go again at the new height
     asyncio.run(commands(2))
     home, cur, nxt, final = (it.z for it in plugin.uploads[1])
-    assert (cur, nxt) == (layer + offset, layer + offset)
-    assert (home, final) == (layer, layer)  # it would still return at its own layer
+    assert (cur, nxt, final) == (layer + offset,) * 3  # to the end of what it flies
+    assert home == layer  # (item 0, never flown)
     assert [it.x for it in plugin.uploads[1]] == [it.x for it in plugin.uploads[0]]  # same route
     assert plugin.current == [1, 2]  # kept on Next
     [upload] = [kw for kind, kw in events if kind == "upload"][-1:]
