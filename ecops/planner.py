@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import itertools
 import math
+from collections import OrderedDict
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, replace
 
@@ -175,6 +176,13 @@ class Plan:
         return self.sample_evenly_in_time(n)
 
 
+LEG_CACHE_SIZE = 1 << 16
+"""Most point-to-point visibility-graph distances a planner remembers (16 bytes of key and
+8 of value each, a few MB in all)."""
+
+VALUE_CACHE_SIZE = 4096
+"""Most task sets whose value a planner remembers (each entry: one candidate plan)."""
+
 _Valued = tuple[float, Genome, tuple[str, ...]]
 """A value query's answer: J_v, the best genome found and the task ids it is indexed by."""
 
@@ -206,17 +214,21 @@ class VehiclePlanner:
         diag = float(np.linalg.norm(field_pts.max(axis=0) - field_pts.min(axis=0))) or 1000.0
         self.limits = SegmentLimits(self.radius_m, max(0.3 * diag, 2.0 * self.radius_m))
         self._visgraph = self._make_visgraph()
+        self._leg_cache: dict[tuple[float, float, float, float], float] = {}
         self._known: dict[str, Target] = {t.id: t for t in mission.targets if not t.is_popup}
         self._root = start or VehicleState(
             self.vehicle.start_ne[0], self.vehicle.start_ne[1], 0.0, 0.0, 1.0
         )
         self._tasks: tuple[str, ...] = ()
         self._table = TaskTable.of([])
-        self._version = 0
-        self._value_cache: dict[tuple[frozenset[str], int], _Valued] = {}
+        self._version = 0  # the population's: bumped by every change (plans, tasks, world)
+        self._world = 0  # what a value depends on besides the set: root, targets' specs
+        self._value_cache: OrderedDict[frozenset[str], _Valued] = OrderedDict()
         self._plan_cache: tuple[int, Plan] | None = None
         self.generations = 0
         self.evaluations = 0
+        self.value_queries = 0  # value queries answered by a fresh search (work count)
+        self.value_cache_hits = 0
         self.committed_tasks: tuple[str, ...] = ()
         self._pop = self._seed(self._tasks, config.mu)
         self._ev = self._evaluate(self._pop, self._table)
@@ -249,10 +261,90 @@ class VehiclePlanner:
 
         Reuses the best members of the population: tasks not in the set are removed from their
         orders, new ones are inserted at every position (one vectorised batch per new task, best
-        `value_query_width` kept), and the best J_v found is returned. Cached until the
-        population changes. A set with no feasible plan is worth its best J_v minus alpha_V.
+        `value_query_width` kept), and the best J_v found is returned. Cached (at most
+        `VALUE_CACHE_SIZE` sets) until the world changes (root, a target), not when the plan
+        evolves or the tasks change: the plan found stays flyable. The owned set is always
+        the population's best, and a superset is worth at least that (it may skip the rest).
+        A set with no feasible plan is worth its best J_v minus alpha_V.
         """
         return self._value(frozenset(task_ids))[0]
+
+    def insertion_gains(self, candidates: Iterable[str]) -> dict[str, float]:
+        """A cheap estimate of `value_with(t) - value_of(tasks)` for each candidate `t`: the
+        best plan's stops (root, the tasks it visits where it visits them, home) with `t`
+        inserted into the leg where it pays most: its weight at the estimated arrival minus
+        the fuel of the detour (and alpha_V when the detour leaves no fuel to get home). Legs
+        are straight lines, or visibility-graph distances around the no-fly areas (cached per
+        pair of points: the obstacles never change). No evolution and no random numbers: for
+        ranking candidates before the planner values the few that could win."""
+        ids = [t for t in dict.fromkeys(candidates) if t not in self._tasks]
+        if not ids:
+            return {}
+        best = self.best()
+        home = self.mission.home_ne
+        stops = [self._root.ne,
+                 *(self.known_target(t).position_at(best.visit_times_s[t])
+                   for t in best.task_order), home]
+        times = np.array([self._root.t_s, *(best.visit_times_s[t] for t in best.task_order)])
+        new = TaskTable.of([self.known_target(t) for t in ids])
+        pts = new.positions_at(np.full(len(ids), self._root.t_s))
+        a = np.array(stops[:-1], dtype=float)
+        b = np.array(stops[1:], dtype=float)
+        d_ab = self._leg_lengths(a, b)  # (L,)
+        d_at = self._leg_lengths(np.repeat(a, len(ids), axis=0), np.tile(pts, (len(a), 1)))
+        d_tb = self._leg_lengths(np.tile(pts, (len(b), 1)), np.repeat(b, len(ids), axis=0))
+        d_at = d_at.reshape(len(a), len(ids))
+        d_tb = d_tb.reshape(len(a), len(ids))
+        detour = d_at + d_tb - d_ab[:, None]  # (L, C)
+        arrive = times[:, None] + d_at / self.speed_mps
+        weight = new.weight(arrive, self.objective.out_fraction)
+        per_m = self.objective.fuel_value / (self.vehicle.endurance_s * self.speed_mps)
+        range_m = max(self._root.fuel_fraction, 0.0) * self.vehicle.endurance_s * self.speed_mps
+        over = best.length_m + detour > range_m
+        gain = weight - per_m * detour - np.where(over, self.objective.vehicle_value, 0.0)
+        gain = np.where(np.isfinite(gain), gain, -np.inf)
+        return {t: float(g) for t, g in zip(ids, gain.max(axis=0), strict=True)}
+
+    def removal_losses(self, bundles: Iterable[frozenset[str]]) -> list[float]:
+        """A cheap estimate of `value_of(tasks) - value_of(tasks - c)` for each bundle `c` of
+        owned tasks: the weight the best plan collects for the ones it visits, minus the fuel
+        of the legs saved by flying past them (the other stops kept in order). No evolution,
+        no random numbers: for ranking sell candidates before the planner prices one."""
+        best = self.best()
+        order = list(best.task_order)
+        stops = np.array([self._root.ne,
+                          *(self.known_target(t).position_at(best.visit_times_s[t])
+                            for t in order), self.mission.home_ne], dtype=float)
+        table = TaskTable.of([self.known_target(t) for t in order])
+        times = np.array([best.visit_times_s[t] for t in order])
+        weight = table.weight(times, self.objective.out_fraction) if order else np.zeros(0)
+        per_m = self.objective.fuel_value / (self.vehicle.endurance_s * self.speed_mps)
+        full = float(self._leg_lengths(stops[:-1], stops[1:]).sum())
+        out: list[float] = []
+        for c in bundles:
+            keep = [0, *(i + 1 for i, t in enumerate(order) if t not in c), len(stops) - 1]
+            kept = stops[keep]
+            saved = full - float(self._leg_lengths(kept[:-1], kept[1:]).sum())
+            lost = float(sum(weight[i] for i, t in enumerate(order) if t in c))
+            out.append(lost - per_m * saved)
+        return out
+
+    def _leg_lengths(self, a: FloatArray, b: FloatArray) -> FloatArray:
+        """Flight distance between point pairs (K, 2): straight, or around the no-fly areas."""
+        straight = np.asarray(np.linalg.norm(b - a, axis=1), dtype=float)
+        if self._visgraph is None:
+            return straight
+        out = straight.copy()
+        for k in range(len(a)):
+            key = (float(a[k, 0]), float(a[k, 1]), float(b[k, 0]), float(b[k, 1]))
+            hit = self._leg_cache.get(key)
+            if hit is None:
+                hit = self._visgraph.shortest_path(a[k], b[k])[0]
+                if len(self._leg_cache) >= LEG_CACHE_SIZE:
+                    self._leg_cache.clear()
+                self._leg_cache[key] = hit
+            out[k] = hit
+        return out
 
     def value_with(self, task_id: str) -> float:
         return self.value_of(frozenset(self._tasks) | {task_id})
@@ -269,7 +361,7 @@ class VehiclePlanner:
         new = tuple(dict.fromkeys(task_ids))
         if set(new) == set(self._tasks):
             return
-        cached = self._value_cache.get((frozenset(new), self._version))
+        cached = self._value_cache.get(frozenset(new))
         for tid in [t for t in self._tasks if t not in new]:
             self._drop_task(tid)
         for tid in [t for t in new if t not in self._tasks]:
@@ -287,14 +379,14 @@ class VehiclePlanner:
         if target.id in self._tasks:
             self._table = self._table_for(self._tasks)
             self._ev = self._evaluate(self._pop, self._table)
-        self._changed()
+        self._changed(world=True)
 
     def remove_target(self, target_id: str) -> None:
         """A visited or cancelled target: forget it and stop planning for it."""
         if target_id in self._tasks:
             self._drop_task(target_id)
         self._known.pop(target_id, None)
-        self._changed()
+        self._changed(world=True)
 
     def reroot(self, state: VehicleState, visits: Mapping[str, float] | None = None) -> None:
         """Start planning from `state` (the end of the committed trajectory).
@@ -332,7 +424,7 @@ class VehiclePlanner:
         self.committed_tasks = tuple(done)
         self._table = self._table_for(self._tasks)
         self._ev = self._evaluate(self._pop, self._table)
-        self._changed()
+        self._changed(world=True)
 
     def reseed(self, count: int) -> None:
         """Replace the worst members by up to `count` fresh heuristic candidates from the root:
@@ -348,7 +440,7 @@ class VehiclePlanner:
         by a link dropout): same paths, later (or earlier) times. Nothing is trimmed."""
         self._root = replace(self._root, t_s=t_s)
         self._ev = self._evaluate(self._pop, self._table)
-        self._changed()
+        self._changed(world=True)
 
     # ------------------------------------------------------------------ evolution
     def step(self, generations: int = 1) -> Plan:
@@ -576,9 +668,14 @@ class VehiclePlanner:
     def _table_for(self, ids: tuple[str, ...]) -> TaskTable:
         return TaskTable.of([self.known_target(t) for t in ids])
 
-    def _changed(self) -> None:
+    def _changed(self, world: bool = False) -> None:
+        """The population changed; with `world`, also what values depend on (the root, a
+        target): only then are cached values void. A value found for a set stays a plan the
+        vehicle can fly while the world is the same, whatever the population does since."""
         self._version += 1
-        self._value_cache.clear()
+        if world:
+            self._world += 1
+            self._value_cache.clear()
 
     def _inject(self, g: Genome) -> None:
         """Replace the worst members by `g` (evaluated)."""
@@ -693,14 +790,32 @@ class VehiclePlanner:
         return seg_len, seg_k
 
     def _value(self, task_ids: frozenset[str]) -> tuple[float, Genome, tuple[str, ...]]:
-        key = (task_ids, self._version)
-        if key in self._value_cache:
-            return self._value_cache[key]
         if task_ids == frozenset(self._tasks):
+            # the population's best: it only improves as the plan evolves
             i = int(np.argmax(self._ev.rank_key))
-            out = (self._plan_value(self._ev, i), self._pop.take(np.array([i])), self._tasks)
-            self._value_cache[key] = out
-            return out
+            return (self._plan_value(self._ev, i), self._pop.take(np.array([i])), self._tasks)
+        hit = self._value_cache.get(task_ids)
+        if hit is None:
+            hit = self._query(task_ids)
+            self._value_cache[task_ids] = hit
+            while len(self._value_cache) > VALUE_CACHE_SIZE:
+                self._value_cache.popitem(last=False)
+        else:
+            self._value_cache.move_to_end(task_ids)
+            self.value_cache_hits += 1
+        if task_ids >= frozenset(self._tasks):
+            # a superset of what it owns is worth at least its plan now (skipping the rest):
+            # a value cached before the plan improved must not price a gain below that
+            i = int(np.argmax(self._ev.rank_key))
+            now = self._plan_value(self._ev, i)
+            if now > hit[0]:
+                g = self._pop.take(np.array([i]))
+                return (now, g, self._tasks)
+        return hit
+
+    def _query(self, task_ids: frozenset[str]) -> tuple[float, Genome, tuple[str, ...]]:
+        """A fresh value query: the population's best members adapted to `task_ids`."""
+        self.value_queries += 1
         cfg = self.config
         width = min(cfg.value_query_width, self._pop.size)
         top = np.argsort(-self._ev.rank_key, kind="stable")[:width]
@@ -728,9 +843,7 @@ class VehiclePlanner:
             g, ev = self._evolve(g, ev, table, 2, mu=g.size)
             extra += 2
         i = int(np.argmax(ev.rank_key))
-        out = (self._plan_value(ev, i), g.take(np.array([i])), ids)
-        self._value_cache[key] = out
-        return out
+        return (self._plan_value(ev, i), g.take(np.array([i])), ids)
 
     def _plan_value(self, ev: Evaluation, i: int) -> float:
         j = float(ev.J[i])

@@ -148,9 +148,41 @@ def test_value_queries_are_consistent_and_cached() -> None:
     assert p.value_with("t3") == values["t3"]
     assert p.evaluations == evals  # answered from the cache
     assert p.value_of(frozenset()) < 0.0  # only fuel to fly home
-    p.step(1)
-    p.value_with("t3")
-    assert p.evaluations > evals  # population changed: asked again
+    p.step(5)
+    evals = p.evaluations
+    # the plan evolved but the world did not: the value found is still a flyable plan
+    assert p.value_with("t3") >= values["t3"]
+    assert p.value_without("t2") == without
+    assert p.evaluations == evals
+    p.set_tasks(["t1"])  # tasks traded: still the same world
+    queries = p.value_queries
+    assert p.value_of(frozenset({"t1", "t2", "t3"})) == values["t3"]
+    assert p.value_queries == queries
+    moved = p.known_target("t3")
+    p.update_target(target("t3", (moved.position_ne[0] + 400.0, moved.position_ne[1]),
+                           reward=moved.reward))
+    evals = p.evaluations
+    p.value_of(frozenset({"t1", "t2", "t3"}))
+    assert p.evaluations > evals  # a target moved: asked again
+
+
+def test_insertion_and_removal_estimates_rank_like_the_planner() -> None:
+    m = paper_like()
+    p = _planner(m, seed=7)
+    p.set_tasks(["t1"])
+    p.step(20)
+    evals = p.evaluations
+    est = p.insertion_gains(["t2", "t3", "t1"])
+    assert sorted(est) == ["t2", "t3"]  # an owned task is no candidate
+    loss = p.removal_losses([frozenset({"t1"}), frozenset()])
+    assert p.evaluations == evals  # no search, no scoring
+    base = p.value_of(frozenset(p.tasks))
+    exact = {t: p.value_with(t) - base for t in est}
+    assert max(est, key=est.__getitem__) == max(exact, key=exact.__getitem__)
+    for t in est:  # straight legs against the flown plan: within a few % of the reward
+        assert abs(est[t] - exact[t]) < 0.1 * m.target(t).reward, (t, est[t], exact[t])
+    assert loss[1] == 0.0
+    assert abs(loss[0] - (base - p.value_of(frozenset()))) < 0.1 * m.target("t1").reward
 
 
 def test_early_closing_window_is_visited_first() -> None:
