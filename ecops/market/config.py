@@ -19,6 +19,15 @@ class MarketConfig:
     # Awards per initial-allocation round: 1 makes it exactly the sequential single-item
     # auction (the best bid of all wins); 0 awards every non-conflicting bid (fewer rounds).
     alloc_awards_per_round: int = 1
+    # Candidates a vehicle values exactly per auction, sell or buy phase: with a valuer that
+    # can estimate (`ScreeningValuer`), only the candidates with the best cheap estimates go
+    # to the (expensive) planner, and its bid is the best exact value among them. 0 values
+    # every candidate exactly.
+    value_shortlist: int = 1
+    # With screening, an auction bid also names this many next-best tasks at their
+    # estimated marginal values: the coordinator may award one of them to a vehicle outbid
+    # on its best (only with more than one award per round).
+    alloc_alternatives: int = 3
 
     def __post_init__(self) -> None:
         # Every knob finite: a NaN compares false everywhere and would silently disable the
@@ -36,8 +45,9 @@ class MarketConfig:
             raise ValueError("round_gap_s and min_gain must be >= 0")
         if self.max_bundle < 1 or self.quiet_rounds < 1:
             raise ValueError("max_bundle and quiet_rounds must be >= 1")
-        if self.alloc_awards_per_round < 0:
-            raise ValueError("alloc_awards_per_round must be >= 0")
+        if min(self.alloc_awards_per_round, self.value_shortlist, self.alloc_alternatives) < 0:
+            raise ValueError(
+                "alloc_awards_per_round, value_shortlist and alloc_alternatives must be >= 0")
 
     @property
     def term_silence_s(self) -> float:

@@ -316,12 +316,17 @@ class CoordinatorAgent:
             self._broadcast(now, SellRequest, deadline_s=deadline, **self._table())
 
     def _close_alloc(self, now: float) -> None:
+        # Greedy by price over every (vehicle, task) price heard: at most one task per
+        # vehicle and one owner per task. A vehicle's prices are all from the holding it had
+        # when it bid, and it wins at most one task a round, so every award is at the price
+        # its winner put on it. With one award a round this is the sequential auction (the
+        # best bid of all wins: always a vehicle's own best); with more, a vehicle outbid on
+        # its best task may still take its next best.
         bids = sorted(
-            (
-                (-b.price, self.roster.index(v), v, b.task_id)
-                for v, b in self._answers.items()
-                if isinstance(b, AuctionBid) and b.task_id is not None
-            ),
+            (-price, self.roster.index(v), v, t)
+            for v, b in self._answers.items()
+            if isinstance(b, AuctionBid) and b.task_id is not None
+            for t, price in ((b.task_id, b.price), *((a.task_id, a.price) for a in b.also))
         )
         awarded: dict[str, str] = {}
         for _, _, v, t in bids:

@@ -241,11 +241,26 @@ class StateReport(Header):
 
 
 @dataclass(frozen=True, kw_only=True)
+class TaskPrice:
+    """A task and the sender's marginal value for it."""
+
+    task_id: Id
+    price: float
+
+    def __post_init__(self) -> None:
+        _finite(self.price)
+
+
+@dataclass(frozen=True, kw_only=True)
 class AuctionBid(Header):
-    """Bid for one unassigned task (`task_id` None: nothing to bid on)."""
+    """Bid for one unassigned task (`task_id` None: nothing to bid on). `also`: other tasks
+    the sender valued exactly for this round, at their marginal values from the same holding;
+    it takes at most one task per round, so the coordinator may award one of these instead
+    when its best task goes to a higher bid (older senders leave it empty)."""
 
     task_id: Id | None
     price: float
+    also: tuple[TaskPrice, ...] = ()
 
     def __post_init__(self) -> None:
         _finite(self.price)

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import copy
 import math
-from collections.abc import Mapping
+from collections.abc import Iterable, Mapping
 
 from ecops.mission import Target
 from ecops.planner import Plan, VehiclePlanner, VehicleState
@@ -51,6 +51,18 @@ class PlannerValuer:
         ids = frozenset(task_ids)
         fixed = sum(r for t, r in self.committed.items() if t in ids)
         return float(self.planner.value_of(ids - self.committed.keys()) + fixed)
+
+    def insertion_gains(self, candidates: Iterable[str]) -> dict[str, float]:
+        """`VehiclePlanner.insertion_gains`: committed tasks are outside the planner and
+        neither gain nor lose by an insertion, so the planner's estimate stands."""
+        return self.planner.insertion_gains(candidates)
+
+    def removal_losses(self, bundles: Iterable[frozenset[str]]) -> list[float]:
+        """`VehiclePlanner.removal_losses`, a committed task counting its full reward."""
+        bs = [frozenset(b) for b in bundles]
+        est = self.planner.removal_losses([b - self.committed.keys() for b in bs])
+        return [e + sum(r for t, r in self.committed.items() if t in b)
+                for e, b in zip(est, bs, strict=True)]
 
     def update_target(self, target: Target) -> None:
         seen = self.reports.get(target.id)

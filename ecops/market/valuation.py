@@ -42,6 +42,20 @@ class TaskValuer(Protocol):
         ...
 
 
+@runtime_checkable
+class ScreeningValuer(TaskValuer, Protocol):
+    """A valuer that can also rank candidates cheaply before valuing the best few exactly."""
+
+    def insertion_gains(self, candidates: Iterable[str]) -> dict[str, float]:
+        """Estimated marginal value of adding each candidate to the tasks it plans for now
+        (for ranking only; never a price)."""
+        ...
+
+    def removal_losses(self, bundles: Iterable[frozenset[str]]) -> list[float]:
+        """Estimated value lost by giving up each bundle of its own tasks (for ranking)."""
+        ...
+
+
 class TourValuer:
     """Exact J_v for straight-line flight with no obstacles and no time windows."""
 

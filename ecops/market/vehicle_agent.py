@@ -12,7 +12,9 @@ gives a silent vehicle's tasks to others, that vehicle has stopped claiming them
 from __future__ import annotations
 
 import logging
-from collections.abc import Sequence
+import math
+from collections.abc import Callable, Iterable, Mapping, Sequence
+from typing import TypeVar
 
 from ecops.market.config import MarketConfig
 from ecops.market.election import epoch_owner
@@ -36,11 +38,14 @@ from ecops.market.messages import (
     StateReport,
     TableBroadcast,
     TaskDone,
+    TaskPrice,
     TaskSpec,
 )
 from ecops.market.outbox import Outgoing
 from ecops.market.tasks import target_of
-from ecops.market.valuation import TaskValuer
+from ecops.market.valuation import ScreeningValuer, TaskValuer
+
+_C = TypeVar("_C")
 
 log = logging.getLogger(__name__)
 
@@ -309,24 +314,48 @@ class VehicleAgent:
 
     # --- bidding ----------------------------------------------------------------------------
     def _bid_auction(self, msg: AuctionCall, now: float) -> None:
-        best: tuple[float, str] | None = None
+        valued: list[tuple[float, str]] = []
         if self._active(now):
             mine = self.owned(now)
             base = self.valuer.value_of(mine)
-            for spec in msg.tasks:
-                if spec.id in self.done or spec.id in mine:
-                    continue
-                gain = self.valuer.value_of(mine | {spec.id}) - base
-                if best is None or (-gain, spec.id) < (-best[0], best[1]):
-                    best = (gain, spec.id)
+            cands = [s.id for s in msg.tasks if s.id not in self.done and s.id not in mine]
+            exact, rest = self._shortlist(cands, lambda t: (t,),
+                                          lambda t, est: est.get(t, -math.inf))
+            for t in exact:
+                valued.append((self.valuer.value_of(mine | {t}) - base, t))
+            valued.sort(key=lambda g: (-g[0], g[1]))
+            # after the best ones the planner valued, the next best by the valuer's estimate
+            valued.extend((g, t) for g, t in rest[: self.config.alloc_alternatives]
+                          if math.isfinite(g))
+        # the best as the bid; the others as alternatives the coordinator may award instead
+        # when the best goes to a higher bid
         self._send(
             msg.sender,
             AuctionBid,
             "alloc",
             msg.round,
-            task_id=None if best is None else best[1],
-            price=0.0 if best is None else best[0],
+            task_id=valued[0][1] if valued else None,
+            price=valued[0][0] if valued else 0.0,
+            also=tuple(TaskPrice(task_id=t, price=g) for g, t in valued[1:]),
         )
+
+    def _shortlist(self, cands: list[_C], tasks_of: Callable[[_C], Iterable[str]],
+                   score: Callable[[_C, Mapping[str, float]], float]
+                   ) -> tuple[list[_C], list[tuple[float, _C]]]:
+        """(the candidates worth valuing exactly, in their given order; the others, best
+        first, with their estimated scores). All are worth it unless the valuer is a
+        `ScreeningValuer` and there are more than `value_shortlist` of them: then the
+        `value_shortlist` best by `score(candidate, estimates)` (ties: the earlier
+        candidate), where the estimates are the valuer's cheap per-task insertion gains."""
+        k = self.config.value_shortlist
+        if k == 0 or len(cands) <= k or not isinstance(self.valuer, ScreeningValuer):
+            return cands, []
+        est = self.valuer.insertion_gains(sorted({t for c in cands for t in tasks_of(c)}))
+        scores = [score(c, est) for c in cands]
+        ranked = sorted(range(len(cands)), key=lambda i: (-scores[i], i))
+        keep = set(ranked[:k])
+        return ([c for i, c in enumerate(cands) if i in keep],
+                [(scores[i], cands[i]) for i in ranked[k:]])
 
     def _bid_sell(self, msg: SellRequest, now: float) -> None:
         self._market.clear()
@@ -348,12 +377,18 @@ class VehicleAgent:
             while len(cluster) < min(self.config.max_bundle, len(mine)):
                 cluster.add(self._nearest(t, mine - cluster))
                 cands.add(frozenset(cluster))
-        priced = sorted(
-            (
-                (base - self.valuer.value_of(mine - frozenset(c)), c)
-                for c in sorted(tuple(sorted(c)) for c in cands)
-            ),
-        )
+        ordered = sorted(tuple(sorted(c)) for c in cands)
+        screen = (0 < self.config.value_shortlist < len(ordered)
+                  and isinstance(self.valuer, ScreeningValuer))
+        if screen:
+            # ranked by the valuer's cheap estimate; the planner prices only the one offered
+            assert isinstance(self.valuer, ScreeningValuer)
+            est = self.valuer.removal_losses([frozenset(c) for c in ordered])
+            priced = sorted(zip(est, ordered, strict=True))
+        else:
+            priced = sorted(
+                (base - self.valuer.value_of(mine - frozenset(c)), c) for c in ordered
+            )
         # Offer each candidate once (cheapest first) since the holding or the market last
         # changed, so every item reaches the market; then rotate.
         if mine != self._offered_for:
@@ -363,6 +398,8 @@ class VehicleAgent:
             reserve, ids = fresh[0]
         else:
             reserve, ids = priced[(msg.round + self.roster.index(self.id)) % len(priced)]
+        if screen:
+            reserve = base - self.valuer.value_of(mine - frozenset(ids))
         self._offered.add(ids)
         self._my_item = frozenset(ids)
         self._send(
@@ -390,6 +427,7 @@ class VehicleAgent:
         mine = self.owned(now)
         base = self.valuer.value_of(mine)
         best: tuple[float, float, int] | None = None
+        open_items = []
         for item in msg.items:
             tasks = frozenset(item.task_ids)
             self._market[item.item_id] = (item.seller, tasks, item.reserve)
@@ -400,6 +438,14 @@ class VehicleAgent:
                 or not tasks <= self.tasks.keys()
             ):
                 continue
+            open_items.append(item)
+        # the planner values only the items whose estimated surplus is among the best
+        exact, _ = self._shortlist(
+            open_items, lambda it: it.task_ids,
+            lambda it, est: sum(est.get(t, -math.inf) for t in it.task_ids) - it.reserve,
+        )
+        for item in exact:
+            tasks = frozenset(item.task_ids)
             gain = self.valuer.value_of(mine | tasks) - base
             surplus = gain - item.reserve
             if surplus > self.config.min_gain and (best is None or surplus > best[0]):
