@@ -16,7 +16,7 @@ the best plan it has for the tasks it holds; targets nobody holds yet are listed
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -37,7 +37,11 @@ radius turn is 0.5 m from the arc)."""
 class PreviewConfig:
     market: MarketConfig = field(
         # Planner values carry search noise: a trade must gain a little more than that.
-        default_factory=lambda: MarketConfig(min_gain=0.5, quiet_rounds=2)
+        # The initial auction awards every non-conflicting best bid of a round (one task per
+        # vehicle per round, each at the price its winner valued it from what it held): n
+        # targets take about n / vehicles rounds instead of n, and trading refines it.
+        default_factory=lambda: MarketConfig(min_gain=0.5, quiet_rounds=2,
+                                             alloc_awards_per_round=0)
     )
     planner: PlannerConfig = field(default_factory=PlannerConfig)
     plan_every_s: float = 0.25  # simulated planning cycle between market messages
@@ -81,6 +85,11 @@ class PlanPreview:
         }
 
 
+STALL_STEPS = 2
+"""During the market, a vehicle's planner stops stepping after this many planning steps in a
+row that did not improve its plan, until what it holds changes."""
+
+
 class _BudgetSpent(Exception):
     """The planning budget ran out in the middle of a market event."""
 
@@ -93,11 +102,24 @@ class _Budgeted:
     def __init__(self, inner: PlannerValuer, spent: Callable[[], bool]) -> None:
         self.inner = inner
         self.spent = spent
+        self.steps = 0  # planning steps run during the market (work count)
+        self._held: frozenset[str] = frozenset()
+        self._stalled = 0  # steps in a row that did not improve the plan for `_held`
 
     def value_of(self, task_ids: frozenset[str]) -> float:
         if self.spent():
             raise _BudgetSpent
         return self.inner.value_of(task_ids)
+
+    def insertion_gains(self, candidates: Iterable[str]) -> dict[str, float]:
+        if self.spent():
+            raise _BudgetSpent
+        return self.inner.insertion_gains(candidates)
+
+    def removal_losses(self, bundles: Iterable[frozenset[str]]) -> list[float]:
+        if self.spent():
+            raise _BudgetSpent
+        return self.inner.removal_losses(bundles)
 
     def update_target(self, target: Target) -> None:
         self.inner.update_target(target)
@@ -111,7 +133,20 @@ class _Budgeted:
     def step(self, generations: int) -> Plan:
         if self.spent():
             raise _BudgetSpent
-        return self.inner.step(generations)
+        owned = self.inner.owned
+        if owned != self._held:
+            self._held, self._stalled = owned, 0
+        if not owned or self._stalled >= STALL_STEPS:
+            # nothing to plan for yet (the flight home is polished once the market is done),
+            # or the plan for this holding stopped improving: the planner backs off until
+            # the holding changes, and the final polish takes it from there
+            return self.inner.plan()
+        before = self.inner.plan().J
+        self.steps += 1
+        stepped = self.inner.step(generations)
+        improved = before < stepped.J
+        self._stalled = 0 if improved else self._stalled + 1
+        return stepped
 
 
 def plan_mission(

@@ -86,7 +86,7 @@ def test_an_outbid_vehicle_takes_its_next_best_task_in_the_same_round() -> None:
 def test_screening_values_only_the_shortlist_exactly() -> None:
     # Work count: per auction call a vehicle asks its holding once and `value_shortlist`
     # candidates, not every unassigned task.
-    fleet, inst, valuers = _fleet(5, 3, 12, 0.0, SCREENED)
+    fleet, _, valuers = _fleet(5, 3, 12, 0.0, SCREENED)
     agent = fleet.nodes["uav1"].vehicle
     calls: list[int] = []
     real = VehicleAgent._bid_auction

@@ -201,3 +201,34 @@ def test_the_budget_stops_value_queries_once_the_clock_has_passed_it(
     known = sorted(t.id for t in mission.targets if not t.is_popup)
     assert sorted(held + unassigned) == known
 
+
+
+def test_a_team_of_8_allocates_48_targets_within_a_work_budget(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    # Issue 14's case (8 UAVs, 48 targets, 9 x 9 km): the clock counts scored candidate
+    # plans (1 ms each), not seconds, so the budget is a work count. 12,000 candidates are
+    # about two value queries per target and vehicle: enough for every target to be
+    # allocated (the old auction spent them before a single award).
+    from ecops.planner import VehiclePlanner
+    from ecops.scenario import dump_scenario
+    from ecops.scenario_gen import random_scenario
+
+    doc = random_scenario(np.random.default_rng(14), 8, 48, 0, 0,
+                          field_size_m=(9000.0, 9000.0), name="preview-8x48")
+    mission = parse_scenario(dump_scenario(doc).encode(), "preview-8x48.toml")
+    scored = [0]
+    real = VehiclePlanner._evaluate_all
+
+    def counted(self: VehiclePlanner, g: object, table: object) -> object:
+        scored[0] += g.size  # type: ignore[attr-defined]
+        return real(self, g, table)  # type: ignore[arg-type]
+
+    monkeypatch.setattr(VehiclePlanner, "_evaluate_all", counted)
+    preview = plan_mission(mission, 3, config=PreviewConfig(polish_generations=0),
+                           budget_s=12.0, clock=lambda: scored[0] * 1e-3)
+    assert scored[0] <= 12_000 + 2_000  # the budget bounds the work (one query may finish)
+    assert preview.unassigned == ()
+    held = sorted(t for v in preview.assignments
+                  for t in (*preview.assignments[v], *preview.skipped[v]))
+    assert held == sorted(t.id for t in mission.targets)
