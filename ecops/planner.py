@@ -263,47 +263,64 @@ class VehiclePlanner:
         orders, new ones are inserted at every position (one vectorised batch per new task, best
         `value_query_width` kept), and the best J_v found is returned. Cached (at most
         `VALUE_CACHE_SIZE` sets) until the world changes (root, a target), not when the plan
-        evolves or the tasks change: the plan found stays flyable. The owned set is always
-        the population's best, and a superset is worth at least that (it may skip the rest).
+        evolves or the tasks change: the plan found stays flyable, and `set_tasks` adopts it.
+        The owned set is always the population's best.
         A set with no feasible plan is worth its best J_v minus alpha_V.
         """
         return self._value(frozenset(task_ids))[0]
 
     def insertion_gains(self, candidates: Iterable[str]) -> dict[str, float]:
         """A cheap estimate of `value_with(t) - value_of(tasks)` for each candidate `t`: the
-        best plan's stops (root, the tasks it visits where it visits them, home) with `t`
-        inserted into the leg where it pays most: its weight at the estimated arrival minus
-        the fuel of the detour (and alpha_V when the detour leaves no fuel to get home). Legs
-        are straight lines, or visibility-graph distances around the no-fly areas (cached per
-        pair of points: the obstacles never change). No evolution and no random numbers: for
-        ranking candidates before the planner values the few that could win."""
+        best plan's stops (root, the tasks it visits where and when it visits them, home)
+        with `t` inserted into the leg where it pays most. A leg's gain is `t`'s weight at
+        its visit, minus the fuel of the detour, minus what the tasks after it lose by being
+        reached later, minus alpha_V when the detour leaves no fuel to get home. A visit
+        before `t`'s window opens is priced both as it is and after waiting (loitering, at
+        cruise fuel burn) for the window. Legs are straight lines, or visibility-graph
+        distances around the no-fly areas (cached per pair of points: the obstacles never
+        change). No evolution and no random numbers: for ranking candidates before the
+        planner values the few that could win."""
         ids = [t for t in dict.fromkeys(candidates) if t not in self._tasks]
         if not ids:
             return {}
         best = self.best()
-        home = self.mission.home_ne
+        order = list(best.task_order)
         stops = [self._root.ne,
-                 *(self.known_target(t).position_at(best.visit_times_s[t])
-                   for t in best.task_order), home]
-        times = np.array([self._root.t_s, *(best.visit_times_s[t] for t in best.task_order)])
+                 *(self.known_target(t).position_at(best.visit_times_s[t]) for t in order),
+                 self.mission.home_ne]
+        times = np.array([self._root.t_s, *(best.visit_times_s[t] for t in order)])
         new = TaskTable.of([self.known_target(t) for t in ids])
         pts = new.positions_at(np.full(len(ids), self._root.t_s))
         a = np.array(stops[:-1], dtype=float)
         b = np.array(stops[1:], dtype=float)
+        n_legs, n_new, v = len(a), len(ids), self.speed_mps
         d_ab = self._leg_lengths(a, b)  # (L,)
-        d_at = self._leg_lengths(np.repeat(a, len(ids), axis=0), np.tile(pts, (len(a), 1)))
-        d_tb = self._leg_lengths(np.tile(pts, (len(b), 1)), np.repeat(b, len(ids), axis=0))
-        d_at = d_at.reshape(len(a), len(ids))
-        d_tb = d_tb.reshape(len(a), len(ids))
+        d_at = self._leg_lengths(np.repeat(a, n_new, axis=0),
+                                 np.tile(pts, (n_legs, 1))).reshape(n_legs, n_new)
+        d_tb = self._leg_lengths(np.tile(pts, (n_legs, 1)),
+                                 np.repeat(b, n_new, axis=0)).reshape(n_legs, n_new)
         detour = d_at + d_tb - d_ab[:, None]  # (L, C)
-        arrive = times[:, None] + d_at / self.speed_mps
-        weight = new.weight(arrive, self.objective.out_fraction)
-        per_m = self.objective.fuel_value / (self.vehicle.endurance_s * self.speed_mps)
-        range_m = max(self._root.fuel_fraction, 0.0) * self.vehicle.endurance_s * self.speed_mps
-        over = best.length_m + detour > range_m
-        gain = weight - per_m * detour - np.where(over, self.objective.vehicle_value, 0.0)
-        gain = np.where(np.isfinite(gain), gain, -np.inf)
-        return {t: float(g) for t, g in zip(ids, gain.max(axis=0), strict=True)}
+        arrive = times[:, None] + d_at / v
+        frac = self.objective.out_fraction
+        per_m = self.objective.fuel_value / (self.vehicle.endurance_s * v)
+        range_m = max(self._root.fuel_fraction, 0.0) * self.vehicle.endurance_s * v
+        old = TaskTable.of([self.known_target(t) for t in order])
+        w_old = old.weight(times[1:], frac) if order else np.zeros(0)
+        after = np.arange(len(order))[None, :] >= np.arange(n_legs)[:, None]  # (L, n)
+        gains = []
+        for wait in (np.zeros_like(arrive), np.maximum(new.window_lo - arrive, 0.0)):
+            weight = new.weight(arrive + wait, frac)
+            extra_m = detour + wait * v  # flown, loitering included
+            delay = extra_m / v
+            later = times[None, None, 1:] + delay[:, :, None]  # (L, C, n)
+            w_new = old.weight(later, frac) if order else np.zeros((n_legs, n_new, 0))
+            lost = np.where(after[:, None, :], w_old[None, None, :] - w_new, 0.0).sum(axis=2)
+            over = best.length_m + extra_m > range_m
+            g = (weight - per_m * extra_m - lost
+                 - np.where(over, self.objective.vehicle_value, 0.0))
+            gains.append(np.where(np.isfinite(g), g, -np.inf))
+        gain = np.maximum(gains[0], gains[1]).max(axis=0)
+        return {t: float(g) for t, g in zip(ids, gain, strict=True)}
 
     def removal_losses(self, bundles: Iterable[frozenset[str]]) -> list[float]:
         """A cheap estimate of `value_of(tasks) - value_of(tasks - c)` for each bundle `c` of
@@ -803,14 +820,9 @@ class VehiclePlanner:
         else:
             self._value_cache.move_to_end(task_ids)
             self.value_cache_hits += 1
-        if task_ids >= frozenset(self._tasks):
-            # a superset of what it owns is worth at least its plan now (skipping the rest):
-            # a value cached before the plan improved must not price a gain below that
-            i = int(np.argmax(self._ev.rank_key))
-            now = self._plan_value(self._ev, i)
-            if now > hit[0]:
-                g = self._pop.take(np.array([i]))
-                return (now, g, self._tasks)
+        # A value cached before the plan for the owned set improved stays as it was: every
+        # value answered is backed by a plan `set_tasks` adopts (a gain priced against the
+        # better plan now is at worst too low, never a promise no plan keeps).
         return hit
 
     def _query(self, task_ids: frozenset[str]) -> tuple[float, Genome, tuple[str, ...]]:

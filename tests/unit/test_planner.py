@@ -245,3 +245,20 @@ def test_obstacle_field_plan_is_flyable() -> None:
     plan = p.step(60)
     assert_flyable(plan, m)
     assert set(plan.task_order) == {"a", "b"}
+
+
+def test_insertion_estimate_counts_the_window_it_makes_a_later_task_miss() -> None:
+    # t1 (owned) is due by 80 s, 1.2 km out: just in time flying straight. t2 is due by
+    # 60 s, off to the side: visited first it makes t1 late (worth nothing), visited after
+    # t1 it is late itself. So it is worth about nothing to this vehicle, not its reward.
+    m = make_mission(targets=(target("t1", (1200.0, 0.0), window_s=(0.0, 80.0)),
+                              target("t2", (600.0, 700.0), window_s=(0.0, 60.0))),
+                     start_ne=(0.0, 0.0))
+    p = _planner(m, seed=3)
+    p.set_tasks(["t1"])
+    plan = p.step(20)
+    assert "t1" in plan.task_order
+    est = p.insertion_gains(["t2"])["t2"]
+    exact = p.value_with("t2") - p.value_of(frozenset(p.tasks))
+    assert est < 10.0  # not t2's 100 minus the fuel of the detour
+    assert abs(est - exact) < 10.0, (est, exact)
