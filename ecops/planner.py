@@ -262,8 +262,8 @@ class VehiclePlanner:
         Reuses the best members of the population: tasks not in the set are removed from their
         orders, new ones are inserted at every position (one vectorised batch per new task, best
         `value_query_width` kept), and the best J_v found is returned. Cached (at most
-        `VALUE_CACHE_SIZE` sets) until the world changes (root, a target), not when the plan
-        evolves or the tasks change: the plan found stays flyable, and `set_tasks` adopts it.
+        `VALUE_CACHE_SIZE` sets) until the world (root, a target) or the holding changes,
+        not when the plan evolves: the plan found stays flyable, and `set_tasks` adopts it.
         The owned set is always the population's best.
         A set with no feasible plan is worth its best J_v minus alpha_V.
         """
@@ -388,6 +388,9 @@ class VehiclePlanner:
             g = _reindex(cached[1], cached[2], self._tasks)
             self._inject(g)
         self._inject(self._seed(self._tasks, max(2, self.config.mu // 6)))
+        # Queries are seeded from the plans for the holding: a new holding asks again (the
+        # market then prices its next bids from the plan it now flies, as before caching).
+        self._value_cache.clear()
         self._changed()
 
     def update_target(self, target: Target) -> None:

@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Iterable, Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -47,6 +47,10 @@ class PreviewConfig:
     plan_every_s: float = 0.25  # simulated planning cycle between market messages
     generations_per_cycle: int = 3
     polish_generations: int = 60  # per vehicle, once the market has converged
+    # Candidates each vehicle values exactly per phase, ranked by its planner's cheap
+    # estimates (`MarketConfig.value_shortlist`); None: 1 unless a target has a time window
+    # (the estimates model no loitering and rank badly then), else every candidate.
+    value_shortlist: int | None = None
     max_market_s: float = 120.0  # simulated; the market normally converges in a few seconds
 
 
@@ -164,6 +168,10 @@ def plan_mission(
         return budget_s is not None and clock is not None and clock() - t0 >= budget_s
 
     roster = tuple(v.id for v in mission.vehicles)
+    shortlist = cfg.value_shortlist
+    if shortlist is None:
+        shortlist = 0 if any(t.window_s is not None for t in mission.targets) else 1
+    market = replace(cfg.market, value_shortlist=shortlist)
     seeds = np.random.SeedSequence(seed).spawn(len(roster) + 1)
     rngs = {v: np.random.default_rng(s) for v, s in zip(roster, seeds, strict=False)}
     # Not a factory: one planner per vehicle, made once (a restarted node would get a fresh one).
@@ -175,8 +183,8 @@ def plan_mission(
         roster,
         lambda v: budgeted[v],
         np.random.default_rng(seeds[-1]),
-        cfg.market,
-        NetConfig(presence_timeout_s=cfg.market.presence_timeout_s),
+        market,
+        NetConfig(presence_timeout_s=market.presence_timeout_s),
     )
     fleet.enable_planning(cfg.plan_every_s, cfg.generations_per_cycle)
     known = mission.known_targets(0.0)

@@ -20,10 +20,12 @@ class MarketConfig:
     # auction (the best bid of all wins); 0 awards every non-conflicting bid (fewer rounds).
     alloc_awards_per_round: int = 1
     # Candidates a vehicle values exactly per auction, sell or buy phase: with a valuer that
-    # can estimate (`ScreeningValuer`), only the candidates with the best cheap estimates go
-    # to the (expensive) planner, and its bid is the best exact value among them. 0 values
-    # every candidate exactly.
-    value_shortlist: int = 1
+    # can estimate (`ScreeningValuer`) and a value k > 0, only the k candidates with the best
+    # cheap estimates go to the (expensive) planner, and its bid is the best exact value
+    # among them. 0 (the default) values every candidate exactly: the estimates model no
+    # loitering for a time window, and with windows they rank badly (bench "medium,
+    # windows" seed 0: J 67 screened against 172).
+    value_shortlist: int = 0
     # With screening, an auction bid also names this many next-best tasks at their
     # estimated marginal values: the coordinator may award one of them to a vehicle outbid
     # on its best (only with more than one award per round).

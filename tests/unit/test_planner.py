@@ -154,10 +154,10 @@ def test_value_queries_are_consistent_and_cached() -> None:
     assert p.value_with("t3") >= values["t3"]
     assert p.value_without("t2") == without
     assert p.evaluations == evals
-    p.set_tasks(["t1"])  # tasks traded: still the same world
     queries = p.value_queries
-    assert p.value_of(frozenset({"t1", "t2", "t3"})) == values["t3"]
-    assert p.value_queries == queries
+    p.set_tasks(["t1"])  # a new holding: asked again, from its plans
+    p.value_of(frozenset({"t1", "t2", "t3"}))
+    assert p.value_queries == queries + 1
     moved = p.known_target("t3")
     p.update_target(target("t3", (moved.position_ne[0] + 400.0, moved.position_ne[1]),
                            reward=moved.reward))
