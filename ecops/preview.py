@@ -16,8 +16,8 @@ the best plan it has for the tasks it holds; targets nobody holds yet are listed
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Mapping
-from dataclasses import dataclass, field
+from collections.abc import Callable, Iterable, Mapping
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -37,12 +37,20 @@ radius turn is 0.5 m from the arc)."""
 class PreviewConfig:
     market: MarketConfig = field(
         # Planner values carry search noise: a trade must gain a little more than that.
-        default_factory=lambda: MarketConfig(min_gain=0.5, quiet_rounds=2)
+        # The initial auction awards every non-conflicting best bid of a round (one task per
+        # vehicle per round, each at the price its winner valued it from what it held): n
+        # targets take about n / vehicles rounds instead of n, and trading refines it.
+        default_factory=lambda: MarketConfig(min_gain=0.5, quiet_rounds=2,
+                                             alloc_awards_per_round=0)
     )
     planner: PlannerConfig = field(default_factory=PlannerConfig)
     plan_every_s: float = 0.25  # simulated planning cycle between market messages
     generations_per_cycle: int = 3
     polish_generations: int = 60  # per vehicle, once the market has converged
+    # Candidates each vehicle values exactly per phase, ranked by its planner's cheap
+    # estimates (`MarketConfig.value_shortlist`); None: 1 unless a target has a time window
+    # (the estimates model no loitering and rank badly then), else every candidate.
+    value_shortlist: int | None = None
     max_market_s: float = 120.0  # simulated; the market normally converges in a few seconds
 
 
@@ -81,6 +89,11 @@ class PlanPreview:
         }
 
 
+STALL_STEPS = 2
+"""During the market, a vehicle's planner stops stepping after this many planning steps in a
+row that did not improve its plan, until what it holds changes."""
+
+
 class _BudgetSpent(Exception):
     """The planning budget ran out in the middle of a market event."""
 
@@ -93,11 +106,24 @@ class _Budgeted:
     def __init__(self, inner: PlannerValuer, spent: Callable[[], bool]) -> None:
         self.inner = inner
         self.spent = spent
+        self.steps = 0  # planning steps run during the market (work count)
+        self._held: frozenset[str] = frozenset()
+        self._stalled = 0  # steps in a row that did not improve the plan for `_held`
 
     def value_of(self, task_ids: frozenset[str]) -> float:
         if self.spent():
             raise _BudgetSpent
         return self.inner.value_of(task_ids)
+
+    def insertion_gains(self, candidates: Iterable[str]) -> dict[str, float]:
+        if self.spent():
+            raise _BudgetSpent
+        return self.inner.insertion_gains(candidates)
+
+    def removal_losses(self, bundles: Iterable[frozenset[str]]) -> list[float]:
+        if self.spent():
+            raise _BudgetSpent
+        return self.inner.removal_losses(bundles)
 
     def update_target(self, target: Target) -> None:
         self.inner.update_target(target)
@@ -111,7 +137,20 @@ class _Budgeted:
     def step(self, generations: int) -> Plan:
         if self.spent():
             raise _BudgetSpent
-        return self.inner.step(generations)
+        owned = self.inner.owned
+        if owned != self._held:
+            self._held, self._stalled = owned, 0
+        if not owned or self._stalled >= STALL_STEPS:
+            # nothing to plan for yet (the flight home is polished once the market is done),
+            # or the plan for this holding stopped improving: the planner backs off until
+            # the holding changes, and the final polish takes it from there
+            return self.inner.plan()
+        before = self.inner.plan().J
+        self.steps += 1
+        stepped = self.inner.step(generations)
+        improved = before < stepped.J
+        self._stalled = 0 if improved else self._stalled + 1
+        return stepped
 
 
 def plan_mission(
@@ -129,6 +168,10 @@ def plan_mission(
         return budget_s is not None and clock is not None and clock() - t0 >= budget_s
 
     roster = tuple(v.id for v in mission.vehicles)
+    shortlist = cfg.value_shortlist
+    if shortlist is None:
+        shortlist = 0 if any(t.window_s is not None for t in mission.targets) else 1
+    market = replace(cfg.market, value_shortlist=shortlist)
     seeds = np.random.SeedSequence(seed).spawn(len(roster) + 1)
     rngs = {v: np.random.default_rng(s) for v, s in zip(roster, seeds, strict=False)}
     # Not a factory: one planner per vehicle, made once (a restarted node would get a fresh one).
@@ -140,8 +183,8 @@ def plan_mission(
         roster,
         lambda v: budgeted[v],
         np.random.default_rng(seeds[-1]),
-        cfg.market,
-        NetConfig(presence_timeout_s=cfg.market.presence_timeout_s),
+        market,
+        NetConfig(presence_timeout_s=market.presence_timeout_s),
     )
     fleet.enable_planning(cfg.plan_every_s, cfg.generations_per_cycle)
     known = mission.known_targets(0.0)

@@ -148,9 +148,41 @@ def test_value_queries_are_consistent_and_cached() -> None:
     assert p.value_with("t3") == values["t3"]
     assert p.evaluations == evals  # answered from the cache
     assert p.value_of(frozenset()) < 0.0  # only fuel to fly home
-    p.step(1)
-    p.value_with("t3")
-    assert p.evaluations > evals  # population changed: asked again
+    p.step(5)
+    evals = p.evaluations
+    # the plan evolved but the world did not: the value found is still a flyable plan
+    assert p.value_with("t3") >= values["t3"]
+    assert p.value_without("t2") == without
+    assert p.evaluations == evals
+    queries = p.value_queries
+    p.set_tasks(["t1"])  # a new holding: asked again, from its plans
+    p.value_of(frozenset({"t1", "t2", "t3"}))
+    assert p.value_queries == queries + 1
+    moved = p.known_target("t3")
+    p.update_target(target("t3", (moved.position_ne[0] + 400.0, moved.position_ne[1]),
+                           reward=moved.reward))
+    evals = p.evaluations
+    p.value_of(frozenset({"t1", "t2", "t3"}))
+    assert p.evaluations > evals  # a target moved: asked again
+
+
+def test_insertion_and_removal_estimates_rank_like_the_planner() -> None:
+    m = paper_like()
+    p = _planner(m, seed=7)
+    p.set_tasks(["t1"])
+    p.step(20)
+    evals = p.evaluations
+    est = p.insertion_gains(["t2", "t3", "t1"])
+    assert sorted(est) == ["t2", "t3"]  # an owned task is no candidate
+    loss = p.removal_losses([frozenset({"t1"}), frozenset()])
+    assert p.evaluations == evals  # no search, no scoring
+    base = p.value_of(frozenset(p.tasks))
+    exact = {t: p.value_with(t) - base for t in est}
+    assert max(est, key=est.__getitem__) == max(exact, key=exact.__getitem__)
+    for t in est:  # straight legs against the flown plan: within a few % of the reward
+        assert abs(est[t] - exact[t]) < 0.1 * m.target(t).reward, (t, est[t], exact[t])
+    assert loss[1] == 0.0
+    assert abs(loss[0] - (base - p.value_of(frozenset()))) < 0.1 * m.target("t1").reward
 
 
 def test_early_closing_window_is_visited_first() -> None:
@@ -213,3 +245,20 @@ def test_obstacle_field_plan_is_flyable() -> None:
     plan = p.step(60)
     assert_flyable(plan, m)
     assert set(plan.task_order) == {"a", "b"}
+
+
+def test_insertion_estimate_counts_the_window_it_makes_a_later_task_miss() -> None:
+    # t1 (owned) is due by 80 s, 1.2 km out: just in time flying straight. t2 is due by
+    # 60 s, off to the side: visited first it makes t1 late (worth nothing), visited after
+    # t1 it is late itself. So it is worth about nothing to this vehicle, not its reward.
+    m = make_mission(targets=(target("t1", (1200.0, 0.0), window_s=(0.0, 80.0)),
+                              target("t2", (600.0, 700.0), window_s=(0.0, 60.0))),
+                     start_ne=(0.0, 0.0))
+    p = _planner(m, seed=3)
+    p.set_tasks(["t1"])
+    plan = p.step(20)
+    assert "t1" in plan.task_order
+    est = p.insertion_gains(["t2"])["t2"]
+    exact = p.value_with("t2") - p.value_of(frozenset(p.tasks))
+    assert est < 10.0  # not t2's 100 minus the fuel of the detour
+    assert abs(est - exact) < 10.0, (est, exact)
