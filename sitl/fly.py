@@ -1023,14 +1023,19 @@ def add_fly_arguments(p: Any) -> None:
                         "RUN_DIR/config/team.key signs every market message and command)")
 
 
+def _vehicle_value(text: str) -> tuple[str, float]:
+    """`VEHICLE=X` (or `X`) as (vehicle, X); X is NaN when it is no number."""
+    vid, _, number = text.rpartition("=")
+    try:
+        return vid, float(number)
+    except ValueError:
+        return vid, math.nan
+
+
 def _altitude(text: str) -> tuple[str, float]:
     import argparse
 
-    vid, _, metres = text.rpartition("=")
-    try:
-        value = float(metres)
-    except ValueError:
-        value = math.nan
+    vid, value = _vehicle_value(text)
     if not vid or not 10.0 <= value <= 10_000.0:
         raise argparse.ArgumentTypeError(f"expected VEHICLE=M with M in [10, 10000] metres "
                                          f"above home, got {text!r}")
@@ -1040,11 +1045,7 @@ def _altitude(text: str) -> tuple[str, float]:
 def _loss(text: str) -> tuple[str, float]:
     import argparse
 
-    vid, _, pct = text.rpartition("=")
-    try:
-        value = float(pct)
-    except ValueError:
-        value = math.nan
+    vid, value = _vehicle_value(text)
     if not 0.0 <= value < 100.0:
         raise argparse.ArgumentTypeError(f"expected [VEHICLE=]PCT with PCT in [0, 100), got "
                                          f"{text!r}")
