@@ -33,6 +33,7 @@ from typing import Any
 import numpy as np
 import pytest
 
+from companion.coordination import market_config
 from ecops.scenario import parse_scenario
 from groundstation.record import read_jsonl, read_tlog
 
@@ -40,6 +41,8 @@ pytestmark = pytest.mark.slow
 
 ROOT = Path(__file__).resolve().parents[2]
 SCENARIOS = ROOT / "scenarios"
+QUALITY_SPEEDUP = 5.0
+FLY_LEASE_S = 1.0  # the zenoh lease ecops-sitl fly gives its daemons
 
 
 def _companion_plans() -> bool:
@@ -229,7 +232,7 @@ def test_paper_scenario_quality_bars(tmp_path: Path, name: str) -> None:
     scen = SCENARIOS / f"{name}.toml"
     mission = parse_scenario(scen.read_bytes(), str(scen))
     run_dir = tmp_path / name
-    rc, out, _ = run_fly(scen, run_dir, 5.0)
+    rc, out, _ = run_fly(scen, run_dir, QUALITY_SPEEDUP)
     s = check_record(run_dir, mission)
     check_quality(s)
     assert rc == 0, out
@@ -238,7 +241,14 @@ def test_paper_scenario_quality_bars(tmp_path: Path, name: str) -> None:
         events = read_jsonl(run_dir / "events.jsonl")
         got = [e["t"] for e in events if e.get("source") == "companion"
                and e["kind"] == "allocation" and "t3" in str(e.get("tasks", "")).split(",")]
-        assert got and min(got) <= popup.appears_at_s + 5.0, got
+        # Auctioned at once: within the protocol's bound from the moment the coordinator took
+        # the operator's AddTarget (a round in progress ends, then the auction's phase: the
+        # bound test_market_protocol.py holds the harness to), and not before it appeared.
+        cfg = market_config(QUALITY_SPEEDUP, FLY_LEASE_S, mission)
+        added = [e["t"] for e in events if e["kind"] == "target_added"
+                 and e.get("target") == "t3" and e.get("t") is not None]
+        bound = min(added) + 4 * cfg.phase_limit_s + cfg.round_gap_s
+        assert got and popup.appears_at_s <= min(got) <= bound, (got, added, bound)
         assert s["targets"]["t3"]["visited"]
 
 
