@@ -49,6 +49,10 @@ DEPART_BUDGET_SIM_S = 5.0
 # (tasks, targets, a re-rooting or re-timing, the departure) brings the full rate back at once.
 IDLE_AFTER_TICKS = 20
 IDLE_MAX_BACKOFF = 16
+# "Not improved" is judged on the gain since the count began, not tick by tick: an elitist
+# evolution keeps finding gains of 1e-5 of J every few generations for minutes, and a count
+# reset by each of those never reaches IDLE_AFTER_TICKS.
+IDLE_GAIN_REL = 1e-3
 
 
 class Worker:
@@ -135,6 +139,7 @@ class PlanningRunner:
         self._busy = False
         self._revision_seen = -1
         self._stale = 0  # ticks in a row without improvement or change
+        self._j_ref = -math.inf  # J when the count of stale ticks began
         self._backoff = 1  # evolve every this many ticks while stale
         self._skipped = 0
 
@@ -198,11 +203,10 @@ class PlanningRunner:
         self.generations += gens
         self.ticks += 1
         self.last_tick_ms = used * 1000.0
-        before, self.best = self.best, result
-        gain = math.inf if before is None else result.J - before.J
-        improved = gain > 1e-9 * max(1.0, abs(result.J))
-        if improved or self.valuer.revision != self._revision_seen:
-            self._stale, self._backoff = 0, 1
+        self.best = result
+        moved = abs(result.J - self._j_ref) > IDLE_GAIN_REL * max(1.0, abs(result.J))
+        if moved or self.valuer.revision != self._revision_seen:
+            self._stale, self._backoff, self._j_ref = 0, 1, result.J
         else:
             self._stale += 1
         self._revision_seen = self.valuer.revision

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import itertools
 import math
 from pathlib import Path
 from typing import Any
@@ -155,6 +156,40 @@ def test_a_departure_out_of_budget_sends_the_vehicle_after_one_batch() -> None:
         worker.close()
     assert order.count("depart_step") == 1
     assert result is not None and set(result.task_order) == {"t1", "t2", "t3"}
+
+
+def test_a_plan_still_gaining_crumbs_counts_as_converged() -> None:
+    """An elitist evolution keeps finding gains of about 1e-5 of J every few generations long
+    after the plan has settled; those must not hold the planner at its full budget (a holding
+    daemon with three tasks did not back off in minutes: 300+ ticks)."""
+    from companion.planning import IDLE_AFTER_TICKS
+
+    v = make_planner(FIG13, "uav1", 1000)
+    v.reroot(VehicleState(150.0, 0.0, 0.0, 0.0, 1.0))
+    v.set_tasks(frozenset({"t1", "t2", "t3"}))
+    worker = Worker("test-brain")
+    # one batch of 10 generations per tick, about what a daemon's 5 Hz tick evolves
+    runner = PlanningRunner(v, worker, speedup=1e6, cpu_fraction=0.5, batch_generations=10)
+    seen: list[float] = []
+
+    async def run() -> None:
+        for _ in range(5 * IDLE_AFTER_TICKS):
+            r = await runner.tick(1.0)
+            assert r is not None
+            seen.append(r.J)
+            if runner.idle_ticks:
+                return
+
+    try:
+        asyncio.run(run())
+    finally:
+        worker.close()
+    assert runner.idle_ticks == 1, f"not converged after {len(seen)} ticks"
+    # it gave up a thousandth of J at most in the ticks the count ran over...
+    tail = seen[-IDLE_AFTER_TICKS - 1:]
+    assert 0.0 <= tail[-1] - tail[0] <= 1e-3 * abs(tail[-1])
+    # ...while it was still improving: a count reset by every gain would not have ended
+    assert sum(later > earlier for earlier, later in itertools.pairwise(tail)) >= 2
 
 
 def test_a_converged_plan_backs_off_and_any_change_brings_the_full_rate_back() -> None:
