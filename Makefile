@@ -17,12 +17,12 @@ $(STAMP): pyproject.toml
 	@touch $(STAMP)
 
 demo: $(STAMP)
-	$(BIN)/python -m sitl.demo
+	$(BIN)/python -m testbed.demo
 
 # Lint and types over every package (what `make test` and `make check` both start with).
 lint: $(STAMP)
 	$(BIN)/ruff check .
-	$(BIN)/mypy --strict ecops/ companion/ groundstation/ sitl/ bench/
+	$(BIN)/mypy --strict ecops/ shared/ companion/ groundstation/ sitl/ testbed/ bench/
 
 # The whole suite, integration tests with real processes included: what CI runs.
 test: lint

@@ -7,7 +7,7 @@ daemon memory) and SITL speed; prints tables as it goes; writes `<out>/benchmark
 `--quick` (a smoke run of a few minutes: 2 instances per row, short budgets) writes into
 `build/bench-quick/` unless `--out` says otherwise. Run it under `nice` on a shared machine.
 
-The planner-only benchmark stays at `python -m ecops.bench speed|paths|tour|all`.
+The planner-only benchmark stays at `python -m bench.planner speed|paths|tour|all`.
 """
 
 from __future__ import annotations

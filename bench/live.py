@@ -209,8 +209,8 @@ def plan_preview(n_vehicles: int, n_targets: int, budget_s: float,
     space cap: wall seconds, peak RSS (from its rusage), planning time, how far the market got."""
     import json
 
+    from bench.scenario_gen import random_scenario
     from ecops.scenario import dump_scenario
-    from ecops.scenario_gen import random_scenario
 
     doc = random_scenario(np.random.default_rng(14), n_vehicles, n_targets, 0, 0,
                           field_size_m=(9000.0, 9000.0), name=f"preview-{n_vehicles}x{n_targets}")
@@ -284,7 +284,7 @@ def sitl_startup_s() -> float:
 
 
 def sitl_speed_all(quick: bool) -> dict[str, object]:
-    """The SITL rows (`python -m sitl.bench` is the SITL's own, longer benchmark: pacing
+    """The SITL rows (`python -m bench.sitl` is the SITL's own, longer benchmark: pacing
     error, client-side real-time factor, flight quality)."""
     speedups = (10.0, 50.0) if quick else (1.0, 10.0, 50.0)
     counts = (1,) if quick else (1, 2, 3, 4)

@@ -19,8 +19,8 @@ import time
 
 import numpy as np
 
+from bench.planner.missions import FRAME, ORIGIN, _geo, target
 from bench.routing import Result, RoutingInstance
-from ecops.bench.missions import FRAME, ORIGIN, _geo, target
 from ecops.fleet import Fleet
 from ecops.market.config import MarketConfig
 from ecops.market.tasks import spec_of

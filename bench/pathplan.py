@@ -1,7 +1,7 @@
 """Paths: our evolutionary planner vs OMPL (Dubins state space; RRT* and BIT*) on obstacle
 fields with a turn-radius limit, against the visibility-graph lower bound.
 
-Instances are `ecops.bench.instances.crossing(seed)`: a vehicle with a start heading crosses a
+Instances are `bench.planner.instances.crossing(seed)`: a vehicle with a start heading crosses a
 4 km field of 3-6 convex no-fly polygons to home, turn radius 60 m. Every planner gets the same
 CPU budget (`time.process_time`; OMPL's solve resumed until its CPU time is spent), a fresh
 start per budget for OMPL, one run checked at each budget for ours (it is anytime).
@@ -23,8 +23,8 @@ import numpy as np
 from shapely.geometry import LineString, Point, Polygon
 from shapely.prepared import prep
 
-from ecops.bench.instances import RADIUS_M, crossing
-from ecops.bench.visgraph import shortest_path
+from bench.planner.instances import RADIUS_M, crossing
+from bench.planner.visgraph import shortest_path
 from ecops.mission import Mission
 from ecops.planner import Plan, Segment, VehiclePlanner, VehicleState
 

@@ -566,9 +566,9 @@ vehicle answers about 20 such queries a round. The large row therefore shows the
 protocol with the exact tour valuer, which is what the market costs without the planner."""
 
 PATHS_TEXT = """\
-Crossings from `ecops.bench.instances.crossing` (3-6 convex no-fly polygons of 200-700 m
+Crossings from `bench.planner.instances.crossing` (3-6 convex no-fly polygons of 200-700 m
 between a start with a heading and home in a 4 km field; turn radius 60 m), the same ones
-`python -m ecops.bench paths` uses. Lower bound: the visibility graph (turns on the spot, so
+`python -m bench.planner paths` uses. Lower bound: the visibility graph (turns on the spot, so
 no flyable path is shorter). OMPL: Dubins state space, path-length objective, start with the
 vehicle's heading, goal at home with the heading of the bound's last leg (ours may end with
 any heading: a small advantage to ours), validity checked every 2 m with a 1.5 m margin;
@@ -609,7 +609,7 @@ nice python -m bench             # full run (~20 min): tables, docs/benchmarks.m
 nice python -m bench --jobs 1    # the same in one process (the default pool has 2 workers)
 nice python -m bench --quick     # smoke run, a few minutes, into build/bench-quick/
 python -m bench --only paths     # one section (alloc, paths, live, sitl)
-python -m ecops.bench all        # the planner-only benchmark (speed, paths, tour)
+python -m bench.planner all        # the planner-only benchmark (speed, paths, tour)
 ```
 
 Anchors missing from the environment are skipped and named at the top of this file. On this

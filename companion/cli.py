@@ -24,7 +24,7 @@ from companion.config import (
     check_state_dir,
     load_config,
 )
-from groundstation.argparsing import OneLineParser, write_error
+from shared.argparsing import OneLineParser, write_error
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -76,8 +76,8 @@ def main(argv: list[str] | None = None) -> int:
     mission = None
     text = None
     if cfg.vehicle.scenario is not None:
-        from companion.files import read_scenario
         from ecops.scenario import ScenarioError
+        from shared.files import read_scenario
 
         try:
             mission, text = read_scenario(cfg.vehicle.scenario)

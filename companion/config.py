@@ -19,9 +19,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TypeVar
 
-from companion.files import InputFileError, read_input_file, regular_file_problem
 from ecops.limits import MAX_HEIGHT_M
 from ecops.toml_input import TomlInputError, loads
+from shared.files import InputFileError, read_input_file, regular_file_problem
 
 EX_CONFIG = 78
 MAX_CONFIG_BYTES = 256 * 1024  # a full config is ~1 kB

@@ -46,7 +46,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TypeVar
 
-from companion.files import InputFileError, read_input_file
+from shared.files import InputFileError, read_input_file
 
 log = logging.getLogger(__name__)
 
@@ -106,7 +106,7 @@ def _sync_dir(directory: Path) -> None:
 
 def read_bounded(path: Path, max_bytes: int) -> bytes:
     """The bytes of `path`, a regular file (not a link) of at most `max_bytes`
-    (`companion.files.read_input_file`). `FileNotFoundError` if it does not exist;
+    (`shared.files.read_input_file`). `FileNotFoundError` if it does not exist;
     `StateFileError` naming it otherwise."""
     try:
         return read_input_file(path, limit=max_bytes, follow_links=False)

@@ -8,7 +8,7 @@ the start to the end of the committed trajectory, `set_tasks` / `update_target` 
 laying its free segments and go-to-goal completions end to end (`ecops.paths`), sampled at a
 fixed arc-length step and scored by `ecops.objective` in one vectorised batch.
 
-Budgets are in generations (no wall clock here); `ecops.bench` measures how many fit in a second.
+Budgets are in generations (no wall clock here); `bench.planner` measures how many fit in a second.
 """
 
 from __future__ import annotations

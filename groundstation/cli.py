@@ -23,7 +23,6 @@ from pathlib import Path
 from typing import Any
 
 from companion.config import LEASE_RANGE_S
-from groundstation.argparsing import OneLineParser, write_error
 from groundstation.team import (
     EXIT_OK,
     EXIT_PARTIAL,
@@ -33,6 +32,7 @@ from groundstation.team import (
     Team,
     TeamError,
 )
+from shared.argparsing import OneLineParser, write_error
 
 DEFAULT_CONNECT = "tcp/127.0.0.1:7447"
 DEFAULT_TEAM = "ecops"
@@ -275,8 +275,8 @@ def _team(ns: argparse.Namespace) -> Team:
 
 
 def _read_mission(path: Path) -> tuple[Any, str]:
-    from companion.files import read_scenario
     from ecops.scenario import ScenarioError
+    from shared.files import read_scenario
 
     try:
         return read_scenario(path)

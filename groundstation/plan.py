@@ -20,7 +20,7 @@ import time
 from collections.abc import Sequence
 from pathlib import Path
 
-from groundstation.argparsing import EXIT_USAGE, OneLineParser, write_error
+from shared.argparsing import EXIT_USAGE, OneLineParser, write_error
 
 EXIT_OK = 0
 
@@ -80,9 +80,9 @@ def _write_atomic(path: Path, text: str) -> None:
 def main(argv: Sequence[str] | None = None) -> int:
     started = time.monotonic()  # the budget counts reading the scenario too
     ns = build_parser().parse_args(list(sys.argv[1:] if argv is None else argv))
-    from companion.files import read_scenario
     from ecops.preview import plan_mission
     from ecops.scenario import ScenarioError
+    from shared.files import read_scenario
 
     try:
         mission, _ = read_scenario(ns.scenario)

@@ -313,8 +313,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     import json
     import sys
 
-    from companion.files import InputFileError, read_input_file, read_scenario
     from ecops.scenario import ScenarioError
+    from shared.files import InputFileError, read_input_file, read_scenario
 
     parser = argparse.ArgumentParser(prog="python -m groundstation.plot",
                                      description="Draw a scenario (and a plan preview) to a file.")

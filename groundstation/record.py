@@ -490,7 +490,7 @@ class RecordError(Exception):
 
 
 def _read(path: Path, limit: int) -> bytes:
-    from companion.files import InputFileError, read_input_file
+    from shared.files import InputFileError, read_input_file
 
     try:
         return read_input_file(path, limit=limit)
@@ -585,7 +585,7 @@ def read_plans(path: Path) -> list[dict[str, Any]]:
 def load_tracks(run_dir: Path, mission: Mission) -> dict[str, Track]:
     """The tlog of each scenario vehicle that has one; a tlog that is not a regular file (a
     directory, a FIFO that would block the reader) is a RecordError."""
-    from companion.files import regular_file_problem
+    from shared.files import regular_file_problem
 
     tracks = {}
     for v in mission.vehicles:

@@ -38,7 +38,7 @@ _RUN_NUMBERS = ("mission_time_s", "wall_s", "speedup", "time_limit_s")
 def load_run(run_dir: Path) -> tuple[Mission, dict[str, Any]]:
     """The scenario and the run metadata (`summary.json` `run`, may be empty). Every file is
     checked before it is used: RecordError names the file and the key."""
-    from companion.files import read_scenario
+    from shared.files import read_scenario
 
     if not run_dir.is_dir():
         raise RecordError(f"{run_dir}: no such run directory")

@@ -12,9 +12,9 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
-from companion.files import regular_file_problem
 from ecops.limits import MAX_HEIGHT_M, MAX_TIME_S, SCENARIO_RANGES, Range
-from groundstation.argparsing import OneLineParser, write_error
+from shared.argparsing import OneLineParser, write_error
+from shared.files import regular_file_problem
 
 EXIT_NOT_BUILT = 2
 EXIT_USAGE = 2
@@ -26,7 +26,7 @@ FAILSAFE_MIN_PERIODS = 3.5
 log = logging.getLogger("sitl")
 
 
-_Parser = OneLineParser  # one-line errors, exit 2 (groundstation.argparsing)
+_Parser = OneLineParser  # one-line errors, exit 2 (shared.argparsing)
 
 
 def _floats(text: str, n: int, what: str) -> list[float]:
@@ -205,7 +205,7 @@ def build_parser() -> argparse.ArgumentParser:
     run = sub.add_parser("run", help="one simulated aircraft + MAVLink autopilot")
     add_run_arguments(run)
     fly = sub.add_parser("fly", help="fly a scenario: SITL + companion per vehicle")
-    from sitl.fly import add_fly_arguments
+    from testbed.fly import add_fly_arguments
 
     add_fly_arguments(fly)
     return parser
@@ -313,7 +313,7 @@ def main(argv: list[str] | None = None) -> int:
     ns = build_parser().parse_args(argv)
     if ns.command == "run":
         return run_main(ns)
-    from sitl.fly import fly_main
+    from testbed.fly import fly_main
 
     return fly_main(ns)
 

@@ -6,7 +6,7 @@ from collections.abc import Callable, Iterator
 
 import pytest
 
-from sitl.children import RESERVED_PORTS, free_ports
+from testbed.children import RESERVED_PORTS, free_ports
 
 __all__ = ["RESERVED_PORTS", "free_port"]
 
@@ -14,7 +14,7 @@ __all__ = ["RESERVED_PORTS", "free_port"]
 @pytest.fixture
 def free_port() -> Iterator[Callable[[], int]]:
     """Return a function handing out distinct free local ports (free for both UDP and TCP),
-    never a well-known MAVLink or zenoh one (`sitl.children.RESERVED_PORTS`)."""
+    never a well-known MAVLink or zenoh one (`testbed.children.RESERVED_PORTS`)."""
     taken: set[int] = set()
 
     def allocate() -> int:

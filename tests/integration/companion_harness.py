@@ -37,7 +37,7 @@ from companion.network import ask, open_client
 from ecops.mission import Mission
 from ecops.scenario import parse_scenario
 from groundstation.readiness import judge
-from sitl.children import free_ports
+from testbed.children import free_ports
 
 ROOT = Path(__file__).resolve().parents[2]
 SCENARIOS = ROOT / "scenarios"

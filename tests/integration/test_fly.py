@@ -253,8 +253,8 @@ def test_paper_scenario_quality_bars(tmp_path: Path, name: str) -> None:
 
 
 def test_random_scenario_three_uavs_six_targets(tmp_path: Path) -> None:
+    from bench.scenario_gen import random_scenario
     from ecops.scenario import dump_scenario
-    from ecops.scenario_gen import random_scenario
 
     doc = random_scenario(np.random.default_rng(7), 3, 6, n_nofly=2, n_threats=1,
                           name="random-3x6")

@@ -1,7 +1,7 @@
 """Network partition end to end (issue 8): `ecops-sitl fly` with a `partition` event.
 
 Three UAVs, each with its SITL and companion in a network namespace of its own
-(`sitl.netpart`); 40 s into the mission uav1's zenoh traffic to the other two is blacked out
+(`testbed.netpart`); 40 s into the mission uav1's zenoh traffic to the other two is blacked out
 for 30 s (sim), then healed. Judged from the tlogs and events.jsonl:
 
 - during the cut no zenoh traffic crosses (each side sees the other's peers gone, and hears
@@ -33,7 +33,7 @@ import pytest
 from ecops.geo import GeoPoint, LocalFrame
 from ecops.scenario import parse_scenario
 from groundstation.record import flights_for, load_tracks, read_jsonl
-from sitl import netpart
+from testbed import netpart
 
 REASON = netpart.unavailable_reason()
 pytestmark = [pytest.mark.slow,

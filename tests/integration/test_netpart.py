@@ -1,4 +1,4 @@
-"""`sitl.netpart` with real processes in real network namespaces: raw UDP and zenoh stop in
+"""`testbed.netpart` with real processes in real network namespaces: raw UDP and zenoh stop in
 both directions while cut and flow again after the heal; a SITL's MAVLink loopback link
 inside a vehicle's namespace is untouched by it; nothing is left behind, whatever happens."""
 
@@ -15,9 +15,9 @@ from pathlib import Path
 
 import pytest
 
-from sitl import netpart
-from sitl.netpart import Topology
-from sitl.zenoh_probe import Probe, measure_recovery, meshed, rx_from, wait_until
+from testbed import netpart
+from testbed.netpart import Topology
+from testbed.zenoh_probe import Probe, measure_recovery, meshed, rx_from, wait_until
 
 REASON = netpart.unavailable_reason()
 pytestmark = pytest.mark.skipif(REASON is not None, reason=f"netpart: {REASON}")
@@ -185,7 +185,7 @@ def test_close_on_exception_and_on_sigterm(tmp_path: Path) -> None:
     script = tmp_path / "owner.py"
     script.write_text(textwrap.dedent("""
         import sys, time
-        from sitl.netpart import Topology
+        from testbed.netpart import Topology
         with Topology(["a", "b"]) as topo:
             print(topo.run_id, flush=True)
             time.sleep(60)
@@ -204,7 +204,7 @@ def test_sweep_removes_a_dead_run_and_spares_a_live_one(tmp_path: Path) -> None:
     script = tmp_path / "crash.py"
     script.write_text(textwrap.dedent("""
         import os, time
-        from sitl.netpart import Topology
+        from testbed.netpart import Topology
         topo = Topology(["a", "b"])
         topo.open()
         print(topo.run_id, flush=True)

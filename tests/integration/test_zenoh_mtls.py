@@ -15,7 +15,7 @@ from pathlib import Path
 
 import pytest
 
-from sitl.zenoh_probe import Probe
+from testbed.zenoh_probe import Probe
 
 pytestmark = [pytest.mark.slow,
               pytest.mark.skipif(shutil.which("openssl") is None, reason="openssl not installed")]
@@ -53,7 +53,7 @@ def tls(d: Path, who: str | None, ca: str = "team") -> list[str]:
 
 
 def peer(d: Path, name: str, listen: list[str], connect: list[str], extra: list[str]) -> Probe:
-    argv = [sys.executable, "-m", "sitl.zenoh_probe", "peer", "--name", name,
+    argv = [sys.executable, "-m", "testbed.zenoh_probe", "peer", "--name", name,
             "--prefix", "ecops/mtls", "--lease-s", "1", "--zenoh", "scouting/gossip/enabled=false"]
     for e in listen:
         argv += ["--listen", e]

@@ -219,7 +219,7 @@ def test_the_unit_passes_the_key_as_a_credential() -> None:
 def test_fly_gives_every_process_the_run_key_and_the_recommended_zenoh_keys(
         tmp_path: Path) -> None:
     from companion.config import load_config
-    from sitl.fly import Fly, FlyOptions
+    from testbed.fly import Fly, FlyOptions
 
     root = Path(__file__).resolve().parents[2]
     src = root / "scenarios" / "paper-fig11.toml"

@@ -11,7 +11,7 @@ from collections.abc import Callable, Sequence
 import pytest
 
 from groundstation import cli as gs
-from groundstation.argparsing import OneLineParser
+from shared.argparsing import OneLineParser
 from sitl import cli as sitl_cli
 
 OUT = ["--out", "udpout:127.0.0.1:9"]

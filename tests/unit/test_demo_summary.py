@@ -1,4 +1,4 @@
-"""`make demo`'s closing table and exit status (sitl.demo.summarise): non-zero when a paper
+"""`make demo`'s closing table and exit status (testbed.demo.summarise): non-zero when a paper
 scenario misses a bar or leaves no run record."""
 
 from __future__ import annotations
@@ -6,7 +6,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from sitl.demo import summarise
+from testbed.demo import summarise
 
 OK_TEAM = {"targets_visited": 3, "targets_total": 3, "incursions": 0, "left_field": False,
            "all_home": True, "min_separation_m": 120.0, "mission_time_s": 350.0,

@@ -13,8 +13,8 @@ from types import SimpleNamespace
 
 from ecops.scenario import parse_scenario
 from groundstation.record import HOME_RADIUS_M
-from sitl.fly import HOME_ARRIVED_M, HOME_HOLD_S, HOME_SETTLE_S, Fly, FlyOptions, Vehicle
-from sitl.relay import Fix
+from testbed.fly import HOME_ARRIVED_M, HOME_HOLD_S, HOME_SETTLE_S, Fly, FlyOptions, Vehicle
+from testbed.relay import Fix
 
 ROOT = Path(__file__).resolve().parents[2]
 

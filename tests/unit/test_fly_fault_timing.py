@@ -11,7 +11,7 @@ from types import SimpleNamespace
 import pytest
 
 from ecops.scenario import ScenarioError, parse_scenario
-from sitl.fly import Fly, FlyOptions, Vehicle
+from testbed.fly import Fly, FlyOptions, Vehicle
 
 ROOT = Path(__file__).resolve().parents[2]
 LOST = ROOT / "tests" / "integration" / "data" / "faults-lost.toml"

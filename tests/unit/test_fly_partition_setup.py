@@ -11,8 +11,8 @@ import pytest
 from companion.config import load_config
 from ecops.mission import Mission
 from ecops.scenario import dump_scenario, mission_to_document, parse_scenario
-from sitl import netpart
-from sitl.fly import EXIT_USAGE, Fly, FlyOptions, check_partitions, fly, partition_groups
+from testbed import netpart
+from testbed.fly import EXIT_USAGE, Fly, FlyOptions, check_partitions, fly, partition_groups
 
 ROOT = Path(__file__).resolve().parents[2]
 FIG11 = ROOT / "scenarios" / "paper-fig11.toml"

@@ -11,7 +11,7 @@ from companion.config import load_config
 from ecops.scenario import dump_scenario, mission_to_document, parse_scenario
 from groundstation.cli import without_popups
 from sitl.cli import build_parser
-from sitl.fly import RESERVED_PORTS, Fly, FlyOptions, free_ports
+from testbed.fly import RESERVED_PORTS, Fly, FlyOptions, free_ports
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -212,7 +212,7 @@ def test_a_run_record_is_replaced_only_with_overwrite(tmp_path: Path) -> None:
 
 
 def test_an_interrupted_runs_record_counts_as_a_record(tmp_path: Path) -> None:
-    from sitl import rundir
+    from testbed import rundir
 
     run_dir = tmp_path / "run"
     _old_record(run_dir)  # no summary.json: the run was killed
@@ -224,7 +224,7 @@ def test_an_interrupted_runs_record_counts_as_a_record(tmp_path: Path) -> None:
 
 def test_overwrite_starts_clean_and_keeps_what_is_not_the_records(tmp_path: Path) -> None:
     from companion.state import StateDir
-    from sitl import rundir
+    from testbed import rundir
 
     run_dir = tmp_path / "run"
     _old_record(run_dir)
@@ -260,7 +260,7 @@ def test_overwrite_moves_all_of_the_record_or_none(tmp_path: Path,
                                                    monkeypatch: pytest.MonkeyPatch) -> None:
     import os
 
-    from sitl import rundir
+    from testbed import rundir
 
     run_dir = tmp_path / "run"
     _old_record(run_dir)
@@ -294,7 +294,7 @@ def test_fly_records_only_what_the_daemons_publish() -> None:
     from collections import Counter
 
     from companion import wire
-    from sitl.fly import checked_payload
+    from testbed.fly import checked_payload
 
     refused: Counter[str] = Counter()
     good = b'{"vehicle": "uav1", "current_waypoint": 2, "active": true}'

@@ -1,4 +1,4 @@
-"""The one reader of operator-given files (companion.files): a FIFO, a device, a directory or
+"""The one reader of operator-given files (shared.files): a FIFO, a device, a directory or
 an oversized file is refused with one line before anything is read, by every command that
 reads a scenario or a daemon config (a FIFO used to hang them forever, /dev/zero to read until
 MemoryError)."""
@@ -12,9 +12,9 @@ from pathlib import Path
 
 import pytest
 
-from companion.files import InputFileError, read_input_file, read_scenario, regular_file_problem
 from ecops.limits import MAX_SCENARIO_BYTES
 from ecops.scenario import ScenarioError
+from shared.files import InputFileError, read_input_file, read_scenario, regular_file_problem
 
 ROOT = Path(__file__).resolve().parents[2]
 FIG11 = ROOT / "scenarios" / "paper-fig11.toml"

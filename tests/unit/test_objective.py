@@ -6,7 +6,7 @@ import math
 
 import numpy as np
 
-from ecops.bench.missions import box, make_mission, target, threat
+from bench.planner.missions import box, make_mission, target, threat
 from ecops.mission import ObjectiveWeights
 from ecops.objective import Objective, TaskTable, inside_disc_probability
 

@@ -166,8 +166,8 @@ def test_values_the_market_or_planner_cannot_take_are_one_line(
 
 
 def _random_mission(n_vehicles: int, n_targets: int) -> Mission:
+    from bench.scenario_gen import random_scenario
     from ecops.scenario import dump_scenario
-    from ecops.scenario_gen import random_scenario
 
     doc = random_scenario(np.random.default_rng(14), n_vehicles, n_targets, 0, 0,
                           field_size_m=(5000.0, 5000.0), name="budget")
@@ -212,9 +212,9 @@ def test_a_team_of_8_allocates_48_targets_within_a_work_budget(
     # plans (1 ms each), not seconds, so the budget is a work count. 12,000 candidates are
     # about two value queries per target and vehicle: enough for every target to be
     # allocated (the old auction spent them before a single award).
+    from bench.scenario_gen import random_scenario
     from ecops.planner import VehiclePlanner
     from ecops.scenario import dump_scenario
-    from ecops.scenario_gen import random_scenario
 
     doc = random_scenario(np.random.default_rng(14), 8, 48, 0, 0,
                           field_size_m=(9000.0, 9000.0), name="preview-8x48")

@@ -9,7 +9,7 @@ import math
 import numpy as np
 import pytest
 
-from ecops.bench.missions import box, make_mission, paper_like, target, threat
+from bench.planner.missions import box, make_mission, paper_like, target, threat
 from ecops.mission import ObjectiveWeights
 from ecops.planner import PlannerConfig, VehiclePlanner, VehicleState
 from tests.unit.planner_checks import assert_flyable

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 import ecops.planner as planner_mod
-from ecops.bench.missions import make_mission, target
+from bench.planner.missions import make_mission, target
 from ecops.genome import Genome
 from ecops.mission import Mission
 from ecops.objective import Objective, TaskTable

@@ -1,6 +1,6 @@
 """Quality bars of issue 3 with fixed seeds and generation budgets (about 30 s on one core).
 
-`python -m ecops.bench speed` measures ~150 generations per CPU second on this machine for
+`python -m bench.planner speed` measures ~150 generations per CPU second on this machine for
 the paper's case, so the budgets here (40 generations for crossings, 10 for tours) are well
 under the "1 s of planning" the bars are stated for; the bench reports the timed figures.
 """
@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from ecops.bench.instances import (
+from bench.planner.instances import (
     RADIUS_M,
     crossing,
     optimal_flown_tour_length,
@@ -18,7 +18,7 @@ from ecops.bench.instances import (
     tour,
     tour_lengths,
 )
-from ecops.bench.visgraph import shortest_path
+from bench.planner.visgraph import shortest_path
 from ecops.planner import VehiclePlanner
 from tests.unit.planner_checks import assert_flyable
 

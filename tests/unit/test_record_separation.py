@@ -26,7 +26,7 @@ from groundstation.record import (
     separation_text,
 )
 from groundstation.report import report
-from sitl.fly import mission_ok
+from testbed.fly import mission_ok
 from tests.unit.test_record import FIG11, TlogMaker, fig11_run, mission_of
 
 R_M = 80.0  # home circle radius

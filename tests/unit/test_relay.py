@@ -13,7 +13,7 @@ os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v10 import common as mavlink1
 from pymavlink.dialects.v20 import common as mavlink2
 
-from sitl.relay import Relay, parse_fix
+from testbed.relay import Relay, parse_fix
 
 
 def _gpi(mod: object, t_ms: int = 12_345, lat: float = 37.7405, lon: float = -92.1402,

@@ -18,6 +18,7 @@ from hypothesis import strategies as st
 from pyproj import Geod
 from shapely.geometry import Point, Polygon
 
+from bench.scenario_gen import random_scenario
 from ecops.geo import GeoPoint
 from ecops.mission import Mission, ObjectiveWeights
 from ecops.scenario import (
@@ -32,7 +33,6 @@ from ecops.scenario import (
     scenario_warnings,
     target_from_document,
 )
-from ecops.scenario_gen import random_scenario
 
 ROOT = Path(__file__).resolve().parents[2]
 SCENARIOS = ROOT / "scenarios"

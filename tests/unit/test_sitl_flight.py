@@ -135,7 +135,7 @@ def test_failsafe_resume_keeps_current_item() -> None:
 
 
 def test_tracking_bars_hold_in_a_steady_wind() -> None:
-    from sitl.bench import flight_quality
+    from bench.sitl import flight_quality
 
     q = flight_quality(18.0, wind_mps=6.0, wind_from_deg=270.0)
     assert q.xtrack_max_m < 10.0

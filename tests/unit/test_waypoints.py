@@ -8,7 +8,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from shapely.geometry import LineString, Polygon
 
-from ecops.bench.missions import box, make_mission
+from bench.planner.missions import box, make_mission
 from ecops.geo import GeoPoint, LocalFrame
 from ecops.mission import Mission
 from ecops.waypoints import (

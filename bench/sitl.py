@@ -1,4 +1,4 @@
-"""`python -m sitl.bench`: speed-up accuracy, CPU cost and flight quality of `ecops-sitl run`.
+"""`python -m bench.sitl`: speed-up accuracy, CPU cost and flight quality of `ecops-sitl run`.
 
 Three measurements, each printed as a table (or `--json`):
 
@@ -258,7 +258,7 @@ def _table(rows: Sequence[object]) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m sitl.bench", description=__doc__.split(
+    parser = argparse.ArgumentParser(prog="python -m bench.sitl", description=__doc__.split(
         "\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("what", nargs="*", metavar="pacing|maxspeed|quality",
                         help="which measurements (default: all three)")

@@ -2,11 +2,11 @@
 
 Per vehicle one `ecops-sitl run` process (the aircraft), one `ecops-companion` process (the
 daemon) and, between them, a UDP relay in this process that plays the command link
-(`sitl.relay`). Ports are free local ports, never the well-known MAVLink ones. This process is
+(`testbed.relay`). Ports are free local ports, never the well-known MAVLink ones. This process is
 also the environment and the ground station.
 
 With a `partition` event (or `--netns`) every vehicle lives in a network namespace of its own
-(`sitl.netpart`): its SITL, its companion and its relay's sockets are inside, so the MAVLink
+(`testbed.netpart`): its SITL, its companion and its relay's sockets are inside, so the MAVLink
 link stays on the namespace's loopback; the companions talk zenoh over a bridge between the
 namespaces, which a `partition` splits into groups for `duration_s` and then heals; this
 process (the ground station) reaches each vehicle over an observer link of its own that no
@@ -27,7 +27,7 @@ namespaces (or root).
 
 Exit codes: 0 the run finished and the judge is content (every target visited, no incursion,
 never outside the field, everyone home); 1 the run finished but one of those failed;
-2 bad command line or scenario, or a RUN_DIR it may not write (`sitl.rundir`: new or empty,
+2 bad command line or scenario, or a RUN_DIR it may not write (`testbed.rundir`: new or empty,
 or a run record with --overwrite); 70 the system could not be brought up (a child died, no
 autopilot, the team refused the mission); 130 interrupted (the record is still written).
 """
@@ -54,11 +54,11 @@ import tomli_w
 
 from ecops.mission import Event, Mission, Target, VehicleSpec
 from ecops.truth import true_positions, true_state
-from groundstation.argparsing import write_error
 from groundstation.record import HOME_RADIUS_M
-from sitl import rundir
-from sitl.children import RESERVED_PORTS, Child, JsonLines, free_ports
-from sitl.relay import Fix, Relay
+from shared.argparsing import write_error
+from testbed import rundir
+from testbed.children import RESERVED_PORTS, Child, JsonLines, free_ports
+from testbed.relay import Fix, Relay
 
 __all__ = ["RESERVED_PORTS", "Fly", "FlyOptions", "fly", "fly_main", "free_ports"]
 
@@ -148,7 +148,7 @@ class FlyOptions:
     # Random loss on the companion<->autopilot link, percent per packet and direction, given
     # to the vehicle's `ecops-sitl run --loss-pct`; key "*" is every vehicle without its own.
     loss_pct: dict[str, float] = field(default_factory=dict)
-    # RUN_DIR may hold an earlier run record, which is removed first (sitl.rundir).
+    # RUN_DIR may hold an earlier run record, which is removed first (testbed.rundir).
     overwrite: bool = False
     # Heights above home that replace vehicles' altitude layers (their companions' `[vehicle]
     # altitude_m`, their SITLs' holding and RTL altitude): aircraft at one height, for testing
@@ -193,7 +193,7 @@ class Fly:
             str(e.params.get("target")) for e in mission.events if e.kind == "target_turn"}
         self._tty = sys.stdout.isatty()
         self.use_netns = opts.netns or any(e.kind == "partition" for e in mission.events)
-        self.topo: Any = None  # sitl.netpart.Topology when use_netns
+        self.topo: Any = None  # testbed.netpart.Topology when use_netns
         self.partitioned: list[list[str]] | None = None
 
     # --- time --------------------------------------------------------------------------------
@@ -249,7 +249,7 @@ class Fly:
             f.write(secrets.token_hex(32) + "\n")
 
     def _open_topology(self) -> None:
-        from sitl import netpart
+        from testbed import netpart
 
         reason = netpart.unavailable_reason()
         if reason is not None:
@@ -634,7 +634,7 @@ class Fly:
 
     @staticmethod
     def _netpart(action: Any, *args: Any) -> None:
-        from sitl.netpart import NetpartError
+        from testbed.netpart import NetpartError
 
         try:
             action(*args)
@@ -1053,8 +1053,8 @@ def _loss(text: str) -> tuple[str, float]:
 
 
 def fly_main(ns: Any) -> int:
-    from companion.files import read_scenario
     from ecops.scenario import ScenarioError
+    from shared.files import read_scenario
 
     def fail(message: str) -> int:
         write_error("ecops-sitl fly", message)

@@ -1,10 +1,10 @@
-"""Planner benchmark: `python -m ecops.bench {speed,paths,tour,all}` (CPU time, one core).
+"""Planner benchmark: `python -m bench.planner {speed,paths,tour,all}` (CPU time, one core).
 
-(`python -m ecops.bench market ...` runs the market benchmark, `ecops.bench.market`.)
+(`python -m bench.planner market ...` runs the market benchmark, `bench.planner.market`.)
 
 * `speed`: the paper's case (3 targets, 3 no-fly areas): generations per second, ms per
   generation, generations that fit a 100 ms planning cycle, ms per marginal-value query.
-* `paths`: start -> home crossings of random obstacle fields (`ecops.bench.instances`): best
+* `paths`: start -> home crossings of random obstacle fields (`bench.planner.instances`): best
   path length over the visibility-graph lower bound after 0.1 s / 1 s / 5 s of planning
   (median, 90th percentile, worst), with the generations each budget took.
 * `tour`: 8 targets, no obstacles: share of instances whose visiting order is within 2 % of the
@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ecops.bench.instances import (
+from bench.planner.instances import (
     RADIUS_M,
     crossing,
     optimal_flown_tour_length,
@@ -28,8 +28,8 @@ from ecops.bench.instances import (
     tour,
     tour_lengths,
 )
-from ecops.bench.missions import paper_like
-from ecops.bench.visgraph import shortest_path
+from bench.planner.missions import paper_like
+from bench.planner.visgraph import shortest_path
 from ecops.mission import Mission
 from ecops.planner import PlannerConfig, VehiclePlanner, VehicleState
 from ecops.scenario import parse_scenario
@@ -155,10 +155,10 @@ def bench_tour(instances: int, generations: tuple[int, ...]) -> None:
 def main(argv: list[str] | None = None) -> int:
     args_in = sys.argv[1:] if argv is None else argv
     if args_in[:1] == ["market"]:  # the market's own bench (ecops/bench/market.py)
-        from ecops.bench.market import main as market_main
+        from bench.planner.market import main as market_main
 
         return market_main(args_in[1:])
-    ap = argparse.ArgumentParser(prog="python -m ecops.bench", description=__doc__,
+    ap = argparse.ArgumentParser(prog="python -m bench.planner", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("what", choices=["speed", "paths", "tour", "all"])
     ap.add_argument("--instances", type=int, default=20)

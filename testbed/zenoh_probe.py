@@ -1,6 +1,6 @@
-"""Zenoh probe peers inside `sitl.netpart` namespaces: what a partition does to zenoh.
+"""Zenoh probe peers inside `testbed.netpart` namespaces: what a partition does to zenoh.
 
-`python -m sitl.zenoh_probe peer ...` is one probe process: a zenoh peer with the companion's
+`python -m testbed.zenoh_probe peer ...` is one probe process: a zenoh peer with the companion's
 own transport settings (`companion.network.zenoh_config`: peer mode, explicit endpoints,
 multicast scouting off, the tuned lease), a liveliness token, and a 20 Hz publisher of
 sequence-numbered messages. It writes one JSON line per event on stdout (`ready`, `rx`,
@@ -26,7 +26,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from sitl.netpart import Topology
+from testbed.netpart import Topology
 
 log = logging.getLogger(__name__)
 
@@ -161,7 +161,7 @@ def start_probes(topo: Topology, tmp: Path, lease_s: float,
     probes = {}
     names = list(topo.members)
     for name in names:
-        argv = [sys.executable, "-m", "sitl.zenoh_probe", "peer", "--name", name,
+        argv = [sys.executable, "-m", "testbed.zenoh_probe", "peer", "--name", name,
                 "--prefix", prefix, "--lease-s", str(lease_s)]
         listen, connect_to = topo.zenoh_endpoints(name, PORT)
         if connect == "all":
@@ -321,7 +321,7 @@ def measure_recovery(tmp: Path, *, blackout_s: float, lease_s: float = 3.0,
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m sitl.zenoh_probe")
+    parser = argparse.ArgumentParser(prog="python -m testbed.zenoh_probe")
     sub = parser.add_subparsers(dest="cmd", required=True)
     peer = sub.add_parser("peer", help="one probe peer (run inside a namespace)")
     peer.add_argument("--name", required=True)

@@ -41,8 +41,8 @@ exception, and on SIGTERM while the topology is open as a context manager); it k
 processes still left in the run's namespaces. Each run writes a record to `RECORD_DIR`
 naming its owner pid; `sweep_stale()` removes the leftovers of runs whose owner is gone.
 
-CLI: `python -m sitl.netpart sweep` (remove stale runs), `python -m sitl.netpart measure`
-(zenoh recovery after a blackout, see `sitl.zenoh_probe`).
+CLI: `python -m testbed.netpart sweep` (remove stale runs), `python -m testbed.netpart measure`
+(zenoh recovery after a blackout, see `testbed.zenoh_probe`).
 """
 
 from __future__ import annotations
@@ -498,7 +498,7 @@ def sweep_stale(record_dir: Path = RECORD_DIR) -> list[str]:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m sitl.netpart", description=__doc__.split(
+    parser = argparse.ArgumentParser(prog="python -m testbed.netpart", description=__doc__.split(
         "\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = parser.add_subparsers(dest="cmd", required=True)
     sub.add_parser("sweep", help="remove namespaces/links of runs whose owner is gone")
@@ -534,7 +534,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     if reason:
         sys.stderr.write(f"netpart: {reason}\n")
         return 1
-    from sitl.zenoh_probe import measure_recovery
+    from testbed.zenoh_probe import measure_recovery
 
     with tempfile.TemporaryDirectory() as tmp:
         for _ in range(ns.repeat):

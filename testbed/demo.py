@@ -3,7 +3,7 @@
 Each scenario is one `ecops-sitl fly` process (its own SITLs, daemons and zenoh team), one after
 the other so they do not share the machine's cores; its progress line shows while it flies. At
 the end one table: targets visited, no-fly incursions, mission time, distance flown, and where
-the pictures are. Options: `python -m sitl.demo [--speedup S] [--out DIR] [SCENARIO ...]`
+the pictures are. Options: `python -m testbed.demo [--speedup S] [--out DIR] [SCENARIO ...]`
 (`make demo SPEEDUP=8` passes the speed-up through).
 
 Exit status: 0 when every run record was written (the table says whether each mission met its

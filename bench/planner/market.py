@@ -1,4 +1,4 @@
-"""Market benchmark: `python -m ecops.bench market [--instances N]`.
+"""Market benchmark: `python -m bench.planner market [--instances N]`.
 
 Figures of the trading protocol on the fleet harness (simulated clock and network; default
 MarketConfig: 1 s phase limit, 0.5 s round gap; 2-20 ms one-way delay, no loss):
@@ -155,7 +155,7 @@ def bench_faults(instances: int) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m ecops.bench market", description=__doc__,
+    ap = argparse.ArgumentParser(prog="python -m bench.planner market", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("what", nargs="?", default="all", choices=["quality", "paper", "faults", "all"])
     ap.add_argument("--instances", type=int, default=5)

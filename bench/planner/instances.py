@@ -11,7 +11,7 @@ import math
 import numpy as np
 from shapely.geometry import Point, Polygon
 
-from ecops.bench.missions import make_mission, no_fly, target
+from bench.planner.missions import make_mission, no_fly, target
 from ecops.mission import NE, Mission
 from ecops.planner import VehicleState
 

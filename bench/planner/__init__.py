@@ -1,0 +1,1 @@
+"""Benchmarks (`python -m bench.planner NAME`); modules here may read the wall clock."""

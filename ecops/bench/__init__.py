@@ -1,1 +1,0 @@
-"""Benchmarks (`python -m ecops.bench NAME`); modules here may read the wall clock."""
