@@ -1,4 +1,9 @@
-"""`ecops-sitl run|fly`: one simulated aircraft, or a whole scenario on one machine."""
+"""`ecops-sitl run`: one simulated aircraft behind its MAVLink autopilot.
+
+The aircraft's own command line (`python -m sitl.cli run ...` needs nothing but `ecops`,
+`shared` and the simulator). The `ecops-sitl` console script is `testbed.cli`, which adds
+`fly` (a whole scenario on one machine) to the parser built here.
+"""
 
 from __future__ import annotations
 
@@ -42,7 +47,7 @@ def _floats(text: str, n: int, what: str) -> list[float]:
     return vals
 
 
-def _bounded(what: str, rng: Range) -> Callable[[str], float]:
+def bounded(what: str, rng: Range) -> Callable[[str], float]:
     """An argparse type: a number within `rng` (the bounds of `ecops.limits`, so the SITL takes
     what a scenario may hold and nothing its model or its MAVLink fields cannot carry)."""
     def parse(text: str) -> float:
@@ -127,7 +132,7 @@ def _controller(text: str) -> tuple[int, int]:
     return pair
 
 
-def _positive(text: str) -> float:
+def positive(text: str) -> float:
     try:
         value = float(text)
     except ValueError:
@@ -160,7 +165,7 @@ def add_run_arguments(run: argparse.ArgumentParser) -> None:
                           "tcpin:HOST:PORT")
     run.add_argument("--tlog", type=Path, default=None, metavar="PATH",
                      help="record every MAVLink packet sent and received (tlog format)")
-    run.add_argument("--failsafe-timeout", type=_bounded("failsafe timeout", SIM_TIME),
+    run.add_argument("--failsafe-timeout", type=bounded("failsafe timeout", SIM_TIME),
                      default=5.0, metavar="SECONDS",
                      help="controller heartbeat silence (simulation s) before RTL (default 5)")
     run.add_argument("--controller", type=_controller, default=None, metavar="SYSID[:COMPID]",
@@ -173,23 +178,23 @@ def add_run_arguments(run: argparse.ArgumentParser) -> None:
     run.add_argument("--loss-pct", type=float, default=0.0, metavar="PCT",
                      help="random packet loss per packet and direction, percent")
     run.add_argument("--seed", type=int, default=0, help="seed for the packet-loss generator")
-    run.add_argument("--cruise-speed", type=_bounded("cruise speed", CRUISE_SPEED),
+    run.add_argument("--cruise-speed", type=bounded("cruise speed", CRUISE_SPEED),
                      default=18.0, metavar="MPS")
-    run.add_argument("--wp-radius", type=_bounded("waypoint radius", RADIUS),
+    run.add_argument("--wp-radius", type=bounded("waypoint radius", RADIUS),
                      default=30.0, metavar="M",
                      help="default waypoint acceptance radius (item param2 overrides)")
-    run.add_argument("--loiter-radius", type=_bounded("loiter radius", LOITER_RADIUS),
+    run.add_argument("--loiter-radius", type=bounded("loiter radius", LOITER_RADIUS),
                      default=80.0, metavar="M")
-    run.add_argument("--rtl-alt", type=_bounded("RTL altitude", HEIGHT),
+    run.add_argument("--rtl-alt", type=bounded("RTL altitude", HEIGHT),
                      default=100.0, metavar="M",
                      help="RTL altitude above home")
-    run.add_argument("--endurance", type=_bounded("endurance", ENDURANCE),
+    run.add_argument("--endurance", type=bounded("endurance", ENDURANCE),
                      default=3600.0, metavar="S",
                      help="battery endurance at cruise, seconds")
     run.add_argument("--wind", type=parse_wind, default=(0.0, 0.0), metavar="SPEED_MPS,FROM_DEG",
                      help="steady wind blowing from FROM_DEG (compass), default calm")
     run.add_argument("--mission-capacity", type=int, default=256, metavar="N")
-    run.add_argument("--duration", type=_positive, default=None, metavar="S",
+    run.add_argument("--duration", type=positive, default=None, metavar="S",
                      help="stop after this much simulation time")
     run.add_argument("--stats", type=Path, default=None, metavar="PATH",
                      help="write run statistics (sim/wall/CPU seconds, real-time factor, "
@@ -198,16 +203,18 @@ def add_run_arguments(run: argparse.ArgumentParser) -> None:
                      choices=("DEBUG", "INFO", "WARNING", "ERROR"))
 
 
-def build_parser() -> argparse.ArgumentParser:
+Commands = Callable[["argparse._SubParsersAction[_Parser]"], None]
+
+
+def build_parser(more: Commands | None = None) -> argparse.ArgumentParser:
+    """The `ecops-sitl` parser: `run`, and whatever subcommands `more` adds (`testbed.cli`)."""
     parser = _Parser(prog="ecops-sitl", description="ECoPS SITL.")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND",
                                 parser_class=_Parser)
     run = sub.add_parser("run", help="one simulated aircraft + MAVLink autopilot")
     add_run_arguments(run)
-    fly = sub.add_parser("fly", help="fly a scenario: SITL + companion per vehicle")
-    from testbed.fly import add_fly_arguments
-
-    add_fly_arguments(fly)
+    if more is not None:
+        more(sub)
     return parser
 
 
@@ -310,12 +317,7 @@ def run_main(ns: argparse.Namespace) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ns = build_parser().parse_args(argv)
-    if ns.command == "run":
-        return run_main(ns)
-    from testbed.fly import fly_main
-
-    return fly_main(ns)
+    return run_main(build_parser().parse_args(argv))
 
 
 if __name__ == "__main__":

@@ -71,7 +71,7 @@ def main(argv: list[str] | None = None) -> int:
         out.write(f"\n=== {scen.stem}: {WHAT.get(scen.stem, str(scen))} -> {run_dir}\n")
         out.flush()
         t0 = time.monotonic()
-        rc = subprocess.call([sys.executable, "-m", "sitl.cli", "fly", str(scen), "--speedup",
+        rc = subprocess.call([sys.executable, "-m", "testbed.cli", "fly", str(scen), "--speedup",
                               f"{ns.speedup:g}", "--out", str(run_dir), "--overwrite"])
         results.append((scen, run_dir, rc, time.monotonic() - t0))
     return summarise(results, time.monotonic() - t_all)

@@ -986,10 +986,10 @@ def mission_ok(summary: dict[str, Any]) -> bool:
 
 
 def add_fly_arguments(p: Any) -> None:
-    from sitl.cli import SIM_TIME, _bounded, _positive
+    from sitl.cli import SIM_TIME, bounded, positive
 
     p.add_argument("scenario", type=Path, metavar="SCENARIO", help="scenario TOML (SPEC 5.2)")
-    p.add_argument("--speedup", type=_positive, default=5.0, metavar="S",
+    p.add_argument("--speedup", type=positive, default=5.0, metavar="S",
                    help="simulation speed-up for every SITL and daemon (default 5)")
     p.add_argument("--out", type=Path, required=True, metavar="RUN_DIR",
                    help="run record directory (SPEC 5.4)")
@@ -998,9 +998,9 @@ def add_fly_arguments(p: Any) -> None:
                         "other files stay); without it RUN_DIR must be new or empty")
     p.add_argument("--autopilot", choices=("ardupilot", "px4"), default="ardupilot")
     p.add_argument("--team", default="fly", help="zenoh team name (default fly)")
-    p.add_argument("--hold", type=_bounded("hold", SIM_TIME), default=10.0, metavar="S",
+    p.add_argument("--hold", type=bounded("hold", SIM_TIME), default=10.0, metavar="S",
                    help="simulation seconds of off-line planning before activation (default 10)")
-    p.add_argument("--time-limit", type=_bounded("time limit", SIM_TIME), default=None,
+    p.add_argument("--time-limit", type=bounded("time limit", SIM_TIME), default=None,
                    metavar="S",
                    help="stop at this mission time (default: the scenario's time_limit_s)")
     p.add_argument("--no-pictures", action="store_true")

@@ -86,7 +86,7 @@ class Run:
 
 def fly(tmp: Path, scenario: str, *extra: str) -> Run:
     run_dir = tmp / scenario
-    cmd = [sys.executable, "-m", "sitl.cli", "fly", str(DATA / f"{scenario}.toml"),
+    cmd = [sys.executable, "-m", "testbed.cli", "fly", str(DATA / f"{scenario}.toml"),
            "--speedup", f"{SPEEDUP:g}", "--out", str(run_dir), "--team", scenario,
            "--quiet", "--no-pictures", *extra]
     p = subprocess.run(cmd, capture_output=True, text=True, timeout=900)

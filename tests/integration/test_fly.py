@@ -1,6 +1,6 @@
 """`ecops-sitl fly`: the whole system in real processes, judged from the tlogs (issue 7).
 
-Each test runs `python -m sitl.cli fly` as an operator would, on free ports, and checks the run
+Each test runs `python -m testbed.cli fly` as an operator would, on free ports, and checks the run
 record (SPEC 5.4): what the aircraft did according to its SITL's tlog, not what a daemon says.
 
 Two kinds of checks:
@@ -59,7 +59,7 @@ quality = pytest.mark.skipif(not _companion_plans(), reason="the companion still
 
 
 def fly_cmd(scenario: Path, run_dir: Path, speedup: float, *extra: str) -> list[str]:
-    return [sys.executable, "-m", "sitl.cli", "fly", str(scenario), "--speedup", f"{speedup:g}",
+    return [sys.executable, "-m", "testbed.cli", "fly", str(scenario), "--speedup", f"{speedup:g}",
             "--out", str(run_dir), "--team", "flytest", *extra]
 
 

@@ -236,7 +236,7 @@ def test_a_30_s_partition_each_side_flies_on_and_the_team_reconciles(tmp_path: P
     scen = tmp_path / "partition.toml"
     scen.write_text(scenario_text())
     run_dir = tmp_path / "run"
-    cmd = [sys.executable, "-m", "sitl.cli", "fly", str(scen), "--speedup", f"{SPEEDUP:g}",
+    cmd = [sys.executable, "-m", "testbed.cli", "fly", str(scen), "--speedup", f"{SPEEDUP:g}",
            "--out", str(run_dir), "--team", "parttest", "--quiet", "--no-pictures"]
     p = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
     assert p.returncode == 0, (p.stdout + p.stderr)[-3000:]
@@ -251,7 +251,7 @@ def test_sigterm_removes_the_namespaces_and_every_child(tmp_path: Path) -> None:
     scen = tmp_path / "one.toml"
     scen.write_text(doc[:doc.index("[[events]]")])
     run_dir = tmp_path / "run"
-    cmd = [sys.executable, "-m", "sitl.cli", "fly", str(scen), "--speedup", f"{SPEEDUP:g}",
+    cmd = [sys.executable, "-m", "testbed.cli", "fly", str(scen), "--speedup", f"{SPEEDUP:g}",
            "--out", str(run_dir), "--team", "partterm", "--quiet", "--no-pictures", "--netns"]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:

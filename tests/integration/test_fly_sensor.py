@@ -111,7 +111,7 @@ def test_the_uav_visits_a_moving_target_where_the_reports_say_not_where_predicte
     scen = tmp_path / "sensor-turn.toml"
     scen.write_text(text)
     run_dir = tmp_path / "run"
-    cmd = [sys.executable, "-m", "sitl.cli", "fly", str(scen), "--speedup", f"{SPEEDUP:g}",
+    cmd = [sys.executable, "-m", "testbed.cli", "fly", str(scen), "--speedup", f"{SPEEDUP:g}",
            "--out", str(run_dir), "--team", "sensortest", "--quiet", "--no-pictures"]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:

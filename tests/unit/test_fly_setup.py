@@ -10,7 +10,7 @@ import pytest
 from companion.config import load_config
 from ecops.scenario import dump_scenario, mission_to_document, parse_scenario
 from groundstation.cli import without_popups
-from sitl.cli import build_parser
+from testbed.cli import build_parser
 from testbed.fly import RESERVED_PORTS, Fly, FlyOptions, free_ports
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -154,7 +154,7 @@ def _fly_cli(run_dir: Path, *extra: str) -> tuple[int, str, str]:
     import contextlib
     import io
 
-    from sitl.cli import main
+    from testbed.cli import main
 
     out, err = io.StringIO(), io.StringIO()
     with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):

@@ -30,6 +30,7 @@ from companion import wire
 from groundstation import cli as gs
 from groundstation.status import groundstation_note, status_document, status_table
 from sitl import cli as sitl_cli
+from testbed import cli as testbed_cli
 from tests.unit.fuzz_strategies import FUZZ_EXAMPLES, SAMPLE_STATE, hostile_json
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -150,11 +151,11 @@ def test_groundstation_refuses_unknown_commands_and_options(junk: list[str]) -> 
 SITL_RUN_CASES: list[tuple[str, Callable[[str], Any]]] = [
     ("--home", sitl_cli.parse_home), ("--start", sitl_cli.parse_start),
     ("--wind", sitl_cli.parse_wind), ("--controller", sitl_cli._controller),
-    ("--failsafe-timeout", sitl_cli._bounded("failsafe timeout", sitl_cli.SIM_TIME)),
-    ("--cruise-speed", sitl_cli._bounded("cruise speed", sitl_cli.CRUISE_SPEED)),
-    ("--wp-radius", sitl_cli._bounded("waypoint radius", sitl_cli.RADIUS)),
-    ("--endurance", sitl_cli._bounded("endurance", sitl_cli.ENDURANCE)),
-    ("--duration", sitl_cli._positive),
+    ("--failsafe-timeout", sitl_cli.bounded("failsafe timeout", sitl_cli.SIM_TIME)),
+    ("--cruise-speed", sitl_cli.bounded("cruise speed", sitl_cli.CRUISE_SPEED)),
+    ("--wp-radius", sitl_cli.bounded("waypoint radius", sitl_cli.RADIUS)),
+    ("--endurance", sitl_cli.bounded("endurance", sitl_cli.ENDURANCE)),
+    ("--duration", sitl_cli.positive),
     ("--dropout", sitl_cli._dropout),
 ]
 
@@ -243,11 +244,11 @@ def test_sitl_run_range_checks(option: str, value: str) -> None:
 @given(option=st.sampled_from(["--speedup", "--time-limit", "--hold"]), data=st.data())
 def test_sitl_fly_refuses_a_bad_argument_before_it_starts_anything(
         tmp_path: Path, option: str, data: st.DataObject) -> None:
-    parse = (sitl_cli._positive if option == "--speedup"
-             else sitl_cli._bounded(option, sitl_cli.SIM_TIME))
+    parse = (sitl_cli.positive if option == "--speedup"
+             else sitl_cli.bounded(option, sitl_cli.SIM_TIME))
     value = data.draw(bad_values(parse))
     run_dir = tmp_path / "run"
-    code, out, err = _run(sitl_cli.main, ["fly", SCENARIO, "--out", str(run_dir),
+    code, out, err = _run(testbed_cli.main, ["fly", SCENARIO, "--out", str(run_dir),
                                           f"{option}={value}"])
     _one_line_error(code, out, err, "ecops-sitl")
     assert not run_dir.exists()  # nothing written, nothing started
@@ -279,7 +280,7 @@ def test_fly_times_past_a_day_are_refused_by_the_parser() -> None:
     for option, what in (("--time-limit", "time limit"), ("--hold", "hold")):
         err = io.StringIO()
         with contextlib.redirect_stderr(err), pytest.raises(SystemExit) as info:
-            sitl_cli.build_parser().parse_args(["fly", SCENARIO, "--out", "run",
+            testbed_cli.build_parser().parse_args(["fly", SCENARIO, "--out", "run",
                                                 f"{option}=1e308"])
         assert info.value.code == 2
         assert f"argument {option}: {what} must be <= 86400 s" in err.getvalue(), err.getvalue()

@@ -63,7 +63,7 @@ def _run(args: list[str], cwd: Path) -> subprocess.CompletedProcess[str]:
 @pytest.mark.parametrize("command", [
     ["-m", "groundstation.cli", "plan", "SCEN", "--json"],
     ["-m", "groundstation.cli", "mission", "load", "SCEN"],
-    ["-m", "sitl.cli", "fly", "SCEN", "--out", "run"],
+    ["-m", "testbed.cli", "fly", "SCEN", "--out", "run"],
     ["-m", "groundstation.plot", "SCEN", "-o", "x.png"],
     ["-m", "companion.cli", "--config", "CONF", "--check"],
     ["-m", "companion.cli", "--config", "SCEN", "--check"],
