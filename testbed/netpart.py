@@ -41,15 +41,15 @@ exception, and on SIGTERM while the topology is open as a context manager); it k
 processes still left in the run's namespaces. Each run writes a record to `RECORD_DIR`
 naming its owner pid; `sweep_stale()` removes the leftovers of runs whose owner is gone.
 
-CLI: `python -m testbed.netpart sweep` (remove stale runs), `python -m testbed.netpart measure`
-(zenoh recovery after a blackout, see `testbed.zenoh_probe`).
+CLI: `python -m testbed.netpart sweep` (remove stale runs), `python -m testbed.netpart check`
+(can namespaces be used here); zenoh recovery after a blackout is
+`python -m testbed.zenoh_probe measure`.
 """
 
 from __future__ import annotations
 
 import argparse
 import contextlib
-import dataclasses
 import json
 import logging
 import os
@@ -58,7 +58,6 @@ import shutil
 import signal
 import subprocess
 import sys
-import tempfile
 import threading
 import types
 from collections.abc import Iterable, Iterator, Mapping, Sequence
@@ -503,52 +502,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     sub = parser.add_subparsers(dest="cmd", required=True)
     sub.add_parser("sweep", help="remove namespaces/links of runs whose owner is gone")
     sub.add_parser("check", help="say whether namespaces can be used here")
-    measure = sub.add_parser("measure", help="zenoh detection/recovery around a blackout")
-    measure.add_argument("--blackout-s", type=float, default=30.0)
-    measure.add_argument("--lease-s", type=float, default=3.0,
-                         help="zenoh transport lease of every peer (companion default 3)")
-    measure.add_argument("--mode", choices=("blackout", "partition"), default="blackout")
-    measure.add_argument("--peers", type=int, default=2)
-    measure.add_argument("--repeat", type=int, default=1)
-    measure.add_argument("--connect", choices=("all", "lower"), default="all",
-                         help="each peer connects to all others, or only to those before it")
-    measure.add_argument("--detail", action="store_true", help="also print every direction")
-    measure.add_argument("--zenoh", action="append", default=[], metavar="KEY=JSON5",
-                         help="zenoh config override on top of the companion's settings, "
-                              "e.g. transport/link/tx/queue/congestion_control/block/"
-                              "wait_before_close=1000000")
-    measure.add_argument("--companion", action="append", default=[], metavar="KEY=TOML",
-                         help="a companion [zenoh] key the probes are built with, e.g. "
-                              "gossip=false, open_timeout_ms=1000, connect_retry_ms=250")
     ns = parser.parse_args(argv)
     logging.basicConfig(level="INFO", stream=sys.stderr, format="%(levelname)s %(message)s")
     if ns.cmd == "check":
         reason = unavailable_reason()
         sys.stdout.write(f"{reason or 'network namespaces usable'}\n")
         return 1 if reason else 0
-    if ns.cmd == "sweep":
-        removed = sweep_stale()
-        sys.stdout.write(f"removed {len(removed)} stale run(s) {' '.join(removed)}\n")
-        return 0
-    reason = unavailable_reason()
-    if reason:
-        sys.stderr.write(f"netpart: {reason}\n")
-        return 1
-    from testbed.zenoh_probe import measure_recovery
-
-    with tempfile.TemporaryDirectory() as tmp:
-        for _ in range(ns.repeat):
-            result = measure_recovery(Path(tmp), blackout_s=ns.blackout_s, lease_s=ns.lease_s,
-                                      mode=ns.mode, peers=ns.peers,
-                                      overrides=dict(o.split("=", 1) for o in ns.zenoh),
-                                      connect=ns.connect, companion=ns.companion)
-            out = result.summary()
-            if ns.companion:
-                out["companion"] = list(ns.companion)
-            if ns.detail:
-                out["directions"] = [dataclasses.asdict(d) for d in result.directions]
-            sys.stdout.write(json.dumps(out) + "\n")
-            sys.stdout.flush()
+    removed = sweep_stale()
+    sys.stdout.write(f"removed {len(removed)} stale run(s) {' '.join(removed)}\n")
     return 0
 
 

@@ -6,19 +6,22 @@ multicast scouting off, the tuned lease), a liveliness token, and a 20 Hz publis
 sequence-numbered messages. It writes one JSON line per event on stdout (`ready`, `rx`,
 `alive`, `gone`), stamped with CLOCK_MONOTONIC, which is one clock for every namespace.
 
-`measure_recovery()` runs N probes in N namespaces, cuts member p0 off (blackout or
-partition), heals, and reads from the lines when the others saw it gone, when traffic
-stopped, and how long after the heal liveliness and fresh messages came back.
+`measure_recovery()` (`python -m testbed.zenoh_probe measure`) runs N probes in N
+namespaces, cuts member p0 off (blackout or partition), heals, and reads from the lines when
+the others saw it gone, when traffic stopped, and how long after the heal liveliness and fresh
+messages came back.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import logging
 import signal
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 from collections.abc import Mapping, Sequence
@@ -26,7 +29,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from testbed.netpart import Topology
+from testbed.netpart import Topology, unavailable_reason
 
 log = logging.getLogger(__name__)
 
@@ -334,11 +337,52 @@ def main(argv: Sequence[str] | None = None) -> int:
                       help="zenoh config override on top of the companion's settings")
     peer.add_argument("--companion", action="append", default=[], metavar="KEY=TOML",
                       help="a companion [zenoh] key, e.g. gossip=false, open_timeout_ms=1000")
+    measure = sub.add_parser("measure", help="zenoh detection/recovery around a blackout")
+    measure.add_argument("--blackout-s", type=float, default=30.0)
+    measure.add_argument("--lease-s", type=float, default=3.0,
+                         help="zenoh transport lease of every peer (companion default 3)")
+    measure.add_argument("--mode", choices=("blackout", "partition"), default="blackout")
+    measure.add_argument("--peers", type=int, default=2)
+    measure.add_argument("--repeat", type=int, default=1)
+    measure.add_argument("--connect", choices=("all", "lower"), default="all",
+                         help="each peer connects to all others, or only to those before it")
+    measure.add_argument("--detail", action="store_true", help="also print every direction")
+    measure.add_argument("--zenoh", action="append", default=[], metavar="KEY=JSON5",
+                         help="zenoh config override on top of the companion's settings, "
+                              "e.g. transport/link/tx/queue/congestion_control/block/"
+                              "wait_before_close=1000000")
+    measure.add_argument("--companion", action="append", default=[], metavar="KEY=TOML",
+                         help="a companion [zenoh] key the probes are built with, e.g. "
+                              "gossip=false, open_timeout_ms=1000, connect_retry_ms=250")
     ns = parser.parse_args(argv)
+    if ns.cmd == "measure":
+        logging.basicConfig(level="INFO", stream=sys.stderr, format="%(levelname)s %(message)s")
+        return _measure(ns)
     logging.basicConfig(level="WARNING", stream=sys.stderr)
     overrides = [(k, v) for k, _, v in (o.partition("=") for o in ns.zenoh)]
     return run_peer(ns.name, ns.prefix, ns.listen, ns.connect, ns.lease_s, ns.period_s,
                     overrides, companion_keys(ns.companion))
+
+
+def _measure(ns: argparse.Namespace) -> int:
+    reason = unavailable_reason()
+    if reason:
+        sys.stderr.write(f"zenoh_probe: {reason}\n")
+        return 1
+    with tempfile.TemporaryDirectory() as tmp:
+        for _ in range(ns.repeat):
+            result = measure_recovery(Path(tmp), blackout_s=ns.blackout_s, lease_s=ns.lease_s,
+                                      mode=ns.mode, peers=ns.peers,
+                                      overrides=dict(o.split("=", 1) for o in ns.zenoh),
+                                      connect=ns.connect, companion=ns.companion)
+            out = result.summary()
+            if ns.companion:
+                out["companion"] = list(ns.companion)
+            if ns.detail:
+                out["directions"] = [dataclasses.asdict(d) for d in result.directions]
+            sys.stdout.write(json.dumps(out) + "\n")
+            sys.stdout.flush()
+    return 0
 
 
 if __name__ == "__main__":
