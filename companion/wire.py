@@ -272,17 +272,42 @@ def encode(obj: Any) -> bytes:
     return _encoder.encode(obj)
 
 
-def decode(cls: type[T], data: bytes, limit: int) -> T:
-    """`data` as a `cls`: size first, then the typed decode. Raises `WireError` only."""
+_DECODE_ERRORS = (msgspec.DecodeError, RecursionError, ValueError, TypeError, OverflowError)
+
+
+def _check_size(data: bytes, limit: int) -> None:
     if not isinstance(data, bytes | bytearray | memoryview):
         raise WireError(f"payload must be bytes, not {type(data).__name__}")
     if len(data) > limit:
         raise WireError(f"{len(data)} bytes, over the {limit}-byte limit", OVERSIZED)
+
+
+def _refused(cls: type, exc: BaseException) -> WireError:
+    text = "nested too deep" if isinstance(exc, RecursionError) else str(exc)
+    return WireError(f"not a {_NAMES[cls]}: {text[:200]}")
+
+
+def decode(cls: type[T], data: bytes, limit: int) -> T:
+    """`data` as a `cls`: size first, then the typed decode. Raises `WireError` only."""
+    _check_size(data, limit)
     try:
         out: T = _decoders[cls].decode(data)
-    except (msgspec.DecodeError, RecursionError, ValueError, TypeError, OverflowError) as exc:
-        text = "nested too deep" if isinstance(exc, RecursionError) else str(exc)
-        raise WireError(f"not a {_NAMES[cls]}: {text[:200]}") from None
+    except _DECODE_ERRORS as exc:
+        raise _refused(cls, exc) from None
+    return out
+
+
+def decode_object(cls: type[Any], data: bytes, limit: int) -> dict[str, Any]:
+    """`data` as the JSON object it is, with every key (also those `cls` does not list), once it
+    has passed as a `cls`: size first, one parse, then the typed check of the parsed object
+    (the same field rules as `decode`). Raises `WireError` only."""
+    _check_size(data, limit)
+    try:
+        out = msgspec.json.decode(data)
+        msgspec.convert(out, cls)  # a Struct converts from an object (a dict) only
+    except _DECODE_ERRORS as exc:
+        raise _refused(cls, exc) from None
+    assert isinstance(out, dict)
     return out
 
 

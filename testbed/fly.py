@@ -36,7 +36,6 @@ from __future__ import annotations
 
 import contextlib
 import itertools
-import json
 import logging
 import math
 import shutil
@@ -44,7 +43,7 @@ import signal
 import sys
 import time
 from collections import Counter
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from pathlib import Path
@@ -90,21 +89,21 @@ IDLE_AFTER_S = 60.0  # mission seconds before "nobody has a task" can mean "all 
 
 
 
-def checked_payload(kind: str, check: Callable[[bytes], Any], payload: bytes,
-                    refused: Counter[str]) -> dict[str, Any] | None:
-    """`payload` as the JSON object it is, once `check` (the typed, bounded decoding the ground
-    station uses, `companion.wire`) has taken it; else None, counted in `refused[kind]`."""
+def checked_payload(kind: str, payload: bytes, refused: Counter[str]) -> dict[str, Any] | None:
+    """`payload` as the JSON object it is (every key kept), once it has passed the ground
+    station's typed, bounded decoding of its `kind` (`companion.wire`: "state", "plan",
+    "events"); else None, counted in `refused[kind]`."""
     from companion import wire
 
+    cls, limit = {"state": (wire.State, wire.MAX_STATE_BYTES),
+                  "plan": (wire.Plan, wire.MAX_PLAN_BYTES),
+                  "events": (wire.Event, wire.MAX_EVENT_BYTES)}[kind]
     try:
-        check(payload)
-        out = json.loads(payload)
-    except (wire.WireError, ValueError, RecursionError):
-        out = None
-    if not isinstance(out, dict):
+        return wire.decode_object(cls, payload, limit)
+    except wire.WireError:
         refused[kind] += 1
         return None
-    return out
+
 
 class Interrupted(Exception):
     """SIGINT or SIGTERM reached the orchestrator."""
@@ -387,15 +386,13 @@ class Fly:
         self._wait_for_autopilots()
 
     def _subscribe(self) -> None:
-        from companion import wire
         from companion.network import subscribe
 
-        def valid(kind: str, check: Callable[[bytes], Any],
-                  payload: bytes) -> dict[str, Any] | None:
-            return checked_payload(kind, check, payload, self.refused_payloads)
+        def valid(kind: str, payload: bytes) -> dict[str, Any] | None:
+            return checked_payload(kind, payload, self.refused_payloads)
 
         def on_event(vehicle: str, payload: bytes) -> None:
-            ev = valid("events", wire.event, payload)
+            ev = valid("events", payload)
             if ev is not None and self.events is not None:
                 ev.setdefault("vehicle", vehicle)
                 ev.setdefault("source", "companion")
@@ -406,7 +403,7 @@ class Fly:
                 self.events.write(ev)
 
         def on_plan(vehicle: str, payload: bytes) -> None:
-            plan = valid("plan", wire.plan, payload)
+            plan = valid("plan", payload)
             if plan is not None and self.plans is not None:
                 self.plans.write(plan)
 
@@ -414,7 +411,7 @@ class Fly:
             v = self.vehicles.get(vehicle)
             if v is None:
                 return
-            st = valid("state", wire.state, payload)
+            st = valid("state", payload)
             if st is not None:
                 v.state = st
 

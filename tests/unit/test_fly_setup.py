@@ -293,18 +293,17 @@ def test_fly_records_only_what_the_daemons_publish() -> None:
     fly keeps, records or judges them; refused ones are counted by key."""
     from collections import Counter
 
-    from companion import wire
     from testbed.fly import checked_payload
 
     refused: Counter[str] = Counter()
     good = b'{"vehicle": "uav1", "current_waypoint": 2, "active": true}'
-    assert checked_payload("state", wire.state, good, refused) == {
+    assert checked_payload("state", good, refused) == {
         "vehicle": "uav1", "current_waypoint": 2, "active": True}
     for junk in (b'{"vehicle": "uav1", "current_waypoint": "x"}', b"[" * 200_000, b"\xff",
                  b"[1, 2]", b'{"kind": "visited"}'):
-        assert checked_payload("state", wire.state, junk, refused) is None
-    assert checked_payload("events", wire.event, b'{"kind": "up", "vehicle": "uav1"}',
-                           refused) is not None
-    assert checked_payload("plan", wire.plan, b'{"vehicle": "uav1", "waypoints": [[91, 0]]}',
+        assert checked_payload("state", junk, refused) is None
+    assert checked_payload("events", b'{"kind": "visited", "vehicle": "uav1", "target": "T1"}',
+                           refused) == {"kind": "visited", "vehicle": "uav1", "target": "T1"}
+    assert checked_payload("plan", b'{"vehicle": "uav1", "waypoints": [[91, 0]]}',
                            refused) is None
     assert refused == Counter({"state": 5, "plan": 1})

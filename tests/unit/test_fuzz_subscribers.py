@@ -279,3 +279,19 @@ def test_any_put_decodes_or_is_refused(state: bytes, plan: bytes, event: bytes) 
             assert exc.reason in ("malformed", "oversized")
             continue
         json.dumps(wire.plain(msg))
+    # The one-parse decoding that keeps every key (what `ecops-sitl fly` records) takes exactly
+    # what the typed decoding takes.
+    for cls, limit, data in ((wire.State, wire.MAX_STATE_BYTES, state),
+                             (wire.Plan, wire.MAX_PLAN_BYTES, plan),
+                             (wire.Event, wire.MAX_EVENT_BYTES, event)):
+        try:
+            wire.decode(cls, data, limit)
+            typed_ok = True
+        except wire.WireError:
+            typed_ok = False
+        try:
+            obj = wire.decode_object(cls, data, limit)
+        except wire.WireError as exc:
+            assert not typed_ok, exc
+            continue
+        assert typed_ok and isinstance(obj, dict)

@@ -81,7 +81,7 @@ def test_a_daemons_events_and_plans_decode(tmp_path: Path) -> None:
     assert p.waypoints == ((37.741, -92.139), (37.742, -92.138)) and p.J is None
 
 
-@pytest.mark.parametrize(("payload", "reason", "where"), [
+BAD_STATES = [
     (b'{"vehicle": "uav9", "current_waypoint": "x"}', "malformed", "current_waypoint"),
     (b'{"vehicle": "uav9", "tasks": "t1"}', "malformed", "tasks"),
     (b'{"vehicle": "uav9", "lat": 91.0}', "malformed", "lat"),
@@ -94,12 +94,26 @@ def test_a_daemons_events_and_plans_decode(tmp_path: Path) -> None:
     (b'{"vehicle": "u", "pad": "' + b"x" * 70_000 + b'"}', "oversized", "limit"),
     (b"{", "malformed", "state"),
     (b'{"vehicle": "u", "t": NaN}', "malformed", "state"),
-])
+]
+
+
+@pytest.mark.parametrize(("payload", "reason", "where"), BAD_STATES)
 def test_a_bad_state_is_refused_with_its_reason(payload: bytes, reason: str, where: str) -> None:
     with pytest.raises(wire.WireError) as info:
         wire.state(payload)
     assert info.value.reason == reason
     assert where in str(info.value)
+
+
+def test_an_object_keeps_its_other_keys_and_is_refused_as_the_typed_decode_refuses() -> None:
+    """`decode_object`: one parse, the typed check of it, every key kept (an event's own)."""
+    ev = b'{"kind": "visited", "vehicle": "uav1", "target": "T1", "t": 3.5, "miss_m": 12.0}'
+    assert wire.decode_object(wire.Event, ev, wire.MAX_EVENT_BYTES) == {
+        "kind": "visited", "vehicle": "uav1", "target": "T1", "t": 3.5, "miss_m": 12.0}
+    for payload, reason, _ in BAD_STATES:
+        with pytest.raises(wire.WireError) as info:
+            wire.decode_object(wire.State, payload, wire.MAX_STATE_BYTES)
+        assert info.value.reason == reason, payload[:40]
 
 
 def test_size_comes_before_any_parse() -> None:
