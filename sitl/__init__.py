@@ -1,1 +1,2 @@
-"""Bundled simulator: JSBSim flight dynamics behind a pymavlink autopilot, and `ecops-sitl fly`."""
+"""The simulated aircraft: JSBSim flight dynamics behind a pymavlink autopilot (`ecops-sitl run`).
+It imports `ecops` and `shared` only; the rig that flies whole scenarios is `testbed`."""

@@ -21,7 +21,7 @@ import time
 from pathlib import Path
 from typing import IO, Any
 
-log = logging.getLogger("sitl.fly")
+log = logging.getLogger("testbed.fly")
 
 RESERVED_PORTS = frozenset({14540, 14550, 14555, 14556, 14557, 14580, 7447})
 """Well-known MAVLink and zenoh ports: other tools on a shared machine may own them."""

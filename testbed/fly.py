@@ -61,7 +61,7 @@ from testbed.relay import Fix, Relay
 
 __all__ = ["RESERVED_PORTS", "Fly", "FlyOptions", "fly", "fly_main", "free_ports"]
 
-log = logging.getLogger("sitl.fly")
+log = logging.getLogger("testbed.fly")
 
 EXIT_OK = 0
 EXIT_INCOMPLETE = 1

@@ -25,7 +25,7 @@ import threading
 import time
 from dataclasses import dataclass
 
-log = logging.getLogger("sitl.relay")
+log = logging.getLogger("testbed.relay")
 
 MSG_GLOBAL_POSITION_INT = 33
 _GPI = struct.Struct("<IiiiihhhH")  # time_boot_ms lat lon alt relative_alt vx vy vz hdg

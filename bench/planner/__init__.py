@@ -1,1 +1,2 @@
-"""Benchmarks (`python -m bench.planner NAME`); modules here may read the wall clock."""
+"""The planner and market benchmarks (`python -m bench.planner NAME`), and the mission and
+instance generators the tests use too; modules here may read the wall clock."""
