@@ -239,7 +239,7 @@ def judge(mission: Mission, flights: Mapping[str, Flight], tracks: Mapping[str, 
     sep = None if closest is None else closest.distance_m
     visited = sum(1 for t in targets.values() if t["visited"])
     incursions = sum(sum(v["points_inside_no_fly"].values()) for v in vehicles.values())
-    team = {
+    team: dict[str, Any] = {
         "targets_visited": visited,
         "targets_total": len(targets),
         "incursions": incursions,
