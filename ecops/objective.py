@@ -101,8 +101,7 @@ def inside_disc_probability(threat: Threat, dist_m: FloatArray) -> FloatArray:
     d = np.asarray(dist_m, dtype=float)
     if sigma < r / 100.0:
         soft = max(sigma, 1e-6)
-        near: FloatArray = np.clip((r - d) / (2.0 * soft) + 0.5, 0.0, 1.0)
-        return near
+        return np.asarray(np.clip((r - d) / (2.0 * soft) + 0.5, 0.0, 1.0), dtype=np.float64)
     rho = np.linspace(0.0, r, 513)
     x = np.outer(d, rho) / (sigma * sigma)
     small = x < 700.0
