@@ -284,7 +284,7 @@ def main(argv: list[str] | None = None) -> int:
             out.flush()
 
     if not ns.json:
-        out.write(f"sitl.bench on {os.cpu_count()} CPUs, load average "
+        out.write(f"bench.sitl on {os.cpu_count()} CPUs, load average "
                   f"{', '.join(f'{x:.2f}' for x in os.getloadavg())}\n")
     with tempfile.TemporaryDirectory(prefix="sitl-bench-") as tmp:
         work = Path(tmp)

@@ -154,7 +154,7 @@ def bench_tour(instances: int, generations: tuple[int, ...]) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     args_in = sys.argv[1:] if argv is None else argv
-    if args_in[:1] == ["market"]:  # the market's own bench (ecops/bench/market.py)
+    if args_in[:1] == ["market"]:  # the market's own bench (bench/planner/market.py)
         from bench.planner.market import main as market_main
 
         return market_main(args_in[1:])
