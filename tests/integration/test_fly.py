@@ -1,6 +1,6 @@
 """`ecops-sitl fly`: the whole system in real processes, judged from the tlogs (issue 7).
 
-Each test runs `python -m sitl.cli fly` as an operator would, on free ports, and checks the run
+Each test runs `python -m testbed.cli fly` as an operator would, on free ports, and checks the run
 record (SPEC 5.4): what the aircraft did according to its SITL's tlog, not what a daemon says.
 
 Two kinds of checks:
@@ -59,7 +59,7 @@ quality = pytest.mark.skipif(not _companion_plans(), reason="the companion still
 
 
 def fly_cmd(scenario: Path, run_dir: Path, speedup: float, *extra: str) -> list[str]:
-    return [sys.executable, "-m", "sitl.cli", "fly", str(scenario), "--speedup", f"{speedup:g}",
+    return [sys.executable, "-m", "testbed.cli", "fly", str(scenario), "--speedup", f"{speedup:g}",
             "--out", str(run_dir), "--team", "flytest", *extra]
 
 
@@ -253,8 +253,8 @@ def test_paper_scenario_quality_bars(tmp_path: Path, name: str) -> None:
 
 
 def test_random_scenario_three_uavs_six_targets(tmp_path: Path) -> None:
+    from bench.scenario_gen import random_scenario
     from ecops.scenario import dump_scenario
-    from ecops.scenario_gen import random_scenario
 
     doc = random_scenario(np.random.default_rng(7), 3, 6, n_nofly=2, n_threats=1,
                           name="random-3x6")

@@ -1,4 +1,4 @@
-"""`python -m sitl.bench`: speed-up accuracy, CPU cost and flight quality of `ecops-sitl run`.
+"""`python -m bench.sitl`: speed-up accuracy, CPU cost and flight quality of `ecops-sitl run`.
 
 Three measurements, each printed as a table (or `--json`):
 
@@ -258,7 +258,7 @@ def _table(rows: Sequence[object]) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m sitl.bench", description=__doc__.split(
+    parser = argparse.ArgumentParser(prog="python -m bench.sitl", description=__doc__.split(
         "\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("what", nargs="*", metavar="pacing|maxspeed|quality",
                         help="which measurements (default: all three)")
@@ -284,7 +284,7 @@ def main(argv: list[str] | None = None) -> int:
             out.flush()
 
     if not ns.json:
-        out.write(f"sitl.bench on {os.cpu_count()} CPUs, load average "
+        out.write(f"bench.sitl on {os.cpu_count()} CPUs, load average "
                   f"{', '.join(f'{x:.2f}' for x in os.getloadavg())}\n")
     with tempfile.TemporaryDirectory(prefix="sitl-bench-") as tmp:
         work = Path(tmp)

@@ -2,11 +2,11 @@
 
 Per vehicle one `ecops-sitl run` process (the aircraft), one `ecops-companion` process (the
 daemon) and, between them, a UDP relay in this process that plays the command link
-(`sitl.relay`). Ports are free local ports, never the well-known MAVLink ones. This process is
+(`testbed.relay`). Ports are free local ports, never the well-known MAVLink ones. This process is
 also the environment and the ground station.
 
 With a `partition` event (or `--netns`) every vehicle lives in a network namespace of its own
-(`sitl.netpart`): its SITL, its companion and its relay's sockets are inside, so the MAVLink
+(`testbed.netpart`): its SITL, its companion and its relay's sockets are inside, so the MAVLink
 link stays on the namespace's loopback; the companions talk zenoh over a bridge between the
 namespaces, which a `partition` splits into groups for `duration_s` and then heals; this
 process (the ground station) reaches each vehicle over an observer link of its own that no
@@ -27,7 +27,7 @@ namespaces (or root).
 
 Exit codes: 0 the run finished and the judge is content (every target visited, no incursion,
 never outside the field, everyone home); 1 the run finished but one of those failed;
-2 bad command line or scenario, or a RUN_DIR it may not write (`sitl.rundir`: new or empty,
+2 bad command line or scenario, or a RUN_DIR it may not write (`testbed.rundir`: new or empty,
 or a run record with --overwrite); 70 the system could not be brought up (a child died, no
 autopilot, the team refused the mission); 130 interrupted (the record is still written).
 """
@@ -36,7 +36,6 @@ from __future__ import annotations
 
 import contextlib
 import itertools
-import json
 import logging
 import math
 import shutil
@@ -44,7 +43,7 @@ import signal
 import sys
 import time
 from collections import Counter
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from pathlib import Path
@@ -54,15 +53,15 @@ import tomli_w
 
 from ecops.mission import Event, Mission, Target, VehicleSpec
 from ecops.truth import true_positions, true_state
-from groundstation.argparsing import write_error
 from groundstation.record import HOME_RADIUS_M
-from sitl import rundir
-from sitl.children import RESERVED_PORTS, Child, JsonLines, free_ports
-from sitl.relay import Fix, Relay
+from shared.argparsing import write_error
+from testbed import rundir
+from testbed.children import RESERVED_PORTS, Child, JsonLines, free_ports
+from testbed.relay import Fix, Relay
 
 __all__ = ["RESERVED_PORTS", "Fly", "FlyOptions", "fly", "fly_main", "free_ports"]
 
-log = logging.getLogger("sitl.fly")
+log = logging.getLogger("testbed.fly")
 
 EXIT_OK = 0
 EXIT_INCOMPLETE = 1
@@ -90,21 +89,21 @@ IDLE_AFTER_S = 60.0  # mission seconds before "nobody has a task" can mean "all 
 
 
 
-def checked_payload(kind: str, check: Callable[[bytes], Any], payload: bytes,
-                    refused: Counter[str]) -> dict[str, Any] | None:
-    """`payload` as the JSON object it is, once `check` (the typed, bounded decoding the ground
-    station uses, `companion.wire`) has taken it; else None, counted in `refused[kind]`."""
+def checked_payload(kind: str, payload: bytes, refused: Counter[str]) -> dict[str, Any] | None:
+    """`payload` as the JSON object it is (every key kept), once it has passed the ground
+    station's typed, bounded decoding of its `kind` (`companion.wire`: "state", "plan",
+    "events"); else None, counted in `refused[kind]`."""
     from companion import wire
 
+    cls, limit = {"state": (wire.State, wire.MAX_STATE_BYTES),
+                  "plan": (wire.Plan, wire.MAX_PLAN_BYTES),
+                  "events": (wire.Event, wire.MAX_EVENT_BYTES)}[kind]
     try:
-        check(payload)
-        out = json.loads(payload)
-    except (wire.WireError, ValueError, RecursionError):
-        out = None
-    if not isinstance(out, dict):
+        return wire.decode_object(cls, payload, limit)
+    except wire.WireError:
         refused[kind] += 1
         return None
-    return out
+
 
 class Interrupted(Exception):
     """SIGINT or SIGTERM reached the orchestrator."""
@@ -148,7 +147,7 @@ class FlyOptions:
     # Random loss on the companion<->autopilot link, percent per packet and direction, given
     # to the vehicle's `ecops-sitl run --loss-pct`; key "*" is every vehicle without its own.
     loss_pct: dict[str, float] = field(default_factory=dict)
-    # RUN_DIR may hold an earlier run record, which is removed first (sitl.rundir).
+    # RUN_DIR may hold an earlier run record, which is removed first (testbed.rundir).
     overwrite: bool = False
     # Heights above home that replace vehicles' altitude layers (their companions' `[vehicle]
     # altitude_m`, their SITLs' holding and RTL altitude): aircraft at one height, for testing
@@ -193,7 +192,7 @@ class Fly:
             str(e.params.get("target")) for e in mission.events if e.kind == "target_turn"}
         self._tty = sys.stdout.isatty()
         self.use_netns = opts.netns or any(e.kind == "partition" for e in mission.events)
-        self.topo: Any = None  # sitl.netpart.Topology when use_netns
+        self.topo: Any = None  # testbed.netpart.Topology when use_netns
         self.partitioned: list[list[str]] | None = None
 
     # --- time --------------------------------------------------------------------------------
@@ -249,7 +248,7 @@ class Fly:
             f.write(secrets.token_hex(32) + "\n")
 
     def _open_topology(self) -> None:
-        from sitl import netpart
+        from testbed import netpart
 
         reason = netpart.unavailable_reason()
         if reason is not None:
@@ -387,15 +386,13 @@ class Fly:
         self._wait_for_autopilots()
 
     def _subscribe(self) -> None:
-        from companion import wire
         from companion.network import subscribe
 
-        def valid(kind: str, check: Callable[[bytes], Any],
-                  payload: bytes) -> dict[str, Any] | None:
-            return checked_payload(kind, check, payload, self.refused_payloads)
+        def valid(kind: str, payload: bytes) -> dict[str, Any] | None:
+            return checked_payload(kind, payload, self.refused_payloads)
 
         def on_event(vehicle: str, payload: bytes) -> None:
-            ev = valid("events", wire.event, payload)
+            ev = valid("events", payload)
             if ev is not None and self.events is not None:
                 ev.setdefault("vehicle", vehicle)
                 ev.setdefault("source", "companion")
@@ -406,7 +403,7 @@ class Fly:
                 self.events.write(ev)
 
         def on_plan(vehicle: str, payload: bytes) -> None:
-            plan = valid("plan", wire.plan, payload)
+            plan = valid("plan", payload)
             if plan is not None and self.plans is not None:
                 self.plans.write(plan)
 
@@ -414,7 +411,7 @@ class Fly:
             v = self.vehicles.get(vehicle)
             if v is None:
                 return
-            st = valid("state", wire.state, payload)
+            st = valid("state", payload)
             if st is not None:
                 v.state = st
 
@@ -634,7 +631,7 @@ class Fly:
 
     @staticmethod
     def _netpart(action: Any, *args: Any) -> None:
-        from sitl.netpart import NetpartError
+        from testbed.netpart import NetpartError
 
         try:
             action(*args)
@@ -986,10 +983,10 @@ def mission_ok(summary: dict[str, Any]) -> bool:
 
 
 def add_fly_arguments(p: Any) -> None:
-    from sitl.cli import SIM_TIME, _bounded, _positive
+    from sitl.cli import SIM_TIME, bounded, positive
 
     p.add_argument("scenario", type=Path, metavar="SCENARIO", help="scenario TOML (SPEC 5.2)")
-    p.add_argument("--speedup", type=_positive, default=5.0, metavar="S",
+    p.add_argument("--speedup", type=positive, default=5.0, metavar="S",
                    help="simulation speed-up for every SITL and daemon (default 5)")
     p.add_argument("--out", type=Path, required=True, metavar="RUN_DIR",
                    help="run record directory (SPEC 5.4)")
@@ -998,9 +995,9 @@ def add_fly_arguments(p: Any) -> None:
                         "other files stay); without it RUN_DIR must be new or empty")
     p.add_argument("--autopilot", choices=("ardupilot", "px4"), default="ardupilot")
     p.add_argument("--team", default="fly", help="zenoh team name (default fly)")
-    p.add_argument("--hold", type=_bounded("hold", SIM_TIME), default=10.0, metavar="S",
+    p.add_argument("--hold", type=bounded("hold", SIM_TIME), default=10.0, metavar="S",
                    help="simulation seconds of off-line planning before activation (default 10)")
-    p.add_argument("--time-limit", type=_bounded("time limit", SIM_TIME), default=None,
+    p.add_argument("--time-limit", type=bounded("time limit", SIM_TIME), default=None,
                    metavar="S",
                    help="stop at this mission time (default: the scenario's time_limit_s)")
     p.add_argument("--no-pictures", action="store_true")
@@ -1053,8 +1050,8 @@ def _loss(text: str) -> tuple[str, float]:
 
 
 def fly_main(ns: Any) -> int:
-    from companion.files import read_scenario
     from ecops.scenario import ScenarioError
+    from shared.files import read_scenario
 
     def fail(message: str) -> int:
         write_error("ecops-sitl fly", message)

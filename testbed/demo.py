@@ -3,7 +3,7 @@
 Each scenario is one `ecops-sitl fly` process (its own SITLs, daemons and zenoh team), one after
 the other so they do not share the machine's cores; its progress line shows while it flies. At
 the end one table: targets visited, no-fly incursions, mission time, distance flown, and where
-the pictures are. Options: `python -m sitl.demo [--speedup S] [--out DIR] [SCENARIO ...]`
+the pictures are. Options: `python -m testbed.demo [--speedup S] [--out DIR] [SCENARIO ...]`
 (`make demo SPEEDUP=8` passes the speed-up through).
 
 Exit status: 0 when every run record was written (the table says whether each mission met its
@@ -71,7 +71,7 @@ def main(argv: list[str] | None = None) -> int:
         out.write(f"\n=== {scen.stem}: {WHAT.get(scen.stem, str(scen))} -> {run_dir}\n")
         out.flush()
         t0 = time.monotonic()
-        rc = subprocess.call([sys.executable, "-m", "sitl.cli", "fly", str(scen), "--speedup",
+        rc = subprocess.call([sys.executable, "-m", "testbed.cli", "fly", str(scen), "--speedup",
                               f"{ns.speedup:g}", "--out", str(run_dir), "--overwrite"])
         results.append((scen, run_dir, rc, time.monotonic() - t0))
     return summarise(results, time.monotonic() - t_all)
