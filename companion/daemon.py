@@ -79,9 +79,10 @@ from companion.notify import Notifier
 from companion.planning import PlanningRunner, PlanResult, Worker, fuel_left, make_planner
 from companion.security import Guard, parse_replay, replay_json, summarise
 from companion.sensor import SensorError, decode_report
-from companion.separation import SeparationFeed, event_fields, event_kind
+from companion.separation import SeparationFeed, event_fields, event_kind, peer_plan
 from companion.stall import StallWatch
 from companion.state import Progress, StateDir, boot_id
+from companion.wire import Plan as WirePlan
 from companion.wire import State as WireState
 from ecops.market.auth import TeamKey
 from ecops.market.messages import TaskSpec
@@ -89,6 +90,9 @@ from ecops.market.tasks import spec_of, target_of
 from ecops.mission import Mission, Target, VehicleSpec
 from ecops.planner import VehicleState
 from ecops.separation import MonitorConfig
+from ecops.separation.plans import MALFORMED as PLAN_MALFORMED
+from ecops.separation.plans import PeerPlanBook
+from ecops.separation.tracks import TimedPath
 from ecops.visits import VisitTrack
 from ecops.waypoints import (
     CommitPoint,
@@ -227,6 +231,7 @@ class Daemon:
         self._replay_writing: threading.Thread | None = None
         self.sep: SeparationFeed | None = None  # the in-flight separation rule, with a mission
         self._sep_keep: tuple[FourItemMission, int] | None = None  # a re-upload at a new height
+        self.plans: PeerPlanBook | None = None  # the peers' committed plans, with a mission
 
     # --- mission -----------------------------------------------------------------------------
 
@@ -315,6 +320,7 @@ class Daemon:
         # A peer is silent after 2 s without a state, but never after less wall time than the
         # link watch allows (at speed-up 8, 2 s is 0.25 s wall: a busy loop's hiccup).
         stale_s = max(MonitorConfig.stale_after_s, LINK_STALE_MIN_WALL_S * self.cfg.runtime.speedup)
+        self.plans = PeerPlanBook(self.vid)
         self.sep = SeparationFeed(mission, self.vid, alt,
                                   loiter_radius_m=3.0 * self.cfg.mavlink.acceptance_radius_m,
                                   config=MonitorConfig(stale_after_s=stale_s))
@@ -413,6 +419,8 @@ class Daemon:
         items = self.network.guard.items() if self.network is not None else []
         items += [(("market", reason), n) for reason, n in self.view.rejected.items()]
         items += [(("presence", reason), n) for reason, n in self._presence_refused.items()]
+        if self.plans is not None:
+            items += [(("plan", reason), n) for reason, n in self.plans.refused.items()]
         return summarise(items)
 
     # --- main --------------------------------------------------------------------------------
@@ -435,6 +443,7 @@ class Daemon:
                 log.warning("security.authenticate = false: this team is NOT authenticated; "
                             "anyone on its network can command it")
             self.network.on_peer_state = self._on_peer_state
+            self.network.on_peer_plan = self._on_peer_plan
             self.network.open()
             await self.start_mission()
             self.notifier.ready(f"{self.vid}: waiting for autopilot")
@@ -879,6 +888,43 @@ class Daemon:
         if self.sep is not None and (self.roster is None or state.vehicle in self.roster):
             self.sep.peer(state, self.clock.now())
 
+    def _on_peer_plan(self, msg: WirePlan) -> None:
+        """A peer's plan (on the loop, as it arrives): its committed part to the book the
+        planner keeps clear of. Mission time on both sides (the message's times are the
+        peer's mission time, `mission_time()` is ours; both count from the activation).
+        Refused ones are counted (`rejected`: plan/stale, plan/malformed)."""
+        book, mission, now = self.plans, self.mission, self.mission_time()
+        if (book is None or mission is None or now is None or self.roster is None
+                or msg.vehicle not in self.roster):
+            return  # before activation plans are not commitments; strangers are not peers
+        try:
+            plan = peer_plan(msg, mission.frame, mission.layer_height_m(msg.vehicle))
+        except ValueError as exc:
+            book.refused[PLAN_MALFORMED] += 1
+            self._plan_refused(msg.vehicle, PLAN_MALFORMED, str(exc))
+            return
+        if plan is None:
+            return
+        reason = book.offer(plan, now)
+        if reason != "taken":
+            self._plan_refused(msg.vehicle, reason, f"sent at t={plan.sent_s:.1f}")
+
+    def _plan_refused(self, vehicle: str, reason: str, why: str) -> None:
+        assert self.plans is not None
+        n = self.plans.refused[reason]
+        if n & (n - 1) == 0:
+            log.warning("ignored the plan of %r: %s: %s (%d %s so far)", vehicle[:64], reason,
+                        why[:200], n, reason)
+
+    def _peer_paths(self) -> tuple[tuple[TimedPath, ...] | None, float | None]:
+        """The peers' committed plans still ahead (mission time) and the height this vehicle
+        flies at, for the planner; (None, None) before activation."""
+        now = self.mission_time()
+        if self.plans is None or now is None or not self.active:
+            return None, None
+        alt = self.sep.commanded_alt_m if self.sep is not None else None
+        return self.plans.paths(now), alt
+
     async def _separation(self, now: float) -> None:
         """Every `SEPARATION_PERIOD_S` (sim): the state out (peers' monitors need >= 2 Hz),
         then the separation rule on its own clock; a changed commanded height re-uploads the
@@ -1245,7 +1291,8 @@ class Daemon:
             start = self._vehicle_state(now - t0)
             if start is None or planning.busy:  # (a busy planner would hand back an old plan)
                 return
-            result = await planning.tick(period, depart=start)
+            peers, own_alt = self._peer_paths()
+            result = await planning.tick(period, depart=start, peers=peers, own_alt_m=own_alt)
             pos = self.position_ne()
             if result is None or pos is None or not self.link_up:
                 return
@@ -1321,8 +1368,10 @@ class Daemon:
                                            frozenset(self.visited))
             for tid in missed:
                 self.event("visit_missed", target=tid)
+        peers, own_alt = self._peer_paths()
         await planning.tick(period, reroot=reroot, retime_s=retime,
-                            visits=self._plan_visits if reroot is not None else None)
+                            visits=self._plan_visits if reroot is not None else None,
+                            peers=peers, own_alt_m=own_alt)
 
     def _failsafe_check(self, now: float) -> None:
         """The autopilot's link-loss failsafe may fire late, after the link is back (it counts
@@ -1391,14 +1440,20 @@ class Daemon:
             return
         geo = self.mission.frame.to_geo(traj.ne)
         t0 = self.activated_at_s or 0.0
-        times = traj.times_s - t0 if phase == "online" else traj.times_s
+        online = phase == "online"
+        times = traj.times_s - t0 if online else traj.times_s  # mission time
         gen = self.generator
+        # The peers' planners keep clear of the committed part, at the height flown now.
+        committed = gen.committed if online and gen is not None else None
+        alt = self.sep.commanded_alt_m if self.sep is not None else None
         self.network.publish_plan({
             "vehicle": self.vid, "t": self.mission_time(), "phase": phase,
             "waypoints": np.round(geo, 7).tolist(), "times_s": np.round(times, 2).tolist(),
             "current": gen.current_index if gen is not None and gen.active else None,
             "marks_s": [round(m - (t0 if phase == "online" else 0.0), 2) for m in traj.marks_s],
-            "order": list(best.task_order), "J": round(best.J, 2), "feasible": best.feasible})
+            "order": list(best.task_order), "J": round(best.J, 2), "feasible": best.feasible,
+            "committed_s": None if committed is None else round(committed.end_s - t0, 2),
+            "alt_m": None if alt is None else round(alt, 2)})
 
     async def _watchdog(self) -> None:
         period = self.cfg.runtime.watchdog_s or self.notifier.watchdog_s

@@ -13,7 +13,8 @@ Key space (see docs/companion.md): everything lives under `ecops/<team>/`.
     presence/<vehicle>    token liveliness: alive while that vehicle's daemon is up and heard
     state/<vehicle>       put+queryable  JSON status (2 Hz sim put; answer to `get`); the peers'
                           separation monitors read it (`on_peer_state`)
-    plan/<vehicle>        put   JSON waypoints for display (on each re-commit)
+    plan/<vehicle>        put   JSON timed waypoints (on each re-commit): for display, and the
+                          peers' planners keep clear of its committed part (`on_peer_plan`)
     events/<vehicle>      put   JSON event lines (activation, upload, dropout, ...)
     cmd/<vehicle>         queryable  acknowledged ground-station commands (JSON in, JSON out)
     mission               put   JSON {"scenario": TOML text} (ground station's `mission load`)
@@ -185,6 +186,8 @@ class Network:
         # Peers' states, decoded, straight to the loop (not through `inbox`: the pump may wait
         # seconds for the worker, and a separation monitor needs them at >= 2 Hz).
         self.on_peer_state: Callable[[wire.State], None] | None = None
+        # Peers' plans, decoded, straight to the loop too (small, one per re-commit).
+        self.on_peer_plan: Callable[[wire.Plan], None] | None = None
 
     # --- lifecycle ---------------------------------------------------------------------------
 
@@ -200,6 +203,7 @@ class Network:
             s.declare_subscriber(key(self.team, "mission"), self._on_mission),
             s.declare_subscriber(key(self.team, "sensor", "*"), self._on_sensor),
             s.declare_subscriber(key(self.team, "state", "*"), self._on_peer_state),
+            s.declare_subscriber(key(self.team, "plan", "*"), self._on_peer_plan),
             s.declare_queryable(key(self.team, "state", me), self._on_state_query),
             s.declare_queryable(key(self.team, "cmd", me), self._on_command),
         ]
@@ -318,6 +322,26 @@ class Network:
                               f"key of {sender[:64]!r}", f"state/{sender[:64]}")
             return
         self.loop.call_soon_threadsafe(callback, st)
+
+    def _on_peer_plan(self, sample: Any) -> None:
+        # Unsigned, like the states: a forged plan can make this planner steer round a
+        # phantom, never fly into anything (docs/companion.md "Separation").
+        sender = str(sample.key_expr).rsplit("/", 1)[-1]
+        callback = self.on_peer_plan
+        if sender == self.vehicle_id or callback is None:
+            return
+        if self._too_big("plan", sample, wire.MAX_PLAN_BYTES, f"plan/{sender[:64]}"):
+            return
+        try:
+            plan = wire.plan(bytes(sample.payload.to_bytes()))
+        except wire.WireError as exc:
+            self.guard.reject("plan", exc.reason, str(exc), f"plan/{sender[:64]}")
+            return
+        if plan.vehicle != sender:
+            self.guard.reject("plan", auth.MALFORMED, f"vehicle {plan.vehicle[:64]!r} on the "
+                              f"key of {sender[:64]!r}", f"plan/{sender[:64]}")
+            return
+        self.loop.call_soon_threadsafe(callback, plan)
 
     def _on_presence(self, sample: Any) -> None:
         vehicle = str(sample.key_expr).rsplit("/", 1)[-1]

@@ -12,7 +12,9 @@ are run in small batches, each its own worker job, so market work queued meanwhi
 queries for bids) waits for one batch at most.
 
 Times: the planner works in *mission time* (seconds since activation, what target windows are
-relative to); the daemon converts to its own clock at the edge (`to_trajectory`).
+relative to); the daemon converts to its own clock at the edge (`to_trajectory`). The peers'
+committed plans handed to `tick` (`peers`) are in mission time too: the activation is one
+event for the team, the daemons' clocks are not shared.
 """
 
 from __future__ import annotations
@@ -31,6 +33,7 @@ import numpy as np
 from ecops.market.planner_valuer import PlannerValuer
 from ecops.mission import Mission, Target
 from ecops.planner import Plan, PlannerConfig, VehiclePlanner, VehicleState
+from ecops.separation.tracks import TimedPath
 from ecops.waypoints import Trajectory
 
 log = logging.getLogger(__name__)
@@ -137,6 +140,7 @@ class PlanningRunner:
         self._stale = 0  # ticks in a row without improvement or change
         self._backoff = 1  # evolve every this many ticks while stale
         self._skipped = 0
+        self._peers_seen: tuple[tuple[TimedPath, ...], float | None] | None = None
 
     def budget_s(self, period_sim_s: float) -> float:
         """Wall (CPU) seconds one tick of `period_sim_s` may spend planning."""
@@ -150,10 +154,23 @@ class PlanningRunner:
                    retime_s: float | None = None, depart: VehicleState | None = None,
                    depart_generations: int = 20,
                    depart_budget_sim_s: float = DEPART_BUDGET_SIM_S,
-                   visits: Mapping[str, float] | None = None) -> PlanResult | None:
-        """One planning tick; skipped (returns the last result) if the previous one still runs."""
+                   visits: Mapping[str, float] | None = None,
+                   peers: tuple[TimedPath, ...] | None = None,
+                   own_alt_m: float | None = None) -> PlanResult | None:
+        """One planning tick; skipped (returns the last result) if the previous one still runs.
+        `peers`: the peers' committed plans (mission time) to keep clear of, flying at
+        `own_alt_m` (None: the layer); handed to the planner when they changed (None: left
+        as they were)."""
         if self._busy:
             return self.best
+        if peers is not None and (peers, own_alt_m) != self._peers_seen:
+            # (a change of the peers' plans is a change of the world: no idle skip below)
+            self._busy = True
+            try:
+                await self.worker.run(self.valuer.set_peers, peers, own_alt_m)
+            finally:
+                self._busy = False
+            self._peers_seen = (peers, own_alt_m)
         if depart is None and reroot is None and retime_s is None and self._converged():
             self.idle_ticks += 1
             return self.best
@@ -212,7 +229,7 @@ class PlanningRunner:
         """Whether this tick may be skipped: the plan has gone `IDLE_AFTER_TICKS` ticks without
         improving while nothing it depends on changed, and the back-off says not yet."""
         if self.valuer.revision != self._revision_seen:
-            self._stale, self._backoff, self._skipped = 0, 1, 0
+            self._skipped = 0  # (the tick that follows resets the back-off)
             return False
         if self._stale < IDLE_AFTER_TICKS:
             return False

@@ -11,7 +11,9 @@ in, and uploads what `at_height` makes):
   stamped with this daemon's clock at receipt (the daemons' clocks are not shared); a peer
   whose presence token is gone is `lost`: its autopilot is then predicted flying its last
   mission alone;
-* what goes out in this vehicle's own state (`published`), for the peers' monitors.
+* what goes out in this vehicle's own state (`published`), for the peers' monitors;
+* peers' published plans (`plan/<vehicle>`) as the planner's moving obstacles (`peer_plan`:
+  the typed message to an `ecops.separation.PeerPlan` in local metres and mission time).
 
 Heights: the mission the autopilot flies has Current and Next at the commanded height (the
 layer, or the layer plus the monitor's offset); the final Home stays at the layer (a vehicle
@@ -26,8 +28,11 @@ import math
 from dataclasses import replace
 from typing import Any
 
+import numpy as np
+
 from companion import wire
 from companion.autopilot import FlightMode, Telemetry
+from ecops.geo import LocalFrame
 from ecops.mission import Mission
 from ecops.separation import (
     Action,
@@ -38,6 +43,7 @@ from ecops.separation import (
     SeparationEvent,
     SeparationMonitor,
 )
+from ecops.separation.plans import PeerPlan
 from ecops.waypoints import FourItemMission
 
 FINAL_HOME_ITEM = 3
@@ -48,6 +54,39 @@ MAX_SPEED_MPS = 400.0
 MAX_HEIGHT_M = 50_000.0
 MAX_RANGE_M = 500_000.0  # from home
 HOME_ZONE_FACTOR = 2.0  # within this many loiter radii of home on its final item: circling
+
+
+def peer_plan(msg: wire.Plan, frame: LocalFrame, layer_alt_m: float) -> PeerPlan | None:
+    """A peer's `plan/<vehicle>` as the committed plan its planner flies: waypoints in local
+    metres, times in mission time (what the message carries after activation: seconds since
+    the team's activation, one clock for the whole team), at the height it says it flies
+    (else its layer), committed up to its `committed_s` (else all of it). None for a plan
+    made before activation (`offline`: no commitment). Raises `ValueError` (one line) for
+    one that cannot be a flown plan: no send time, a null time, as many times as waypoints
+    not, times not increasing, outside `MAX_RANGE_M`."""
+    if msg.phase != "online":
+        return None
+    if msg.t is None:
+        raise ValueError("an online plan without its send time `t`")
+    if len(msg.waypoints) != len(msg.times_s):
+        raise ValueError(f"{len(msg.waypoints)} waypoints, {len(msg.times_s)} times")
+    if any(t is None for t in msg.times_s):
+        raise ValueError("a waypoint without its time")
+    ne = frame.to_local(np.array([w[0] for w in msg.waypoints], dtype=float),
+                        np.array([w[1] for w in msg.waypoints], dtype=float))
+    ne = np.asarray(ne, dtype=float).reshape(-1, 2)
+    if ne.size and float(np.max(np.hypot(ne[:, 0], ne[:, 1]))) > MAX_RANGE_M:
+        raise ValueError(f"a waypoint over {MAX_RANGE_M / 1000:.0f} km from home")
+    alt = msg.alt_m if msg.alt_m is not None else layer_alt_m
+    if not (math.isfinite(alt) and abs(alt) <= MAX_HEIGHT_M):
+        raise ValueError(f"height {alt!r} is not an aircraft's")
+    plan = PeerPlan(msg.vehicle, float(msg.t),
+                    np.array([float(t) for t in msg.times_s if t is not None]), ne, float(alt),
+                    math.inf if msg.committed_s is None else float(msg.committed_s))
+    problem = plan.problem()
+    if problem is not None:
+        raise ValueError(problem)
+    return plan
 
 
 def at_height(mission: FourItemMission, alt_m: float, layer_alt_m: float,

@@ -184,18 +184,22 @@ class Answer(msgspec.Struct, frozen=True, omit_defaults=True):
 
 
 class Plan(msgspec.Struct, frozen=True):
-    """`plan/<vehicle>`: the plan for display."""
+    """`plan/<vehicle>`: the plan, for display and for the peers' planners (which keep clear
+    of its committed part). Times are mission time (seconds since activation; before it, in
+    the `offline` phase, since a start planned as if now)."""
 
     vehicle: Id
     t: float | None = None
     phase: Name = ""
-    waypoints: tuple[tuple[Lat, Lon], ...] = ()
-    times_s: tuple[float | None, ...] = ()
+    waypoints: Annotated[tuple[tuple[Lat, Lon], ...], Meta(max_length=8192)] = ()
+    times_s: Annotated[tuple[float | None, ...], Meta(max_length=8192)] = ()
     current: int | None = None
     marks_s: tuple[float | None, ...] = ()
     order: Ids = ()
     J: float | None = None
     feasible: bool = False
+    committed_s: float | None = None  # the committed part ends then (mission time)
+    alt_m: float | None = None  # the height it is flown at (commanded, above home)
 
 
 class Event(msgspec.Struct, frozen=True):

@@ -5,7 +5,11 @@ codec (bytes are counted); each delivery gets a random delay and may be lost; pa
 crashes cut links; every node gets a presence feed that reports a lost peer after
 `presence_timeout_s` (silent: partition) or `crash_detect_s` (killed process), like zenoh
 liveliness. Optional idealised kinematics move each vehicle along its valuer's route and
-report visited targets. Same seed, same run.
+report visited targets. Optional plan sharing (`enable_plan_sharing`) does what the daemons'
+`plan/<vehicle>` does: each flying vehicle publishes its plan with a committed part, the
+peers' books (`ecops.separation.PeerPlanBook`) take or refuse it, and each planner keeps clear
+of the committed parts it holds (in mission time, each vehicle's own since its activation).
+Same seed, same run.
 """
 
 from __future__ import annotations
@@ -35,6 +39,7 @@ from ecops.market.node import MarketNode
 from ecops.market.outbox import MarketEvent
 from ecops.market.valuation import TaskValuer
 from ecops.mission import NE
+from ecops.separation.plans import PeerPlan, PeerPlanBook
 
 OpMsg = TypeVar("OpMsg", LoadMission, Activate, AddTarget)
 
@@ -117,6 +122,8 @@ class Fleet:
         self._kin: tuple[float, float, dict[str, float]] | None = None
         self._planning: tuple[float, int] | None = None
         self._flight_t: dict[str, float] = {}  # mission time of each flying vehicle
+        self._sharing: tuple[float, float] | None = None
+        self.plan_books: dict[str, PeerPlanBook] = {}
         self._positions: dict[str, NE] = {}
         self._specs: dict[str, TaskSpec] = {}
         self._observers: list[Callable[[Fleet, str], None]] = []
@@ -262,6 +269,22 @@ class Fleet:
         cycle does between market messages."""
         self._planning = (every_s, generations)
         self._push(self.now + every_s, "plan", ())
+
+    def enable_plan_sharing(self, every_s: float, commit_s: float) -> None:
+        """Every `every_s` each flying vehicle whose valuer has `published_plan` (e.g.
+        `PlannerValuer`) sends its plan, committed for `commit_s`, to every peer it can reach
+        (with the network's delay and loss); each planner (`set_peers`) is handed the
+        committed parts its book holds before it evolves (`enable_planning`). The harness's
+        vehicles fly their best plan as it evolves, not a committed trajectory: the committed
+        part is a promise the daemons keep (their waypoint generator) and this harness does
+        not check."""
+        self._sharing = (every_s, commit_s)
+        self.plan_books = {v: PeerPlanBook(v) for v in self.roster}
+        self._push(self.now + every_s, "share", ())
+
+    def send_plan(self, t: float, to: str, plan: PeerPlan) -> None:
+        """Deliver `plan` to `to`'s book at `t` (a test's forged, stale or malformed one)."""
+        self._push(t, "plan_deliver", (to, plan))
 
     # --- running ----------------------------------------------------------------------------
     def run_until(self, t_end: float, stop: Callable[[Fleet], bool] | None = None) -> None:
@@ -419,8 +442,37 @@ class Fleet:
             self._push(self.now + every, "plan", ())
             for v in self.live():
                 step = getattr(self.valuers[v], "step", None)
-                if step is not None:
-                    step(gens)
+                if step is None:
+                    continue
+                set_peers = getattr(self.valuers[v], "set_peers", None)
+                if self._sharing is not None and set_peers is not None and v in self._flight_t:
+                    set_peers(self.plan_books[v].paths(self._flight_t[v]))
+                step(gens)
+        elif item.kind == "share":
+            assert self._sharing is not None
+            every, commit = self._sharing
+            self._push(self.now + every, "share", ())
+            for v in self.live():
+                publish = getattr(self.valuers[v], "published_plan", None)
+                if publish is None or v not in self._flight_t or v in self.frozen:
+                    continue
+                plan = publish(commit)
+                assert isinstance(plan, PeerPlan)
+                for u in self.roster:
+                    if u == v:
+                        continue
+                    if self.rng.random() < self.net.loss:
+                        self.stats.lost += 1
+                        continue
+                    self._push(self.now + self._delay(), "plan_deliver", (u, plan))
+        elif item.kind == "plan_deliver":
+            to, plan = item.args
+            assert isinstance(to, str) and isinstance(plan, PeerPlan)
+            cut = plan.vehicle in self.roster and not self.reachable(plan.vehicle, to)
+            if to in self.crashed or to in self.frozen or to not in self.plan_books or cut:
+                return
+            if to in self._flight_t:  # before its activation a vehicle takes no commitments
+                self.plan_books[to].offer(plan, self._flight_t[to])
 
     def _held(self, v: str, item: _Item) -> bool:
         """Whether `item` for a busy node (`busy`) waits: then it is queued for the end."""

@@ -31,6 +31,13 @@ Candidate paths arrive sampled at a fixed arc-length step `ds` (so a fixed time 
   `margin` is the mission's `no_fly_margin_m` (room for the aircraft's tracking error) plus a
   metre.
   Turn radius is respected by construction of the segments (`ecops.paths`).
+* **Separation from the peers' committed plans** (`Objective.set_peers`, docs/separation.md
+  section 2): a candidate that comes within the separation standard of a peer's committed
+  plan at the same time (`ecops.separation.plan_separation`, the chords between samples solved
+  exactly, at the vehicle's own height) is infeasible like a no-fly incursion: its violation
+  grows by `1 + conflict_s` (seconds in conflict, summed over peers), so any conflict-free
+  feasible plan ranks above every conflicting one, and of conflicting ones the one in
+  conflict least. Without peers nothing is computed and nothing changes.
 """
 
 from __future__ import annotations
@@ -45,6 +52,9 @@ from shapely.geometry import Polygon
 
 from ecops.mission import Mission, Target, Threat, VehicleSpec
 from ecops.paths import BoolArray, FloatArray, PolygonTest
+from ecops.separation.penalty import plan_separation
+from ecops.separation.standard import SeparationStandard
+from ecops.separation.tracks import TimedPath
 
 INFEASIBLE_OFFSET = 1e12
 """Rank keys of infeasible candidates sit this far below any reachable J_v."""
@@ -101,7 +111,7 @@ def inside_disc_probability(threat: Threat, dist_m: FloatArray) -> FloatArray:
     d = np.asarray(dist_m, dtype=float)
     if sigma < r / 100.0:
         soft = max(sigma, 1e-6)
-        return np.clip((r - d) / (2.0 * soft) + 0.5, 0.0, 1.0)
+        return np.asarray(np.clip((r - d) / (2.0 * soft) + 0.5, 0.0, 1.0), dtype=np.float64)
     rho = np.linspace(0.0, r, 513)
     x = np.outer(d, rho) / (sigma * sigma)
     small = x < 700.0
@@ -130,11 +140,13 @@ class Evaluation:
     J: FloatArray  # (P,) J_v, eq. (12)
     loss: FloatArray  # (P,) L_v, eq. (11)/(15)
     feasible: BoolArray  # (P,)
-    violation: FloatArray  # (P,) samples breaking a hard constraint (+ fuel overrun)
+    violation: FloatArray  # (P,) samples breaking a hard constraint (+ fuel overrun,
+    # + 1 + seconds in conflict with the peers' committed plans)
     survival: FloatArray  # (P,) S at the end of the plan
     fuel_used: FloatArray  # (P,) F_v, eq. (17)
     task_score: FloatArray  # (P, n) R_i
     visit_time_s: FloatArray  # (P, n) time of the counted visit, nan when not visited
+    conflict_s: FloatArray  # (P,) seconds in conflict with peers' committed plans (0: none)
 
     def take(self, rows: npt.NDArray[np.intp]) -> Evaluation:
         return Evaluation(*(getattr(self, f)[rows] for f in _EVAL_FIELDS))
@@ -155,8 +167,44 @@ class Evaluation:
 
 
 _EVAL_FIELDS = (
-    "J", "loss", "feasible", "violation", "survival", "fuel_used", "task_score", "visit_time_s"
+    "J", "loss", "feasible", "violation", "survival", "fuel_used", "task_score", "visit_time_s",
+    "conflict_s",
 )
+
+
+@dataclass(frozen=True, eq=False)
+class PeerObstacles:
+    """The peers' committed plans a vehicle's candidates must keep clear of, in time.
+
+    `paths`: one `TimedPath` per peer, in mission time, each at the heights the peer flies it
+    (its layer or commanded height); `own_alt_m`: the height this vehicle flies its plan at;
+    `standard`: the separation minima. `extra_h_m` is added to the horizontal minimum (the
+    candidates' arcs lie within `ds^2 / (8 r)` of the chords the check solves)."""
+
+    paths: tuple[TimedPath, ...]
+    own_alt_m: float
+    standard: SeparationStandard
+    extra_h_m: float = 0.0
+
+    def relevant(self, t0_s: float, t1_s: float) -> tuple[TimedPath, ...]:
+        """The paths that could conflict at all over [t0, t1] at `own_alt_m`: known then, and
+        at some moment within the vertical minimum of the own height (heights are linear
+        between samples, so the samples in the window and at its edges bound them)."""
+        out = []
+        v = self.standard.min_vertical_m
+        for p in self.paths:
+            if p.end_s < t0_s or p.start_s > t1_s:
+                continue
+            t = p.times_s
+            inside = (t >= t0_s) & (t <= t1_s)
+            edges = np.clip(np.array([t0_s, t1_s]), t[0], t[-1])
+            alt = np.concatenate([p.alt_m[inside], np.interp(edges, t, p.alt_m)])
+            if np.min(np.abs(alt - self.own_alt_m)) >= v and (
+                    alt.min() > self.own_alt_m or alt.max() < self.own_alt_m):
+                continue  # wholly above or wholly below, the vertical minimum apart
+            out.append(p)
+        return tuple(out)
+
 
 
 class Objective:
@@ -184,6 +232,11 @@ class Objective:
         self.threats: list[_ThreatTable] = []
         for th in mission.threats:
             self.add_threat(th)
+        self.peers: PeerObstacles | None = None
+
+    def set_peers(self, peers: PeerObstacles | None) -> None:
+        """The peers' committed plans to keep clear of from now on (None: none)."""
+        self.peers = peers if peers is not None and peers.paths else None
 
     def add_threat(self, th: Threat) -> None:
         grid = np.linspace(0.0, th.radius_m + 6.0 * th.sigma_m + self.ds_m, 257)
@@ -259,6 +312,14 @@ class Objective:
         violation = self.constraint_violations(pos, valid)
         fuel_over = np.maximum(-fuel_end, 0.0)
         violation = violation + np.where(fuel_over > 0, 1.0 + fuel_over * 1e3, 0.0)
+        conflict_s = np.zeros(n_paths)
+        if self.peers is not None and times_s.size >= 2:
+            near = self.peers.relevant(float(times_s[0]), float(times_s[-1]))
+            if near:
+                sep = plan_separation(times_s, pos, self.peers.own_alt_m, near,
+                                      self.peers.standard, valid, self.peers.extra_h_m)
+                conflict_s = sep.conflict_s
+                violation = violation + np.where(sep.in_conflict, 1.0 + conflict_s, 0.0)
         return Evaluation(
             J=J,
             loss=loss,
@@ -268,6 +329,7 @@ class Objective:
             fuel_used=fuel_used,
             task_score=score,
             visit_time_s=visit_t,
+            conflict_s=conflict_s,
         )
 
 

@@ -32,7 +32,7 @@ from ecops.genome import (
     mutate_two_point,
 )
 from ecops.mission import NE, Mission, Target
-from ecops.objective import Evaluation, Objective, TaskTable
+from ecops.objective import Evaluation, Objective, PeerObstacles, TaskTable
 from ecops.paths import (
     BoolArray,
     FloatArray,
@@ -41,6 +41,7 @@ from ecops.paths import (
     advance,
     turn_then_straight,
 )
+from ecops.separation.tracks import TimedPath
 from ecops.visgraph import VisibilityGraph
 
 
@@ -222,7 +223,9 @@ class VehiclePlanner:
         self._tasks: tuple[str, ...] = ()
         self._table = TaskTable.of([])
         self._version = 0  # the population's: bumped by every change (plans, tasks, world)
-        self._world = 0  # what a value depends on besides the set: root, targets' specs
+        # What the plan depends on besides evolution: the tasks held, the root and its timing,
+        # the targets' specs, the peers' plans. Cached values are void when it moves.
+        self._world = 0
         self._value_cache: OrderedDict[frozenset[str], _Valued] = OrderedDict()
         self._plan_cache: tuple[int, Plan] | None = None
         self.generations = 0
@@ -241,6 +244,13 @@ class VehiclePlanner:
     @property
     def root(self) -> VehicleState:
         return self._root
+
+    @property
+    def world_version(self) -> int:
+        """Bumped by every change of what the plan depends on besides evolution (tasks,
+        root, timing, targets, peers' plans): unchanged, only more evolution can improve
+        the plan."""
+        return self._world
 
     def known_target(self, target_id: str) -> Target:
         if target_id in self._known:
@@ -390,8 +400,7 @@ class VehiclePlanner:
         self._inject(self._seed(self._tasks, max(2, self.config.mu // 6)))
         # Queries are seeded from the plans for the holding: a new holding asks again (the
         # market then prices its next bids from the plan it now flies, as before caching).
-        self._value_cache.clear()
-        self._changed()
+        self._changed(world=True)
 
     def update_target(self, target: Target) -> None:
         """A pop-up, or a moved/changed target: replace what is known about it."""
@@ -454,6 +463,38 @@ class VehiclePlanner:
         all be blocked by a no-fly area."""
         self._inject(self._seed(self._tasks, max(1, min(count, self.config.mu))))
         self._changed()
+
+    def set_peers(self, paths: Iterable[TimedPath], own_alt_m: float | None = None) -> None:
+        """Keep clear of these peers' committed plans (mission time, at their heights) from
+        now on, flying at `own_alt_m` (default: this vehicle's layer); the mission's separation
+        standard applies. Replaces the peers given before; none: no separation term (the
+        objective is then exactly what it was without). A change re-scores the population and
+        voids cached values, as a change of the world does."""
+        alt = self.mission.layer_height_m(self.vehicle.id) if own_alt_m is None else own_alt_m
+        v = self.mission.safety.min_vertical_m
+        # A peer wholly above or below the vertical minimum can never conflict: left out, so a
+        # team on distinct layers plans exactly as without peers (same calls, same plans).
+        peers = tuple(p for p in paths
+                      if not (p.alt_m.min() >= alt + v or p.alt_m.max() <= alt - v))
+        new = None
+        if peers:
+            # the candidates' arcs lie within ds^2 / (8 r) of the chords the check solves
+            new = PeerObstacles(peers, float(alt), self.mission.safety,
+                                self.sample_step_m ** 2 / (8.0 * self.radius_m))
+        old = self.objective.peers
+        if old is None and new is None:
+            return
+        if (old is not None and new is not None and old.own_alt_m == new.own_alt_m
+                and len(old.paths) == len(new.paths)
+                and all(a is b for a, b in zip(old.paths, new.paths, strict=True))):
+            return
+        self.objective.set_peers(new)
+        self._ev = self._evaluate(self._pop, self._table)
+        self._changed(world=True)
+
+    @property
+    def peers(self) -> PeerObstacles | None:
+        return self.objective.peers
 
     def retime(self, t_s: float) -> None:
         """The root is where it was, but the vehicle gets there at `t_s` (it was held up, e.g.
@@ -689,9 +730,10 @@ class VehiclePlanner:
         return TaskTable.of([self.known_target(t) for t in ids])
 
     def _changed(self, world: bool = False) -> None:
-        """The population changed; with `world`, also what values depend on (the root, a
-        target): only then are cached values void. A value found for a set stays a plan the
-        vehicle can fly while the world is the same, whatever the population does since."""
+        """The population changed; with `world`, also what values depend on (the tasks held,
+        the root, a target, the peers' plans): only then are cached values void. A value found
+        for a set stays a plan the vehicle can fly while the world is the same, whatever the
+        population does since."""
         self._version += 1
         if world:
             self._world += 1

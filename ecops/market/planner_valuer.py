@@ -14,8 +14,12 @@ import copy
 import math
 from collections.abc import Iterable, Mapping
 
+import numpy as np
+
 from ecops.mission import Target
 from ecops.planner import Plan, VehiclePlanner, VehicleState
+from ecops.separation.plans import PeerPlan
+from ecops.separation.tracks import TimedPath
 
 
 class PlannerValuer:
@@ -41,9 +45,15 @@ class PlannerValuer:
         # The two copies a departure evolves (`depart_begin` .. `depart_end`): the market runs
         # between their batches and what it changes (tasks, targets) reaches them too.
         self._departing: tuple[VehiclePlanner, ...] = ()
-        # Counts the changes to what the plan depends on (tasks, targets, root, timing): a
-        # caller that sees it unchanged knows only more evolution can improve the plan.
-        self.revision = 0
+        self._departures = 0  # planners swapped in by `depart_end`
+
+    @property
+    def revision(self) -> int:
+        """Counts the changes to what the plan depends on (tasks, targets, root, timing, the
+        peers' plans): a caller that sees it unchanged knows only more evolution can improve
+        the plan. The planner's own world version (the one its value cache is voided by),
+        plus the departures, each of which swaps in another planner."""
+        return self.planner.world_version + self._departures
 
     def _planners(self) -> tuple[VehiclePlanner, ...]:
         """Every planner a change of tasks or targets must reach."""
@@ -72,7 +82,6 @@ class PlannerValuer:
         if seen is not None:  # the market's spec is the old prediction; the report is newer
             t_s, ne, vel = seen
             target = target.observed(t_s, ne, vel, self.planner.mission.frame)
-        self.revision += 1
         for p in self._planners():
             p.update_target(target)
 
@@ -93,7 +102,6 @@ class PlannerValuer:
         except KeyError:
             return "unknown"
         self.reports[target_id] = (t_s, position_ne, velocity_mps)
-        self.revision += 1
         new = old.observed(t_s, position_ne, velocity_mps, self.planner.mission.frame)
         for p in self._planners():
             p.update_target(new)
@@ -108,7 +116,6 @@ class PlannerValuer:
         return "updated"
 
     def remove_target(self, target_id: str) -> None:
-        self.revision += 1
         self.committed.pop(target_id, None)
         self.committed_at.pop(target_id, None)
         self.owned = self.owned - {target_id}
@@ -116,8 +123,6 @@ class PlannerValuer:
             p.remove_target(target_id)
 
     def set_tasks(self, task_ids: frozenset[str]) -> None:
-        if frozenset(task_ids) != self.owned:
-            self.revision += 1
         self.owned = frozenset(task_ids)
         # a committed task sold anyway is no longer ours to count
         for t in [t for t in self.committed if t not in self.owned]:
@@ -125,6 +130,31 @@ class PlannerValuer:
             self.committed_at.pop(t, None)
         for p in self._planners():
             p.set_tasks(sorted(self.owned - self.committed.keys()))
+
+    # --- separation ----------------------------------------------------------------------
+    def set_peers(self, paths: Iterable[TimedPath], own_alt_m: float | None = None) -> None:
+        """The peers' committed plans (mission time, at their heights) every planner keeps
+        clear of from now on, flying at `own_alt_m` (default: the layer); see
+        `VehiclePlanner.set_peers`."""
+        peers = tuple(paths)
+        for p in self._planners():
+            p.set_peers(peers, own_alt_m)
+
+    def published_plan(self, commit_s: float, alt_m: float | None = None) -> PeerPlan:
+        """What this vehicle tells its peers it flies (the fleet harness's `plan/<vehicle>`):
+        the best plan's samples from the root, committed for `commit_s` seconds, at `alt_m`
+        (default: the layer). Mission time."""
+        best = self.planner.best()
+        times, ne = best.sample_every(self.planner.sample_step_m)
+        keep = np.concatenate([[True], np.diff(times) > 1e-9])
+        alt = (self.planner.mission.layer_height_m(self.planner.vehicle.id)
+               if alt_m is None else alt_m)
+        if int(keep.sum()) < 2:  # a plan of no length: where it is, for a second
+            times = np.array([times[0], times[0] + 1.0])
+            ne = np.vstack([ne[:1], ne[:1]])
+            keep = np.ones(2, dtype=bool)
+        return PeerPlan(self.planner.vehicle.id, best.start.t_s, times[keep], ne[keep],
+                        float(alt), best.start.t_s + commit_s)
 
     # --- planning ------------------------------------------------------------------------
     def step(self, generations: int) -> Plan:
@@ -138,7 +168,6 @@ class PlannerValuer:
         the tasks it visited meanwhile (it flies the plan exactly, so nothing stays committed)."""
         if t_s <= self.planner.root.t_s:
             return ()
-        self.revision += 1
         best = self.planner.best()
         visited = tuple(t for t, when in best.visit_times_s.items() if when <= t_s)
         self.planner.reroot(best.state_at(t_s))
@@ -149,7 +178,6 @@ class PlannerValuer:
         trajectory was taken from (default: the planner's best now)."""
         if visits is None:
             visits = self.planner.best().visit_times_s
-        self.revision += 1
         self.planner.reroot(state, visits)
         for t in self.planner.committed_tasks:
             self.committed[t] = self.planner.known_target(t).reward
@@ -157,7 +185,6 @@ class PlannerValuer:
 
     def retime(self, t_s: float) -> None:
         shift = t_s - self.planner.root.t_s
-        self.revision += 1
         self.planner.retime(t_s)
         self.committed_at = {t: v + shift for t, v in self.committed_at.items()}
 
@@ -168,7 +195,6 @@ class PlannerValuer:
         late = [t for t, v in self.committed_at.items()
                 if now_s > v + grace_s and t not in visited and t in self.owned]
         if late:
-            self.revision += 1
             for t in late:
                 self.committed.pop(t, None)
                 self.committed_at.pop(t, None)
@@ -209,6 +235,6 @@ class PlannerValuer:
         """Keep the better of the two copies; its J."""
         kept, fresh = self._departing
         self._departing = ()
-        self.revision += 1
+        self._departures += 1
         self.planner = fresh if fresh.best().J > kept.best().J else kept
         return self.planner.best().J
