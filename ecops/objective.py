@@ -262,6 +262,42 @@ class Objective:
             bad |= test.contains(pos)
         return np.asarray((bad & valid).sum(axis=1), dtype=np.float64)
 
+    def _peer_conflicts(self, pos: FloatArray, valid: BoolArray, times_s: FloatArray,
+                        peer: TimedPath, peers: PeerObstacles) -> tuple[FloatArray, BoolArray]:
+        """(seconds in conflict (P,), in conflict (P,)) with one peer's path, exactly, with
+        the exact check run only where it can find something: at any moment the candidate
+        and the peer are within (own speed + peer's top speed) x sample step of where they
+        are at the nearest sample, so candidates and samples farther apart than the
+        horizontal minimum plus that cannot be in conflict and are left out."""
+        n_p = pos.shape[0]
+        seconds = np.zeros(n_p)
+        hit = np.zeros(n_p, dtype=bool)
+        tp = peer.times_s
+        dt = float(np.max(np.diff(times_s)))
+        span = np.diff(tp)
+        moved = np.linalg.norm(np.diff(peer.ne_m, axis=0), axis=1)
+        v_peer = float(np.max(moved / np.where(span > 0.0, span, 1.0), initial=0.0))
+        reach = (peers.standard.min_horizontal_m + peers.extra_h_m
+                 + float(peer.uncertainty_at(np.array(times_s[-1])))
+                 + float(peer.radius_m.max()) + (self.vehicle.cruise_speed_mps + v_peer) * dt)
+        where = np.stack([np.interp(times_s, tp, peer.ne_m[:, 0]),
+                          np.interp(times_s, tp, peer.ne_m[:, 1])], axis=-1)
+        known = (times_s >= tp[0] - dt) & (times_s <= peer.end_s + dt)
+        d2 = np.einsum("pqc,pqc->pq", pos - where, pos - where)
+        near = (d2 <= reach * reach) & valid & known
+        rows = np.flatnonzero(near.any(axis=1))
+        if rows.size == 0:
+            return seconds, hit
+        cols = np.flatnonzero(near[rows].any(axis=0))
+        lo, hi = max(int(cols[0]) - 1, 0), min(int(cols[-1]) + 2, times_s.size)
+        if hi - lo < 2:
+            return seconds, hit
+        sep = plan_separation(times_s[lo:hi], pos[rows, lo:hi], peers.own_alt_m, (peer,),
+                              peers.standard, valid[rows, lo:hi], peers.extra_h_m)
+        seconds[rows] = sep.conflict_s
+        hit[rows] = sep.in_conflict
+        return seconds, hit
+
     def evaluate(
         self,
         pos: FloatArray,
@@ -314,12 +350,12 @@ class Objective:
         violation = violation + np.where(fuel_over > 0, 1.0 + fuel_over * 1e3, 0.0)
         conflict_s = np.zeros(n_paths)
         if self.peers is not None and times_s.size >= 2:
-            near = self.peers.relevant(float(times_s[0]), float(times_s[-1]))
-            if near:
-                sep = plan_separation(times_s, pos, self.peers.own_alt_m, near,
-                                      self.peers.standard, valid, self.peers.extra_h_m)
-                conflict_s = sep.conflict_s
-                violation = violation + np.where(sep.in_conflict, 1.0 + conflict_s, 0.0)
+            in_conflict = np.zeros(n_paths, dtype=bool)
+            for peer in self.peers.relevant(float(times_s[0]), float(times_s[-1])):
+                s, hit = self._peer_conflicts(pos, valid, times_s, peer, self.peers)
+                conflict_s += s
+                in_conflict |= hit
+            violation = violation + np.where(in_conflict, 1.0 + conflict_s, 0.0)
         return Evaluation(
             J=J,
             loss=loss,

@@ -7,6 +7,10 @@
 * `paths`: start -> home crossings of random obstacle fields (`ecops.bench.instances`): best
   path length over the visibility-graph lower bound after 0.1 s / 1 s / 5 s of planning
   (median, 90th percentile, worst), with the generations each budget took.
+* `speed` also prices the separation term (docs/separation.md section 2): ms per generation
+  with 0, 1 and 3 peers' committed plans crossing the field at the vehicle's own height (the
+  term is computed), and with 3 a vertical minimum away (left out: the cost of distinct
+  layers).
 * `tour`: 8 targets, no obstacles: share of instances whose visiting order is within 2 % of the
   exhaustive optimum (all 8! orders), and after how many generations.
 """
@@ -14,6 +18,7 @@
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 import time
 from pathlib import Path
@@ -33,6 +38,7 @@ from ecops.bench.visgraph import shortest_path
 from ecops.mission import Mission
 from ecops.planner import PlannerConfig, VehiclePlanner, VehicleState
 from ecops.scenario import parse_scenario
+from ecops.separation.tracks import TimedPath
 
 
 def _out(line: str) -> None:
@@ -50,6 +56,47 @@ def bench_speed(seconds: float = 3.0) -> None:
     if fig11 is not None:
         _speed(fig11, "paper-fig11 (3 targets, 2 no-fly + 1 threat)", seconds)
     _speed(paper_like(), "paper-like (3 targets, 3 no-fly)", seconds)
+    if fig11 is not None:
+        _separation_speed(fig11, seconds)
+
+
+def _crossing_peers(m: Mission, n: int, alt_m: float) -> list[TimedPath]:
+    """`n` peers' committed plans: straight through the field's centre at 18 m/s, each at
+    another bearing, for the first 300 s of mission time, at `alt_m`."""
+    pts = np.asarray(m.field_ne, dtype=float)
+    centre = 0.5 * (pts.min(axis=0) + pts.max(axis=0))
+    half = 0.5 * float(np.linalg.norm(pts.max(axis=0) - pts.min(axis=0)))
+    out = []
+    for k in range(n):
+        b = math.pi * (k + 0.5) / max(n, 1)
+        d = np.array([math.cos(b), math.sin(b)])
+        t = np.linspace(0.0, 300.0, 31)
+        ne = centre - half * d + np.outer(t * 18.0, d)
+        out.append(TimedPath.straight(t, ne, alt_m, label=f"peer{k}"))
+    return out
+
+
+def _separation_speed(m: Mission, seconds: float) -> None:
+    v = m.vehicles[0]
+    layer = m.layer_height_m(v.id)
+    _out("speed: separation term, paper-fig11 (ms/generation, the same seed)")
+    for label, n, alt in (("no peers", 0, layer), ("1 peer, same height", 1, layer),
+                          ("3 peers, same height", 3, layer),
+                          ("3 peers, a vertical minimum away", 3,
+                           layer + m.safety.min_vertical_m)):
+        p = VehiclePlanner(m, v.id, np.random.default_rng(0),
+                           start=VehicleState(v.start_ne[0], v.start_ne[1], 1.0))
+        p.set_tasks([t.id for t in m.known_targets(0.0)][:3])
+        p.set_peers(_crossing_peers(m, n, alt))
+        p.step(5)
+        t0 = time.process_time()
+        g0 = p.generations
+        while time.process_time() - t0 < seconds:
+            p.step(5)
+        dt = time.process_time() - t0
+        plan = p.best()
+        _out(f"  {label}: {1000.0 * dt / (p.generations - g0):.2f} ms/generation; "
+             f"J={plan.J:.1f} feasible={plan.feasible}")
 
 
 def _speed(m: Mission, label: str, seconds: float) -> None:

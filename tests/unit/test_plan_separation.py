@@ -283,14 +283,14 @@ def test_the_daemons_published_plan_is_what_its_peers_read(tmp_path: Path) -> No
     assert d.mission is not None and d.planning is not None and d.generator is not None
     sent: list[dict[str, Any]] = []
     net.publish_plan = sent.append  # type: ignore[attr-defined]
-    net.is_open = True  # type: ignore[misc]
-    net.publish_event = lambda e: None  # type: ignore[method-assign]
+    net.is_open = True
     clock.t = 10.0
     d.active, d.activated_at_s = True, 10.0
     result = asyncio.run(d.planning.tick(1.0))
     assert result is not None
     out = d.generator.tick(clock.t, d.mission.vehicle("uav1").start_ne,
                            result.trajectory.shifted(10.0))
+    assert out.display is not None
     d._publish_plan(out.display, "online", result)
     msg = wire.plan(wire.encode(sent[-1]))
     assert msg.committed_s is not None and msg.alt_m == d.mission.layer_height_m("uav1")
@@ -348,3 +348,38 @@ def test_fleet_with_plan_sharing_is_deterministic() -> None:
         fleet.run_until(fleet.now + 30.0)
         runs.append({v: (val.planner.root, val.plan().J) for v, val in valuers.items()})
     assert runs[0] == runs[1]
+
+
+@settings(max_examples=80, deadline=None)
+@given(seed=st.integers(0, 10_000), n_peers=st.integers(1, 3), climb=st.booleans())
+def test_the_objectives_shortcut_finds_exactly_the_conflicts_of_the_full_check(
+        seed: int, n_peers: int, climb: bool) -> None:
+    """Candidates and samples the objective leaves out of the exact check (too far from the
+    peer to be in conflict) change nothing: its seconds in conflict are `plan_separation`'s."""
+    from ecops.objective import Objective, PeerObstacles, TaskTable
+
+    rng = np.random.default_rng(seed)
+    m = _head_on()
+    spec = m.vehicle("uav1")
+    obj = Objective(m, spec, 15.0)
+    n_p, n_q = 12, 40
+    times = 5.0 + np.arange(n_q) * 15.0 / spec.cruise_speed_mps
+    start = rng.uniform(-600.0, 600.0, (n_p, 1, 2))
+    heading = rng.uniform(0.0, 2 * math.pi, (n_p, 1))
+    turn = np.cumsum(rng.normal(0.0, 0.15, (n_p, n_q)), axis=1) + heading
+    step = 15.0 * np.stack([np.cos(turn), np.sin(turn)], axis=-1)
+    pos = start + np.cumsum(step, axis=1)
+    valid = np.arange(n_q)[None, :] < rng.integers(2, n_q + 1, (n_p, 1))
+    peers = []
+    for k in range(n_peers):
+        t = np.sort(rng.uniform(0.0, 60.0, 6)) + np.arange(6) * 1e-3
+        ne = rng.uniform(-700.0, 700.0, (2, 2))
+        path = ne[0] + (ne[1] - ne[0]) * np.linspace(0.0, 1.0, 6)[:, None]
+        alt = ALT_M + (np.linspace(-40.0, 40.0, 6) if climb else np.zeros(6))
+        peers.append(TimedPath.straight(t, path, alt, label=f"p{k}"))
+    obstacles = PeerObstacles(tuple(peers), ALT_M, m.safety, 0.3)
+    obj.set_peers(obstacles)
+    ev = obj.evaluate(pos, valid, times, np.full(n_p, 15.0 * n_q), 1.0, TaskTable.of([]))
+    full = plan_separation(times, pos, ALT_M, peers, m.safety, valid, 0.3)
+    assert np.allclose(ev.conflict_s, full.conflict_s, atol=1e-9)
+    assert np.array_equal(ev.violation > 0, full.in_conflict)
