@@ -383,3 +383,34 @@ def test_the_objectives_shortcut_finds_exactly_the_conflicts_of_the_full_check(
     full = plan_separation(times, pos, ALT_M, peers, m.safety, valid, 0.3)
     assert np.allclose(ev.conflict_s, full.conflict_s, atol=1e-9)
     assert np.array_equal(ev.violation > 0, full.in_conflict)
+
+
+_num = st.one_of(st.none(), st.floats(allow_nan=True, allow_infinity=True),
+                 st.floats(-200.0, 200.0))
+
+
+@settings(max_examples=200, deadline=None)
+@given(t=_num, committed=_num, alt=_num, phase=st.sampled_from(["online", "offline", ""]),
+       times=st.lists(_num, max_size=6),
+       waypoints=st.lists(st.tuples(st.floats(37.70, 37.78), st.floats(-92.2, -92.1)),
+                          max_size=6),
+       now=st.floats(-10.0, 400.0))
+def test_any_plan_message_is_decoded_taken_or_refused_never_raises_otherwise(
+        t: float | None, committed: float | None, alt: float | None, phase: str,
+        times: list[float | None], waypoints: list[tuple[float, float]], now: float) -> None:
+    m = _head_on()
+    data = wire.encode({"vehicle": "uav2", "t": t, "phase": phase, "waypoints": waypoints,
+                        "times_s": times, "committed_s": committed, "alt_m": alt})
+    book = PeerPlanBook("uav1")
+    try:
+        msg = wire.plan(data)
+        plan = peer_plan(msg, m.frame, 100.0)
+    except ValueError:  # (WireError is one) refused, one line
+        return
+    if plan is None:
+        assert phase != "online"
+        return
+    assert plan.problem() is None and math.isfinite(plan.alt_m)
+    assert book.offer(plan, now) in (TAKEN, STALE, MALFORMED)
+    for path in book.paths(now):
+        assert np.isfinite(path.times_s).all() and np.isfinite(path.ne_m).all()
