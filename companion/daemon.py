@@ -892,7 +892,8 @@ class Daemon:
         """A peer's plan (on the loop, as it arrives): its committed part to the book the
         planner keeps clear of. Mission time on both sides (the message's times are the
         peer's mission time, `mission_time()` is ours; both count from the activation).
-        Refused ones are counted (`rejected`: plan/stale, plan/malformed)."""
+        Refused ones are counted (`rejected`: plan/stale, plan/malformed); a newer plan that
+        commits to nothing ahead (the peer's plan is flown) drops the one kept."""
         book, mission, now = self.plans, self.mission, self.mission_time()
         if (book is None or mission is None or now is None or self.roster is None
                 or msg.vehicle not in self.roster):
@@ -906,7 +907,7 @@ class Daemon:
         if plan is None:
             return
         reason = book.offer(plan, now)
-        if reason != "taken":
+        if reason in book.refused:  # (taken, or ended: a plan flown, nothing committed ahead)
             self._plan_refused(msg.vehicle, reason, f"sent at t={plan.sent_s:.1f}")
 
     def _plan_refused(self, vehicle: str, reason: str, why: str) -> None:

@@ -34,7 +34,9 @@ MAX_PLAN_AHEAD_S = 10.0
 activations differ by delivery delays, not by more)."""
 
 TAKEN = "taken"
-STALE = "stale"  # older than the one kept, too old, or its committed part already flown
+ENDED = "ended"  # newer, but committed to nothing ahead (its plan is flown): the peer's kept
+# plan is dropped; not a refusal (a vehicle circling home re-commits to nothing every 40 s)
+STALE = "stale"  # not newer than the one kept, or too old
 MALFORMED = "malformed"
 
 
@@ -87,7 +89,8 @@ class PeerPlan:
 class PeerPlanBook:
     """The newest acceptable committed plan of each peer of `own_id`.
 
-    `offer` takes a plan or says why not (`stale`, `malformed`; counted in `refused`);
+    `offer` takes a plan, drops the peer's for a newer one committed to nothing ahead
+    (`ended`), or says why not (`stale`, `malformed`; counted in `refused`);
     `paths(now)` gives the committed parts not flown yet, the same tuple of the same objects
     until something changes (the planner re-scores only then); `revision` counts changes."""
 
@@ -98,16 +101,24 @@ class PeerPlanBook:
         self.max_ahead_s = max_ahead_s
         self.refused: Counter[str] = Counter()
         self.taken = 0
+        self.ended = 0
         self.revision = 0
         self._plans: dict[str, tuple[PeerPlan, TimedPath]] = {}
+        self._last_sent: dict[str, float] = {}  # per peer: the newest plan taken or ended
         self._paths: tuple[TimedPath, ...] = ()
 
     def offer(self, plan: PeerPlan, now_s: float) -> str:
         """A peer's plan arrived at mission time `now_s`: keep it, or count why not."""
         reason = self._judge(plan, now_s)
+        if reason == ENDED:
+            self.ended += 1
+            self._last_sent[plan.vehicle] = plan.sent_s
+            self.forget(plan.vehicle)
+            return reason
         if reason != TAKEN:
             self.refused[reason] += 1
             return reason
+        self._last_sent[plan.vehicle] = plan.sent_s
         self._plans[plan.vehicle] = (plan, plan.committed())
         self.taken += 1
         self._rebuild()
@@ -118,13 +129,12 @@ class PeerPlanBook:
             return MALFORMED
         if plan.sent_s > now_s + self.max_ahead_s:
             return MALFORMED
-        kept = self._plans.get(plan.vehicle)
-        if kept is not None and plan.sent_s <= kept[0].sent_s:
+        if plan.sent_s <= self._last_sent.get(plan.vehicle, -math.inf):
             return STALE  # out of order, or the same again
         if now_s - plan.sent_s > self.max_age_s:
             return STALE
         if min(plan.committed_until_s, float(plan.times_s[-1])) < now_s:
-            return STALE
+            return ENDED
         return TAKEN
 
     def forget(self, vehicle: str) -> None:

@@ -27,7 +27,7 @@ from ecops.market.tasks import spec_of
 from ecops.mission import Mission
 from ecops.planner import Plan, VehiclePlanner, VehicleState
 from ecops.separation.penalty import plan_separation
-from ecops.separation.plans import MALFORMED, STALE, TAKEN, PeerPlan, PeerPlanBook
+from ecops.separation.plans import ENDED, MALFORMED, STALE, TAKEN, PeerPlan, PeerPlanBook
 from ecops.separation.tracks import TimedPath
 
 from .daemon_helpers import daemon
@@ -143,18 +143,21 @@ def test_book_takes_the_newest_and_refuses_stale_and_malformed_ones() -> None:
     assert book.paths(12.0) == (path,)  # the same objects until something changes
     assert book.offer(_plan(sent_s=10.0), 13.0) == STALE  # the same again
     assert book.offer(_plan(sent_s=5.0), 13.0) == STALE  # out of order
-    assert book.offer(_plan(sent_s=20.0, committed_s=25.0), 30.0) == STALE  # flown already
     assert book.offer(_plan(sent_s=20.0), 20.0 + 200.0) == STALE  # too old
     assert book.offer(_plan(vehicle="uav1", sent_s=20.0), 20.0) == MALFORMED  # our own name
     assert book.offer(_plan(sent_s=100.0), 20.0) == MALFORMED  # from the future
     bad = PeerPlan("uav2", 20.0, np.array([20.0, 20.0, 30.0]), np.zeros((3, 2)), ALT_M)
     assert book.offer(bad, 21.0) == MALFORMED  # times not increasing
-    assert book.refused == {STALE: 4, MALFORMED: 3} and book.taken == 1
-    cut = _plan(sent_s=20.0, committed_s=35.0)
+    assert book.refused == {STALE: 3, MALFORMED: 3} and book.taken == 1
+    # newer, committed to nothing ahead any more (circling home): the kept one is dropped
+    assert book.offer(_plan(sent_s=20.0, committed_s=25.0), 30.0) == ENDED
+    assert book.paths(30.0) == () and book.ended == 1
+    assert book.offer(_plan(sent_s=15.0), 30.0) == STALE  # older than the one that ended it
+    cut = _plan(sent_s=21.0, committed_s=35.0)
     assert book.offer(cut, 21.0) == TAKEN
     (path,) = book.paths(21.0)
     assert path.end_s == 35.0 and path.times_s[-1] == 35.0  # cut at the committed end
-    assert np.allclose(path.ne_m[-1], (0.0, 18.0 * 15.0))
+    assert np.allclose(path.ne_m[-1], (0.0, 18.0 * 14.0))
     assert book.paths(36.0) == ()  # flown: dropped
 
 
@@ -164,19 +167,25 @@ def test_book_takes_the_newest_and_refuses_stale_and_malformed_ones() -> None:
 def test_book_keeps_at_most_the_newest_fresh_plan_of_each_peer(
         offers: list[tuple[str, float, float, float]]) -> None:
     book = PeerPlanBook("uav1")
-    newest: dict[str, float] = {}
+    newest: dict[str, float] = {}  # the newest taken or ended per peer
+    kept: set[str] = set()
     for vehicle, sent, now, commit in offers:
         reason = book.offer(_plan(vehicle, sent, committed_s=sent + commit), now)
         if reason == TAKEN:
             assert vehicle != "uav1" and sent > newest.get(vehicle, -math.inf)
-            assert now - 180.0 <= sent <= now + 10.0
+            assert now - 180.0 <= sent <= now + 10.0 and sent + commit >= now
             newest[vehicle] = sent
-    assert book.taken + sum(book.refused.values()) == len(offers)
+            kept.add(vehicle)
+        elif reason == ENDED:
+            assert sent > newest.get(vehicle, -math.inf)
+            newest[vehicle] = sent
+            kept.discard(vehicle)
+    assert book.taken + book.ended + sum(book.refused.values()) == len(offers)
     for vehicle in ("uav2", "uav3"):
-        kept = book.plan_of(vehicle)
-        assert (kept is None) == (vehicle not in newest)
-        if kept is not None:
-            assert kept.sent_s == newest[vehicle]
+        plan = book.plan_of(vehicle)
+        assert (plan is None) == (vehicle not in kept)
+        if plan is not None:
+            assert plan.sent_s == newest[vehicle]
 
 
 # --- the daemon: plan/<vehicle> through the typed wire layer ----------------------------
@@ -411,6 +420,6 @@ def test_any_plan_message_is_decoded_taken_or_refused_never_raises_otherwise(
         assert phase != "online"
         return
     assert plan.problem() is None and math.isfinite(plan.alt_m)
-    assert book.offer(plan, now) in (TAKEN, STALE, MALFORMED)
+    assert book.offer(plan, now) in (TAKEN, ENDED, STALE, MALFORMED)
     for path in book.paths(now):
         assert np.isfinite(path.times_s).all() and np.isfinite(path.ne_m).all()
