@@ -473,11 +473,16 @@ def test_paper_scenarios_differ_as_the_paper_says() -> None:
 
 
 def test_docs_cover_every_key_and_event_kind() -> None:
+    import importlib
+    import pkgutil
+
     from ecops import scenario
 
     doc = (ROOT / "docs" / "scenario-format.md").read_text()
-    keys = {k for name in dir(scenario) if name.endswith("_KEYS") and name.startswith("_")
-            for k in getattr(scenario, name)}
+    modules = [importlib.import_module(f"ecops.scenario.{m.name}")
+               for m in pkgutil.iter_modules(scenario.__path__)]
+    keys = {k for module in modules for name in dir(module)
+            if name.endswith("_KEYS") and name.startswith("_") for k in getattr(module, name)}
     assert len(keys) > 25
     missing = [k for k in sorted(keys | set(EVENT_KINDS) | {"groups"}) if f"`{k}" not in doc]
     assert not missing, f"docs/scenario-format.md does not mention {missing}"
