@@ -15,10 +15,10 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from bench.planner.missions import make_mission, target
 from companion import wire
 from companion.network import Network
 from companion.separation import peer_plan
-from ecops.bench.missions import make_mission, target
 from ecops.fleet import Fleet, op
 from ecops.market.config import MarketConfig
 from ecops.market.messages import Activate
