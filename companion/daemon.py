@@ -191,6 +191,7 @@ class Daemon:
         self._visited_q: list[str] = []
         self.visited: dict[str, float] = {}  # target -> mission time of the visit
         self._track = VisitTrack()  # position fixes not yet judged for visits
+        self._fix_t: float | None = None  # mission time the latest position fix arrived
         self._rooted_cp: CommitPoint | None = None
         self._shift_seen = 0.0
         # visit times (mission s) of the plan the committed trajectory was last taken from
@@ -374,6 +375,9 @@ class Daemon:
             "link": "up" if self.link_up else "down",
             "autopilot": self.autopilot.personality.value if self.autopilot.personality else None,
             "lat": fin(tel.lat, 7), "lon": fin(tel.lon, 7), "alt_m": fin(tel.alt_rel_m),
+            # `lat`/`lon` are where the aircraft was at `fix_t`, not at `t`: a loaded process
+            # hears its autopilot late and answers late, each wall second speed-up x late
+            "fix_t": None if self._fix_t is None else round(self._fix_t, 2),
             "ground_speed_mps": fin(tel.ground_speed_mps), "heading_deg": fin(tel.heading_deg),
             "mode": tel.mode.value, "armed": tel.armed,
             "mission_item": tel.mission_current, "battery_percent": fin(tel.battery_percent),
@@ -738,6 +742,7 @@ class Daemon:
         """Every position report of an active flight goes on the visit track, with the
         mission time it arrived at."""
         t = self.mission_time()
+        self._fix_t = t
         if t is None or self.mission is None or not self.active or not tel.has_position:
             return
         p = self.mission.frame.to_local(tel.lat, tel.lon)

@@ -139,6 +139,7 @@ class State(msgspec.Struct, frozen=True):
     autopilot: Name | None = None
     lat: Lat | None = None
     lon: Lon | None = None
+    fix_t: float | None = None  # mission time the position (lat, lon) arrived at
     alt_m: float | None = None
     ground_speed_mps: float | None = None
     heading_deg: float | None = None

@@ -130,6 +130,21 @@ def activation_from_uploads(track: Track) -> float | None:
     return track.uploads[0].t_sim_s if track.uploads else None
 
 
+def daemon_clock_offset_s(events: Sequence[Mapping[str, Any]], vehicle: str) -> float | None:
+    """How far `vehicle`'s daemon clock runs behind the orchestrator's (SPEC 5.4 mission time,
+    the tlogs' `activation_sim_s`): add it to a daemon `t` to look that moment up in a tlog.
+
+    A daemon's mission time starts when `activate` reaches it, the orchestrator's when it sent
+    it, so the two differ by that latency times the speed-up (seconds on a loaded CPU). Each
+    daemon event carries both: its `t` and `t_fly`, the orchestrator's time when it arrived,
+    later than the true offset by that event's own delivery; the least difference is the
+    tightest bound. None: no event of that daemon has both times."""
+    gaps = [float(e["t_fly"]) - float(e["t"]) for e in events
+            if e.get("source") == "companion" and e.get("vehicle") == vehicle
+            and finite_number(e.get("t")) and finite_number(e.get("t_fly"))]
+    return round(min(gaps), 2) if gaps else None  # (both are rounded to 0.01 s)
+
+
 def four_item_ok(upload: Upload, home_lat: float, home_lon: float) -> bool:
     """Home, Current, Next, Home: 4 items, first and last at home."""
     if upload.count != 4 or set(upload.items) != {0, 1, 2, 3}:

@@ -85,7 +85,8 @@ def test_fig13_ardupilot_with_dropout(tmp_path: Path) -> None:
         w = windows[e["target"]]
         assert w is None or w[0] <= e["t"] <= w[1], e
     assert [e["target"] for e in flight.of("visited")] == ["t1", "t2", "t3"]
-    drop = flight.of("dropout")[0]["t"]
+    # (not a `dropout` before activation, t null: under load the telemetry may start late)
+    drop = next(e["t"] for e in flight.of("dropout") if e["t"] is not None)
     back = flight.of("link_back")[0]["t"]
     rejoin = [e["t"] for e in flight.of("rejoin") if e["t"] >= back]
     auto = [e["t"] for e in flight.of("mode") if e["mode"] == "auto" and e["t"] >= back]

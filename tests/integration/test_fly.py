@@ -35,7 +35,7 @@ import pytest
 
 from companion.coordination import market_config
 from ecops.scenario import parse_scenario
-from groundstation.record import read_jsonl, read_tlog
+from groundstation.record import daemon_clock_offset_s, read_jsonl, read_tlog
 
 pytestmark = pytest.mark.slow
 
@@ -151,6 +151,7 @@ def test_fig13_dropout_heads_home_and_rejoins(tmp_path: Path) -> None:
     mission = parse_scenario(scen.read_bytes(), str(scen))
     run_dir = tmp_path / "fig13"
     rc, out, samples = run_fly(scen, run_dir, 5.0, samples=2)
+    (tmp_path / "status-samples.json").write_text(json.dumps(samples))  # kept for a failure
     assert rc in (0, 1), out
     s = check_record(run_dir, mission)
     assert rc == (0 if s["team"]["incursions"] == 0 else 1)
@@ -161,9 +162,15 @@ def test_fig13_dropout_heads_home_and_rejoins(tmp_path: Path) -> None:
     assert fault["fault"] == "link_dropout" and 150.0 <= fault["t"] < 153.0
     [end] = [e for e in events if e["kind"] == "fault_end"]
     assert 170.0 <= end["t"] < 174.0
-    comp = [e for e in events if e.get("source") == "companion"]
-    assert any(e["kind"] == "dropout" and fault["t"] <= e["t"] <= end["t"] for e in comp)
-    assert any(e["kind"] == "rejoin" and e["t"] >= end["t"] - 1.0 for e in comp)
+    # Against the faults on the orchestrator's clock: a daemon event's `t_fly` (its own `t`
+    # runs behind by its activation's latency x speed-up). A daemon's events before
+    # activation have none: under load its telemetry may start late enough for a `dropout`
+    # before the flight has begun.
+    comp = [e for e in events if e.get("source") == "companion" and e.get("t_fly") is not None]
+    assert any(e["kind"] == "dropout" and fault["t"] <= e["t_fly"] <= end["t"] for e in comp)
+    # (the relay's blackout ends duration_s after `fault`'s t, whenever fly stamps `fault_end`)
+    assert any(e["kind"] == "rejoin" and e["t_fly"] >= fault["t"] + fault["duration_s"]
+               for e in comp)
     assert s["run"]["vehicles"]["uav1"]["relay_dropped"] > 0
 
     # during the dropout the aircraft turned for home (its link-loss failsafe), after it the
@@ -182,17 +189,22 @@ def test_fig13_dropout_heads_home_and_rejoins(tmp_path: Path) -> None:
         last = max(s["targets"].items(), key=lambda kv: kv[1]["t"])[0]
         assert last == "t3" and rc == 0, (s["targets"], out)
 
-    # status --json during the run agreed with the tlog (position within 50 m, coordinator)
+    # status --json during the run agreed with the tlog (position within 50 m, coordinator):
+    # the position where the tlog has the aircraft when that fix reached the daemon (`fix_t`,
+    # not the answer's `t`), on the tlog's clock (the daemon's starts when `activate` reached
+    # it: `daemon_clock_offset_s` later). What is left is the autopilot-to-daemon latency.
     assert samples, out
     ne = mission.frame.to_local(tr.lat, tr.lon)
     t_m = tr.t_sim_s - act
+    offset = daemon_clock_offset_s(events, "uav1")
+    assert offset is not None
     for doc in samples:
         st = doc["vehicles"]["uav1"]
         assert doc["coordinator"] == "uav1" and st["active"] is True
         p = mission.frame.to_local(st["lat"], st["lon"])
-        at = float(st["t"])
+        at = float(st["fix_t"]) + offset
         q = np.array([np.interp(at, t_m, ne[:, 0]), np.interp(at, t_m, ne[:, 1])])
-        assert float(np.hypot(*(p - q))) < 50.0, (at, p, q)
+        assert float(np.hypot(*(p - q))) < 50.0, (st["t"], st["fix_t"], offset, p, q)
 
 
 def test_sigterm_stops_every_child_and_keeps_the_record(tmp_path: Path) -> None:
