@@ -177,6 +177,7 @@ class Daemon:
         self.active = False
         self.activated_at_s: float | None = None
         self.link_up = False
+        self._dropout_said = False  # a `dropout` was logged: the next link up is a `link_back`
         self.mavsdk_connected = False
         self._last_rx_mono = 0.0
         self._pending: FourItemMission | None = None
@@ -783,9 +784,14 @@ class Daemon:
         self.link_up = up
         if not up:
             self.event("dropout", cause=f"no {reason}")
+            self._dropout_said = True
             return
-        if self.generator is not None and self.generator.active:
+        # Every `dropout` is followed by its `link_back`, before activation too (a loaded CPU
+        # starts the telemetry streams late enough for one); only a flight rejoins.
+        flying = self.generator is not None and self.generator.active
+        if self._dropout_said or flying:
             self.event("link_back")
+        if flying:
             self._rejoin = True
             self._rejoin_until = self.clock.now() + FAILSAFE_GRACE_S
         self._command_wake.set()

@@ -87,7 +87,7 @@ def test_fig13_ardupilot_with_dropout(tmp_path: Path) -> None:
     assert [e["target"] for e in flight.of("visited")] == ["t1", "t2", "t3"]
     # (not a `dropout` before activation, t null: under load the telemetry may start late)
     drop = next(e["t"] for e in flight.of("dropout") if e["t"] is not None)
-    back = flight.of("link_back")[0]["t"]
+    back = next(e["t"] for e in flight.of("link_back") if e["t"] is not None)
     rejoin = [e["t"] for e in flight.of("rejoin") if e["t"] >= back]
     auto = [e["t"] for e in flight.of("mode") if e["mode"] == "auto" and e["t"] >= back]
     assert rejoin and auto and auto[0] - back <= 10.0  # rejoined within 10 s (sim)

@@ -6,14 +6,15 @@ record (SPEC 5.4): what the aircraft did according to its SITL's tlog, not what 
 Two kinds of checks:
 - what the orchestrator and the record must always do (faults in mission time, pop-ups
   revealed, status --json agreeing with the tlog, every upload Home-Current-Next-Home,
-  everyone home, clean-up on SIGTERM), always run;
+  everyone home), always run (clean-up on SIGTERM: tests/integration/test_fly_auth.py, on its
+  flight);
 - the paper's quality bars that need the companion to plan around obstacles and to trade
   targets (no no-fly incursion, separation, pop-up assigned within 5 s): run once the
   companion no longer flies the straight-line stand-in planner (issue 6), or when
   ECOPS_FLY_QUALITY=1.
 
 Cost: about 80 s (Fig. 13 at speed-up 5: the SITL's failsafe needs 3 controller heartbeats,
-3 x 5 = 15 s sim, inside the 20 s dropout), 10 s (SIGTERM), 90-120 s (random, 3 UAVs), and
+3 x 5 = 15 s sim, inside the 20 s dropout), 90-120 s (random, 3 UAVs), and
 per paper quality test about 90 s (speed-up 5, as `make demo`: the daemons' planners get
 the CPU time the paper's scenarios need).
 """
@@ -110,9 +111,13 @@ def run_fly(scenario: Path, run_dir: Path, speedup: float, *, samples: int = 0,
                 taken.append(gs_status(run_dir))
         out, _ = proc.communicate(timeout=600)
     finally:
-        if proc.poll() is None:
+        if proc.poll() is None:  # (draining its pipe: a full one would hold it up)
             proc.send_signal(signal.SIGTERM)
-            proc.wait(60)
+            try:
+                proc.communicate(timeout=60)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.communicate()
     return proc.returncode, out, taken
 
 
@@ -205,37 +210,6 @@ def test_fig13_dropout_heads_home_and_rejoins(tmp_path: Path) -> None:
         at = float(st["fix_t"]) + offset
         q = np.array([np.interp(at, t_m, ne[:, 0]), np.interp(at, t_m, ne[:, 1])])
         assert float(np.hypot(*(p - q))) < 50.0, (st["t"], st["fix_t"], offset, p, q)
-
-
-def test_sigterm_stops_every_child_and_keeps_the_record(tmp_path: Path) -> None:
-    scen = SCENARIOS / "paper-fig11.toml"
-    run_dir = tmp_path / "fig11"
-    proc = subprocess.Popen(fly_cmd(scen, run_dir, 5.0, "--quiet", "--no-pictures"),
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    try:
-        wait_file(run_dir / "network.json", proc)
-        end = time.monotonic() + 120
-        while not activated(run_dir):
-            assert proc.poll() is None and time.monotonic() < end
-            time.sleep(0.2)
-        time.sleep(2.0)
-        pids = json.loads((run_dir / "network.json").read_text())["pids"]
-        proc.send_signal(signal.SIGTERM)
-        out, _ = proc.communicate(timeout=60)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-    assert proc.returncode == 130, out
-    for vid, both in pids.items():
-        for what, pid in both.items():
-            with pytest.raises(ProcessLookupError):
-                os.kill(pid, 0)
-            assert pid, (vid, what)
-    s = summary_of(run_dir)
-    assert s["run"]["ended"].startswith("interrupted")
-    assert set(s["vehicles"]) == {"uav1", "uav2"}
-    log_text = (run_dir / "logs" / "uav1-companion.log").read_text()
-    assert "stopping on signal" in log_text and "Traceback" not in log_text
 
 
 @quality

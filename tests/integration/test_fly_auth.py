@@ -1,13 +1,16 @@
 """`ecops-sitl fly` runs an authenticated team (issue 8): a fresh run key (0600) reaches every
 daemon, which signs with it; while the team flies, a ground station without the key is refused
 by every vehicle (logged, counted in `groundstation status`), and the operator with
-`--key-file RUN_DIR/config/team.key` commands it. Stopped by SIGTERM once that is shown: about
-40 s (Fig. 11, two vehicles, speed-up 5).
+`--key-file RUN_DIR/config/team.key` commands it. Stopped by SIGTERM once that is shown, which
+must stop every child (SITLs, relays, daemons) and keep the record (`summary.json` "interrupted",
+each daemon's "stopping on signal"): about 40 s (Fig. 11, two vehicles, speed-up 5). The same
+flight serves both (they were two flights of Fig. 11 up to activation).
 """
 
 from __future__ import annotations
 
 import json
+import os
 import re
 import signal
 import subprocess
@@ -66,17 +69,28 @@ def test_fly_team_is_authenticated(tmp_path: Path) -> None:
             assert st["auth"] == fingerprint, vid
             assert st["rejected"]["by_reason"].get("unsigned", 0) >= 1, (vid, st["rejected"])
             assert st["rejected"]["by_channel"].get("market", 0) == 0, (vid, st["rejected"])
+        pids = json.loads((run_dir / "network.json").read_text())["pids"]
         proc.send_signal(signal.SIGTERM)
         out, _ = proc.communicate(timeout=60)
     finally:
         if proc.poll() is None:
             proc.kill()
+    # SIGTERM mid-flight stops every child and keeps the record
     assert proc.returncode == 130, out
+    for vid, both in pids.items():
+        for what, pid in both.items():
+            assert pid, (vid, what)
+            with pytest.raises(ProcessLookupError):
+                os.kill(pid, 0)
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert summary["run"]["ended"].startswith("interrupted")
+    assert set(summary["vehicles"]) == {"uav1", "uav2"}
     secret = key_file.read_text().strip()
     logs = {vid: (run_dir / "logs" / f"{vid}-companion.log").read_text()
             for vid in ("uav1", "uav2")}
     for vid, log in logs.items():
         assert f"team key loaded (fingerprint {fingerprint})" in log
+        assert "stopping on signal" in log and "Traceback" not in log, vid
         assert re.search(r"refused cmd message from cmd: unsigned", log), vid
         assert "target=evil" not in log and secret not in log
         assert secret not in (run_dir / "config" / f"{vid}.toml").read_text()

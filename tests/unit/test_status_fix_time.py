@@ -1,4 +1,5 @@
-"""A status sample says when its position was true, on a clock a tlog can be read with.
+"""A status sample says when its position was true, on a clock a tlog can be read with; the
+record says when a link that dropped came back, also before the flight began.
 
 `state()`'s `lat`/`lon` are the latest fix the daemon heard; `t` is when it answered. On a
 loaded machine the two are wall seconds apart, speed-up times as many in mission time (at
@@ -51,3 +52,17 @@ def test_the_daemon_clock_offset_is_the_least_gap_between_its_clock_and_the_orch
     assert daemon_clock_offset_s(ev, "uav1") == 5.1
     assert daemon_clock_offset_s(ev, "uav2") == 1.0
     assert daemon_clock_offset_s(ev, "uav3") is None
+
+
+def test_a_dropout_before_activation_is_followed_by_its_link_back(tmp_path: Path) -> None:
+    d, _clock, _stall, _net = daemon(tmp_path)
+    assert d.worker is not None
+    d.worker.close()
+    d.network = None
+    kinds: list[str] = []
+    d._journal = lambda kind, **fields: kinds.append(kind)  # type: ignore[method-assign]
+    d._set_link(True, reason="connected")  # the first connect is no link_back
+    d._set_link(False, reason="telemetry")  # telemetry late at start (a loaded CPU)
+    d._set_link(True, reason="telemetry")
+    assert [k for k in kinds if k in ("dropout", "link_back")] == ["dropout", "link_back"]
+    assert not d._rejoin  # nothing flies yet: nothing to rejoin
