@@ -161,7 +161,9 @@ def test_an_aircraft_whose_companion_died_is_avoided(tmp_path: Path) -> None:
     resolves = [e for e in comp if e["kind"] == "separation_resolve"]
     print("kill:", kill, "resolutions:", resolves)
     assert resolves and resolves[0]["vehicle"] == "uav1", resolves
-    assert resolves[0]["reason"] == "silent_peer" and resolves[0]["t"] > kill["t"], resolves
+    # after the kill on the orchestrator's clock: the event's `t_fly` (uav1's own `t` runs
+    # behind by its activation's latency x speed-up, seconds on a loaded CPU)
+    assert resolves[0]["reason"] == "silent_peer" and resolves[0]["t_fly"] > kill["t"], resolves
     tracks = {v.id: read_tlog(run_dir / f"{v.id}.tlog", v.id) for v in mission.vehicles}
     act = {vid: float(v["activation_sim_s"]) for vid, v in s["run"]["vehicles"].items()}
     closest = closest_3d(mission, tracks, act, float(s["run"]["mission_time_s"]))
