@@ -181,6 +181,7 @@ class Daemon:
         self.active = False
         self.activated_at_s: float | None = None
         self.link_up = False
+        self._dropout_said = False  # a `dropout` was logged: the next link up is a `link_back`
         self.mavsdk_connected = False
         self._last_rx_mono = 0.0
         self._pending: FourItemMission | None = None
@@ -195,6 +196,7 @@ class Daemon:
         self._visited_q: list[str] = []
         self.visited: dict[str, float] = {}  # target -> mission time of the visit
         self._track = VisitTrack()  # position fixes not yet judged for visits
+        self._fix_t: float | None = None  # mission time the latest position fix arrived
         self._rooted_cp: CommitPoint | None = None
         self._shift_seen = 0.0
         # visit times (mission s) of the plan the committed trajectory was last taken from
@@ -380,6 +382,9 @@ class Daemon:
             "link": "up" if self.link_up else "down",
             "autopilot": self.autopilot.personality.value if self.autopilot.personality else None,
             "lat": fin(tel.lat, 7), "lon": fin(tel.lon, 7), "alt_m": fin(tel.alt_rel_m),
+            # `lat`/`lon` are where the aircraft was at `fix_t`, not at `t`: a loaded process
+            # hears its autopilot late and answers late, each wall second speed-up x late
+            "fix_t": None if self._fix_t is None else round(self._fix_t, 2),
             "ground_speed_mps": fin(tel.ground_speed_mps), "heading_deg": fin(tel.heading_deg),
             "mode": tel.mode.value, "armed": tel.armed,
             "mission_item": tel.mission_current, "battery_percent": fin(tel.battery_percent),
@@ -747,6 +752,7 @@ class Daemon:
         """Every position report of an active flight goes on the visit track, with the
         mission time it arrived at."""
         t = self.mission_time()
+        self._fix_t = t
         if t is None or self.mission is None or not self.active or not tel.has_position:
             return
         p = self.mission.frame.to_local(tel.lat, tel.lon)
@@ -787,9 +793,14 @@ class Daemon:
         self.link_up = up
         if not up:
             self.event("dropout", cause=f"no {reason}")
+            self._dropout_said = True
             return
-        if self.generator is not None and self.generator.active:
+        # Every `dropout` is followed by its `link_back`, before activation too (a loaded CPU
+        # starts the telemetry streams late enough for one); only a flight rejoins.
+        flying = self.generator is not None and self.generator.active
+        if self._dropout_said or flying:
             self.event("link_back")
+        if flying:
             self._rejoin = True
             self._rejoin_until = self.clock.now() + FAILSAFE_GRACE_S
         self._command_wake.set()
