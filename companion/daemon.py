@@ -810,7 +810,7 @@ class Daemon:
                     item = keep[1] if keep is not None and keep[0] is pending else 1
                     raw = [pending]  # what `_refreshed` made, before its height
                     done = await self.autopilot.upload(
-                        self._at_height(pending, item), on_retry=self._upload_retry,
+                        self._at_height(pending), on_retry=self._upload_retry,
                         refresh=functools.partial(self._refreshed_at_height, pending, raw),
                         current_item=item)
                     self.upload_ms.append(1000 * (time.monotonic() - t0))
@@ -838,13 +838,13 @@ class Daemon:
             if self._pending is not None or self._need_auto:
                 self._command_wake.set()
 
-    def _at_height(self, mission: FourItemMission, item: int) -> FourItemMission:
-        return mission if self.sep is None else self.sep.for_upload(mission, item)
+    def _at_height(self, mission: FourItemMission) -> FourItemMission:
+        return mission if self.sep is None else self.sep.for_upload(mission)
 
     def _refreshed_at_height(self, stale: FourItemMission,
                              raw: list[FourItemMission]) -> FourItemMission:
         raw[0] = self._refreshed(stale)
-        return self._at_height(raw[0], 1)
+        return self._at_height(raw[0])
 
     def _refreshed(self, stale: FourItemMission) -> FourItemMission:
         """The mission to send after an upload timed out: made again for where the vehicle is

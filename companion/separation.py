@@ -50,15 +50,13 @@ MAX_RANGE_M = 500_000.0  # from home
 HOME_ZONE_FACTOR = 2.0  # within this many loiter radii of home on its final item: circling
 
 
-def at_height(mission: FourItemMission, alt_m: float, layer_alt_m: float,
-              active_item: int = 1) -> FourItemMission:
+def at_height(mission: FourItemMission, alt_m: float, layer_alt_m: float) -> FourItemMission:
     """`mission` with Current, Next and the final Home at `alt_m` (the item 0 Home, never
     flown, at the layer). The final Home follows the commanded height too: near home the
     autopilot runs through Current and Next within seconds, and a final Home at the layer
     took an aircraft moved out of a conflict straight back down into it. A companion that
     dies mid-offset leaves its aircraft circling home at that height, which its peers know
     (its last 4-item mission, heights included, is what they predict it flies)."""
-    del active_item  # (every item ahead flies the commanded height, whichever is active)
     return replace(mission, home=replace(mission.home, alt_m=layer_alt_m),
                    current=replace(mission.current, alt_m=alt_m),
                    next=replace(mission.next, alt_m=alt_m),
@@ -239,8 +237,9 @@ class SeparationFeed:
         self.monitor.handle_timer(now)
         return self.monitor.actions(), self.monitor.drain_events()
 
-    def for_upload(self, mission: FourItemMission, active_item: int = 1) -> FourItemMission:
-        return at_height(mission, self.commanded_alt_m, self.layer_alt_m, active_item)
+    def for_upload(self, mission: FourItemMission) -> FourItemMission:
+        """`mission` at the commanded height: every item ahead flies it, whichever is active."""
+        return at_height(mission, self.commanded_alt_m, self.layer_alt_m)
 
     def uploaded(self, mission: FourItemMission, active_item: int) -> None:
         self.flown, self.flown_item = mission, active_item
@@ -253,7 +252,7 @@ class SeparationFeed:
         if m is None or tel.mode is not FlightMode.AUTO:
             return None
         item = tel.mission_current if tel.mission_current in (1, 2, 3) else self.flown_item
-        want = self.for_upload(m, item)
+        want = self.for_upload(m)
         ahead = range(max(item, 1), 4)
         if all(abs(want.items[i].alt_m - m.items[i].alt_m) <= 0.5 for i in ahead):
             return None

@@ -173,11 +173,10 @@ def test_missions_fly_the_commanded_height_to_the_end() -> None:
     took a moved aircraft back down into the conflict (a head-on flight, 25.5 m apart)."""
     m = mission()
     base = mission_ahead(m, (0.0, 100.0), (0.0, 300.0))
-    for item in (1, 2, 3):
-        up = at_height(base, 130.0, LAYER_M, active_item=item)
-        assert (up.home.alt_m, up.current.alt_m, up.next.alt_m, up.final_home.alt_m) == (
-            100.0, 130.0, 130.0, 130.0)
-        assert (up.current.lat, up.next.lon) == (base.current.lat, base.next.lon)  # same route
+    up = at_height(base, 130.0, LAYER_M)  # whichever item is active
+    assert (up.home.alt_m, up.current.alt_m, up.next.alt_m, up.final_home.alt_m) == (
+        100.0, 130.0, 130.0, 130.0)
+    assert (up.current.lat, up.next.lon) == (base.current.lat, base.next.lon)  # same route
     back = at_height(base, LAYER_M, LAYER_M)
     assert back.final_home.alt_m == LAYER_M  # resumed: home at the layer again
 
@@ -192,7 +191,7 @@ def test_an_offset_asks_for_a_reupload_of_the_mission_flown_keeping_its_item() -
     fly(feeds, aircraft, 30.0)  # predicted a lookahead (60 s) ahead, at 20 s: uav2 climbs
     assert f2.commanded_alt_m == LAYER_M + 30.0
     assert f2.reupload_item(tel) == 2  # on Next: re-upload, stay on Next
-    f2.uploaded(f2.for_upload(flown, 2), 2)
+    f2.uploaded(f2.for_upload(flown), 2)
     assert f2.reupload_item(tel) is None
     assert f2.flown is not None and f2.flown.next.alt_m == LAYER_M + 30.0
     # not in AUTO (RTL, LOITER: the autopilot's own height): no upload changes that
