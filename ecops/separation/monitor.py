@@ -21,11 +21,13 @@ silent without a mission: its last track dead-reckoned, for `forget_after_s`.
   predicted `last_resort_s` before it starts (the mover has not resolved it: no room, or it
   is not running this rule).
 * The move is a height offset from the layer: +step, -step, +2 step, -2 step (step = the
-  vertical minimum), climbs first for a designated mover, descents first when it moves for a
-  higher peer (silent or last resort: the higher one then climbs, so two movers part), within
-  [floor, ceiling]. A candidate is checked against **every** peer's prediction, its own climb
-  or descent included: the first one clear of all is taken; else the first clear of the
-  peers it must give way to; else the one with the least time in conflict.
+  vertical minimum; farther, to the altitude limits, when none of those is clear of every
+  peer: thin layers put other aircraft one and two steps away), climbs first for a
+  designated mover, descents first when it moves for a higher peer (silent or last resort:
+  the higher one then climbs, so two movers part), within [floor, ceiling]. A candidate is
+  checked against **every** peer's prediction, its own climb or descent included: the first
+  one clear of all is taken; else the first clear of the peers it must give way to; else the
+  one with the least time in conflict.
 * The offset is held until returning to the layer (descent or climb included) is predicted
   clear of every peer, continuously for `clear_hold_s`: no oscillation. A move is not
   changed for another before it could have been flown (step / climb rate).
@@ -66,7 +68,8 @@ class MonitorConfig:
     stale_after_s: float = 2.0  # a report older than this: the peer is silent
     forget_after_s: float = 120.0  # a silent peer without a known mission is dropped then
     last_resort_s: float = 20.0
-    max_steps: int = 2  # offsets tried: +-1 .. +-max_steps steps
+    max_steps: int = 2  # offsets tried first: +-1 .. +-max_steps steps (farther ones, to the
+    #                     altitude limits, only when none of these is clear of every peer)
     step_m: float | None = None  # default: the standard's vertical minimum
     silent_uncertainty_m: float = 120.0  # turns the autopilot makes (about a turn diameter)
     silent_growth_mps: float = 1.0  # along-track drift of a silent peer's prediction
@@ -353,19 +356,34 @@ class SeparationMonitor:
                  now: float) -> None:
         # climb first when giving way as the designated mover of a live pair
         mover = any(self._live(p, now) and self._outranks(p) for p in current.obliged)
-        steps = []
-        for k in range(1, self.config.max_steps + 1):
-            up, down = k * self.step_m, -k * self.step_m
-            steps += [up, down] if mover else [down, up]
-        options = [0.0, *steps]
         best: _Assessment | None = None
-        for off in options:
-            alt = self.layer_alt_m + off
-            if not (self.floor_m <= alt <= self.ceiling_m):
-                continue
-            a = current if off == self.offset_m else self._assess(off, preds, now)
-            if best is None or a.cost() < best.cost():
-                best = a
+        # Offsets of 1 .. max_steps steps first; when none of those is clear of every peer,
+        # farther ones, as far as the altitude limits allow. With thin layers (exactly the
+        # vertical minimum apart) the heights one and two steps away are other aircraft's
+        # layers: in a crowd crossing at one place every one of them met someone there, the
+        # least time in conflict was to stay, and nobody moved (a unit test lost separation
+        # that way); the free height three steps up was never looked at.
+        k, far = 1, False
+        while True:
+            up, down = k * self.step_m, -k * self.step_m
+            if not (self.floor_m <= self.layer_alt_m + down
+                    or self.layer_alt_m + up <= self.ceiling_m):
+                break  # both directions beyond the limits: no farther height exists
+            if k > self.config.max_steps:
+                if best is not None and best.clear:
+                    break
+                far = True
+            for off in ([0.0] if k == 1 else []) + ([up, down] if mover else [down, up]):
+                alt = self.layer_alt_m + off
+                if not (self.floor_m <= alt <= self.ceiling_m):
+                    continue
+                a = current if off == self.offset_m else self._assess(off, preds, now)
+                # beyond max_steps only a height clear of every peer is worth the climb
+                if far and not a.clear:
+                    continue
+                if best is None or a.cost() < best.cost():
+                    best = a
+            k += 1
         if best is None or best.offset_m == self.offset_m or best.cost() >= current.cost():
             return
         # A move is held at least as long as flying it takes (step / climb rate) before it is

@@ -662,6 +662,35 @@ def test_move_checked_against_a_third_aircraft_above() -> None:
     assert _offsets(c) == [] and a.actions == []
 
 
+def test_thin_layers_the_mover_skips_an_occupied_layer_for_a_free_one() -> None:
+    """Layers exactly V apart (60, 90, 120 m, floor 60): u8 forced onto u1's 60 m meets it
+    head-on where u2 (90 m) crosses at the same moment. +V would put u8 in u2's layer at the
+    crossing and -V is below the floor: it must climb 2V to the free 120 m, its climb through
+    90 m done long before u2 gets there; u2 and u1 keep their layers."""
+    kw = {"floor": 60.0, "ceiling": 120.0}
+    a = _craft(1, (0.0, 0.0), (20.0, 0.0), alt=60.0, **kw)
+    b = _craft(8, (3000.0, 0.0), (-20.0, 0.0), alt=60.0, **kw)
+    c = _craft(2, (1500.0, 1500.0), (0.0, -20.0), alt=90.0, **kw)
+    assert fly([a, b, c], 120.0) >= -1e-9
+    assert [o for _, o, _ in _offsets(b)][:1] == [60.0], _offsets(b)
+    assert a.actions == [] and c.actions == []
+
+
+def test_thin_layers_with_no_free_height_two_steps_away_the_mover_looks_farther() -> None:
+    """As above, but u3 holds 120 m at the crossing too: +V meets u2, +2V meets u3, the
+    floor allows no descent. Choosing among those by the least time in conflict kept u8 at
+    60 m (a 5 s head-on conflict is shorter than a 7 s crossing) and nobody moved: they met
+    at one height. u8 climbs to the free 150 m instead; no one else moves."""
+    kw = {"floor": 60.0, "ceiling": 150.0}
+    a = _craft(1, (0.0, 0.0), (20.0, 0.0), alt=60.0, **kw)
+    b = _craft(8, (3000.0, 0.0), (-20.0, 0.0), alt=60.0, **kw)
+    c = _craft(2, (1500.0, 1500.0), (0.0, -20.0), alt=90.0, **kw)
+    d = _craft(3, (1500.0, -1500.0), (0.0, 20.0), alt=120.0, **kw)
+    assert fly([a, b, c, d], 140.0) >= -1e-9
+    assert _offsets(b) == [(33.0, 90.0, "priority")]
+    assert a.actions == [] and c.actions == [] and d.actions == []
+
+
 def test_silent_peer_is_avoided_on_the_path_its_autopilot_flies() -> None:
     # u2's companion dies at 5 s; its autopilot turns at Current (1000, 0) east for Next, head
     # on into u1, which flies west along north = 1000. Straight-line extrapolation would not
