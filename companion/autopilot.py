@@ -27,6 +27,7 @@ from mavsdk.asyncio import Autopilot, ComponentType, Configuration, Mavsdk, Mavs
 from mavsdk.asyncio.plugins.action import ActionAsync
 from mavsdk.asyncio.plugins.mission_raw import MissionItem as RawItem
 from mavsdk.asyncio.plugins.mission_raw import MissionRawAsync
+from mavsdk.asyncio.plugins.param import ParamAsync
 from mavsdk.asyncio.plugins.telemetry import FlightMode as MavFlightMode
 from mavsdk.asyncio.plugins.telemetry import TelemetryAsync
 from mavsdk.logging import LogLevel, log_subscribe
@@ -43,8 +44,8 @@ MAV_MISSION_TYPE_MISSION = 0
 
 __all__ = [
     "AutopilotError", "AutopilotLink", "AutopilotRejected", "AutopilotTimeout", "FlightMode",
-    "LinkState", "NotConnected", "Personality", "Telemetry", "mission_items",
-    "route_mavsdk_logs",
+    "LinkState", "NotConnected", "Personality", "RtlAltitude", "Telemetry", "mission_items",
+    "route_mavsdk_logs", "rtl_altitude_params",
 ]
 
 _ = ComponentType  # re-exported by mavsdk.asyncio; we configure ids by hand instead
@@ -64,6 +65,14 @@ class AutopilotRejected(AutopilotError):
 
 class NotConnected(AutopilotError):
     """No autopilot is connected right now."""
+
+
+class _MissingParam(AutopilotError):
+    """The autopilot has no parameter of that name (try the next candidate)."""
+
+
+class _WrongType(AutopilotError):
+    """The parameter is not of the type asked for."""
 
 
 # A mission upload that times out (no answer, or MAVSDK's own retransmissions ran out on a lossy
@@ -86,6 +95,28 @@ class Uploaded:
     current_item: int = 1  # the item made active after the upload
 
 
+@dataclass(frozen=True)
+class RtlAltitude:
+    """The autopilot's RTL altitude parameter: what it held, what was asked, what it reads back
+    (metres above home; the parameter's own unit is `metres_per_unit`)."""
+
+    param: str
+    metres_per_unit: float
+    before_m: float | None  # None: -1 (ArduPilot ALT_HOLD_RTL: "the current altitude")
+    asked_m: float
+    read_m: float | None
+
+    @property
+    def matches(self) -> bool:
+        """It reads back what was asked, to RTL_ALTITUDE_TOLERANCE_M (a float32 and the
+        centimetre parameter round)."""
+        return self.read_m is not None and abs(self.read_m - self.asked_m) <= \
+            RTL_ALTITUDE_TOLERANCE_M
+
+
+RTL_ALTITUDE_TOLERANCE_M = 0.5
+
+
 class Personality(Enum):
     ARDUPILOT = "ardupilot"
     PX4 = "px4"
@@ -102,6 +133,18 @@ class Personality(Enum):
     @property
     def flies_item_zero(self) -> bool:
         return self is not Personality.ARDUPILOT
+
+
+def rtl_altitude_params(personality: Personality) -> tuple[tuple[str, float], ...]:
+    """The parameters that hold the RTL altitude (height above home), in the order tried, with
+    metres per unit. ArduPlane 4.5 and later: RTL_ALTITUDE (m); before: ALT_HOLD_RTL (cm, -1 =
+    return at the current altitude), gone since 4.5. PX4: RTL_RETURN_ALT (m; fixed-wing and
+    multicopter). Another autopilot: none known."""
+    if personality is Personality.ARDUPILOT:
+        return (("RTL_ALTITUDE", 1.0), ("ALT_HOLD_RTL", 0.01))
+    if personality is Personality.PX4:
+        return (("RTL_RETURN_ALT", 1.0),)
+    return ()
 
 
 class FlightMode(Enum):
@@ -218,6 +261,7 @@ class AutopilotLink:
         self._mission: MissionRawAsync | None = None
         self._telemetry: TelemetryAsync | None = None
         self._action: ActionAsync | None = None
+        self._param: ParamAsync | None = None
         self.personality: Personality | None = None
         self.telemetry = Telemetry()
         self.connected = False
@@ -253,6 +297,7 @@ class AutopilotLink:
         self._mission = MissionRawAsync(system)
         self._telemetry = TelemetryAsync(system)
         self._action = ActionAsync(system)
+        self._param = ParamAsync(system)
         self.personality = Personality.of(await system.autopilot_type())
         sysid = int(await system.get_system_id())
         self.connected = True
@@ -366,6 +411,65 @@ class AutopilotLink:
             await self._call("hold (LOITER)", self._action.hold(), self.command_timeout_s)
         else:
             raise ValueError(f"cannot command mode {mode.value}")
+
+    async def set_rtl_altitude(self, alt_m: float) -> RtlAltitude:
+        """Set the autopilot's RTL altitude parameter to `alt_m` above home and read it back.
+
+        The parameter is the personality's (`rtl_altitude_params`); the first that exists is
+        used, with its own type (an int parameter is set as an int in its unit). Raises
+        `AutopilotRejected` when none exists or the autopilot refuses, `AutopilotTimeout`
+        when it does not answer; a value that reads back otherwise is returned (`matches`
+        False), not raised."""
+        param = self._param
+        if param is None or not self.connected:
+            raise NotConnected("autopilot link is down")
+        personality = self.personality or Personality.GENERIC
+        candidates = rtl_altitude_params(personality)
+        if not candidates:
+            raise AutopilotRejected(f"no RTL altitude parameter known for {personality.value}")
+        t = self.command_timeout_s
+        for name, per_unit in candidates:
+            try:
+                raw, is_int = await self._get_param(param, name, t)
+            except _MissingParam:
+                continue
+            before = None if raw < 0 else raw * per_unit
+            units = alt_m / per_unit
+            if is_int:
+                await self._call(f"set {name}", param.set_param_int(name, round(units)), t)
+            else:
+                await self._call(f"set {name}", param.set_param_float(name, float(units)), t)
+            back, _ = await self._get_param(param, name, t)
+            read = None if back < 0 else back * per_unit
+            return RtlAltitude(name, per_unit, before, float(alt_m), read)
+        names = ", ".join(n for n, _ in candidates)
+        raise AutopilotRejected(f"the autopilot has none of {names}")
+
+    async def _get_param(self, param: ParamAsync, name: str,
+                         timeout_s: float) -> tuple[float, bool]:
+        """(value, is an int parameter). Float first; WRONG_TYPE: int."""
+        try:
+            return float(await self._call_param(f"read {name}",
+                                                param.get_param_float(name), timeout_s)), False
+        except _WrongType:
+            pass
+        return float(await self._call_param(f"read {name}", param.get_param_int(name),
+                                            timeout_s)), True
+
+    async def _call_param(self, what: str, call: Awaitable[T], timeout_s: float) -> T:
+        try:
+            return await asyncio.wait_for(call, timeout_s)
+        except TimeoutError:
+            raise AutopilotTimeout(f"{what}: no answer within {timeout_s:g} s") from None
+        except MavsdkError as exc:
+            result = getattr(getattr(exc, "result", None), "name", "")
+            if result == "DOES_NOT_EXIST":
+                raise _MissingParam(what) from None
+            if result in ("WRONG_TYPE", "TYPE_MISMATCH"):
+                raise _WrongType(what) from None
+            if result in _RETRYABLE_RESULTS:
+                raise AutopilotTimeout(f"{what}: {result}") from None
+            raise AutopilotRejected(f"{what}: {exc}") from None
 
     async def _call(self, what: str, call: Awaitable[T], timeout_s: float) -> T:
         try:

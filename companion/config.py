@@ -69,6 +69,9 @@ class VehicleConfig:
     team: str
     scenario: Path | None = None  # mission file to load at start; else the ground station sends it
     altitude_m: float | None = None  # cruise altitude above home; default: the scenario start's
+    # Set the autopilot's RTL altitude (ArduPlane RTL_ALTITUDE / ALT_HOLD_RTL, PX4
+    # RTL_RETURN_ALT) to this vehicle's altitude layer at mission load, and read it back.
+    set_rtl_altitude: bool = True
 
 
 @dataclass(frozen=True)
@@ -380,9 +383,11 @@ def parse_config(text: str, source: str = "<string>", *, base_dir: Path | None =
             raise v.fail("scenario", scenario_text,
                          "no such file" if not os.path.lexists(scenario) else problem)
     altitude_m = v.number("altitude_m", None, lo=10.0, hi=MAX_HEIGHT_M)  # as a scenario start
+    set_rtl = bool(v.get("set_rtl_altitude", bool, True))
     v.finish()
     assert vid is not None and team is not None
-    vehicle = VehicleConfig(id=vid, team=team, scenario=scenario, altitude_m=altitude_m)
+    vehicle = VehicleConfig(id=vid, team=team, scenario=scenario, altitude_m=altitude_m,
+                            set_rtl_altitude=set_rtl)
 
     m = root.table_of("mavlink")
     url = m.string("url", required=True, check=check_mavlink_url)

@@ -114,6 +114,12 @@ class _Stream:
     last_wall_s: float = -1e9
 
 
+# The RTL altitude parameters (height above home, m) of each personality: settable; the
+# companion sets its altitude layer there.
+RTL_ALTITUDE_PARAMS = frozenset({"RTL_ALTITUDE", "RTL_RETURN_ALT"})
+MAX_RTL_REL_ALT_M = 5000.0
+
+
 class AutopilotServer:
     def __init__(self, vehicle: Vehicle, cfg: ServerConfig) -> None:
         self.v = vehicle
@@ -303,13 +309,25 @@ class AutopilotServer:
                 return
 
     def _on_param_set(self, msg: Message, src: tuple[int, int], link: int, wall_s: float) -> None:
-        # Parameters are read-only here: echoing the unchanged value tells the GCS so.
+        # The RTL altitude is settable (a companion staggers it by altitude layer) and flown
+        # from then on; every other parameter is read-only here: echoing the unchanged value
+        # tells the GCS so.
         name = msg.param_id.rstrip("\x00") if isinstance(msg.param_id, str) else ""
         for i, (pname, _) in enumerate(self._params):
-            if pname == name:
-                self.send(self._param_value(i), link)
-                self.statustext(ML.MAV_SEVERITY_WARNING, f"{name} is read-only in SITL")
-                return
+            if pname != name:
+                continue
+            value = float(msg.param_value)
+            if name in RTL_ALTITUDE_PARAMS and math.isfinite(value) and \
+                    0.0 <= value <= MAX_RTL_REL_ALT_M:
+                self.v.rtl_rel_alt_m = value
+                self._params[i] = (name, value)
+                self.statustext(ML.MAV_SEVERITY_INFO, f"{name} set to {value:g}")
+            else:
+                self.statustext(ML.MAV_SEVERITY_WARNING, f"{name} is read-only in SITL"
+                                if name not in RTL_ALTITUDE_PARAMS
+                                else f"{name} = {value!r} refused")
+            self.send(self._param_value(i), link)
+            return
 
     # ----- incoming: modes and commands ---------------------------------------------------
     def _on_set_mode(self, msg: Message, src: tuple[int, int], link: int, wall_s: float) -> None:

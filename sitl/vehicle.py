@@ -148,6 +148,9 @@ class NavStatus:
 class Vehicle:
     def __init__(self, cfg: VehicleConfig) -> None:
         self.cfg = cfg
+        # The RTL altitude above home: the autopilot's parameter (RTL_ALTITUDE / RTL_RETURN_ALT),
+        # which a companion may set over MAVLink; every RTL, the failsafe's too, flies it.
+        self.rtl_rel_alt_m = cfg.rtl_rel_alt_m
         self.home = cfg.home
         self.frame = LocalTangent(cfg.home.lat_deg, cfg.home.lon_deg)
         self.fdm = Fdm(terrain_alt_m=cfg.home.alt_msl_m)
@@ -433,7 +436,7 @@ class Vehicle:
         nav.on_leg = False
         if self.mode is Mode.RTL:
             home = self.frame.to_ne(self.home.lat_deg, self.home.lon_deg)
-            alt_dem = self.home.alt_msl_m + self.cfg.rtl_rel_alt_m
+            alt_dem = self.home.alt_msl_m + self.rtl_rel_alt_m
             loiter = home
         elif self.mode in (Mode.LOITER, Mode.GUIDED, Mode.MANUAL) or (
             self.mode is Mode.AUTO and (self.mission_complete or not self.mission)

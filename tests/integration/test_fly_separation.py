@@ -20,6 +20,7 @@ from __future__ import annotations
 import itertools
 import json
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -171,3 +172,76 @@ def test_an_aircraft_whose_companion_died_is_avoided(tmp_path: Path) -> None:
     tol = float(team["separation_standard"]["height_keeping_tolerance_m"])
     assert all(d >= 30.0 - tol for d, _ in closest.values()), closest
     assert "SEPARATION LOST" not in out and "Traceback" not in out
+
+
+EIGHT = Path(__file__).with_name("data") / "sep-8-thin.toml"
+EIGHT_LAYERS = {f"uav{i + 1}": 60.0 + 30.0 * i for i in range(8)}
+
+
+def _fly_eight(tmp_path: Path, name: str, extra: tuple[str, ...] = ()) -> tuple[
+        Mission, Path, dict[str, Any], str, dict[str, tuple[float, float]]]:
+    """Fly the eight on thin layers; checks what every flight of them must show: the record
+    complete, every target visited, all home, the judge's verdict ok, and every pair at least
+    30 m apart in 3-D (less the height-keeping tolerance) on the independent 0.1 s grid."""
+    mission = parse_scenario(EIGHT.read_bytes(), str(EIGHT))
+    assert {v.id: mission.layer_height_m(v.id) for v in mission.vehicles} == EIGHT_LAYERS
+    run_dir = tmp_path / name
+    # Speed-up 5: at 8 the eight daemons and SITLs on two cores planned slower (mission 345 s
+    # sim against 232 s of the time limit's 400) and took longer in wall time too.
+    rc, out, _ = run_fly(EIGHT, run_dir, 5.0, extra=extra)
+    s = check_record(run_dir, mission)
+    team = s["team"]
+    assert team["separation_lost"] is False, team["separation_conflicts"]
+    assert team["separation_conflicts_total"] == 0 and team["verdict"] == "ok", team
+    assert "SEPARATION LOST" not in out and "Traceback" not in out
+    assert rc == 0, out
+    tracks = {v.id: read_tlog(run_dir / f"{v.id}.tlog", v.id) for v in mission.vehicles}
+    act = {vid: float(v["activation_sim_s"]) for vid, v in s["run"]["vehicles"].items()}
+    closest = closest_3d(mission, tracks, act, float(s["run"]["mission_time_s"]))
+    (tmp_path / f"{name}-closest.json").write_text(json.dumps(closest))
+    worst = min(closest.items(), key=lambda kv: kv[1][0])
+    print(f"{name}: wall {s['run']['wall_s']} s, mission {s['run']['mission_time_s']} s, "
+          f"judge's min separation {team['min_separation_m']} m "
+          f"({team['min_separation_pair']}), closest pair on the grid {worst}")
+    tol = float(team["separation_standard"]["height_keeping_tolerance_m"])
+    assert all(d >= 30.0 - tol for d, _ in closest.values()), closest
+    return mission, run_dir, s, out, closest
+
+
+def test_eight_aircraft_on_thin_layers_keep_separation(tmp_path: Path) -> None:
+    """Eight aircraft on layers exactly the vertical minimum apart, filling [min_height_m,
+    max_height_m] (60..270 m), holding on one ring with overlapping circles, crossing it to
+    and from the targets and circling home together at the end. The layers alone keep them
+    apart: each flies only its layer, and the in-flight rule has nothing to resolve."""
+    _, run_dir, _, _, _ = _fly_eight(tmp_path, "eight")
+    events = read_jsonl(run_dir / "events.jsonl")
+    [load] = [e for e in events if e["kind"] == "mission_load"]
+    assert load["layers_m"] == EIGHT_LAYERS
+    resolves = [e for e in events if e["kind"] == "separation_resolve"]
+    print("resolutions:", len(resolves), resolves)
+    tracks = {vid: read_tlog(run_dir / f"{vid}.tlog", vid) for vid in EIGHT_LAYERS}
+    for vid, tr in tracks.items():
+        uploaded = {round(z, 1) for u in tr.uploads if u.accepted for *_, z, _ in
+                    u.items.values()}
+        if not any(e["vehicle"] == vid for e in resolves):
+            assert uploaded == {EIGHT_LAYERS[vid]}, (vid, uploaded)
+
+
+def test_eight_aircraft_two_forced_to_one_height_resolved_in_the_crowd(
+        tmp_path: Path) -> None:
+    """uav8 forced onto uav1's 60 m (`--altitude uav8=60`): ring neighbours, holding circles
+    overlapping, so the in-flight rule must act at once, in a crowd on thin layers: uav8 (the
+    higher id) moves; -V is below the floor and +V (90 m) is uav2's layer, whose circle
+    comes within 52 m of uav8's. Every move uav8 takes is judged against all seven peers,
+    and the whole flight keeps separation."""
+    _, run_dir, _, _, _ = _fly_eight(tmp_path, "eight-forced", ("--altitude", "uav8=60"))
+    events = read_jsonl(run_dir / "events.jsonl")
+    comp = [e for e in events if e.get("source") == "companion"]
+    resolves = [e for e in comp if e["kind"] == "separation_resolve"]
+    print("resolutions:", len(resolves), [(e["t"], e["vehicle"], e["offset_m"], e["alt_m"],
+                                           e["reason"], e["peers"]) for e in resolves])
+    assert resolves and resolves[0]["vehicle"] == "uav8", resolves
+    assert resolves[0]["reason"] == "priority" and "uav1" in resolves[0]["peers"]
+    assert not [e for e in comp if e["kind"] == "separation_separation_lost"]
+    # uav1 keeps its layer unless as the last resort
+    assert all(e["reason"] == "last_resort" for e in resolves if e["vehicle"] == "uav1")

@@ -69,7 +69,13 @@ def test_full_config() -> None:
     assert cfg.zenoh.connect == ("tcp/192.168.1.10:7447", "tcp/192.168.1.11:7447")
     assert cfg.runtime.speedup == 10.0 and cfg.runtime.log_level == "debug"
     assert cfg.vehicle.altitude_m == 120.0
+    assert cfg.vehicle.set_rtl_altitude is True  # default: the daemon sets it to the layer
     assert cfg.timing.standard_waypoints == 30
+
+
+def test_rtl_altitude_can_be_left_alone() -> None:
+    text = MINIMAL.replace('team = "alpha"', 'team = "alpha"\nset_rtl_altitude = false')
+    assert parse_config(text, "x.toml", env={}).vehicle.set_rtl_altitude is False
 
 
 @pytest.mark.parametrize(
@@ -82,6 +88,10 @@ def test_full_config() -> None:
         (("team = \"alpha\"", "team = \"al pha\""), "vehicle.team = 'al pha'"),
         (("team = \"alpha\"", "team = \"alpha\"\ncolour = 1"), "vehicle.colour: unknown key"),
         (("team = \"alpha\"\n", ""), "vehicle.team: required key is missing"),
+        (("team = \"alpha\"", "team = \"alpha\"\nset_rtl_altitude = 1"),
+         "vehicle.set_rtl_altitude = 1: expected a boolean"),
+        (("team = \"alpha\"", "team = \"alpha\"\nset_rtl_altitude = \"no\""),
+         "vehicle.set_rtl_altitude = 'no': expected a boolean"),
         (("system_id = 1", "system_id = 1\n[zenoh]\nlease_s = 0.1"), "zenoh.lease_s = 0.1"),
         (("system_id = 1", "system_id = 1\n[zenoh]\nlisten = ['7447']"), "zenoh.listen = '7447'"),
         (("system_id = 1", "system_id = 1\n[runtime]\nspeedup = -1"), "runtime.speedup = -1"),
