@@ -54,6 +54,7 @@ from companion.autopilot import (
     AutopilotTimeout,
     FlightMode,
     LinkState,
+    NotConnected,
     Telemetry,
 )
 from companion.config import CompanionConfig
@@ -105,6 +106,7 @@ log = logging.getLogger("companion")
 
 LINK_STALE_SIM_S = 3.0  # no telemetry for this long (sim) = link down, like MAVSDK's 3 s
 LINK_STALE_MIN_WALL_S = 0.75  # ...but never react to less than this much wall-clock silence
+RTL_ALTITUDE_ATTEMPTS = 3  # a set/read of the RTL altitude that timed out, tried again
 MAVSDK_CLOSE_WALL_S = 1.0  # SIGTERM must end the process within 2 s
 HARD_STOP_WALL_S = 1.6  # ...whatever happens: then zenoh is closed and the process exits
 STATE_SAVE_WALL_S = 5.0  # state.json in the state directory at most this often
@@ -227,6 +229,12 @@ class Daemon:
         self._replay_writing: threading.Thread | None = None
         self.sep: SeparationFeed | None = None  # the in-flight separation rule, with a mission
         self._sep_keep: tuple[FourItemMission, int] | None = None  # a re-upload at a new height
+        # The autopilot's RTL altitude, set to the layer at mission load ([vehicle]
+        # set_rtl_altitude): the height still to set (None: nothing to do), the attempts that
+        # timed out, and what happened, for state.json.
+        self._rtl_want_m: float | None = None
+        self._rtl_timeouts = 0
+        self.rtl_altitude: dict[str, Any] | None = None
 
     # --- mission -----------------------------------------------------------------------------
 
@@ -320,6 +328,13 @@ class Daemon:
                                   config=MonitorConfig(stale_after_s=stale_s))
         self.event("mission_loaded", mission=mission.name, source=mission.source,
                    targets=len(mission.targets), altitude_m=round(alt, 1))
+        # Its own RTL and failsafe returns fly the layer too: the autopilot's parameter is set
+        # (by the command loop, between uploads, once the link is up) and read back.
+        if self.cfg.vehicle.set_rtl_altitude:
+            self._rtl_want_m, self._rtl_timeouts = alt, 0
+            self._command_wake.set()
+        else:
+            self.rtl_altitude = {"set": False, "asked_m": None}
 
     # --- events and state --------------------------------------------------------------------
 
@@ -405,6 +420,7 @@ class Daemon:
             "rejected": self.rejected(),
             "separation": None if self.sep is None else self.sep.published(
                 tel, self.clock.now(), active=self.active),
+            "rtl_altitude": self.rtl_altitude,
         }
 
     def rejected(self) -> dict[str, Any]:
@@ -800,6 +816,8 @@ class Daemon:
                     self._need_auto = True
                     self.event("rejoin", current=mission.current_index,
                                late_s=round(self.generator.time_shift_s - self._shift_seen, 1))
+            if self._rtl_want_m is not None:
+                await self._set_rtl_altitude(self._rtl_want_m)
             pending = self._pending
             try:
                 if pending is not None:
@@ -837,6 +855,54 @@ class Daemon:
                 self._command_wake.set()
             if self._pending is not None or self._need_auto:
                 self._command_wake.set()
+
+    async def _set_rtl_altitude(self, alt_m: float) -> None:
+        """Set the autopilot's RTL altitude to `alt_m` and read it back: `rtl_altitude_set`,
+        or `rtl_altitude_mismatch` and a WARNING when it reads back otherwise or the autopilot
+        refuses or has no such parameter. Link down: tried again when it is back; a timeout:
+        up to RTL_ALTITUDE_ATTEMPTS times."""
+        try:
+            r = await self.autopilot.set_rtl_altitude(alt_m)
+        except NotConnected:
+            return  # the link's return wakes the command loop again
+        except AutopilotTimeout as exc:
+            self._rtl_timeouts += 1
+            if self._rtl_timeouts < RTL_ALTITUDE_ATTEMPTS:
+                log.warning("RTL altitude: %s (attempt %d of %d)", exc, self._rtl_timeouts,
+                            RTL_ALTITUDE_ATTEMPTS)
+                self._command_wake.set()
+                return
+            self._rtl_failed(alt_m, str(exc))
+            return
+        except AutopilotError as exc:
+            self._rtl_failed(alt_m, str(exc))
+            return
+        if self._rtl_want_m == alt_m:
+            self._rtl_want_m = None
+        fields = {"param": r.param, "alt_m": round(alt_m, 2),
+                  "read_m": None if r.read_m is None else round(r.read_m, 2),
+                  "before_m": None if r.before_m is None else round(r.before_m, 2)}
+        self.rtl_altitude = {"set": True, "asked_m": fields["alt_m"], "ok": r.matches,
+                             "param": r.param, "read_m": fields["read_m"],
+                             "before_m": fields["before_m"], "error": None}
+        if r.matches:
+            self.event("rtl_altitude_set", **fields)
+            return
+        log.warning("the autopilot's %s reads back %s, not the altitude layer %g m: its own RTL "
+                    "and failsafe returns may not keep separation", r.param,
+                    "-1 (the current altitude)" if r.read_m is None else f"{r.read_m:g} m",
+                    alt_m)
+        self.event("rtl_altitude_mismatch", **fields, error=None)
+
+    def _rtl_failed(self, alt_m: float, error: str) -> None:
+        if self._rtl_want_m == alt_m:
+            self._rtl_want_m = None
+        log.warning("cannot set the autopilot's RTL altitude to the altitude layer %g m: %s; "
+                    "its own RTL and failsafe returns may not keep separation", alt_m, error)
+        self.rtl_altitude = {"set": True, "asked_m": round(alt_m, 2), "ok": False,
+                             "param": None, "read_m": None, "before_m": None, "error": error}
+        self.event("rtl_altitude_mismatch", alt_m=round(alt_m, 2), param=None, read_m=None,
+                   before_m=None, error=error)
 
     def _at_height(self, mission: FourItemMission) -> FourItemMission:
         return mission if self.sep is None else self.sep.for_upload(mission)

@@ -151,8 +151,9 @@ class FlyOptions:
     # RUN_DIR may hold an earlier run record, which is removed first (sitl.rundir).
     overwrite: bool = False
     # Heights above home that replace vehicles' altitude layers (their companions' `[vehicle]
-    # altitude_m`, their SITLs' holding and RTL altitude): aircraft at one height, for testing
-    # the in-flight separation rule. Layers assure separation; these do not.
+    # altitude_m`, so also the RTL altitude the daemon sets; their SITLs' holding): aircraft
+    # at one height, for testing the in-flight separation rule. Layers assure separation;
+    # these do not.
     altitude_m: dict[str, float] = field(default_factory=dict)
 
 
@@ -305,7 +306,9 @@ class Fly:
         home = self.mission.home
         start = v.spec.start
         # Each SITL holds at its vehicle's altitude layer (height above home, which the SITL
-        # takes) and its own RTL/failsafe returns and circles home there too.
+        # takes). Its RTL altitude is NOT given here: the daemon sets the autopilot's
+        # RTL_ALTITUDE / RTL_RETURN_ALT to the layer at mission load, as on a real aircraft,
+        # so a flight shows that it does (the SITL's default is 100 m).
         height = self.opts.altitude_m.get(v.id, self.mission.layer_height_m(v.id))
         # OPTION=VALUE for values that may start with a minus (southern latitudes, western
         # longitudes): never read as an option, by whatever parser the child has.
@@ -317,7 +320,7 @@ class Fly:
                 "--out", f"udpout:127.0.0.1:{v.relay_port}",
                 "--tlog", str(self.run_dir / f"{v.id}.tlog"),
                 "--cruise-speed", f"{v.spec.cruise_speed_mps:g}",
-                "--endurance", f"{v.spec.endurance_s:g}", f"--rtl-alt={height!r}",
+                "--endurance", f"{v.spec.endurance_s:g}",
                 *self._loss_args(v),
                 # The failsafe watches the companion from its first heartbeat (ArduPilot's
                 # SYSID_MYGCS), not only once it commanded something: a daemon that dies before

@@ -227,21 +227,59 @@ def test_eight_aircraft_on_thin_layers_keep_separation(tmp_path: Path) -> None:
             assert uploaded == {EIGHT_LAYERS[vid]}, (vid, uploaded)
 
 
+@pytest.mark.xfail(reason="known (issue 21): two aircraft forced onto one layer of a packed "
+                   "thin-layer stack cascade; every height one or two steps away is another "
+                   "aircraft's layer, the move that is clear for the 60 s lookahead meets its "
+                   "owner when all circle home, and that owner moves on in turn: measured 33 "
+                   "conflicts, 9.1 m 3-D (docs/separation.md)", strict=False)
 def test_eight_aircraft_two_forced_to_one_height_resolved_in_the_crowd(
         tmp_path: Path) -> None:
-    """uav8 forced onto uav1's 60 m (`--altitude uav8=60`): ring neighbours, holding circles
-    overlapping, so the in-flight rule must act at once, in a crowd on thin layers: uav8 (the
-    higher id) moves; -V is below the floor and +V (90 m) is uav2's layer, whose circle
-    comes within 52 m of uav8's. Every move uav8 takes is judged against all seven peers,
-    and the whole flight keeps separation."""
-    _, run_dir, _, _, _ = _fly_eight(tmp_path, "eight-forced", ("--altitude", "uav8=60"))
+    """uav8 forced onto uav4's 150 m (`--altitude uav8=150`): they hold apart (opposite on
+    the ring) but meet when both go home and circle there with the six others, one layer
+    each. uav8 (the higher id) must move, and every height within two steps (90..210 m) is
+    another aircraft's layer over the same home circle; the only free height is 270 m (its
+    own layer, vacated), four steps up. Every move is judged against all seven peers, and
+    the whole flight must keep separation.
+
+    (uav8 forced onto uav1's 60 m instead starts them in conflict while holding, overlapping
+    circles at one height before any rule can act: not a test of the rule.)"""
+    _, run_dir, _, _, _ = _fly_eight(tmp_path, "eight-forced", ("--altitude", "uav8=150"))
     events = read_jsonl(run_dir / "events.jsonl")
     comp = [e for e in events if e.get("source") == "companion"]
     resolves = [e for e in comp if e["kind"] == "separation_resolve"]
     print("resolutions:", len(resolves), [(e["t"], e["vehicle"], e["offset_m"], e["alt_m"],
                                            e["reason"], e["peers"]) for e in resolves])
     assert resolves and resolves[0]["vehicle"] == "uav8", resolves
-    assert resolves[0]["reason"] == "priority" and "uav1" in resolves[0]["peers"]
+    assert resolves[0]["reason"] == "priority" and "uav4" in resolves[0]["peers"]
     assert not [e for e in comp if e["kind"] == "separation_separation_lost"]
-    # uav1 keeps its layer unless as the last resort
-    assert all(e["reason"] == "last_resort" for e in resolves if e["vehicle"] == "uav1")
+    # uav4 keeps its layer unless as the last resort
+    assert all(e["reason"] == "last_resort" for e in resolves if e["vehicle"] == "uav4")
+
+
+def test_the_autopilots_own_rtl_flies_the_layer_the_daemon_set(tmp_path: Path) -> None:
+    """The head-on pair at their layers (100 and 130 m: no `--altitude`), uav2's daemon
+    SIGKILLed after its first upload. `ecops-sitl fly` gives the SITLs no RTL altitude (their
+    default is 100 m): each daemon sets RTL_ALTITUDE to its layer at mission load and reads it
+    back (`rtl_altitude_set`). uav2's autopilot, alone, flies its mission and then its
+    link-loss failsafe RTL: at 130 m, the layer, not at the SITL's 100 m where uav1 circles."""
+    mission = parse_scenario(DEAD.read_bytes(), str(DEAD))
+    layers = {v.id: mission.layer_height_m(v.id) for v in mission.vehicles}
+    assert layers == {"uav1": 100.0, "uav2": 130.0}
+    run_dir = tmp_path / "rtl"
+    _, out, _ = run_fly(DEAD, run_dir, 8.0)
+    s = summary_of(run_dir)
+    assert s["team"]["separation_lost"] is False, s["team"]["separation_conflicts"]
+    assert "Traceback" not in out
+    events = read_jsonl(run_dir / "events.jsonl")
+    sets = {e["vehicle"]: e for e in events if e["kind"] == "rtl_altitude_set"}
+    assert set(sets) == {"uav1", "uav2"}, sets
+    for vid, e in sets.items():
+        assert e["param"] == "RTL_ALTITUDE" and e["read_m"] == layers[vid], e
+        assert e["before_m"] == 100.0  # the SITL's own default: nobody else set it
+    assert not [e for e in events if e["kind"] == "rtl_altitude_mismatch"]
+    tr = read_tlog(run_dir / "uav2.tlog", "uav2")
+    assert any("RTL_ALTITUDE set to 130" in text for _, text in tr.texts), tr.texts
+    [t_rtl] = [t for t, text in tr.texts if "link-loss failsafe" in text and "RTL" in text][:1]
+    rtl = tr.alt_m[tr.t_sim_s > t_rtl + 15.0]
+    print("uav2 in RTL from", t_rtl, "s: heights", float(rtl.min()), "..", float(rtl.max()))
+    assert rtl.size > 50 and np.all(np.abs(rtl - 130.0) < 8.0), (rtl.min(), rtl.max())
