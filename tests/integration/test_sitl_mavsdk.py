@@ -14,6 +14,7 @@ import subprocess
 import sys
 from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import pytest
 from mavsdk.asyncio import Configuration, Mavsdk
@@ -22,6 +23,8 @@ from mavsdk.asyncio.plugins.telemetry import TelemetryAsync
 from mavsdk.plugins.mission_raw import MissionItem
 from mavsdk.plugins.telemetry import FlightMode
 
+from companion.autopilot import AutopilotLink
+from companion.autopilot import FlightMode as CompanionMode
 from tests.integration.sitl_process import (
     LineReader,
     ll,
@@ -174,3 +177,44 @@ def test_mavsdk_flies_four_item_missions(
     current = [r.msg.seq for r in sent if r.msg.get_type() == "MISSION_CURRENT"
                and t_accepted <= r.t_s < reached[1].t_s]
     assert current and current[-1] == 1 and set(current) <= {0, 1}, current
+
+
+async def _rtl_altitude(port: int) -> tuple[Any, Any, list[float]]:
+    link = AutopilotLink(f"udpin://127.0.0.1:{port}", system_id=SYSID, component_id=191)
+    try:
+        await link.connect()
+        for name, coro in link.coroutines().items():
+            asyncio.get_running_loop().create_task(coro, name=name)
+        first = await link.set_rtl_altitude(137.0)
+        again = await link.set_rtl_altitude(137.0)  # idempotent: before = what was set
+        await link.set_mode(CompanionMode.RTL)
+        heights: list[float] = []
+        for _ in range(400):  # 40 s wall at most; at speed-up 20 the climb takes ~2 s
+            await asyncio.sleep(0.1)
+            heights.append(link.telemetry.alt_rel_m)
+            if len(heights) > 100 and abs(heights[-1] - 137.0) < 3.0:
+                break
+        return first, again, heights
+    finally:
+        for task in asyncio.all_tasks():
+            if task is not asyncio.current_task():
+                task.cancel()
+        link.close()
+
+
+@pytest.mark.parametrize(("autopilot", "param"),
+                         [("ardupilot", "RTL_ALTITUDE"), ("px4", "RTL_RETURN_ALT")])
+def test_the_adapter_sets_the_rtl_altitude_and_rtl_flies_it(
+    autopilot: str, param: str, tmp_path: Path, free_port: Callable[[], int]
+) -> None:
+    """`AutopilotLink.set_rtl_altitude` (MAVSDK's param plugin) sets the personality's RTL
+    altitude parameter, reads it back, and the SITL's RTL then climbs to it (its own default,
+    `--rtl-alt`, is 100 m)."""
+    port = free_port()
+    with run_sitl(tmp_path, "--out", f"udpout:127.0.0.1:{port}", "--speedup", "20",
+                  "--autopilot", autopilot, "--instance", str(SYSID), "--rtl-alt", "100"):
+        first, again, heights = asyncio.run(_rtl_altitude(port))
+    assert (first.param, first.before_m, first.read_m, first.matches) == (param, 100.0, 137.0,
+                                                                          True), first
+    assert again.before_m == 137.0 and again.matches
+    assert abs(heights[-1] - 137.0) < 3.0, heights[-20:]
