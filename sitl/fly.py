@@ -155,6 +155,9 @@ class FlyOptions:
     # at one height, for testing the in-flight separation rule. Layers assure separation;
     # these do not.
     altitude_m: dict[str, float] = field(default_factory=dict)
+    # Start every SITL with its own default RTL altitude (100 m), not the layer: the daemons'
+    # setting of the autopilot's parameter is then all that makes an RTL fly the layer.
+    sitl_default_rtl: bool = False
 
 
 class Fly:
@@ -306,9 +309,11 @@ class Fly:
         home = self.mission.home
         start = v.spec.start
         # Each SITL holds at its vehicle's altitude layer (height above home, which the SITL
-        # takes). Its RTL altitude is NOT given here: the daemon sets the autopilot's
-        # RTL_ALTITUDE / RTL_RETURN_ALT to the layer at mission load, as on a real aircraft,
-        # so a flight shows that it does (the SITL's default is 100 m).
+        # takes), and its RTL altitude starts there too, as on an aircraft set up for its
+        # layer: a link-loss failsafe can come before the daemon has loaded the mission and
+        # set RTL_ALTITUDE / RTL_RETURN_ALT itself (seen under load: an RTL at the SITL's
+        # default 100 m took one aircraft down through its neighbours' layers). With
+        # `sitl_default_rtl` the SITL keeps its default and only the daemon sets it.
         height = self.opts.altitude_m.get(v.id, self.mission.layer_height_m(v.id))
         # OPTION=VALUE for values that may start with a minus (southern latitudes, western
         # longitudes): never read as an option, by whatever parser the child has.
@@ -321,6 +326,7 @@ class Fly:
                 "--tlog", str(self.run_dir / f"{v.id}.tlog"),
                 "--cruise-speed", f"{v.spec.cruise_speed_mps:g}",
                 "--endurance", f"{v.spec.endurance_s:g}",
+                *([] if self.opts.sitl_default_rtl else [f"--rtl-alt={height!r}"]),
                 *self._loss_args(v),
                 # The failsafe watches the companion from its first heartbeat (ArduPilot's
                 # SYSID_MYGCS), not only once it commanded something: a daemon that dies before
@@ -1021,6 +1027,10 @@ def add_fly_arguments(p: Any) -> None:
                         "(holding, missions, RTL): aircraft at one height, to test the "
                         "in-flight separation rule; repeatable")
     p.add_argument("--quiet", action="store_true", help="no progress line")
+    p.add_argument("--sitl-default-rtl", action="store_true",
+                   help="start each SITL with its default RTL altitude (100 m) instead of its "
+                        "layer: only the daemon's setting of the parameter makes an RTL fly "
+                        "the layer (tests that it does)")
     p.add_argument("--unauthenticated", action="store_true",
                    help="run the team without a key (default: a fresh key per run in "
                         "RUN_DIR/config/team.key signs every market message and command)")
@@ -1087,7 +1097,8 @@ def fly_main(ns: Any) -> int:
                       hold_s=ns.hold, time_limit_s=ns.time_limit, progress=not ns.quiet,
                       pictures=not ns.no_pictures, netns=ns.netns, overwrite=ns.overwrite,
                       authenticate=not getattr(ns, "unauthenticated", False),
-                      altitude_m=altitudes)
+                      altitude_m=altitudes,
+                      sitl_default_rtl=bool(getattr(ns, "sitl_default_rtl", False)))
     from ecops.scenario import layer_notes
 
     for note in layer_notes(mission):

@@ -258,15 +258,16 @@ def test_eight_aircraft_two_forced_to_one_height_resolved_in_the_crowd(
 
 def test_the_autopilots_own_rtl_flies_the_layer_the_daemon_set(tmp_path: Path) -> None:
     """The head-on pair at their layers (100 and 130 m: no `--altitude`), uav2's daemon
-    SIGKILLed after its first upload. `ecops-sitl fly` gives the SITLs no RTL altitude (their
-    default is 100 m): each daemon sets RTL_ALTITUDE to its layer at mission load and reads it
-    back (`rtl_altitude_set`). uav2's autopilot, alone, flies its mission and then its
-    link-loss failsafe RTL: at 130 m, the layer, not at the SITL's 100 m where uav1 circles."""
+    SIGKILLed after its first upload. `--sitl-default-rtl`: the SITLs keep their default RTL
+    altitude (100 m), not their layers; each daemon sets RTL_ALTITUDE to its layer at mission
+    load and reads it back (`rtl_altitude_set`). uav2's autopilot, alone, flies its mission
+    and then its link-loss failsafe RTL: at 130 m, the layer, not at the SITL's 100 m where
+    uav1 circles."""
     mission = parse_scenario(DEAD.read_bytes(), str(DEAD))
     layers = {v.id: mission.layer_height_m(v.id) for v in mission.vehicles}
     assert layers == {"uav1": 100.0, "uav2": 130.0}
     run_dir = tmp_path / "rtl"
-    _, out, _ = run_fly(DEAD, run_dir, 8.0)
+    _, out, _ = run_fly(DEAD, run_dir, 8.0, extra=("--sitl-default-rtl",))
     s = summary_of(run_dir)
     assert s["team"]["separation_lost"] is False, s["team"]["separation_conflicts"]
     assert "Traceback" not in out
