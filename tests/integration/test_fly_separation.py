@@ -189,7 +189,10 @@ def _fly_eight(tmp_path: Path, name: str, extra: tuple[str, ...] = ()) -> tuple[
     # Speed-up 5: at 8 the eight daemons and SITLs on two cores planned slower (mission 345 s
     # sim against 232 s of the time limit's 400) and took longer in wall time too.
     rc, out, _ = run_fly(EIGHT, run_dir, 5.0, extra=extra)
-    s = check_record(run_dir, mission)
+    try:
+        s = check_record(run_dir, mission)
+    except AssertionError as exc:  # what fly said (a team not formed under load, ...)
+        raise AssertionError(f"{exc}\nfly output (tail):\n{out[-1500:]}") from None
     team = s["team"]
     assert team["separation_lost"] is False, team["separation_conflicts"]
     assert team["separation_conflicts_total"] == 0 and team["verdict"] == "ok", team
