@@ -235,7 +235,8 @@ def test_eight_aircraft_on_thin_layers_keep_separation(tmp_path: Path) -> None:
                    "aircraft's layer, a move clear for the 60 s lookahead meets that layer's "
                    "owner when all circle home, and last-resort moves of aircraft on their "
                    "layers spread it (measured: 33 conflicts, 9.1 m; with the off-layer "
-                   "mover rule 24 conflicts, 25.1 m; docs/separation.md)", strict=False)
+                   "mover rule 24 and 13 conflicts, 25.1 and 8.8 m; docs/separation.md)",
+                   strict=False)
 def test_eight_aircraft_two_forced_to_one_height_resolved_in_the_crowd(
         tmp_path: Path) -> None:
     """uav8 forced onto uav4's 150 m (`--altitude uav8=150`): they hold apart (opposite on
