@@ -20,6 +20,7 @@ from __future__ import annotations
 import itertools
 import json
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -173,3 +174,120 @@ def test_an_aircraft_whose_companion_died_is_avoided(tmp_path: Path) -> None:
     tol = float(team["separation_standard"]["height_keeping_tolerance_m"])
     assert all(d >= 30.0 - tol for d, _ in closest.values()), closest
     assert "SEPARATION LOST" not in out and "Traceback" not in out
+
+
+EIGHT = Path(__file__).with_name("data") / "sep-8-thin.toml"
+EIGHT_LAYERS = {f"uav{i + 1}": 60.0 + 30.0 * i for i in range(8)}
+
+
+def _fly_eight(tmp_path: Path, name: str, extra: tuple[str, ...] = ()) -> tuple[
+        Mission, Path, dict[str, Any], str, dict[str, tuple[float, float]]]:
+    """Fly the eight on thin layers; checks what every flight of them must show: the record
+    complete, every target visited, all home, the judge's verdict ok, and every pair at least
+    30 m apart in 3-D (less the height-keeping tolerance) on the independent 0.1 s grid."""
+    mission = parse_scenario(EIGHT.read_bytes(), str(EIGHT))
+    assert {v.id: mission.layer_height_m(v.id) for v in mission.vehicles} == EIGHT_LAYERS
+    run_dir = tmp_path / name
+    # Speed-up 5: at 8 the eight daemons and SITLs on two cores planned slower (mission 345 s
+    # sim against 232 s of the time limit's 400) and took longer in wall time too.
+    rc, out, _ = run_fly(EIGHT, run_dir, 5.0, extra=extra)
+    try:
+        s = check_record(run_dir, mission)
+    except AssertionError as exc:  # what fly said (a team not formed under load, ...)
+        raise AssertionError(f"{exc}\nfly output (tail):\n{out[-1500:]}") from None
+    team = s["team"]
+    assert team["separation_lost"] is False, team["separation_conflicts"]
+    assert team["separation_conflicts_total"] == 0 and team["verdict"] == "ok", team
+    assert "SEPARATION LOST" not in out and "Traceback" not in out
+    assert rc == 0, out
+    tracks = {v.id: read_tlog(run_dir / f"{v.id}.tlog", v.id) for v in mission.vehicles}
+    act = {vid: float(v["activation_sim_s"]) for vid, v in s["run"]["vehicles"].items()}
+    closest = closest_3d(mission, tracks, act, float(s["run"]["mission_time_s"]))
+    (tmp_path / f"{name}-closest.json").write_text(json.dumps(closest))
+    worst = min(closest.items(), key=lambda kv: kv[1][0])
+    print(f"{name}: wall {s['run']['wall_s']} s, mission {s['run']['mission_time_s']} s, "
+          f"judge's min separation {team['min_separation_m']} m "
+          f"({team['min_separation_pair']}), closest pair on the grid {worst}")
+    tol = float(team["separation_standard"]["height_keeping_tolerance_m"])
+    assert all(d >= 30.0 - tol for d, _ in closest.values()), closest
+    return mission, run_dir, s, out, closest
+
+
+def test_eight_aircraft_on_thin_layers_keep_separation(tmp_path: Path) -> None:
+    """Eight aircraft on layers exactly the vertical minimum apart, filling [min_height_m,
+    max_height_m] (60..270 m), holding on one ring with overlapping circles, crossing it to
+    and from the targets and circling home together at the end. The layers alone keep them
+    apart: each flies only its layer, and the in-flight rule has nothing to resolve."""
+    _, run_dir, _, _, _ = _fly_eight(tmp_path, "eight")
+    events = read_jsonl(run_dir / "events.jsonl")
+    [load] = [e for e in events if e["kind"] == "mission_load"]
+    assert load["layers_m"] == EIGHT_LAYERS
+    resolves = [e for e in events if e["kind"] == "separation_resolve"]
+    print("resolutions:", len(resolves), resolves)
+    tracks = {vid: read_tlog(run_dir / f"{vid}.tlog", vid) for vid in EIGHT_LAYERS}
+    for vid, tr in tracks.items():
+        uploaded = {round(z, 1) for u in tr.uploads if u.accepted for *_, z, _ in
+                    u.items.values()}
+        if not any(e["vehicle"] == vid for e in resolves):
+            assert uploaded == {EIGHT_LAYERS[vid]}, (vid, uploaded)
+
+
+@pytest.mark.xfail(reason="known (issue 21): two aircraft forced onto one layer of a packed "
+                   "thin-layer stack cascade: every height one or two steps away is another "
+                   "aircraft's layer, a move clear for the 60 s lookahead meets that layer's "
+                   "owner when all circle home, and last-resort moves of aircraft on their "
+                   "layers spread it (measured: 33 conflicts, 9.1 m; with the off-layer "
+                   "mover rule 24 and 13 conflicts, 25.1 and 8.8 m; docs/separation.md)",
+                   strict=False)
+def test_eight_aircraft_two_forced_to_one_height_resolved_in_the_crowd(
+        tmp_path: Path) -> None:
+    """uav8 forced onto uav4's 150 m (`--altitude uav8=150`): they hold apart (opposite on
+    the ring) but meet when both go home and circle there with the six others, one layer
+    each. uav8 (the higher id) must move, and every height within two steps (90..210 m) is
+    another aircraft's layer over the same home circle; the only free height is 270 m (its
+    own layer, vacated), four steps up. Every move is judged against all seven peers, and
+    the whole flight must keep separation.
+
+    (uav8 forced onto uav1's 60 m instead starts them in conflict while holding, overlapping
+    circles at one height before any rule can act: not a test of the rule.)"""
+    _, run_dir, _, _, _ = _fly_eight(tmp_path, "eight-forced", ("--altitude", "uav8=150"))
+    events = read_jsonl(run_dir / "events.jsonl")
+    comp = [e for e in events if e.get("source") == "companion"]
+    resolves = [e for e in comp if e["kind"] == "separation_resolve"]
+    print("resolutions:", len(resolves), [(e["t"], e["vehicle"], e["offset_m"], e["alt_m"],
+                                           e["reason"], e["peers"]) for e in resolves])
+    assert resolves and resolves[0]["vehicle"] == "uav8", resolves
+    assert resolves[0]["reason"] == "priority" and "uav4" in resolves[0]["peers"]
+    assert not [e for e in comp if e["kind"] == "separation_separation_lost"]
+    # uav4 keeps its layer unless as the last resort
+    assert all(e["reason"] == "last_resort" for e in resolves if e["vehicle"] == "uav4")
+
+
+def test_the_autopilots_own_rtl_flies_the_layer_the_daemon_set(tmp_path: Path) -> None:
+    """The head-on pair at their layers (100 and 130 m: no `--altitude`), uav2's daemon
+    SIGKILLed after its first upload. `--sitl-default-rtl`: the SITLs keep their default RTL
+    altitude (100 m), not their layers; each daemon sets RTL_ALTITUDE to its layer at mission
+    load and reads it back (`rtl_altitude_set`). uav2's autopilot, alone, flies its mission
+    and then its link-loss failsafe RTL: at 130 m, the layer, not at the SITL's 100 m where
+    uav1 circles."""
+    mission = parse_scenario(DEAD.read_bytes(), str(DEAD))
+    layers = {v.id: mission.layer_height_m(v.id) for v in mission.vehicles}
+    assert layers == {"uav1": 100.0, "uav2": 130.0}
+    run_dir = tmp_path / "rtl"
+    _, out, _ = run_fly(DEAD, run_dir, 8.0, extra=("--sitl-default-rtl",))
+    s = summary_of(run_dir)
+    assert s["team"]["separation_lost"] is False, s["team"]["separation_conflicts"]
+    assert "Traceback" not in out
+    events = read_jsonl(run_dir / "events.jsonl")
+    sets = {e["vehicle"]: e for e in events if e["kind"] == "rtl_altitude_set"}
+    assert set(sets) == {"uav1", "uav2"}, sets
+    for vid, e in sets.items():
+        assert e["param"] == "RTL_ALTITUDE" and e["read_m"] == layers[vid], e
+        assert e["before_m"] == 100.0  # the SITL's own default: nobody else set it
+    assert not [e for e in events if e["kind"] == "rtl_altitude_mismatch"]
+    tr = read_tlog(run_dir / "uav2.tlog", "uav2")
+    assert any("RTL_ALTITUDE set to 130" in text for _, text in tr.texts), tr.texts
+    [t_rtl] = [t for t, text in tr.texts if "link-loss failsafe" in text and "RTL" in text][:1]
+    rtl = tr.alt_m[tr.t_sim_s > t_rtl + 15.0]
+    print("uav2 in RTL from", t_rtl, "s: heights", float(rtl.min()), "..", float(rtl.max()))
+    assert rtl.size > 50 and np.all(np.abs(rtl - 130.0) < 8.0), (rtl.min(), rtl.max())
