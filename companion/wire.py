@@ -114,6 +114,19 @@ class SepMission(msgspec.Struct, frozen=True):
     loiter_radius_m: Annotated[float, Meta(gt=0.0, le=10_000.0)] = 90.0
 
 
+class RtlAltitude(msgspec.Struct, frozen=True):
+    """The autopilot's RTL altitude as the daemon set it to the layer (docs/companion.md,
+    "Separation", RTL altitude): asked, read back, and whether they match."""
+
+    set: bool = False
+    asked_m: float | None = None
+    ok: bool | None = None
+    param: Name | None = None
+    read_m: float | None = None
+    before_m: float | None = None
+    error: Annotated[str, Meta(max_length=MAX_ERROR_CHARS)] | None = None
+
+
 class Separation(msgspec.Struct, frozen=True):
     """What the peers' separation monitors read of a vehicle (docs/companion.md,
     "Separation"): its velocity, commanded height and layer, hold, last mission."""
@@ -168,6 +181,7 @@ class State(msgspec.Struct, frozen=True):
     state_errors: Annotated[tuple[Annotated[str, Meta(max_length=MAX_ERROR_CHARS)], ...],
                             Meta(max_length=64)] = ()
     separation: Separation | None = None  # for the peers' in-flight separation rule
+    rtl_altitude: RtlAltitude | None = None
 
 
 class Answer(msgspec.Struct, frozen=True, omit_defaults=True):
