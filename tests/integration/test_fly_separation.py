@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import itertools
 import json
+import os
 from pathlib import Path
 from typing import Any
 
@@ -232,13 +233,12 @@ def test_eight_aircraft_on_thin_layers_keep_separation(tmp_path: Path) -> None:
             assert uploaded == {EIGHT_LAYERS[vid]}, (vid, uploaded)
 
 
-@pytest.mark.xfail(reason="known (issue 21): two aircraft forced onto one layer of a packed "
-                   "thin-layer stack cascade: every height one or two steps away is another "
-                   "aircraft's layer, a move clear for the 60 s lookahead meets that layer's "
-                   "owner when all circle home, and last-resort moves of aircraft on their "
-                   "layers spread it (measured: 33 conflicts, 9.1 m; with the off-layer "
-                   "mover rule 24 and 13 conflicts, 25.1 and 8.8 m; docs/separation.md)",
-                   strict=False)
+# A known defect (issue 21), flown only on request: eight SITLs for a result known to fail
+# would cost every `make test` minutes. ECOPS_KNOWN_DEFECTS=1 flies it.
+@pytest.mark.skipif(not os.environ.get("ECOPS_KNOWN_DEFECTS"),
+                    reason="known defect (issue 21): two aircraft forced onto one layer of a "
+                    "packed thin-layer stack cascade (measured 24 and 13 conflicts, 25.1 and "
+                    "8.8 m; docs/separation.md); ECOPS_KNOWN_DEFECTS=1 flies it")
 def test_eight_aircraft_two_forced_to_one_height_resolved_in_the_crowd(
         tmp_path: Path) -> None:
     """uav8 forced onto uav4's 150 m (`--altitude uav8=150`): they hold apart (opposite on
