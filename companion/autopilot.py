@@ -18,7 +18,7 @@ import asyncio
 import contextlib
 import logging
 import math
-from collections.abc import AsyncIterator, Awaitable, Callable, Coroutine
+from collections.abc import AsyncIterator, Awaitable, Callable, Coroutine, Mapping
 from dataclasses import dataclass, replace
 from enum import Enum
 from typing import Any, TypeVar
@@ -82,6 +82,9 @@ class _WrongType(AutopilotError):
 UPLOAD_ATTEMPTS = 4
 UPLOAD_BACKOFF_S = (0.2, 0.5, 1.0)
 _RETRYABLE_RESULTS = frozenset({"TIMEOUT", "BUSY"})
+# A parameter read's results that are answers, not failures.
+_PARAM_RESULTS: Mapping[str, type[Exception]] = {
+    "DOES_NOT_EXIST": _MissingParam, "WRONG_TYPE": _WrongType, "TYPE_MISMATCH": _WrongType}
 
 RetryHook = Callable[[str, int, "AutopilotError"], None]
 
@@ -457,27 +460,22 @@ class AutopilotLink:
                                             timeout_s)), True
 
     async def _call_param(self, what: str, call: Awaitable[T], timeout_s: float) -> T:
-        try:
-            return await asyncio.wait_for(call, timeout_s)
-        except TimeoutError:
-            raise AutopilotTimeout(f"{what}: no answer within {timeout_s:g} s") from None
-        except MavsdkError as exc:
-            result = getattr(getattr(exc, "result", None), "name", "")
-            if result == "DOES_NOT_EXIST":
-                raise _MissingParam(what) from None
-            if result in ("WRONG_TYPE", "TYPE_MISMATCH"):
-                raise _WrongType(what) from None
-            if result in _RETRYABLE_RESULTS:
-                raise AutopilotTimeout(f"{what}: {result}") from None
-            raise AutopilotRejected(f"{what}: {exc}") from None
+        """`_call` for a parameter read: a missing parameter and a wrong type are answers."""
+        return await self._call(what, call, timeout_s, _PARAM_RESULTS)
 
-    async def _call(self, what: str, call: Awaitable[T], timeout_s: float) -> T:
+    async def _call(self, what: str, call: Awaitable[T], timeout_s: float,
+                    answers: Mapping[str, type[Exception]] | None = None) -> T:
+        """`call` within `timeout_s`: a timeout or MAVSDK's retransmissions running out is
+        `AutopilotTimeout`, a result in `answers` raises its exception, any other refusal
+        `AutopilotRejected`."""
         try:
             return await asyncio.wait_for(call, timeout_s)
         except TimeoutError:
             raise AutopilotTimeout(f"{what}: no answer within {timeout_s:g} s") from None
         except MavsdkError as exc:
             result = getattr(getattr(exc, "result", None), "name", "")
+            if answers is not None and result in answers:
+                raise answers[result](what) from None
             if result in _RETRYABLE_RESULTS:  # MAVSDK's retransmissions ran out / still busy
                 raise AutopilotTimeout(f"{what}: {result}") from None
             raise AutopilotRejected(f"{what}: {exc}") from None

@@ -31,7 +31,7 @@ import secrets
 import threading
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, TypeVar
 
 import zenoh
 
@@ -40,6 +40,7 @@ from companion.config import ZenohConfig
 from companion.security import READ_ONLY_COMMANDS, Guard
 from ecops.market import auth
 
+_PeerItem = TypeVar("_PeerItem", wire.State, wire.Plan)
 log = logging.getLogger(__name__)
 
 PREFIX = "ecops"
@@ -306,42 +307,34 @@ class Network:
     def _on_peer_state(self, sample: Any) -> None:
         # Unsigned, like every state (the ground station reads them): see docs/companion.md
         # "Separation" for what a forged one can do.
-        sender = str(sample.key_expr).rsplit("/", 1)[-1]
-        callback = self.on_peer_state
-        if sender == self.vehicle_id or callback is None:
-            return
-        if self._too_big("state", sample, wire.MAX_STATE_BYTES, f"state/{sender[:64]}"):
-            return
-        try:
-            st = wire.state(bytes(sample.payload.to_bytes()))
-        except wire.WireError as exc:
-            self.guard.reject("state", exc.reason, str(exc), f"state/{sender[:64]}")
-            return
-        if st.vehicle != sender:
-            self.guard.reject("state", auth.MALFORMED, f"vehicle {st.vehicle[:64]!r} on the "
-                              f"key of {sender[:64]!r}", f"state/{sender[:64]}")
-            return
-        self.loop.call_soon_threadsafe(callback, st)
+        self._peer_item("state", sample, wire.MAX_STATE_BYTES, wire.state, self.on_peer_state)
 
     def _on_peer_plan(self, sample: Any) -> None:
         # Unsigned, like the states: a forged plan can make this planner steer round a
         # phantom, never fly into anything (docs/companion.md "Separation").
+        self._peer_item("plan", sample, wire.MAX_PLAN_BYTES, wire.plan, self.on_peer_plan)
+
+    def _peer_item(self, kind: str, sample: Any, max_bytes: int,
+                   decode: Callable[[bytes], _PeerItem],
+                   callback: Callable[[_PeerItem], None] | None) -> None:
+        """A peer's `kind/<vehicle>`: bounded, typed, and on the key of the vehicle it names,
+        else refused and counted; handed to `callback` on the event loop."""
         sender = str(sample.key_expr).rsplit("/", 1)[-1]
-        callback = self.on_peer_plan
         if sender == self.vehicle_id or callback is None:
             return
-        if self._too_big("plan", sample, wire.MAX_PLAN_BYTES, f"plan/{sender[:64]}"):
+        origin = f"{kind}/{sender[:64]}"
+        if self._too_big(kind, sample, max_bytes, origin):
             return
         try:
-            plan = wire.plan(bytes(sample.payload.to_bytes()))
+            item = decode(bytes(sample.payload.to_bytes()))
         except wire.WireError as exc:
-            self.guard.reject("plan", exc.reason, str(exc), f"plan/{sender[:64]}")
+            self.guard.reject(kind, exc.reason, str(exc), origin)
             return
-        if plan.vehicle != sender:
-            self.guard.reject("plan", auth.MALFORMED, f"vehicle {plan.vehicle[:64]!r} on the "
-                              f"key of {sender[:64]!r}", f"plan/{sender[:64]}")
+        if item.vehicle != sender:
+            self.guard.reject(kind, auth.MALFORMED, f"vehicle {item.vehicle[:64]!r} on the "
+                              f"key of {sender[:64]!r}", origin)
             return
-        self.loop.call_soon_threadsafe(callback, plan)
+        self.loop.call_soon_threadsafe(callback, item)
 
     def _on_presence(self, sample: Any) -> None:
         vehicle = str(sample.key_expr).rsplit("/", 1)[-1]
