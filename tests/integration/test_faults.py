@@ -245,7 +245,10 @@ def test_a_lost_coordinator_is_replaced_by_exactly_one(coord: Run) -> None:
 
 def test_a_restarted_daemon_carries_on_from_its_state_directory(coord: Run) -> None:
     tl = coord.fault("kill_companion", "uav3")
-    assert tl.ended is not None and tl.ended - tl.at <= 5.0, tl  # started again within 5 s
+    # Started again when the scenario says (killed at 85 s, restarted 0.5 + 3.5 s later), up
+    # to one wall second of the orchestrator's own lag (its loop, the 0.2 s wall re-tries
+    # until the killed process is reaped, the Popen): 5 s of sim at this speed-up.
+    assert tl.ended is not None and tl.ended - tl.at <= 4.0 + SPEEDUP * 1.0, tl
     assert tl.restored is not None, tl
     assert tl.restored_visited == tl.visited_before, tl
     assert set(tl.restored_claims) <= set(tl.tasks), tl
