@@ -172,10 +172,14 @@ def test_mavsdk_flies_four_item_missions(
         assert closest(MISSION_B[seq], t_replaced) <= ACCEPT_M, seq
     assert [r.msg.seq for r in reached] == [1, 1, 2, 3]
     # After the replacement the current item is 1 (PX4: 0 first, set to 1 by the client).
-    t_accepted = next(r.t_s for r in sent if r.msg.get_type() == "MISSION_ACK"
-                      and r.t_s >= t_replaced)
+    # "After" in the tlog's order, not by time: its stamps are 10 ms apart, and the old
+    # mission's MISSION_CURRENT 2, sent between two items of the upload, can share the
+    # accepting ACK's stamp.
+    order = {id(r): i for i, r in enumerate(sent)}
+    accepted = next(r for r in sent if r.msg.get_type() == "MISSION_ACK"
+                    and r.msg.type == 0 and r.t_s >= t_replaced)  # MAV_MISSION_ACCEPTED
     current = [r.msg.seq for r in sent if r.msg.get_type() == "MISSION_CURRENT"
-               and t_accepted <= r.t_s < reached[1].t_s]
+               and order[id(accepted)] < order[id(r)] and r.t_s < reached[1].t_s]
     assert current and current[-1] == 1 and set(current) <= {0, 1}, current
 
 
