@@ -77,8 +77,20 @@ def _write_atomic(path: Path, text: str) -> None:
         tmp.unlink(missing_ok=True)
 
 
+def process_age_s() -> float:
+    """Wall seconds since this process started (Linux: /proc/self/stat); 0.0 if unknown."""
+    try:
+        fields = Path("/proc/self/stat").read_text().rsplit(")", 1)[1].split()
+        start_s = int(fields[19]) / os.sysconf("SC_CLK_TCK")  # field 22: since boot
+        return max(0.0, time.clock_gettime(time.CLOCK_BOOTTIME) - start_s)
+    except (OSError, ValueError, IndexError, AttributeError):
+        return 0.0
+
+
 def main(argv: Sequence[str] | None = None) -> int:
-    started = time.monotonic()  # the budget counts reading the scenario too
+    # The budget is the command's wall time: it counts the interpreter's start-up and imports
+    # (before `main` runs) and reading the scenario too.
+    started = time.monotonic() - process_age_s()
     ns = build_parser().parse_args(list(sys.argv[1:] if argv is None else argv))
     from ecops.preview import plan_mission
     from ecops.scenario import ScenarioError

@@ -234,3 +234,29 @@ def test_a_team_of_8_allocates_48_targets_within_a_work_budget(
     held = sorted(t for v in preview.assignments
                   for t in (*preview.assignments[v], *preview.skipped[v]))
     assert held == sorted(t.id for t in mission.targets)
+
+
+def test_the_budget_counts_the_process_start_up(
+    monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # `--budget-s` bounds the command's wall time: the interpreter's start-up and imports
+    # before `main` (0.6 s on the loaded machine, 12 % of `--budget-s 5`) count. A process that
+    # is already older than its budget hands out no value query at all.
+    from ecops.planner import VehiclePlanner
+    from groundstation import plan
+
+    assert 0.0 <= plan.process_age_s() <= plan.process_age_s()
+    queries = [0]
+    real = VehiclePlanner.value_of
+
+    def counted(self: VehiclePlanner, task_ids: frozenset[str]) -> float:
+        queries[0] += 1
+        return real(self, task_ids)
+
+    monkeypatch.setattr(VehiclePlanner, "value_of", counted)
+    monkeypatch.setattr(plan, "process_age_s", lambda: 6.0)
+    assert plan_main([str(FIG11), "--json", "--budget-s", "5"]) == 0
+    obj = json.loads(capsys.readouterr().out)
+    mission = _mission("paper-fig11")
+    assert queries[0] == 0
+    assert sorted(obj["unassigned"]) == sorted(t.id for t in mission.targets if not t.is_popup)
