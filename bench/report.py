@@ -484,7 +484,7 @@ def write(data: dict[str, Any], out_dir: Path) -> Path:
                   ""]
         if "sitl_rtf" in plots:
             parts += ["![sitl](benchmarks/sitl_rtf.png)", ""]
-    parts += [HOW_TO_RUN, ""]
+    parts += [ISSUE14_REMEASURED, "", HOW_TO_RUN, ""]
     md = out_dir / "benchmarks.md"
     md.write_text("\n".join(parts))
     return md
@@ -599,6 +599,63 @@ column removes the one-instance start-up time). `--max-speed` rows: no pacing, t
 this machine. CPU % is per instance (children's rusage over the wall time). The rows run
 after every other part of the benchmark, so none of our own work competes with them; other
 users of the shared machine may."""
+
+ISSUE14_REMEASURED = "\n".join([  # measured by hand: kept, not regenerated, by `python -m bench`
+    '## Issue 14 table, re-measured',
+    '',
+    'Measured by hand on 2026-12-25 (10:29-10:36 UTC), commit 7e5f9ef (main) and 33c426d (the',
+    "budget fix below), not by `python -m bench`; the shared 2-core machine ran other helpers'",
+    'flights meanwhile (1-minute load average given per row). Scenarios from',
+    '`bench/scenario_gen.random_scenario` with `np.random.default_rng(14)`, no threats',
+    "(`field_size_m` is the range the field's width and height are drawn from):",
+    '',
+    '```',
+    '8x16:          random_scenario(rng, 8, 16, 2, 0, field_size_m=(5000.0, 6000.0))',
+    '8x48:          random_scenario(rng, 8, 48, 0, 0, field_size_m=(9000.0, 9000.0))',
+    '8x200:         random_scenario(rng, 8, 200, 0, 0, field_size_m=(9000.0, 9000.0))',
+    ('8x16-3000nofly: random_scenario(rng, 8, 16, 3000, 0, field_size_m=(40000.0, 40000.0), '
+     'clearance_m=150.0)'),
+    'prlimit --as=6000000000 -- nice -n 19 /usr/bin/time -v \\',
+    '    groundstation plan SCEN.toml --json --budget-s B --out PLAN.json',
+    '```',
+    '',
+    '| case | issue 14 (3d1b0be) | now (7e5f9ef) | load |',
+    '|---|---|---|---|',
+    ('| plan 8 x 16, 6 x 5 km, 2 no-fly, `--budget-s 10` | 160 s wall (no budget) | 5.4 s / 7.0 '
+     's wall (two runs), 93-95 MB peak RSS, converged in 23 rounds, 16/16 assigned, J 2089.3 | '
+     '3.0 / 0.8 |'),
+    ('| plan 8 x 48, 9 x 9 km, `--budget-s 30` | killed after 402 s at 24 GB (no budget); still '
+     'running at 150 s with `--budget-s 20` | 30.5 s / 30.3 s wall, 173-178 MB, 48/48 assigned, '
+     'J 6321.8, not converged (54-64 rounds) | 2.9 / 0.7 |'),
+    ('| plan 8 x 200, 9 x 9 km, `--budget-s 5` | > 200 s | 5.61 s wall (12 % over: start-up '
+     'outside the budget); with 33c426d 5.19 s twice (4 % over), 99-126 MB, 65-67 assigned, '
+     '133-135 listed unassigned, J 11786-12106 | 2.3 / 0.8 |'),
+    ('| plan 8 x 16 with 3,000 no-fly areas, `--budget-s 10` | 98 s | **fails**: `MemoryError` '
+     'traceback after 15 s at 4.2 GB (6 GB cap) building the visibility graph (`np.tile` of '
+     '16,160 corners: 16,160 x 32,320 floats; the segment test would then need 32 TiB) | 0.8 |'),
+    ('| `ecops-companion` holding 8 x 200 (uav1, one daemon, real `ecops-sitl run`, speed-up 1, '
+     '`watchdog_s = 10`), 90 s | "not petting the watchdog" 9 times in 45 s | **still stalls**: '
+     '17 times in 85 s (every check from 3 s after its term began: `coordination-10hz, '
+     'offline-5hz stalled`); 104 % of a core; 7 planning ticks (94 generations) in 90 s; RSS '
+     '114-130 MB. The event loop itself is idle (py-spy): both timers await one market step on '
+     'the worker thread | 2.3-1.4 |'),
+    ('| `ecops-companion` holding 8 x 16 with 3,000 no-fly areas | (not measured) | **dies** at '
+     'mission load: 4.1 GB RSS at 10 s, 10 GB at 30 s, then a `MemoryError` traceback '
+     '(visibility graph: 32.4 TiB asked) | 0.9 |'),
+    '',
+    '`--budget-s` now bounds the wall time within 10 % on every case that runs (2-4 % over; the',
+    "rest is writing the JSON). Where the daemon's step goes (py-spy, 9 dumps of the worker thread",
+    '`brain_0`, all in the same stack): `MarketCoordination.step` -> `MarketNode.handle_timer` ->',
+    ('`_settle` -> `VehicleAgent._bid_auction` -> `PlannerValuer.value_of` -> '
+     '`VehiclePlanner._query`'),
+    '-> `_evaluate_all` -> `objective.evaluate`. One value query of a 31-task bundle on this',
+    'mission costs 1.9 s CPU (35 route evaluations of 25-50 ms each, cProfile), a singleton 19 ms,',
+    "`insertion_gains` for all 200 candidates 1.3 ms. The daemon's market values every candidate",
+    "exactly (`value_shortlist = 0`; the preview uses 1 without windows), and a lone coordinator's",
+    'whole initial auction runs inside one `_settle` call. The daemon publishes no loop-lag',
+    'figures: state.json has `planning.last_tick_ms` only, so the watchdog log line is the only',
+    'sign.',
+])
 
 HOW_TO_RUN = """\
 ## How to run
