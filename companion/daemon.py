@@ -80,7 +80,7 @@ from companion.planning import PlanningRunner, PlanResult, Worker, fuel_left, ma
 from companion.security import Guard, parse_replay, replay_json, summarise
 from companion.sensor import SensorError, decode_report
 from companion.separation import SeparationFeed, event_fields, event_kind, peer_plan
-from companion.stall import StallWatch
+from companion.stall import LoopRate, StallWatch
 from companion.state import Progress, StateDir, boot_id
 from companion.wire import Plan as WirePlan
 from companion.wire import State as WireState
@@ -189,6 +189,7 @@ class Daemon:
         self._command_wake = asyncio.Event()
         self._stop = asyncio.Event()
         self._beats: dict[str, float] = {}
+        self.loops: dict[str, LoopRate] = {}  # per fixed-rate timer (`_every`)
         self._tg: asyncio.TaskGroup | None = None
         self._inbox: list[tuple[str, bytes]] = []
         self._presence_dirty = True
@@ -405,6 +406,7 @@ class Daemon:
                 "cpu_s": round(self.planning.cpu_s, 3),
                 "last_tick_ms": round(self.planning.last_tick_ms, 1),
                 "idle_ticks": self.planning.idle_ticks},
+            "loops": {n: r.published(self.clock.now()) for n, r in sorted(self.loops.items())},
             "incarnation": self.incarnation,
             "state_errors": list(self.state_dir.problems),  # what the state dir could not give
             "auth": None if self.key is None else self.key.fingerprint,
@@ -691,9 +693,12 @@ class Daemon:
         """Fixed-rate timer in sim time; a late tick is run once, missed ones are skipped."""
         period = 1.0 / hz
         next_t = self.clock.now()
+        rate = self.loops[name] = LoopRate(period)
+        due = next_t  # when this tick was due, before a late one moved the schedule on
         while True:
             self._beats[name] = time.monotonic()
             now = self.clock.now()
+            rate.started(due, now)
             try:
                 await body(now)
             except (AutopilotError, ValueError, KeyError) as exc:
@@ -701,6 +706,7 @@ class Daemon:
             except Exception:  # a bug in one tick must not bring the aircraft's daemon down
                 log.exception("%s failed", name)
             next_t += period
+            due = next_t
             now = self.clock.now()
             if next_t < now:
                 next_t = now + period - ((now - next_t) % period)

@@ -85,6 +85,16 @@ class PlanningCounts(msgspec.Struct, frozen=True):
     idle_ticks: Count = 0  # skipped: the plan had converged and nothing changed
 
 
+class LoopCounts(msgspec.Struct, frozen=True):
+    """How one fixed-rate timer keeps its rate (`companion.stall.LoopRate`), sim seconds."""
+
+    ticks: Count = 0
+    skipped: Count = 0  # periods a late tick ran past
+    last_lag_s: float = 0.0
+    worst_lag_s: float = 0.0
+    overdue_s: float = 0.0  # how long ago the next tick was due (a tick still running)
+
+
 class Term(msgspec.Struct, frozen=True):
     """The coordinator's term a vehicle follows, as its newest broadcast said."""
 
@@ -160,6 +170,7 @@ class State(msgspec.Struct, frozen=True):
     upload_retries: Count = 0
     plan: PlanSummary | None = None
     planning: PlanningCounts | None = None
+    loops: Annotated[dict[Id, LoopCounts], Meta(max_length=16)] = {}  # per timer, by name
     incarnation: int | None = None
     auth: Name | None = None
     rejected: Rejected | None = None

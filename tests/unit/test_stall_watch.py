@@ -49,3 +49,23 @@ def test_a_busy_thread_is_not_a_stop() -> None:
         assert w.take() == 0.0
     finally:
         w.close()
+
+
+def test_a_loop_rate_counts_the_ticks_a_long_one_cost() -> None:
+    # A 10 Hz timer whose third tick's body ran 85 s (the daemon holding 200 targets, its
+    # market step on the worker): the next tick begins 85 s after it was due, 850 periods
+    # skipped. Times are the timer's own (sim) seconds, handed in: no clock is read.
+    from companion.stall import LoopRate
+
+    r = LoopRate(0.1)
+    assert r.overdue_s(5.0) == 0.0  # no tick yet
+    r.started(0.0, 0.0)
+    r.started(0.1, 0.1)
+    r.started(0.2, 0.2)
+    assert r.overdue_s(0.25) == 0.0
+    assert r.published(40.3)["overdue_s"] == 40.0  # the third tick still running
+    r.started(0.3, 85.3)
+    r.started(85.4, 85.4)
+    pub = r.published(85.45)
+    assert pub["ticks"] == 5 and pub["skipped"] == 850
+    assert pub["worst_lag_s"] == 85.0 and pub["last_lag_s"] == 0.0 and pub["overdue_s"] == 0.0

@@ -211,3 +211,13 @@ def test_status_shows_what_a_state_directory_could_not_be_trusted_with() -> None
     out = io.StringIO()
     Console(file=out, width=200).print(status_table("t", {"uav2": st}, []))
     assert "uav2: progress.json: not JSON; restored from progress.json.prev" in out.getvalue()
+
+
+def test_a_state_carries_its_loop_rates_and_refuses_bad_ones() -> None:
+    loops = {"coordination-10hz": {"ticks": 21, "skipped": 850, "last_lag_s": 0.0,
+                                   "worst_lag_s": 85.0, "overdue_s": 12.5}}
+    st = wire.plain(wire.state(json.dumps({"vehicle": "uav1", "loops": loops}).encode()))
+    assert st["loops"] == loops
+    bad = {"coordination-10hz": {"ticks": -1}}
+    with pytest.raises(wire.WireError):
+        wire.state(json.dumps({"vehicle": "uav1", "loops": bad}).encode())
