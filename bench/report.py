@@ -634,11 +634,19 @@ ISSUE14_REMEASURED = "\n".join([  # measured by hand: kept, not regenerated, by 
      'traceback after 15 s at 4.2 GB (6 GB cap) building the visibility graph (`np.tile` of '
      '16,160 corners: 16,160 x 32,320 floats; the segment test would then need 32 TiB) | 0.8 |'),
     ('| `ecops-companion` holding 8 x 200 (uav1, one daemon, real `ecops-sitl run`, speed-up 1, '
-     '`watchdog_s = 10`), 90 s | "not petting the watchdog" 9 times in 45 s | **still stalls**: '
-     '17 times in 85 s (every check from 3 s after its term began: `coordination-10hz, '
-     'offline-5hz stalled`); 104 % of a core; 7 planning ticks (94 generations) in 90 s; RSS '
-     '114-130 MB. The event loop itself is idle (py-spy): both timers await one market step on '
-     'the worker thread | 2.3-1.4 |'),
+     '`watchdog_s = 10`; `/tmp` script below), 90 s | "not petting the watchdog" 9 times in 45 '
+     's | **still stalls**: 17 times in 85 s (every check from 3 s after its term began: '
+     '`coordination-10hz, offline-5hz stalled`); 104 % of a core; 7 planning ticks (94 '
+     'generations) in 90 s; RSS 114-130 MB. The event loop itself is idle (py-spy): both timers '
+     'await one market step on the worker thread | 2.3-1.4 |'),
+    ('| the same with bcdff5a (state `loops`), 60 s | - | 11 times in 55 s; `loops` at the last '
+     'state save: `coordination-10hz` 22 ticks, `overdue_s` 52.8; `offline-5hz` 12 ticks, '
+     '`overdue_s` 52.6; `waypoints-1hz` 56 ticks and `separation-2hz` 110, worst lag 0.05 / '
+     '0.08 s (they never wait for the worker); 57 % of a core | 2.3-6.0 |'),
+    ('| an idle daemon holding before activation (`scenarios/paper-fig13.toml`, same set-up), '
+     '60 s | 56 % of a core | 3.6 % of a core, 111 MB; 221 of 265 planning ticks skipped '
+     'converged; `coordination-10hz` 540 ticks, 12 periods skipped, worst lag 0.90 s; no '
+     'watchdog miss | 2.3-6.0 |'),
     ('| `ecops-companion` holding 8 x 16 with 3,000 no-fly areas | (not measured) | **dies** at '
      'mission load: 4.1 GB RSS at 10 s, 10 GB at 30 s, then a `MemoryError` traceback '
      '(visibility graph: 32.4 TiB asked) | 0.9 |'),
@@ -652,9 +660,14 @@ ISSUE14_REMEASURED = "\n".join([  # measured by hand: kept, not regenerated, by 
     'mission costs 1.9 s CPU (35 route evaluations of 25-50 ms each, cProfile), a singleton 19 ms,',
     "`insertion_gains` for all 200 candidates 1.3 ms. The daemon's market values every candidate",
     "exactly (`value_shortlist = 0`; the preview uses 1 without windows), and a lone coordinator's",
-    'whole initial auction runs inside one `_settle` call. The daemon publishes no loop-lag',
-    'figures: state.json has `planning.last_tick_ms` only, so the watchdog log line is the only',
-    'sign.',
+    'whole initial auction runs inside one `_settle` call. On 7e5f9ef the daemon published no',
+    'loop-lag figures (state.json had `planning.last_tick_ms` only; the watchdog log line was the',
+    'only sign); bcdff5a adds `loops` to the state (docs/companion.md, "State").',
+    '',
+    'The daemon runs: `ecops-sitl run --out udpout:127.0.0.1:PORT --seed 1` and `ecops-companion',
+    '--config C.toml` (both `nice -n 19`), C.toml as `bench/live.py` `companion_memory` writes it',
+    'with the scenario above, `[runtime] speedup = 1, watchdog_s = 10.0`; RSS and CPU from',
+    '`/proc/PID`, `py-spy dump --pid PID` every 10 s, `loops` from `STATE_DIR/state.json`.',
 ])
 
 HOW_TO_RUN = """\
