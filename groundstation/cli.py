@@ -18,6 +18,7 @@ import math
 import os
 import re
 import sys
+import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
@@ -455,7 +456,7 @@ def cmd_watch(ns: argparse.Namespace) -> int:
 def cmd_plan(ns: argparse.Namespace) -> int:
     from groundstation import plan as plan_module
 
-    return int(plan_module.main(list(ns.args)) or 0)
+    return int(plan_module.main(list(ns.args), started_s=getattr(ns, "started_s", None)) or 0)
 
 
 def cmd_report(ns: argparse.Namespace) -> int:
@@ -493,6 +494,12 @@ def _separation_rc(summary: dict[str, Any]) -> int:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    # Run as the command, `plan --budget-s` counts the process's start-up too.
+    started_s = None
+    if argv is None:
+        from groundstation.plan import process_age_s
+
+        started_s = time.monotonic() - process_age_s()
     argv = list(sys.argv[1:] if argv is None else argv)
     # What the ground station refuses (answers, states) it counts and reports in its own
     # output (stderr lines, the status caption); the library's per-refusal log lines would
@@ -501,7 +508,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     if not quiet.handlers:
         quiet.addHandler(logging.NullHandler())
     if argv[:1] == ["plan"]:  # its options belong to groundstation.plan, passed through as is
-        return cmd_plan(argparse.Namespace(args=argv[1:]))
+        return cmd_plan(argparse.Namespace(args=argv[1:], started_s=started_s))
     ns = build_parser().parse_args(argv)
     handlers = {
         ("mission", "load"): cmd_mission_load,

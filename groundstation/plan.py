@@ -87,10 +87,13 @@ def process_age_s() -> float:
         return 0.0
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    # The budget is the command's wall time: it counts the interpreter's start-up and imports
-    # (before `main` runs) and reading the scenario too.
-    started = time.monotonic() - process_age_s()
+def main(argv: Sequence[str] | None = None, *, started_s: float | None = None) -> int:
+    """`groundstation plan`. The budget counts from `started_s` (`time.monotonic()`), else
+    from the process's start when run as a command (`argv` None: the interpreter's start-up
+    and imports count), else from this call (a call inside a longer-lived process)."""
+    if started_s is None:
+        started_s = time.monotonic() - (process_age_s() if argv is None else 0.0)
+    started = started_s  # the budget counts reading the scenario too
     ns = build_parser().parse_args(list(sys.argv[1:] if argv is None else argv))
     from ecops.preview import plan_mission
     from ecops.scenario import ScenarioError

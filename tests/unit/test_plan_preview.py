@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import json
 import math
+import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -239,9 +241,11 @@ def test_a_team_of_8_allocates_48_targets_within_a_work_budget(
 def test_the_budget_counts_the_process_start_up(
     monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    # `--budget-s` bounds the command's wall time: the interpreter's start-up and imports
-    # before `main` (0.6 s on the loaded machine, 12 % of `--budget-s 5`) count. A process that
-    # is already older than its budget hands out no value query at all.
+    # `groundstation plan --budget-s` bounds the command's wall time: the interpreter's
+    # start-up and imports before `main` (0.6 s on the loaded machine, 12 % of `--budget-s 5`)
+    # count. Run as the command (argv from sys.argv), a process already older than its budget
+    # hands out no value query at all; a call inside a long-lived process (a test, a tool)
+    # counts from the call.
     from ecops.planner import VehiclePlanner
     from groundstation import plan
 
@@ -255,8 +259,25 @@ def test_the_budget_counts_the_process_start_up(
 
     monkeypatch.setattr(VehiclePlanner, "value_of", counted)
     monkeypatch.setattr(plan, "process_age_s", lambda: 6.0)
-    assert plan_main([str(FIG11), "--json", "--budget-s", "5"]) == 0
-    obj = json.loads(capsys.readouterr().out)
     mission = _mission("paper-fig11")
+    known = sorted(t.id for t in mission.targets if not t.is_popup)
+    # as `python -m groundstation.plan` and as `groundstation plan`
+    for prog, entry in (([], plan_main), (["plan"], cli.main)):
+        queries[0] = 0
+        monkeypatch.setattr(sys, "argv", ["groundstation", *prog, str(FIG11), "--json",
+                                          "--budget-s", "5"])
+        assert entry(None) == 0
+        obj = json.loads(capsys.readouterr().out)
+        assert queries[0] == 0, prog
+        assert sorted(obj["unassigned"]) == known, prog
+    # called with its arguments in a process that is long past the budget: from the call
+    monkeypatch.setattr(plan, "process_age_s", lambda: 1e6)
+    queries[0] = 0
+    assert cli.main(["plan", str(FIG11), "--json", "--budget-s", "5"]) == 0
+    obj = json.loads(capsys.readouterr().out)
+    assert queries[0] > 0 and not obj["unassigned"], obj["unassigned"]
+    # and an explicit start is taken as given
+    queries[0] = 0
+    assert plan_main([str(FIG11), "--json", "--budget-s", "5"],
+                     started_s=time.monotonic() - 6.0) == 0
     assert queries[0] == 0
-    assert sorted(obj["unassigned"]) == sorted(t.id for t in mission.targets if not t.is_popup)
