@@ -15,12 +15,11 @@ silent without a mission: its last track dead-reckoned, for `forget_after_s`.
 
 **Rule** (both sides of a pair apply it the same way, so they agree without talking):
 
-* Of a live pair in predicted conflict, the one flying off its layer (a resolution offset,
-  as published) moves when exactly one does; otherwise the one with the higher (system id,
-  vehicle id) moves, the other keeps its layer. A silent peer cannot move: then this
-  vehicle moves, whatever the ids. The rule also lets the other one move as a last resort
-  when the conflict is still predicted `last_resort_s` before it starts (the mover has not
-  resolved it: no room, or it is not running this rule).
+* Of a live pair in predicted conflict, the one with the higher (system id, vehicle id) moves,
+  the other keeps its layer. A silent peer cannot move: then this vehicle moves, whatever
+  the ids. The rule also lets the lower one move as a last resort when the conflict is still
+  predicted `last_resort_s` before it starts (the mover has not resolved it: no room, or it
+  is not running this rule).
 * The move is a height offset from the layer: +step, -step, +2 step, -2 step (step = the
   vertical minimum; farther, to the altitude limits, when none of those is clear of every
   peer: thin layers put other aircraft one and two steps away), climbs first for a
@@ -57,8 +56,6 @@ from dataclasses import dataclass, field, replace
 from ecops.separation.encounter import Encounter, may_conflict, path_encounter
 from ecops.separation.standard import SeparationStandard
 from ecops.separation.tracks import Failsafe, LastMission, PeerTrack, TimedPath, autopilot_path
-
-LAYER_MATCH_M = 0.5  # a commanded height this close to the layer is the layer
 
 
 @dataclass(frozen=True)
@@ -280,23 +277,8 @@ class SeparationMonitor:
     def _key(self, track: PeerTrack) -> tuple[int, str]:
         return (track.system_id, track.vehicle)
 
-    def _peer_off_layer(self, peer: str) -> bool:
-        """The peer's published commanded height is not its published layer (it is flying a
-        resolution offset)."""
-        t = self._peers[peer].track
-        layer = self.peer_layers_m.get(peer)
-        return (layer is not None and t.target_alt_m is not None
-                and abs(t.target_alt_m - layer) > LAYER_MATCH_M)
-
     def _outranks(self, peer: str) -> bool:
-        """This vehicle is the designated mover of the pair: the one off its layer when exactly
-        one is, else the higher (system id, vehicle id). An aircraft on its own layer does
-        not make way for one that moved into it: with layers exactly the vertical minimum
-        apart every move lands in someone's layer, and when that owner, the higher id, moved
-        on in turn, eight aircraft circling home cascaded into 33 conflicts."""
-        own_off = self.offset_m != 0.0
-        if own_off != self._peer_off_layer(peer):
-            return own_off
+        """This vehicle is the designated mover of the pair (higher system id, then id)."""
         return (self.system_id, self.id) > self._key(self._peers[peer].track)
 
     def _live(self, peer: str, now: float) -> bool:

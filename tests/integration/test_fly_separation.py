@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import itertools
 import json
-import math
 import os
 from pathlib import Path
 from typing import Any
@@ -125,13 +124,8 @@ def test_a_head_on_pair_at_one_height_is_kept_apart_in_flight(tmp_path: Path) ->
     # uav1 only ever moves as the last resort (uav2's move not yet seen 20 s before)
     assert all(e["reason"] == "last_resort" for e in resolves if e["vehicle"] == "uav1")
     predicted = [e for e in comp if e["kind"] == "separation_conflict_predicted"]
-    # Until uav1 moves, every prediction (uav1 may make none: uav2 is climbing by then) names
-    # uav2; once uav1 has moved off its height as the last resort, the rule names the one
-    # off its height, which may be uav1 (fly's clock: the daemons' `t` are their own).
-    uav1_moved = min((e["t_fly"] for e in resolves if e["vehicle"] == "uav1"), default=math.inf)
-    before = [e for e in predicted if e["t_fly"] < uav1_moved]
-    assert before and {e["mover"] for e in before} == {"uav2"}, predicted
-    assert all(e["t_fly"] >= uav1_moved for e in predicted if e["mover"] == "uav1"), predicted
+    # whoever predicted it first (uav1 may never: uav2 is climbing by then) names uav2
+    assert predicted and {e["mover"] for e in predicted} == {"uav2"}, predicted
     assert not [e for e in comp if e["kind"] == "separation_separation_lost"]
     tracks = {v.id: read_tlog(run_dir / f"{v.id}.tlog", v.id) for v in mission.vehicles}
     # uav2 flew a mission at 130 m (the re-upload), uav1 only ever 100 m

@@ -691,23 +691,6 @@ def test_thin_layers_with_no_free_height_two_steps_away_the_mover_looks_farther(
     assert a.actions == [] and c.actions == [] and d.actions == []
 
 
-def test_an_aircraft_off_its_layer_moves_not_the_layers_owner() -> None:
-    """u2 flies a resolution offset (+30 m) that put it into u3's layer (130 m) and meets u3
-    head-on there. u3, the higher id but on its own layer, keeps it; u2, off its layer,
-    moves (back to its 100 m). Before, u3 moved on into a third layer: on thin layers that
-    cascaded (eight aircraft circling home, 33 conflicts)."""
-    a = _craft(2, (0.0, 0.0), (20.0, 0.0), alt=100.0)
-    b = _craft(3, (1500.0, 0.0), (-20.0, 0.0), alt=130.0)  # in conflict from 35 s
-    assert a.monitor is not None and b.monitor is not None
-    a.monitor.offset_m, a.alt = 30.0, 130.0  # as if it had moved for someone else
-    a.monitor.peer_layers_m["u3"] = 130.0
-    b.monitor.peer_layers_m["u2"] = 100.0  # what u2 publishes as its layer
-    assert fly([a, b], 120.0) >= -1e-9
-    assert b.actions == [], b.actions
-    assert a.actions and a.commanded == 100.0
-    assert [e.data["mover"] for e in b.events if e.kind == "conflict_predicted"] == ["u2"]
-
-
 def test_silent_peer_is_avoided_on_the_path_its_autopilot_flies() -> None:
     # u2's companion dies at 5 s; its autopilot turns at Current (1000, 0) east for Next, head
     # on into u1, which flies west along north = 1000. Straight-line extrapolation would not
