@@ -110,6 +110,11 @@ def _first_pass(tid: str, fixes: list[Fix], position_at: Callable[[str, float], 
             return None
         # The relative position moves linearly from r0 to r1 over the stretch.
         r0 = (a.north_m - pa[0], a.east_m - pa[1])
+        # A stretch that begins within the radius was passed at its start, as a lone fix
+        # there is: however often the track is judged, a pass has one time.
+        d0 = math.hypot(*r0)
+        if d0 <= radius_m:
+            return Visit(tid, a.t_s, d0)
         r1 = (b.north_m - pb[0], b.east_m - pb[1])
         dn, de = r1[0] - r0[0], r1[1] - r0[1]
         den = dn * dn + de * de

@@ -9,7 +9,7 @@ import math
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 from pyproj import Geod
 
@@ -54,6 +54,7 @@ def test_the_sitl_frame_agrees_with_the_planners_over_a_field(site: str) -> None
 @settings(max_examples=100, deadline=None)
 @given(lat=st.floats(-80.0, 80.0), lon=st.floats(-180.0, 180.0),
        az=st.floats(-180.0, 180.0), dist=st.floats(1.0, 5000.0))
+@example(lat=0.0, lon=1e-9, az=0.0, dist=1.0)  # an origin PROJ places 0.1 mm off
 def test_distance_and_azimuth_from_the_origin_are_the_geodesic_ones(
         lat: float, lon: float, az: float, dist: float) -> None:
     f = LocalFrame(GeoPoint(lat, lon))
@@ -61,7 +62,10 @@ def test_distance_and_azimuth_from_the_origin_are_the_geodesic_ones(
     n, e = f.to_local(lat2, lon2)
     assert math.hypot(n, e) == pytest.approx(dist, abs=1e-3)
     got = math.degrees(math.atan2(e, n))
-    assert abs((got - az + 180.0) % 360.0 - 180.0) < 1e-4
+    # the bearing to within a millimetre across the track, as the distance is along it (PROJ
+    # places the origin to about 1e-9 degree: 0.1 mm, 0.006 degree of bearing at 1 m)
+    off_deg = (got - az + 180.0) % 360.0 - 180.0
+    assert dist * abs(math.radians(off_deg)) < 1e-3
     back = f.to_geo((n, e))
     assert abs(back[0] - lat2) < 1e-9
     assert abs((back[1] - lon2 + 180.0) % 360.0 - 180.0) < 1e-9

@@ -12,7 +12,7 @@ from types import SimpleNamespace
 
 import numpy as np
 import pytest
-from hypothesis import given
+from hypothesis import example, given
 from hypothesis import strategies as st
 
 from companion.coordination import MarketView
@@ -99,6 +99,7 @@ def test_bad_and_backward_fixes_are_ignored_and_unknown_targets_skipped() -> Non
 @given(st.lists(st.tuples(st.floats(-2000, 2000), st.floats(-2000, 2000)), min_size=2,
                 max_size=40),
        st.integers(1, 10), st.tuples(st.floats(-2000, 2000), st.floats(-2000, 2000)))
+@example([(0.0, 1.0), (0.0, 0.0)], 2, (0.0, 0.0))  # the track begins within the radius
 def test_how_often_it_is_judged_does_not_change_what_is_visited(
         points: list[tuple[float, float]], every: int, target: tuple[float, float]) -> None:
     """Judging after every fix or after every `every` fixes finds the same first pass."""
